@@ -1,0 +1,3 @@
+from o3dtrack.cli import main
+
+main()

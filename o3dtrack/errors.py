@@ -1,0 +1,20 @@
+"""One root exception; each subclass also derives from the builtin it refines.
+
+The CLI turns any :class:`O3dTrackError` into a one-line message and a non-zero exit.
+"""
+
+
+class O3dTrackError(Exception):
+    """Root of every error o3dtrack raises on purpose."""
+
+
+class ConfigError(O3dTrackError, ValueError):
+    """A configuration file (arm model, calibration) is missing or malformed."""
+
+
+class JointLimitError(O3dTrackError, ValueError):
+    """An arm state lies outside the arm's joint limits."""
+
+
+class RecordingError(O3dTrackError, ValueError):
+    """A recording on disk is missing, malformed or inconsistent."""

@@ -1,0 +1,449 @@
+"""The Open3D frame folder of SPEC.md: read it, write it, and interpolate the robot log to frames.
+
+Layout (what ``o3d.t.io.RSBagReader.save_frames`` writes, plus two CSVs)::
+
+    <recording>/intrinsic.json  color/00000.jpg  depth/00000.png  frames.csv
+                robot_state.csv camera_pose.json masks/00000.png   (the last three optional)
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from collections import deque
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import open3d as o3d
+
+from o3dtrack.errors import RecordingError
+
+FRAMES_COLUMNS = ("frame", "timestamp_s")
+STATE_COLUMNS = ("timestamp_s", "alpha0_deg", "alpha1_deg", "alpha2_deg")
+_IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
+
+
+def metadata_from_intrinsic_matrix(K, width, height, *, depth_scale=1000.0, fps=30.0,
+                                   device_name="", serial_number="", stream_length_usec=0):
+    """The intrinsic.json dictionary, as Open3D's RGBDVideoMetadata writes it.
+
+    Parameters
+    ----------
+    K : array_like, shape (3, 3), pixels
+    width, height : int, pixels
+    depth_scale : float
+        Depth units per metre.
+    """
+    K = np.asarray(K, dtype=float)
+    if K.shape != (3, 3):
+        raise ValueError(f"Expected (3, 3) intrinsic matrix, got {K.shape}")
+    return {
+        "width": int(width),
+        "height": int(height),
+        "intrinsic_matrix": K.flatten(order="F").tolist(),
+        "depth_scale": float(depth_scale),
+        "fps": float(fps),
+        "device_name": str(device_name),
+        "serial_number": str(serial_number),
+        "color_format": "RGB8",
+        "depth_format": "Z16",
+        "color_channels": 3,
+        "stream_length_usec": int(stream_length_usec),
+    }
+
+
+def intrinsic_matrix_from_metadata(meta):
+    """The (3, 3) intrinsic matrix of an intrinsic.json dictionary (stored column-major)."""
+    values = np.asarray(meta["intrinsic_matrix"], dtype=float)
+    if values.shape != (9,):
+        raise ValueError(f"Expected 9 intrinsic_matrix numbers, got {values.size}")
+    return values.reshape(3, 3, order="F")
+
+
+@dataclass
+class Frame:
+    """One RGB-D frame of a recording.
+
+    Attributes
+    ----------
+    index : int
+    timestamp : float, seconds
+    color : ndarray, shape (h, w, 3), uint8 RGB
+    depth : ndarray, shape (h, w), uint16, ``depth_scale`` units per metre
+    intrinsic : ndarray, shape (3, 3), pixels
+    depth_scale : float
+    mask : ndarray, shape (h, w), uint8, or None
+        Simulator ground truth: 255 moving arm, 128 static base, 0 elsewhere.
+    """
+
+    index: int
+    timestamp: float
+    color: np.ndarray
+    depth: np.ndarray
+    intrinsic: np.ndarray
+    depth_scale: float
+    mask: np.ndarray | None = None
+
+    @property
+    def rgbd(self):
+        """The frame as an ``open3d.t.geometry.RGBDImage``."""
+        return o3d.t.geometry.RGBDImage(o3d.t.geometry.Image(np.ascontiguousarray(self.color)),
+                                        o3d.t.geometry.Image(np.ascontiguousarray(self.depth)))
+
+
+class Recording:
+    """A recording folder, opened and checked.
+
+    Parameters
+    ----------
+    path : str or Path
+
+    Raises
+    ------
+    RecordingError
+        Naming the file at fault: a missing folder, a malformed intrinsic.json, a CSV with missing
+        columns, non-monotonic timestamps, or image counts that disagree.
+    """
+
+    def __init__(self, path):
+        self.path = Path(path)
+        if not self.path.is_dir():
+            raise RecordingError(f"{self.path}: recording folder not found")
+        self.metadata = self._read_metadata()
+        self.width = int(self.metadata["width"])
+        self.height = int(self.metadata["height"])
+        self.intrinsic_matrix = intrinsic_matrix_from_metadata(self.metadata)
+        self.depth_scale = float(self.metadata.get("depth_scale", 1000.0))
+        self.fps = float(self.metadata.get("fps", 0.0))
+        self.color_files = self._image_files("color")
+        self.depth_files = self._image_files("depth")
+        if len(self.color_files) != len(self.depth_files):
+            raise RecordingError(f"{self.path}: {len(self.color_files)} colour images but "
+                                 f"{len(self.depth_files)} depth images")
+        mask_dir = self.path / "masks"
+        self.mask_files = self._image_files("masks") if mask_dir.is_dir() else None
+        if self.mask_files is not None and len(self.mask_files) != len(self.depth_files):
+            raise RecordingError(f"{mask_dir}: {len(self.mask_files)} masks for "
+                                 f"{len(self.depth_files)} frames")
+        self.timestamps = self._read_timestamps()
+        self.robot_state = self._read_robot_state()
+        self.cam2robot = self._read_camera_pose()
+
+    def __len__(self):
+        return len(self.depth_files)
+
+    def __iter__(self):
+        return (self.frame(i) for i in range(len(self)))
+
+    def __repr__(self):
+        return f"Recording({str(self.path)!r}, frames={len(self)}, {self.width}x{self.height})"
+
+    @property
+    def intrinsic(self):
+        """The camera as an ``open3d.camera.PinholeCameraIntrinsic``."""
+        K = self.intrinsic_matrix
+        return o3d.camera.PinholeCameraIntrinsic(self.width, self.height, K[0, 0], K[1, 1],
+                                                 K[0, 2], K[1, 2])
+
+    # ------------------------------------------------------------------ frames
+    def frame(self, index):
+        """Read frame ``index`` as a :class:`Frame`.
+
+        Raises
+        ------
+        RecordingError
+            If an image is unreadable or not of the recording's size.
+        """
+        if not 0 <= index < len(self):
+            raise IndexError(f"frame {index} out of range 0..{len(self) - 1}")
+        color = self._read_image(self.color_files[index], cv2.IMREAD_COLOR, np.uint8, 3)
+        depth = self._read_image(self.depth_files[index], cv2.IMREAD_UNCHANGED, np.uint16, None)
+        mask = None
+        if self.mask_files is not None:
+            mask = self._read_image(self.mask_files[index], cv2.IMREAD_UNCHANGED, np.uint8, None)
+        return Frame(index=index, timestamp=float(self.timestamps[index]),
+                     color=cv2.cvtColor(color, cv2.COLOR_BGR2RGB), depth=depth,
+                     intrinsic=self.intrinsic_matrix, depth_scale=self.depth_scale, mask=mask)
+
+    def _read_image(self, path, flags, dtype, channels):
+        image = cv2.imread(str(path), flags)
+        if image is None:
+            raise RecordingError(f"{path}: unreadable image")
+        if image.shape[:2] != (self.height, self.width):
+            raise RecordingError(f"{path}: image is {image.shape[1]}x{image.shape[0]}, "
+                                 f"expected {self.width}x{self.height} (intrinsic.json)")
+        if image.dtype != dtype or (channels is None and image.ndim != 2):
+            raise RecordingError(f"{path}: expected a single-channel {np.dtype(dtype).name} image, "
+                                 f"got {image.dtype.name} with shape {image.shape}")
+        return image
+
+    # ------------------------------------------------------------------ robot state
+    def state_at(self, timestamps=None):
+        """The robot log linearly interpolated to frame times.
+
+        Parameters
+        ----------
+        timestamps : array_like, shape (n,), seconds, optional
+            Defaults to the recording's frame timestamps.
+
+        Returns
+        -------
+        angles : ndarray, shape (n, 3), degrees
+            NaN where a time lies outside the log's span (never extrapolated).
+        inside : ndarray, shape (n,), bool
+            True where the time lies within the log's span.
+
+        Raises
+        ------
+        RecordingError
+            If the recording has no robot_state.csv.
+        """
+        if self.robot_state is None:
+            raise RecordingError(f"{self.path / 'robot_state.csv'}: no robot log in this recording")
+        t = self.timestamps if timestamps is None else np.asarray(timestamps, dtype=float)
+        log_t, log_angles = self.robot_state
+        inside = (t >= log_t[0]) & (t <= log_t[-1])
+        angles = np.full((len(t), 3), np.nan)
+        for j in range(3):
+            angles[inside, j] = np.interp(t[inside], log_t, log_angles[:, j])
+        return angles, inside
+
+    # ------------------------------------------------------------------ file parsing
+    def _read_metadata(self):
+        path = self.path / "intrinsic.json"
+        try:
+            meta = json.loads(path.read_text())
+        except FileNotFoundError:
+            raise RecordingError(f"{path}: missing") from None
+        except (OSError, ValueError) as exc:
+            raise RecordingError(f"{path}: not valid JSON ({exc})") from None
+        missing = [k for k in ("width", "height", "intrinsic_matrix") if k not in meta]
+        if missing:
+            raise RecordingError(f"{path}: missing keys {', '.join(missing)}")
+        try:
+            intrinsic_matrix_from_metadata(meta)
+        except (TypeError, ValueError) as exc:
+            raise RecordingError(f"{path}: {exc}") from None
+        return meta
+
+    def _image_files(self, folder):
+        directory = self.path / folder
+        if not directory.is_dir():
+            raise RecordingError(f"{directory}: folder missing")
+        return sorted(p for p in directory.iterdir() if p.suffix.lower() in _IMAGE_SUFFIXES)
+
+    def _read_timestamps(self):
+        path = self.path / "frames.csv"
+        if not path.exists():
+            if self.fps <= 0:
+                raise RecordingError(f"{path}: missing, and intrinsic.json has no fps to derive "
+                                     "timestamps from")
+            return np.arange(len(self)) / self.fps
+        rows = _read_csv(path, FRAMES_COLUMNS)
+        if len(rows) != len(self):
+            raise RecordingError(f"{path}: {len(rows)} rows for {len(self)} frames")
+        if not np.array_equal(rows[:, 0], np.arange(len(rows))):
+            raise RecordingError(f"{path}: frame column must count 0, 1, 2, ...")
+        _check_monotonic(path, rows[:, 1])
+        return rows[:, 1]
+
+    def _read_robot_state(self):
+        path = self.path / "robot_state.csv"
+        if not path.exists():
+            return None
+        rows = _read_csv(path, STATE_COLUMNS)
+        if len(rows) < 2:
+            raise RecordingError(f"{path}: needs at least two rows to interpolate")
+        _check_monotonic(path, rows[:, 0])
+        return rows[:, 0], rows[:, 1:]
+
+    def _read_camera_pose(self):
+        path = self.path / "camera_pose.json"
+        if not path.exists():
+            return None
+        try:
+            T = np.asarray(json.loads(path.read_text())["cam2robot"], dtype=float)
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            raise RecordingError(f"{path}: cannot read cam2robot ({exc})") from None
+        if T.shape != (4, 4):
+            raise RecordingError(f"{path}: expected (4, 4) cam2robot, got {T.shape}")
+        return T
+
+
+def _read_csv(path, columns):
+    """Rows of a numeric CSV with a header, as a float array of the named columns, in order."""
+    try:
+        with open(path, newline="") as f:
+            reader = csv.reader(f)
+            header = [h.strip() for h in next(reader, [])]
+            missing = [c for c in columns if c not in header]
+            if missing:
+                raise RecordingError(f"{path}: missing columns {', '.join(missing)} "
+                                     f"(expected {','.join(columns)})")
+            index = [header.index(c) for c in columns]
+            rows = []
+            for line_no, row in enumerate(reader, start=2):
+                if not row:
+                    continue
+                try:
+                    rows.append([float(row[i]) for i in index])
+                except (IndexError, ValueError):
+                    raise RecordingError(f"{path}: line {line_no} is malformed: {','.join(row)}") \
+                        from None
+    except OSError as exc:
+        raise RecordingError(f"{path}: cannot read ({exc})") from None
+    return np.asarray(rows, dtype=float).reshape(-1, len(columns))
+
+
+def _check_monotonic(path, t):
+    if not np.all(np.isfinite(t)):
+        raise RecordingError(f"{path}: timestamps must be finite")
+    bad = np.flatnonzero(np.diff(t) <= 0)
+    if bad.size:
+        raise RecordingError(f"{path}: timestamps not increasing at row {bad[0] + 1} "
+                             f"({t[bad[0]]:.6f} then {t[bad[0] + 1]:.6f})")
+
+
+class RecordingWriter:
+    """Write a recording folder frame by frame; every row is flushed as it is written.
+
+    Parameters
+    ----------
+    path : str or Path
+        A folder that does not exist or is empty.
+    intrinsic_matrix : array_like, shape (3, 3), pixels
+    width, height : int
+    depth_scale : float
+        Depth units per metre.
+    fps : float
+    device_name, serial_number : str
+    color_format : {".jpg", ".png"}
+    background : bool
+        Encode and write images on a worker thread (OpenCV releases the GIL while encoding), so
+        the caller can make the next frame meanwhile. Rows still land in order, each after its
+        images; an error surfaces at the next call or at :meth:`close`.
+    """
+
+    _MAX_PENDING = 8
+
+    def __init__(self, path, intrinsic_matrix, width, height, *, depth_scale=1000.0, fps=30.0,
+                 device_name="", serial_number="", color_format=".jpg", background=False):
+        self.path = Path(path)
+        if self.path.exists() and any(self.path.iterdir()):
+            raise RecordingError(f"{self.path}: output folder exists and is not empty")
+        if color_format not in (".jpg", ".png"):
+            raise ValueError(f"Expected color_format .jpg or .png, got {color_format!r}")
+        self.width, self.height = int(width), int(height)
+        self.color_format = color_format
+        self.metadata = metadata_from_intrinsic_matrix(
+            intrinsic_matrix, width, height, depth_scale=depth_scale, fps=fps,
+            device_name=device_name, serial_number=serial_number)
+        for folder in ("color", "depth"):
+            (self.path / folder).mkdir(parents=True, exist_ok=True)
+        self._write_metadata()
+        self._frames_file = open(self.path / "frames.csv", "w", newline="")
+        self._frames_file.write(",".join(FRAMES_COLUMNS) + "\n")
+        self._frames_file.flush()
+        self._state_file = None
+        self._executor = ThreadPoolExecutor(max_workers=1) if background else None
+        self._pending = deque()
+        self.count = 0
+        self._last_timestamp = -np.inf
+        self._first_timestamp = None
+
+    def _write_metadata(self):
+        (self.path / "intrinsic.json").write_text(json.dumps(self.metadata, indent=4) + "\n")
+
+    def write_frame(self, color, depth, timestamp, mask=None):
+        """Append one frame.
+
+        Parameters
+        ----------
+        color : ndarray, shape (h, w, 3), uint8 RGB
+        depth : ndarray, shape (h, w), uint16
+        timestamp : float, seconds, greater than the previous frame's
+        mask : ndarray, shape (h, w), uint8, optional
+        """
+        shape = (self.height, self.width)
+        if color.shape != shape + (3,) or color.dtype != np.uint8:
+            raise ValueError(f"Expected colour of shape {shape + (3,)} uint8, got {color.shape} "
+                             f"{color.dtype}")
+        if depth.shape != shape or depth.dtype != np.uint16:
+            raise ValueError(f"Expected depth of shape {shape} uint16, got {depth.shape} {depth.dtype}")
+        if timestamp <= self._last_timestamp:
+            raise ValueError(f"timestamps must increase: {timestamp} after {self._last_timestamp}")
+        if mask is not None and (mask.shape != shape or mask.dtype != np.uint8):
+            raise ValueError(f"Expected mask of shape {shape} uint8, got {mask.shape} {mask.dtype}")
+        job = (self.count, color, depth, mask, timestamp)
+        if self._executor is None:
+            self._write(*job)
+        else:
+            while len(self._pending) >= self._MAX_PENDING or \
+                    (self._pending and self._pending[0].done()):
+                self._pending.popleft().result()
+            self._pending.append(self._executor.submit(self._write, *job))
+        if self._first_timestamp is None:
+            self._first_timestamp = timestamp
+        self._last_timestamp = timestamp
+        self.count += 1
+
+    def _write(self, index, color, depth, mask, timestamp):
+        name = f"{index:05d}"
+        _write_image(self.path / "color" / (name + self.color_format),
+                     cv2.cvtColor(color, cv2.COLOR_RGB2BGR))
+        _write_image(self.path / "depth" / (name + ".png"), depth)
+        if mask is not None:
+            (self.path / "masks").mkdir(exist_ok=True)
+            _write_image(self.path / "masks" / (name + ".png"), mask)
+        self._frames_file.write(f"{index},{timestamp:.6f}\n")
+        self._frames_file.flush()
+
+    def write_state(self, timestamp, angles_deg):
+        """Append one robot log row: a time in seconds and (alpha0, alpha1, alpha2) in degrees."""
+        if self._state_file is None:
+            self._state_file = open(self.path / "robot_state.csv", "w", newline="")
+            self._state_file.write(",".join(STATE_COLUMNS) + "\n")
+        a = np.asarray(angles_deg, dtype=float)
+        self._state_file.write(f"{timestamp:.6f},{a[0]:.4f},{a[1]:.4f},{a[2]:.4f}\n")
+        self._state_file.flush()
+
+    def write_camera_pose(self, cam2robot):
+        """Write camera_pose.json: the (4, 4) cam2robot transform, metres."""
+        T = np.asarray(cam2robot, dtype=float)
+        if T.shape != (4, 4):
+            raise ValueError(f"Expected (4, 4) transform, got {T.shape}")
+        (self.path / "camera_pose.json").write_text(json.dumps({"cam2robot": T.tolist()}, indent=4)
+                                                     + "\n")
+
+    def close(self):
+        """Finish pending writes, close the CSVs and record the stream length in intrinsic.json."""
+        try:
+            while self._pending:
+                self._pending.popleft().result()
+        finally:
+            if self._executor is not None:
+                self._executor.shutdown(wait=True)
+            self._finish()
+
+    def _finish(self):
+        if self._first_timestamp is not None:
+            span = self._last_timestamp - self._first_timestamp
+            self.metadata["stream_length_usec"] = int(round(span * 1e6))
+            self._write_metadata()
+        self._frames_file.close()
+        if self._state_file is not None:
+            self._state_file.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def _write_image(path, image):
+    if not cv2.imwrite(str(path), image):
+        raise RecordingError(f"{path}: cannot write image")

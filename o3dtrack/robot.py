@@ -1,0 +1,196 @@
+"""The arm model: forward and inverse kinematics, the skeleton graph and the joint limits.
+
+Every number comes from a TOML file (``calib/uarm_swift_pro.toml`` by default), so another arm of
+the same structure is another file, not another code path. Library units are metres and radians;
+the file and error messages use millimetres and degrees, like the robot's API.
+
+Joint state ``angles`` is ``(B, L, R)`` = ``(alpha0, alpha1, alpha2)``:
+B is the base rotation (pi/2 points along +x), L the lower arm's elevation above horizontal, and
+R the forearm's angle below horizontal (absolute, not relative to the lower arm).
+"""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from o3dtrack.errors import ConfigError, JointLimitError
+
+#: Skeleton edges between nodes P0 base, P1 shoulder, P2 elbow, P3 wrist, P4 tool.
+EDGES = np.array([[0, 1], [1, 2], [2, 3], [3, 4]])
+NODE_NAMES = ("base", "shoulder", "elbow", "wrist", "tool")
+ANGLE_NAMES = ("alpha0", "alpha1", "alpha2")
+
+_DIMENSIONS = (
+    "lower_arm", "forearm", "shoulder_height", "shoulder_offset", "effector_forward", "effector_down",
+)
+
+
+def default_arm_path():
+    """Path of the bundled uArm Swift Pro description, ``calib/uarm_swift_pro.toml``.
+
+    In a source checkout it sits beside the package; an installed wheel carries it as
+    ``o3dtrack/calib`` (setup.cfg maps the folder into the package).
+    """
+    here = Path(__file__).resolve().parent
+    for folder in (here / "calib", here.parent / "calib"):
+        if (folder / "uarm_swift_pro.toml").is_file():
+            return folder / "uarm_swift_pro.toml"
+    raise ConfigError("the bundled arm description calib/uarm_swift_pro.toml is missing")
+
+
+@dataclass(frozen=True)
+class ArmModel:
+    """A 3-DOF arm of the uArm Swift Pro's structure.
+
+    Parameters
+    ----------
+    lower_arm, forearm : float, metres
+        Link lengths P1-P2 and P2-P3.
+    shoulder_height, shoulder_offset : float, metres
+        P1 above the table and forward of the base axis.
+    effector_forward, effector_down : float, metres
+        P3 -> P4 offset, horizontal then vertical.
+    limits : ndarray, shape (3, 2), radians
+        Lower and upper limit of (B, L, R).
+    elbow_limits : ndarray, shape (2,), radians
+        Limits of the coupled angle pi - L - R.
+    surface : dict of str to float, metres
+        Shape of the arm's surface, used by the simulator only.
+    name : str
+    """
+
+    lower_arm: float
+    forearm: float
+    shoulder_height: float
+    shoulder_offset: float
+    effector_forward: float
+    effector_down: float
+    limits: np.ndarray
+    elbow_limits: np.ndarray
+    surface: dict = field(default_factory=dict)
+    name: str = "arm"
+
+    @classmethod
+    def load(cls, path=None):
+        """Read an arm description from TOML (the bundled uArm Swift Pro when ``path`` is None)."""
+        path = Path(path) if path is not None else default_arm_path()
+        try:
+            data = tomllib.loads(path.read_text())
+        except FileNotFoundError:
+            raise ConfigError(f"{path}: arm description not found") from None
+        except (OSError, tomllib.TOMLDecodeError) as exc:
+            raise ConfigError(f"{path}: cannot read arm description: {exc}") from None
+        try:
+            dims = {k: float(data["dimensions_mm"][k]) / 1000.0 for k in _DIMENSIONS}
+            limits = np.radians([data["limits_deg"][k] for k in ANGLE_NAMES]).astype(float)
+            elbow = np.radians(data["limits_deg"]["elbow"]).astype(float)
+            surface = {k: float(v) / 1000.0 for k, v in data.get("surface_mm", {}).items()}
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ConfigError(f"{path}: missing or malformed entry {exc}") from None
+        if limits.shape != (3, 2) or elbow.shape != (2,):
+            raise ConfigError(f"{path}: each limit must be a [low, high] pair")
+        return cls(**dims, limits=limits, elbow_limits=elbow, surface=surface,
+                   name=str(data.get("name", path.stem)))
+
+    # ------------------------------------------------------------------ kinematics
+    def nodes_from_angles(self, angles):
+        """Skeleton nodes P0..P4 in the robot frame.
+
+        Parameters
+        ----------
+        angles : array_like, shape (..., 3), radians
+            (B, L, R) for one or many states.
+
+        Returns
+        -------
+        nodes : ndarray, shape (..., 5, 3), metres
+        """
+        angles = _check_angles_shape(angles)
+        b, l, r = np.moveaxis(angles, -1, 0)
+        theta = b - np.pi / 2
+        u = np.stack([np.cos(theta), np.sin(theta), np.zeros_like(theta)], axis=-1)
+        z = np.array([0.0, 0.0, 1.0])
+        p0 = np.zeros_like(u)
+        p1 = self.shoulder_offset * u + self.shoulder_height * z
+        p2 = p1 + self.lower_arm * (np.cos(l)[..., None] * u + np.sin(l)[..., None] * z)
+        p3 = p2 + self.forearm * (np.cos(r)[..., None] * u - np.sin(r)[..., None] * z)
+        p4 = p3 + self.effector_forward * u - self.effector_down * z
+        return np.stack([p0, p1, p2, p3, p4], axis=-2)
+
+    def tool_from_angles(self, angles):
+        """Tool position P4, shape (..., 3) metres, of angles shape (..., 3) radians."""
+        return self.nodes_from_angles(angles)[..., 4, :]
+
+    def angles_from_tool(self, tool):
+        """Inverse kinematics: (B, L, R) in radians that put P4 at ``tool`` (elbow up).
+
+        Parameters
+        ----------
+        tool : array_like, shape (..., 3), metres
+
+        Raises
+        ------
+        JointLimitError
+            If a position is out of the arm's reach.
+        """
+        tool = np.asarray(tool, dtype=float)
+        if tool.shape[-1:] != (3,):
+            raise ValueError(f"Expected tool positions of shape (..., 3), got {tool.shape}")
+        theta = np.arctan2(tool[..., 1], tool[..., 0])
+        s = np.hypot(tool[..., 0], tool[..., 1]) - self.shoulder_offset - self.effector_forward
+        h = tool[..., 2] + self.effector_down - self.shoulder_height
+        d = np.hypot(s, h)
+        a, c = self.lower_arm, self.forearm
+        cos_gamma = (a * a + d * d - c * c) / (2 * a * np.maximum(d, 1e-12))
+        if np.any(np.abs(cos_gamma) > 1):
+            raise JointLimitError("tool position out of the arm's reach")
+        lower = np.arctan2(h, s) + np.arccos(cos_gamma)
+        fx = s - a * np.cos(lower)
+        fz = h - a * np.sin(lower)
+        return np.stack([theta + np.pi / 2, lower, np.arctan2(-fz, fx)], axis=-1)
+
+    # ------------------------------------------------------------------ limits
+    def within_limits(self, angles):
+        """Boolean array, shape (...), True where every limit holds."""
+        angles = _check_angles_shape(angles)
+        ok = np.all((angles >= self.limits[:, 0]) & (angles <= self.limits[:, 1]), axis=-1)
+        elbow = np.pi - angles[..., 1] - angles[..., 2]
+        return ok & (elbow >= self.elbow_limits[0]) & (elbow <= self.elbow_limits[1])
+
+    def check_angles(self, angles):
+        """Return ``angles`` as a float array if all are within the limits, else raise.
+
+        Raises
+        ------
+        JointLimitError
+            Naming the first angle out of range, its value and its range, in degrees.
+        """
+        angles = _check_angles_shape(angles)
+        flat = angles.reshape(-1, 3)
+        for i, name in enumerate(ANGLE_NAMES):
+            low, high = self.limits[i]
+            bad = (flat[:, i] < low) | (flat[:, i] > high) | ~np.isfinite(flat[:, i])
+            if bad.any():
+                value = np.degrees(flat[bad, i][0])
+                raise JointLimitError(
+                    f"{name} = {value:.2f} deg is outside its range "
+                    f"[{np.degrees(low):.2f}, {np.degrees(high):.2f}] deg")
+        elbow = np.pi - flat[:, 1] - flat[:, 2]
+        bad = (elbow < self.elbow_limits[0]) | (elbow > self.elbow_limits[1])
+        if bad.any():
+            low, high = np.degrees(self.elbow_limits)
+            raise JointLimitError(
+                f"180 - alpha1 - alpha2 = {np.degrees(elbow[bad][0]):.2f} deg is outside its range "
+                f"[{low:.2f}, {high:.2f}] deg")
+        return angles
+
+
+def _check_angles_shape(angles):
+    angles = np.asarray(angles, dtype=float)
+    if angles.shape[-1:] != (3,):
+        raise ValueError(f"Expected angles of shape (..., 3), got {angles.shape}")
+    return angles

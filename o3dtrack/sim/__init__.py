@@ -1,0 +1,1 @@
+"""The simulator: a scene like the paper's seen by two D435-like depth cameras."""

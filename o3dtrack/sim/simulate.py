@@ -1,0 +1,138 @@
+"""``o3dtrack simulate``: write one SPEC recording per simulated camera."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from o3dtrack.io.recording import RecordingWriter
+from o3dtrack.sim import trajectory as trajectories
+from o3dtrack.sim.camera import DepthCamera, NoiseModel, look_at
+from o3dtrack.sim.render import Renderer
+from o3dtrack.sim.scene import ArmSurface, static_scene
+
+LOG_PERIOD = 0.2  # seconds: the robot API's log rate, 5 Hz
+
+
+def default_rig(distance=0.95, separation_deg=60.0, height=0.45, target=(0.15, 0.0, 0.1)):
+    """The paper's two cameras, about 1 m from the robot and ``separation_deg`` apart.
+
+    Seen from behind the cameras, 'left' stands at azimuth B = 90 - separation/2 degrees (toward -y)
+    and 'right' at B = 90 + separation/2; both look at ``target`` (metres, robot frame).
+    """
+    cameras = []
+    for name, sign in (("left", -1), ("right", 1)):
+        theta = np.radians(sign * separation_deg / 2)
+        position = (distance * np.cos(theta), distance * np.sin(theta), height)
+        cameras.append(DepthCamera(name, look_at(position, target)))
+    return cameras
+
+
+def azimuth_deg(camera):
+    """Base angle B (degrees) at which the arm points at ``camera``."""
+    x, y = camera.cam2robot[:2, 3]
+    return float(np.degrees(np.arctan2(y, x)) + 90.0)
+
+
+@dataclass
+class SimulationReport:
+    frames: int
+    cameras: list
+    seconds: float
+    render_seconds: dict = field(default_factory=dict)
+
+    @property
+    def frames_per_second(self):
+        """Frames written per second per camera, all work included."""
+        return self.frames * len(self.cameras) / self.seconds
+
+
+def make_trajectory(kind, arm, *, duration=None, pose_deg=None, fps=6.0, toward_deg=60.0):
+    """The named motion with its default length (the paper's runs) unless ``duration`` is given."""
+    frames = {"grid": trajectories.GRID_FRAMES, "squares": trajectories.SQUARES_FRAMES,
+              "hold": trajectories.HOLD_FRAMES}
+    if kind not in frames:
+        raise ValueError(f"unknown trajectory {kind!r}; expected grid, squares or hold")
+    duration = frames[kind] / fps if duration is None else duration
+    if kind == "grid":
+        return trajectories.grid(arm, duration)
+    if kind == "squares":
+        return trajectories.squares(arm, duration, toward_deg=toward_deg)
+    if pose_deg is None:
+        raise ValueError("the hold trajectory needs a pose (B, L, R) in degrees")
+    return trajectories.hold(arm, duration, pose_deg)
+
+
+def simulate(out, trajectory, *, frames=None, fps=6.0, cameras=None, noise=None, seed=0,
+             clutter=6, progress=None):
+    """Render ``trajectory`` from each camera into ``out/<camera name>``.
+
+    Parameters
+    ----------
+    out : str or Path
+    trajectory : o3dtrack.sim.trajectory.Trajectory
+    frames : int, optional
+        Number of frames; by default the whole trajectory at ``fps``.
+    cameras : list of DepthCamera, optional
+        Defaults to :func:`default_rig`.
+    noise : NoiseModel, optional
+        Defaults to the D435 model.
+    seed : int
+        Seeds the scene's clutter, the noise and the clock jitter: same seed, same files.
+    progress : callable, optional
+        Called with the number of frames done after each frame.
+
+    Returns
+    -------
+    SimulationReport
+    """
+    out = Path(out)
+    cameras = default_rig() if cameras is None else cameras
+    noise = NoiseModel() if noise is None else noise
+    arm = trajectory.arm
+    frames = int(round(trajectory.duration * fps)) + 1 if frames is None else int(frames)
+    if frames < 1:
+        raise ValueError(f"Expected at least one frame, got {frames}")
+    renderer = Renderer(ArmSurface(arm), static_scene(seed, clutter))
+    writers, rngs, clocks = [], [], []
+    for k, camera in enumerate(cameras):
+        rng = np.random.default_rng([seed, k])
+        # each camera has its own clock offset and a little jitter per frame, as real devices do
+        stamps = 0.05 + 0.01 * k + np.arange(frames) / fps + rng.uniform(-1e-3, 1e-3, frames)
+        writer = RecordingWriter(out / camera.name, camera.intrinsic, camera.width, camera.height,
+                                 fps=fps, device_name="Intel RealSense D435 (o3dtrack simulator)",
+                                 serial_number=f"sim-{camera.name}", background=True)
+        writer.write_camera_pose(camera.cam2robot)
+        _write_log(writer, trajectory, stamps[-1] + LOG_PERIOD, rng)
+        writers.append(writer)
+        rngs.append(rng)
+        clocks.append(stamps)
+    render_seconds = {c.name: 0.0 for c in cameras}
+    start = time.perf_counter()
+    try:
+        for i in range(frames):
+            for camera, writer, rng, stamps in zip(cameras, writers, rngs, clocks):
+                t0 = time.perf_counter()
+                angles = trajectory.angles_at(stamps[i])[0]
+                color, depth, mask = renderer.render(camera, angles, noise=noise, rng=rng,
+                                                     timestamp=stamps[i])
+                render_seconds[camera.name] += time.perf_counter() - t0
+                writer.write_frame(color, depth, stamps[i], mask=mask)
+            if progress is not None:
+                progress(i + 1)
+    finally:
+        for writer in writers:
+            writer.close()
+    return SimulationReport(frames, [c.name for c in cameras], time.perf_counter() - start,
+                            render_seconds)
+
+
+def _write_log(writer, trajectory, end, rng):
+    """The robot API log: angles in degrees every LOG_PERIOD seconds on the robot's own clock."""
+    times = np.arange(0.0, end + LOG_PERIOD, LOG_PERIOD) + rng.uniform(-2e-3, 2e-3)
+    angles = np.degrees(trajectory.angles_at(times))
+    for t, a in zip(times, angles):
+        writer.write_state(t, a)

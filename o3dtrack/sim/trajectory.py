@@ -1,0 +1,124 @@
+"""Arm motions for the simulator: a grid over the joint angles, squares drawn by the tool, a hold.
+
+Each motion is a sequence of moves between knots, as a robot program issues them: every move
+starts and ends at rest with a cosine velocity profile, so the log's 5 Hz samples follow it closely.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from o3dtrack.errors import JointLimitError
+
+GRID_FRAMES, SQUARES_FRAMES, HOLD_FRAMES = 4240, 980, 30
+
+
+@dataclass
+class Trajectory:
+    """Knots joined by eased moves.
+
+    Attributes
+    ----------
+    knots : ndarray, shape (k, 3)
+        Joint angles (radians) if ``space`` is 'joint', tool positions (metres) if 'tool'.
+    times : ndarray, shape (k,), seconds, starting at 0
+    space : {'joint', 'tool'}
+    arm : o3dtrack.robot.ArmModel
+    """
+
+    knots: np.ndarray
+    times: np.ndarray
+    space: str
+    arm: object
+
+    @property
+    def duration(self):
+        return float(self.times[-1])
+
+    def angles_at(self, t):
+        """Joint angles, shape (n, 3) radians, at times ``t`` (n,) seconds (clamped to the span)."""
+        t = np.clip(np.atleast_1d(np.asarray(t, dtype=float)), 0.0, self.duration)
+        i = np.clip(np.searchsorted(self.times, t, side="right") - 1, 0, len(self.times) - 2)
+        span = self.times[i + 1] - self.times[i]
+        s = np.where(span > 0, (t - self.times[i]) / np.where(span > 0, span, 1), 0.0)
+        s = (1 - np.cos(np.pi * s)) / 2
+        points = self.knots[i] + s[:, None] * (self.knots[i + 1] - self.knots[i])
+        return self.arm.angles_from_tool(points) if self.space == "tool" else points
+
+
+def _timed(knots, duration, floor):
+    """Knot times: each move lasts in proportion to its length (at least ``floor`` of it)."""
+    lengths = np.linalg.norm(np.diff(knots, axis=0), axis=1)
+    weights = np.maximum(lengths, floor)
+    return np.concatenate([[0.0], np.cumsum(weights)]) * duration / weights.sum()
+
+
+def _checked(trajectory, samples=2000):
+    angles = trajectory.angles_at(np.linspace(0, trajectory.duration, samples))
+    trajectory.arm.check_angles(angles)
+    nodes = trajectory.arm.nodes_from_angles(angles)
+    if np.any(nodes[:, 2:, 2] < 0.01):
+        raise JointLimitError("trajectory takes the arm below the table")
+    return trajectory
+
+
+def grid(arm, duration, *, base_deg=np.arange(20, 161, 20), lower_deg=np.arange(10, 111, 20),
+         fore_deg=np.arange(0, 91, 18), clearance=0.02):
+    """A serpentine sweep over a grid of (B, L, R), skipping states out of limits or near the table.
+
+    Parameters
+    ----------
+    arm : ArmModel
+    duration : float, seconds
+    clearance : float, metres
+        Least height of the elbow, wrist and tool above the table.
+    """
+    knots = []
+    for i, b in enumerate(base_deg):
+        lowers = lower_deg if i % 2 == 0 else lower_deg[::-1]
+        for j, l in enumerate(lowers):
+            fores = fore_deg if (i * len(lower_deg) + j) % 2 == 0 else fore_deg[::-1]
+            for r in fores:
+                a = np.radians([b, l, r])
+                if arm.within_limits(a) and arm.nodes_from_angles(a)[2:, 2].min() > clearance:
+                    knots.append(a)
+    knots = np.asarray(knots)
+    return _checked(Trajectory(knots, _timed(knots, duration, np.radians(5)), "joint", arm))
+
+
+def squares(arm, duration, *, toward_deg=60.0):
+    """The tool draws squares (sides 80-120 mm), two of them with the arm pointing at ``toward_deg``.
+
+    One square lies in the vertical plane through the base axis at azimuth B = ``toward_deg``, so
+    for its whole length the arm points straight at a camera standing in that direction.
+    """
+    def horizontal(b_deg, radius, z, side):
+        theta = np.radians(b_deg - 90)
+        c = np.array([radius * np.cos(theta), radius * np.sin(theta), z])
+        radial, across = np.array([np.cos(theta), np.sin(theta), 0]), np.array([-np.sin(theta), np.cos(theta), 0])
+        h = side / 2
+        return [c + h * (a * radial + b * across) for a, b in ((-1, -1), (1, -1), (1, 1), (-1, 1), (-1, -1))]
+
+    def vertical(b_deg, r0, r1, z0, z1):
+        theta = np.radians(b_deg - 90)
+        radial = np.array([np.cos(theta), np.sin(theta), 0])
+        return [r * radial + np.array([0, 0, z]) for r, z in ((r0, z0), (r1, z0), (r1, z1), (r0, z1), (r0, z0))]
+
+    rest = arm.tool_from_angles(np.radians([90.0, 60.0, 30.0]))
+    knots = [rest]
+    knots += horizontal(45.0, 0.22, 0.06, 0.10)
+    knots += horizontal(90.0, 0.24, 0.10, 0.12)
+    knots += vertical(toward_deg, 0.17, 0.29, 0.04, 0.16)
+    knots += horizontal(toward_deg, 0.23, 0.04, 0.10)
+    knots += horizontal(145.0, 0.20, 0.13, 0.08)
+    knots.append(rest)
+    knots = np.asarray(knots)
+    return _checked(Trajectory(knots, _timed(knots, duration, 0.03), "tool", arm))
+
+
+def hold(arm, duration, pose_deg):
+    """The arm at rest in ``pose_deg`` (B, L, R) degrees."""
+    a = arm.check_angles(np.radians(pose_deg))
+    return Trajectory(np.stack([a, a]), np.array([0.0, duration]), "joint", arm)

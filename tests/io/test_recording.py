@@ -1,0 +1,149 @@
+import json
+
+import cv2
+import numpy as np
+import open3d as o3d
+import pytest
+
+from o3dtrack.errors import RecordingError
+from o3dtrack.io import Recording, RecordingWriter
+from o3dtrack.sim.camera import d435_intrinsic
+
+W, H = 64, 48
+
+
+def write_recording(path, rng, n=5, *, log=True, background=False):
+    K = d435_intrinsic(W, H, fx=40.0)
+    frames = []
+    with RecordingWriter(path, K, W, H, fps=6.0, device_name="test", background=background) as w:
+        for i in range(n):
+            # smooth, with a different content per channel, so JPEG keeps it and RGB order shows
+            yy, xx = np.mgrid[0:H, 0:W]
+            color = np.stack([xx * 4, yy * 5, np.full_like(xx, 30 + 10 * i)], -1).astype(np.uint8)
+            depth = rng.integers(0, 3000, (H, W), dtype=np.uint16)
+            mask = np.where(rng.random((H, W)) < 0.2, 255, 0).astype(np.uint8)
+            w.write_frame(color, depth, 0.5 + i / 6.0, mask=mask)
+            frames.append((color, depth, mask))
+        if log:
+            for t in np.arange(0.0, 1.3, 0.2):
+                w.write_state(t, [90 + 10 * t, 45 - 5 * t, 30 + 2 * t])
+        w.write_camera_pose(np.eye(4))
+    return K, frames
+
+
+@pytest.mark.parametrize("background", [False, True])
+def test_round_trip(tmp_path, rng, background):
+    K, frames = write_recording(tmp_path / "rec", rng, background=background)
+    rec = Recording(tmp_path / "rec")
+    assert len(rec) == 5
+    np.testing.assert_allclose(rec.intrinsic_matrix, K)
+    np.testing.assert_allclose(rec.timestamps, 0.5 + np.arange(5) / 6.0, atol=1e-6)
+    for frame, (color, depth, mask) in zip(rec, frames):
+        np.testing.assert_array_equal(frame.depth, depth)  # PNG is lossless
+        np.testing.assert_array_equal(frame.mask, mask)
+        assert np.abs(frame.color.astype(int) - color).mean() < 3  # JPEG is lossy
+        rgbd = frame.rgbd
+        assert isinstance(rgbd, o3d.t.geometry.RGBDImage)
+        assert rgbd.depth.rows == H and rgbd.depth.columns == W
+    np.testing.assert_array_equal(rec.cam2robot, np.eye(4))
+
+
+def test_open3d_reads_what_we_write(tmp_path, rng):
+    K, frames = write_recording(tmp_path / "rec", rng)
+    intrinsic = o3d.io.read_pinhole_camera_intrinsic(str(tmp_path / "rec" / "intrinsic.json"))
+    assert (intrinsic.width, intrinsic.height) == (W, H)
+    np.testing.assert_allclose(intrinsic.intrinsic_matrix, K)
+    depth = np.asarray(o3d.io.read_image(str(tmp_path / "rec" / "depth" / "00003.png")))
+    np.testing.assert_array_equal(depth, frames[3][1])
+    color = np.asarray(o3d.io.read_image(str(tmp_path / "rec" / "color" / "00003.jpg")))
+    assert color.shape == (H, W, 3)
+
+
+def test_state_interpolation_and_span(tmp_path, rng):
+    write_recording(tmp_path / "rec", rng)
+    rec = Recording(tmp_path / "rec")
+    angles, inside = rec.state_at(np.array([0.1, 0.55, 1.2, 1.25, 2.0]))
+    np.testing.assert_array_equal(inside, [True, True, True, False, False])
+    np.testing.assert_allclose(angles[:3, 0], 90 + 10 * np.array([0.1, 0.55, 1.2]), atol=1e-3)
+    np.testing.assert_allclose(angles[:3, 2], 30 + 2 * np.array([0.1, 0.55, 1.2]), atol=1e-3)
+    assert np.isnan(angles[3:]).all()
+
+
+def test_timestamps_from_fps_without_frames_csv(tmp_path, rng):
+    write_recording(tmp_path / "rec", rng, log=False)
+    (tmp_path / "rec" / "frames.csv").unlink()
+    rec = Recording(tmp_path / "rec")
+    np.testing.assert_allclose(rec.timestamps, np.arange(5) / 6.0)
+    with pytest.raises(RecordingError, match="robot_state.csv: no robot log"):
+        rec.state_at()
+
+
+def test_missing_folder(tmp_path):
+    with pytest.raises(RecordingError, match="recording folder not found"):
+        Recording(tmp_path / "nowhere")
+
+
+def test_missing_depth_folder(tmp_path, rng):
+    write_recording(tmp_path / "rec", rng)
+    for f in (tmp_path / "rec" / "depth").iterdir():
+        f.unlink()
+    (tmp_path / "rec" / "depth").rmdir()
+    with pytest.raises(RecordingError, match=r"depth: folder missing"):
+        Recording(tmp_path / "rec")
+
+
+def test_mis_sized_and_unreadable_images(tmp_path, rng):
+    write_recording(tmp_path / "rec", rng)
+    path = tmp_path / "rec" / "depth" / "00002.png"
+    cv2.imwrite(str(path), np.zeros((10, 10), np.uint16))
+    rec = Recording(tmp_path / "rec")
+    with pytest.raises(RecordingError, match=r"00002\.png: image is 10x10, expected 64x48"):
+        rec.frame(2)
+    path.write_bytes(b"not a png")
+    with pytest.raises(RecordingError, match=r"00002\.png: unreadable image"):
+        rec.frame(2)
+    rec.frame(1)  # the others still read
+
+
+def test_non_monotonic_timestamps(tmp_path, rng):
+    write_recording(tmp_path / "rec", rng)
+    csv_path = tmp_path / "rec" / "frames.csv"
+    rows = csv_path.read_text().splitlines()
+    rows[3] = "2,0.1"
+    csv_path.write_text("\n".join(rows) + "\n")
+    with pytest.raises(RecordingError, match=r"frames\.csv: timestamps not increasing at row 2"):
+        Recording(tmp_path / "rec")
+
+
+def test_csv_missing_columns(tmp_path, rng):
+    write_recording(tmp_path / "rec", rng)
+    state = tmp_path / "rec" / "robot_state.csv"
+    state.write_text("timestamp_s,alpha0_deg,alpha1_deg\n0,1,2\n1,2,3\n")
+    with pytest.raises(RecordingError, match=r"robot_state\.csv: missing columns alpha2_deg"):
+        Recording(tmp_path / "rec")
+
+
+def test_bad_intrinsic_json(tmp_path, rng):
+    write_recording(tmp_path / "rec", rng)
+    meta = tmp_path / "rec" / "intrinsic.json"
+    data = json.loads(meta.read_text())
+    del data["intrinsic_matrix"]
+    meta.write_text(json.dumps(data))
+    with pytest.raises(RecordingError, match=r"intrinsic\.json: missing keys intrinsic_matrix"):
+        Recording(tmp_path / "rec")
+    meta.write_text("{")
+    with pytest.raises(RecordingError, match=r"intrinsic\.json: not valid JSON"):
+        Recording(tmp_path / "rec")
+
+
+def test_writer_refuses_non_empty_folder_and_bad_frames(tmp_path, rng):
+    write_recording(tmp_path / "rec", rng)
+    with pytest.raises(RecordingError, match="not empty"):
+        RecordingWriter(tmp_path / "rec", np.eye(3), W, H)
+    with RecordingWriter(tmp_path / "new", d435_intrinsic(W, H), W, H) as w:
+        with pytest.raises(ValueError, match="Expected depth of shape"):
+            w.write_frame(np.zeros((H, W, 3), np.uint8), np.zeros((H, W), np.float32), 0.0)
+        w.write_frame(np.zeros((H, W, 3), np.uint8), np.zeros((H, W), np.uint16), 1.0)
+        with pytest.raises(ValueError, match="timestamps must increase"):
+            w.write_frame(np.zeros((H, W, 3), np.uint8), np.zeros((H, W), np.uint16), 1.0)
+    assert len(Recording(tmp_path / "new")) == 1

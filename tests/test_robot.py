@@ -1,0 +1,94 @@
+import numpy as np
+import pytest
+
+from o3dtrack.errors import ConfigError, JointLimitError
+from o3dtrack.robot import EDGES, ArmModel
+
+
+def random_states(arm, rng, n):
+    """Uniform states within the joint limits (coupled limit included)."""
+    low, high = arm.limits[:, 0], arm.limits[:, 1]
+    states = rng.uniform(low, high, size=(4 * n, 3))
+    return states[arm.within_limits(states)][:n]
+
+
+def test_spec_check_value(arm):
+    tool = arm.tool_from_angles(np.radians([90.0, 90.0, 0.0]))
+    np.testing.assert_allclose(tool * 1000, [228.66, 0.0, 174.92], atol=1e-9)
+
+
+def test_dimensions_come_from_the_data_file(arm):
+    assert arm.lower_arm == pytest.approx(0.14207)
+    assert arm.forearm == pytest.approx(0.15881)
+    np.testing.assert_allclose(np.degrees(arm.limits[1]), [-4.0, 135.6])
+
+
+def test_firmware_formula_on_random_states(arm, rng):
+    """The vendor firmware's angle_to_coord plus the end-effector offset, on 1000 states."""
+    states = random_states(arm, rng, 1000)
+    b, l, r = states.T
+    stretch = np.cos(l) * 142.07 + np.cos(r) * 158.81 + 13.2 + 56.65
+    theta = b - np.pi / 2  # the firmware's base angle is B - 90
+    expected = np.stack([stretch * np.cos(theta), stretch * np.sin(theta),
+                         np.sin(l) * 142.07 - np.sin(r) * 158.81 + 107.4 - 74.55], axis=1)
+    np.testing.assert_allclose(arm.tool_from_angles(states) * 1000, expected, atol=1e-9)
+
+
+def test_vectorised_over_leading_axes(arm, rng):
+    states = random_states(arm, rng, 24).reshape(2, 12, 3)
+    nodes = arm.nodes_from_angles(states)
+    assert nodes.shape == (2, 12, 5, 3)
+    np.testing.assert_allclose(nodes[1, 5], arm.nodes_from_angles(states[1, 5]))
+
+
+def test_link_lengths_along_edges(arm, rng):
+    nodes = arm.nodes_from_angles(random_states(arm, rng, 50))
+    lengths = np.linalg.norm(nodes[:, EDGES[:, 1]] - nodes[:, EDGES[:, 0]], axis=-1)
+    expected = [np.hypot(arm.shoulder_offset, arm.shoulder_height), arm.lower_arm, arm.forearm,
+                np.hypot(arm.effector_forward, arm.effector_down)]
+    np.testing.assert_allclose(lengths, np.broadcast_to(expected, lengths.shape), atol=1e-12)
+
+
+def test_inverse_kinematics_round_trip(arm, rng):
+    states = random_states(arm, rng, 500)
+    # elbow-up solutions only: the lower arm above the line from shoulder to wrist
+    nodes = arm.nodes_from_angles(states)
+    np.testing.assert_allclose(arm.tool_from_angles(arm.angles_from_tool(nodes[:, 4])), nodes[:, 4],
+                               atol=1e-9)
+
+
+def test_inverse_kinematics_out_of_reach(arm):
+    with pytest.raises(JointLimitError, match="reach"):
+        arm.angles_from_tool([1.0, 0.0, 0.1])
+
+
+@pytest.mark.parametrize("state, message", [
+    ((90, 140, 10), r"alpha1 = 140\.00 deg is outside its range \[-4\.00, 135\.60\]"),
+    ((-5, 60, 30), r"alpha0 = -5\.00 deg is outside its range \[0\.00, 180\.00\]"),
+    ((90, 60, 125), r"alpha2 = 125\.00 deg"),
+    ((90, 100, 75), r"180 - alpha1 - alpha2 = 5\.00 deg is outside its range \[10\.00, 151\.00\]"),
+])
+def test_limits_name_the_angle_and_range(arm, state, message):
+    with pytest.raises(JointLimitError, match=message):
+        arm.check_angles(np.radians(state))
+    assert not arm.within_limits(np.radians(state))
+
+
+def test_limits_accept_states_inside(arm, rng):
+    states = random_states(arm, rng, 100)
+    assert arm.check_angles(states) is not None
+    assert arm.within_limits(states).all()
+
+
+def test_shape_guard(arm):
+    with pytest.raises(ValueError, match=r"Expected angles of shape \(\.\.\., 3\), got \(2,\)"):
+        arm.nodes_from_angles([1.0, 2.0])
+
+
+def test_bad_arm_file(tmp_path):
+    with pytest.raises(ConfigError, match="not found"):
+        ArmModel.load(tmp_path / "none.toml")
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[dimensions_mm]\nlower_arm = 1\n")
+    with pytest.raises(ConfigError, match="forearm"):
+        ArmModel.load(bad)
