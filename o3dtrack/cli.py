@@ -12,12 +12,21 @@ from o3dtrack.errors import O3dTrackError
 
 
 def main():
-    """Entry point: every O3dTrackError becomes one line on stderr and exit status 1."""
+    """Entry point: every O3dTrackError becomes one line on stderr and exit status 1.
+
+    Ctrl-C stops with status 130; what a command had written stays on disk (writers flush per frame).
+    """
     try:
-        cli(standalone_mode=True)
+        cli(standalone_mode=False)
     except O3dTrackError as exc:
         click.echo(f"o3dtrack: error: {exc}", err=True)
         sys.exit(1)
+    except click.exceptions.Abort:
+        click.echo("o3dtrack: interrupted", err=True)
+        sys.exit(130)
+    except click.ClickException as exc:
+        exc.show()
+        sys.exit(exc.exit_code)
 
 
 def _floats(text, count, name):
