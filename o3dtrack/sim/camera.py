@@ -190,9 +190,10 @@ class DepthCamera:
             out[flying] = near[flying] + (far[flying] - near[flying]) * mix
         holes = edges & (draw >= noise.edge_flying) & (draw < noise.edge_flying + noise.edge_hole)
         if noise.grazing_cos > 0:
-            grazing = incidence_cos < noise.grazing_cos
-            holes |= grazing & (rng.random(z.shape, dtype=np.float32)
-                                > incidence_cos / noise.grazing_cos)
+            grazing = np.flatnonzero(incidence_cos < noise.grazing_cos)
+            keep = rng.random(grazing.size, dtype=np.float32) \
+                <= incidence_cos.ravel()[grazing] / noise.grazing_cos
+            holes.ravel()[grazing[~keep]] = True
         if noise.dropout > 0:
             holes |= draw > 1 - noise.dropout
         out[holes | ~valid] = 0.0
