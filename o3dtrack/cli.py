@@ -27,6 +27,24 @@ def main():
     except click.ClickException as exc:
         exc.show()
         sys.exit(exc.exit_code)
+    except ImportError as exc:
+        click.echo(f"o3dtrack: error: {_missing_dependency(exc)}", err=True)
+        sys.exit(1)
+
+
+_SYSTEM_LIBRARIES = {"libusb-1.0": "libusb-1.0-0", "libEGL": "libegl1 libegl-mesa0",
+                     "libGL": "libgl1 libgl1-mesa-dri"}
+
+
+def _missing_dependency(exc):
+    """One line that says what to install for an ImportError."""
+    if exc.name == "open3d":
+        return ("Open3D is not installed: pip install 'o3dtrack[cpu]' (open3d-cpu, Linux x86-64) "
+                "or 'o3dtrack[open3d]'")
+    for library, package in _SYSTEM_LIBRARIES.items():
+        if library in str(exc):
+            return f"{exc} (on Debian/Ubuntu: sudo apt-get install {package})"
+    return f"{exc} (a dependency is missing; see the README's set-up command)"
 
 
 def _floats(text, count, name):

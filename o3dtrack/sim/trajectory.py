@@ -94,23 +94,27 @@ def squares(arm, duration, *, toward_deg=60.0):
     One square lies in the vertical plane through the base axis at azimuth B = ``toward_deg``, so
     for its whole length the arm points straight at a camera standing in that direction.
     """
-    def horizontal(b_deg, radius, z, side):
-        theta = np.radians(b_deg - 90)
-        c = np.array([radius * np.cos(theta), radius * np.sin(theta), z])
-        radial, across = np.array([np.cos(theta), np.sin(theta), 0]), np.array([-np.sin(theta), np.cos(theta), 0])
-        h = side / 2
-        return [c + h * (a * radial + b * across) for a, b in ((-1, -1), (1, -1), (1, 1), (-1, 1), (-1, -1))]
+    corners = ((-1, -1), (1, -1), (1, 1), (-1, 1), (-1, -1))
 
-    def vertical(b_deg, r0, r1, z0, z1):
+    def axes(b_deg):
         theta = np.radians(b_deg - 90)
-        radial = np.array([np.cos(theta), np.sin(theta), 0])
-        return [r * radial + np.array([0, 0, z]) for r, z in ((r0, z0), (r1, z0), (r1, z1), (r0, z1), (r0, z0))]
+        return np.array([np.cos(theta), np.sin(theta), 0.0]), np.array([-np.sin(theta), np.cos(theta), 0.0])
+
+    def horizontal(b_deg, radius, z, side):
+        radial, across = axes(b_deg)
+        centre = radius * radial + np.array([0.0, 0.0, z])
+        return [centre + side / 2 * (a * radial + b * across) for a, b in corners]
+
+    def vertical(b_deg, radius, z, side):
+        radial, _ = axes(b_deg)
+        centre = radius * radial + np.array([0.0, 0.0, z])
+        return [centre + side / 2 * (a * radial + b * np.array([0.0, 0.0, 1.0])) for a, b in corners]
 
     rest = arm.tool_from_angles(np.radians([90.0, 60.0, 30.0]))
     knots = [rest]
     knots += horizontal(45.0, 0.22, 0.06, 0.10)
     knots += horizontal(90.0, 0.24, 0.10, 0.12)
-    knots += vertical(toward_deg, 0.17, 0.29, 0.04, 0.16)
+    knots += vertical(toward_deg, 0.23, 0.10, 0.12)
     knots += horizontal(toward_deg, 0.23, 0.04, 0.10)
     knots += horizontal(145.0, 0.20, 0.13, 0.08)
     knots.append(rest)

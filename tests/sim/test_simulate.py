@@ -147,3 +147,17 @@ def test_cli_help_on_every_command():
     for command in ([], ["simulate"], ["info"]):
         result = run_cli(*command, "--help")
         assert result.returncode == 0 and "Usage:" in result.stdout
+
+
+def test_cli_without_open3d_says_what_to_install(tmp_path):
+    code = ("import sys; sys.modules['open3d'] = None; from o3dtrack.cli import main; "
+            f"sys.argv = ['o3dtrack', 'info', {str(tmp_path)!r}]; main()")
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert result.returncode == 1 and "Traceback" not in result.stderr
+    assert "Open3D is not installed: pip install 'o3dtrack[cpu]'" in result.stderr
+
+
+def test_cli_info_on_a_missing_folder(tmp_path):
+    result = run_cli("info", str(tmp_path / "nothing"))
+    assert result.returncode == 1
+    assert result.stderr.strip().endswith("nothing: recording folder not found")
