@@ -87,10 +87,13 @@ def cli():
 @click.option("--clutter", type=click.IntRange(min=0), default=6, show_default=True,
               help="Number of random objects in the background.")
 @click.option("--seed", type=int, default=0, show_default=True,
-              help="Same seed, same files.")
+              help="Seeds the noise and clock jitter: same seeds, same files.")
+@click.option("--scene-seed", type=int, default=0, show_default=True,
+              help="Seeds the clutter layout; keep it the same for runs of one rig.")
 @click.option("--arm", "arm_path", type=click.Path(dir_okay=False, exists=True, path_type=Path),
               help="Arm description TOML [default: the bundled uArm Swift Pro].")
-def simulate(out, kind, pose, frames, speed, fps, noise, cameras, clutter, seed, arm_path):
+def simulate(out, kind, pose, frames, speed, fps, noise, cameras, clutter, seed, scene_seed,
+             arm_path):
     """Simulate the arm seen by two D435-like cameras; write OUT/left and OUT/right.
 
     Each is an Open3D frame folder (SPEC.md) with robot_state.csv logged at 5 Hz, the true
@@ -116,7 +119,8 @@ def simulate(out, kind, pose, frames, speed, fps, noise, cameras, clutter, seed,
     total = frames or int(round(motion.duration * fps)) + 1
     with tqdm(total=total, desc=f"simulate {kind}", unit="frame", file=sys.stderr) as bar:
         report = run(out, motion, frames=total, fps=fps, cameras=[rig[n] for n in names],
-                     noise=NoiseModel.from_name(noise), seed=seed, clutter=clutter,
+                     noise=NoiseModel.from_name(noise), seed=seed, scene_seed=scene_seed,
+                     clutter=clutter,
                      progress=lambda done: bar.update(done - bar.n))
     render_ms = ", ".join(f"{name} {1000 * s / report.frames:.1f} ms"
                           for name, s in report.render_seconds.items())
@@ -147,3 +151,160 @@ def info(recording):
                    f"{int((~inside).sum())} frames outside its span")
     click.echo(f"  camera pose: {'yes' if rec.cam2robot is not None else 'no'}; "
                f"masks: {'yes' if rec.mask_files is not None else 'no'}")
+
+
+def _background_for(calib):
+    """The background subtractor stored beside a calibration file, or None."""
+    from o3dtrack.background import KMeansBackground
+
+    path = calib.background_path()
+    return KMeansBackground.load(path) if path is not None and path.exists() else None
+
+
+@cli.command()
+@click.argument("recordings", nargs=-1, required=True, type=click.Path(path_type=Path))
+@click.option("--pose", "poses", multiple=True,
+              help="B,L,R in degrees held in each RECORDING, in order [default: the median of its "
+                   "robot_state.csv]. The default reference pose for a new rig is 90,60,30.")
+@click.option("--background", type=click.Path(path_type=Path),
+              help="A training recording to fit the background subtractor on, or a fitted one "
+                   "(.npz). Without it the arm is segmented by geometry (above the table).")
+@click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path),
+              help="Calibration file [default: calib/<camera>.json, camera = recording folder name].")
+@click.option("--frames", type=click.IntRange(min=1), default=30, show_default=True,
+              help="Frames averaged per recording.")
+@click.option("--max-residual", type=click.FloatRange(min=0, min_open=True), default=8.0,
+              show_default=True, help="Largest acceptable fit residual, mm.")
+@click.option("--arm", "arm_path", type=click.Path(dir_okay=False, exists=True, path_type=Path),
+              help="Arm description TOML [default: the bundled uArm Swift Pro].")
+def calibrate(recordings, poses, background, output, frames, max_residual, arm_path):
+    """Solve a camera's cam2robot from recordings of the arm held still in known poses.
+
+    Writes the SPEC calibration JSON; with --background, also the fitted background subtractor
+    beside it (<camera>.background.npz), where `track` and `cloud` find it.
+    """
+    import numpy as np
+
+    from o3dtrack.background import KMeansBackground
+    from o3dtrack.calibrate import CalibrationError, calibrate as solve, pose_error, still_view
+    from o3dtrack.io.recording import Recording
+    from o3dtrack.robot import ArmModel
+
+    arm = ArmModel.load(arm_path)
+    recs = [Recording(r) for r in recordings]
+    if poses and len(poses) != len(recs):
+        raise click.BadParameter(f"give one --pose per recording ({len(recs)}), or none",
+                                 param_hint="--pose")
+    camera = recs[0].path.resolve().name
+    output = output or Path("calib") / f"{camera}.json"
+    model = None
+    if background is not None:
+        if background.suffix == ".npz":
+            model = KMeansBackground.load(background)
+        else:
+            click.echo(f"fitting the background subtractor on {background} ...", err=True)
+            model = KMeansBackground().fit(Recording(background))
+    views = []
+    for k, rec in enumerate(recs):
+        if poses:
+            pose = _floats(poses[k], 3, "--pose")
+        elif rec.robot_state is not None:
+            angles, inside = rec.state_at()
+            pose = np.median(angles[inside], axis=0).tolist()
+        else:
+            raise CalibrationError(f"{rec.path}: no robot_state.csv; give the pose held with --pose")
+        views.append(still_view(rec, arm.check_angles(np.radians(pose)), frames=frames,
+                                background=model))
+    calib = solve(views, arm, camera=camera, max_residual=max_residual / 1000)
+    calib.intrinsic = dict(recs[0].metadata)
+    if model is not None:
+        calib.background = f"{output.stem}.background.npz"
+        output.parent.mkdir(parents=True, exist_ok=True)
+        model.save(output.parent / calib.background)
+    calib.save(output)
+    d = calib.details
+    click.echo(f"{output}: residual {calib.residual_mm:.2f} mm, links {d['coverage_mm']:.2f} mm from "
+               f"the points, {d['arm_points']} arm points ({d['method']}), poses "
+               f"{calib.reference_pose_deg}")
+    if recs[0].cam2robot is not None:
+        rot, origin, workspace = pose_error(calib.cam2robot, recs[0].cam2robot)
+        click.echo(f"  against camera_pose.json: rotation {rot:.2f} deg, robot origin "
+                   f"{origin * 1000:.1f} mm, working space up to {workspace * 1000:.1f} mm")
+    if not np.isfinite(calib.residual_mm):
+        raise CalibrationError("the fit did not converge")
+
+
+@cli.command()
+@click.argument("recordings", nargs=-1, required=True, type=click.Path(path_type=Path))
+@click.option("--calib", "calibs", multiple=True, required=True,
+              type=click.Path(dir_okay=False, path_type=Path),
+              help="Calibration file of each RECORDING, in order.")
+@click.option("--frame", "index", type=click.IntRange(min=0), default=0, show_default=True)
+@click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path),
+              help="Write the cloud(s), in the robot frame, to this .ply / .pcd file.")
+@click.option("--all-points", is_flag=True,
+              help="Keep every pixel, not only the arm (no background subtraction).")
+def cloud(recordings, calibs, index, output, all_points):
+    """Bring a frame's cloud from each camera into the robot frame (the unified frame).
+
+    With two or more cameras it prints how far each cloud lies from the others.
+    """
+    import numpy as np
+    import open3d as o3d
+
+    from o3dtrack.calibrate import Calibration
+    from o3dtrack.cloud import arm_cloud, mean_distance, to_open3d
+    from o3dtrack.io.recording import Recording
+
+    if len(calibs) != len(recordings):
+        raise click.BadParameter(f"give one --calib per recording ({len(recordings)})",
+                                 param_hint="--calib")
+    clouds = []
+    for rec_path, calib_path in zip(recordings, calibs):
+        rec, calib = Recording(rec_path), Calibration.load(calib_path)
+        if index >= len(rec):
+            raise click.BadParameter(f"{rec_path} has {len(rec)} frames", param_hint="--frame")
+        frame = rec.frame(index)
+        model = None if all_points else _background_for(calib)
+        mask = model.predict(frame) if model is not None else frame.depth > 0
+        clouds.append(arm_cloud(frame, mask, calib.cam2robot, flying=model is not None))
+        click.echo(f"{rec_path} frame {index}: {len(clouds[-1])} points"
+                   + ("" if model is not None or all_points else " (no background model: all points)"))
+    if len(clouds) > 1:
+        for i, a in enumerate(clouds):
+            others = np.concatenate([c for j, c in enumerate(clouds) if j != i])
+            click.echo(f"  {recordings[i]}: mean distance to the other cameras' points "
+                       f"{mean_distance(a, others) * 1000:.1f} mm")
+    if output is not None:
+        if not o3d.t.io.write_point_cloud(str(output), to_open3d(np.concatenate(clouds))):
+            raise click.ClickException(f"cannot write {output}")
+        click.echo(f"wrote {output}")
+
+
+@cli.group()
+def bench():
+    """Benchmarks that print tables (accuracy and ms per frame, one thread)."""
+
+
+@bench.command("background")
+@click.argument("train", type=click.Path(path_type=Path))
+@click.argument("test", type=click.Path(path_type=Path))
+@click.option("--every", type=click.IntRange(min=1), default=3, show_default=True,
+              help="Score every N-th test frame.")
+def bench_background(train, test, every):
+    """Background subtractors on a recording with ground-truth masks: arm-mask IoU, ms per frame.
+
+    TRAIN fits each subtractor; TEST (a simulated recording, with masks/) scores it. Also times the
+    point cloud made from the k-means mask.
+    """
+    from o3dtrack.background import KMeansBackground, MOG2Background
+    from o3dtrack.bench import background_table
+    from o3dtrack.io.recording import Recording
+
+    test_rec = Recording(test)
+    if test_rec.mask_files is None:
+        raise click.BadParameter(f"{test} has no masks/ to score against", param_hint="TEST")
+    models = {"k-means, grey + depth": KMeansBackground(),
+              "k-means, grey only (the paper)": KMeansBackground(use_depth=False),
+              "OpenCV MOG2, grey": MOG2Background()}
+    click.echo(background_table(models, Recording(train), test_rec, every=every))

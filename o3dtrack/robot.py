@@ -58,6 +58,9 @@ class ArmModel:
         Lower and upper limit of (B, L, R).
     elbow_limits : ndarray, shape (2,), radians
         Limits of the coupled angle pi - L - R.
+    link_radii : ndarray, shape (4,), metres
+        Each skeleton edge seen as a tube: about the distance from the edge to the surface a
+        camera sees.
     surface : dict of str to float, metres
         Shape of the arm's surface, used by the simulator only.
     name : str
@@ -71,6 +74,7 @@ class ArmModel:
     effector_down: float
     limits: np.ndarray
     elbow_limits: np.ndarray
+    link_radii: np.ndarray
     surface: dict = field(default_factory=dict)
     name: str = "arm"
 
@@ -88,12 +92,15 @@ class ArmModel:
             dims = {k: float(data["dimensions_mm"][k]) / 1000.0 for k in _DIMENSIONS}
             limits = np.radians([data["limits_deg"][k] for k in ANGLE_NAMES]).astype(float)
             elbow = np.radians(data["limits_deg"]["elbow"]).astype(float)
+            radii = np.asarray(data["links_mm"]["radius"], dtype=float) / 1000.0
             surface = {k: float(v) / 1000.0 for k, v in data.get("surface_mm", {}).items()}
         except (KeyError, TypeError, ValueError) as exc:
             raise ConfigError(f"{path}: missing or malformed entry {exc}") from None
         if limits.shape != (3, 2) or elbow.shape != (2,):
             raise ConfigError(f"{path}: each limit must be a [low, high] pair")
-        return cls(**dims, limits=limits, elbow_limits=elbow, surface=surface,
+        if radii.shape != (len(EDGES),):
+            raise ConfigError(f"{path}: links_mm.radius needs {len(EDGES)} numbers, one per edge")
+        return cls(**dims, limits=limits, elbow_limits=elbow, link_radii=radii, surface=surface,
                    name=str(data.get("name", path.stem)))
 
     # ------------------------------------------------------------------ kinematics

@@ -109,18 +109,14 @@ class ArmSurface:
         base_top = s["base_height"]
         self.base = cylinder(s["base_radius"], base_top, center=(0, 0, base_top / 2),
                              albedo=ARM_ALBEDO, resolution=32)
-        # turret: a drum on the base, then the shoulder block that carries the lower arm
-        drum_top = arm.shoulder_height - s["lower_arm_thickness"]
-        shoulder = Mesh.concatenate([
-            cylinder(s["turret_radius"], drum_top - base_top, center=(0, 0, (drum_top + base_top) / 2),
-                     albedo=ARM_ALBEDO),
+        # turret: the shoulder block on top of the static base, carrying the lower arm
+        self.turret = Mesh.concatenate([
             box((2 * s["turret_radius"], s["turret_width"], 2 * s["lower_arm_thickness"]),
                 center=(arm.shoulder_offset, 0, arm.shoulder_height), albedo=ARM_ALBEDO),
             cylinder(s["lower_arm_thickness"] * 0.6, s["turret_width"] + 0.01,
                      center=(arm.shoulder_offset, 0, arm.shoulder_height), axis=1,
                      albedo=JOINT_ALBEDO),
         ])
-        self.turret = shoulder
         self.lower = Mesh.concatenate([
             box((arm.lower_arm, s["lower_arm_width"], s["lower_arm_thickness"]),
                 center=(arm.lower_arm / 2, 0, 0), albedo=ARM_ALBEDO),

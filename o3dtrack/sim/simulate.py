@@ -67,7 +67,7 @@ def make_trajectory(kind, arm, *, duration=None, pose_deg=None, fps=6.0, toward_
 
 
 def simulate(out, trajectory, *, frames=None, fps=6.0, cameras=None, noise=None, seed=0,
-             clutter=6, progress=None):
+             scene_seed=0, clutter=6, progress=None):
     """Render ``trajectory`` from each camera into ``out/<camera name>``.
 
     Parameters
@@ -81,7 +81,9 @@ def simulate(out, trajectory, *, frames=None, fps=6.0, cameras=None, noise=None,
     noise : NoiseModel, optional
         Defaults to the D435 model.
     seed : int
-        Seeds the scene's clutter, the noise and the clock jitter: same seed, same files.
+        Seeds the noise and the clock jitter: same seeds, same files.
+    scene_seed : int
+        Seeds the clutter layout: runs of the same rig (training, test, calibration) share it.
     progress : callable, optional
         Called with the number of frames done after each frame.
 
@@ -96,7 +98,7 @@ def simulate(out, trajectory, *, frames=None, fps=6.0, cameras=None, noise=None,
     frames = int(round(trajectory.duration * fps)) + 1 if frames is None else int(frames)
     if frames < 1:
         raise ValueError(f"Expected at least one frame, got {frames}")
-    renderer = Renderer(ArmSurface(arm), static_scene(seed, clutter))
+    renderer = Renderer(ArmSurface(arm), static_scene(scene_seed, clutter))
     writers, rngs, clocks = [], [], []
     for k, camera in enumerate(cameras):
         rng = np.random.default_rng([seed, k])

@@ -1,0 +1,407 @@
+"""Background subtraction: the paper's per-pixel k-means subtractor (its Table 1) and MOG2.
+
+Both follow scikit-learn's shape: keyword-only ``__init__`` that stores parameters, ``fit(frames)``
+returning ``self``, learned arrays ending in ``_``, and ``predict(frame)`` giving the moving-arm mask.
+
+The k-means subtractor models each pixel over the training run as two clusters in grey level (a
+background and a motion centre) and, where depth is given, in depth as well: the arm can only come
+in front of the background, so a pixel that is clearly nearer than its background depth is
+foreground even where colour cannot tell the arm from what is behind it.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from o3dtrack.errors import O3dTrackError
+
+
+class NotFittedError(O3dTrackError, RuntimeError):
+    """An estimator was used before ``fit``."""
+
+
+class BackgroundModelError(O3dTrackError, ValueError):
+    """A background model file is unreadable, or frames do not fit the model."""
+
+
+def _grey(color, size):
+    grey = cv2.cvtColor(color, cv2.COLOR_RGB2GRAY)
+    return cv2.resize(grey, size, interpolation=cv2.INTER_AREA)
+
+
+def _training_frames(frames, max_frames):
+    """Up to ``max_frames`` frames spread evenly over a Recording (or any sequence of frames)."""
+    n = len(frames)
+    if n == 0:
+        raise BackgroundModelError("no frames to fit the background on")
+    index = np.unique(np.linspace(0, n - 1, min(n, max_frames)).round().astype(int))
+    return (frames[i] if not hasattr(frames, "frame") else frames.frame(i) for i in index), len(index)
+
+
+def two_means(x, valid=None, n_iter=12):
+    """One-dimensional k-means with k = 2, for every column of ``x`` at once.
+
+    Parameters
+    ----------
+    x : ndarray, shape (t, p), float32
+        t samples of p independent variables (pixels).
+    valid : ndarray, shape (t, p), bool, optional
+        Samples to use (all by default).
+
+    Returns
+    -------
+    centres : ndarray, shape (2, p)
+        Low and high centre (NaN where a pixel has no valid sample).
+    counts : ndarray, shape (2, p)
+    stds : ndarray, shape (2, p)
+        Within-cluster standard deviations.
+    """
+    if valid is None:
+        valid = np.ones(x.shape, bool)
+    with np.errstate(invalid="ignore"):  # pixels without any valid sample end as NaN
+        return _two_means(x, valid, n_iter)
+
+
+def _two_means(x, valid, n_iter):
+    lo = np.where(valid, x, np.inf).min(axis=0)
+    hi = np.where(valid, x, -np.inf).max(axis=0)
+    for _ in range(n_iter):
+        low = valid & (x < (lo + hi) / 2)
+        high = valid & ~low
+        n_low, n_high = low.sum(axis=0), high.sum(axis=0)
+        lo = np.where(n_low > 0, np.where(low, x, 0).sum(axis=0) / np.maximum(n_low, 1), lo)
+        hi = np.where(n_high > 0, np.where(high, x, 0).sum(axis=0) / np.maximum(n_high, 1), hi)
+    var_lo = np.where(low, (x - lo) ** 2, 0).sum(axis=0) / np.maximum(n_low, 1)
+    var_hi = np.where(high, (x - hi) ** 2, 0).sum(axis=0) / np.maximum(n_high, 1)
+    empty = (n_low + n_high) == 0
+    centres = np.stack([np.where(empty, np.nan, lo), np.where(empty, np.nan, hi)])
+    return centres, np.stack([n_low, n_high]), np.sqrt(np.stack([var_lo, var_hi]))
+
+
+def _background_cluster(centres, counts, stds, pick):
+    """Background centre and spread of each pixel from its two clusters.
+
+    Where the two clusters are not clearly apart (their gap under four pooled within-cluster
+    deviations), the pixel saw one population only and both clusters are merged.
+    """
+    n = counts.sum(axis=0)
+    mean = (centres[0] * counts[0] + centres[1] * counts[1]) / np.maximum(n, 1)
+    within = (counts[0] * stds[0] ** 2 + counts[1] * stds[1] ** 2) / np.maximum(n, 1)
+    between = counts[0] * counts[1] * (centres[1] - centres[0]) ** 2 / np.maximum(n, 1) ** 2
+    merged_std = np.sqrt(within + between)
+    apart = (centres[1] - centres[0]) > 4 * np.sqrt(within)
+    k = pick(counts)
+    centre = np.where(apart, np.take_along_axis(centres, k[None], 0)[0], mean)
+    std = np.where(apart, np.take_along_axis(stds, k[None], 0)[0], merged_std)
+    return centre, std
+
+
+def background_depth(z, moved, tail=0.05, n_iter=3, floor=1e-3):
+    """The still surface behind each pixel, from its depth samples over a run.
+
+    The arm only ever comes in front of the background, so where the grey level changed
+    (``moved``) the background is the far surface; elsewhere everything seen was still (a depth
+    edge flickering between two objects, say) and the background starts at the near surface.
+    Each surface starts at a quantile of the samples and is refined as the mean of the samples
+    within three of its deviations.
+
+    Parameters
+    ----------
+    z : ndarray, shape (t, p), float32, metres; 0 where invalid
+    moved : ndarray, shape (p,), bool
+
+    Returns
+    -------
+    centre, std : ndarray, shape (p,), metres (NaN where a pixel has no valid sample)
+    seen : ndarray, shape (p,)
+        Fraction of the run in which the surface showed.
+    """
+    t = z.shape[0]
+    valid = z > 0
+    n_valid = valid.sum(axis=0)
+    ordered = np.sort(np.where(valid, z, -np.inf), axis=0)
+    first = t - n_valid  # index of the nearest valid sample
+    k = np.where(moved, t - 1 - np.floor(tail * n_valid), first + np.floor(tail * n_valid))
+    k = np.clip(k, first, t - 1).astype(int)
+    centre = np.take_along_axis(ordered, k[None], axis=0)[0]
+
+    def refine(centre, width):
+        for _ in range(n_iter):
+            band = valid & (np.abs(z - centre) <= np.maximum(width, floor))
+            n = np.maximum(band.sum(axis=0), 1)
+            centre = np.where(band, z, 0).sum(axis=0) / n
+            std = np.sqrt(np.where(band, (z - centre) ** 2, 0).sum(axis=0) / n)
+            width = 3 * std
+        return centre, std, band
+
+    centre, std, _ = refine(centre, 0.03 * np.abs(centre))
+    # A still surface spreads only by the sensor's noise, which grows as Z^2; learn its level from
+    # the pixels themselves (most see still background) and hold every band to it, so that a
+    # pixel whose depths spread widely (the arm in ever other places) is not taken for a surface.
+    empty = n_valid == 0
+    level = np.nanmedian(np.where(empty, np.nan, std / np.maximum(centre, floor) ** 2))
+    noise = np.maximum(level * centre ** 2, floor / 2)
+    band = valid & (np.abs(z - centre) <= np.maximum(3 * noise, floor))
+    n = np.maximum(band.sum(axis=0), 1)
+    centre = np.where(band, z, 0).sum(axis=0) / n
+    std = np.sqrt(np.where(band, (z - centre) ** 2, 0).sum(axis=0) / n)
+    return (np.where(empty, np.nan, centre), np.where(empty, np.nan, np.maximum(std, floor / 2)),
+            band.sum(axis=0) / t)
+
+
+class KMeansBackground:
+    """Per-pixel k-means (k = 2) background subtractor on grey level and, optionally, depth.
+
+    Parameters
+    ----------
+    scale : float
+        Grey images are resized by this factor before modelling (the paper's speed trick).
+    n_sigma : float
+        A grey level further than ``n_sigma`` background deviations from the background centre
+        (and at least ``min_contrast`` levels) is motion.
+    min_contrast : float, 8-bit grey levels
+    use_depth : bool
+        Model the background depth too (recommended: colour alone misses the arm in front of
+        surfaces of its own brightness).
+    depth_sigma : float
+        A pixel nearer than its background depth by ``depth_sigma`` background deviations (and at
+        least ``depth_margin``) is motion.
+    depth_margin : float, metres
+    compensate_gain : bool
+        Divide each image by its global brightness change against the background (flicker).
+    max_frames : int
+        Training frames used, spread evenly over the recording.
+    n_iter : int
+        k-means iterations.
+    open_size : int, pixels
+        Morphological opening of the final mask (1 turns it off).
+
+    Attributes
+    ----------
+    grey_centre_, grey_std_ : ndarray, shape (h', w'), float32
+        Background grey level and its deviation, at the reduced size.
+    motion_centre_ : ndarray, shape (h', w'), float32
+        The other cluster's grey level.
+    depth_centre_, depth_std_ : ndarray, shape (h', w'), float32, metres
+        Background depth and its deviation (NaN where unknown); only with ``use_depth``.
+    always_moving_ : ndarray, shape (h', w'), bool
+        Pixels the arm covered throughout training (their depth never settled); only with
+        ``use_depth``.
+    shape_ : tuple (h, w)
+        Native image size.
+    """
+
+    _PARAMS = ("scale", "n_sigma", "min_contrast", "use_depth", "depth_sigma", "depth_margin",
+               "compensate_gain", "max_frames", "n_iter", "open_size")
+
+    def __init__(self, *, scale=0.5, n_sigma=4.0, min_contrast=12.0, use_depth=True,
+                 depth_sigma=4.0, depth_margin=0.012, compensate_gain=True, max_frames=600,
+                 n_iter=12, open_size=3):
+        self.scale = scale
+        self.n_sigma = n_sigma
+        self.min_contrast = min_contrast
+        self.use_depth = use_depth
+        self.depth_sigma = depth_sigma
+        self.depth_margin = depth_margin
+        self.compensate_gain = compensate_gain
+        self.max_frames = max_frames
+        self.n_iter = n_iter
+        self.open_size = open_size
+
+    def get_params(self):
+        return {k: getattr(self, k) for k in self._PARAMS}
+
+    # ------------------------------------------------------------------ fit
+    def fit(self, frames):
+        """Learn the background from a training recording.
+
+        Parameters
+        ----------
+        frames : Recording or sequence of Frame
+            The training run: the arm moving over the working area, nothing else moving.
+
+        Returns
+        -------
+        self
+        """
+        chosen, count = _training_frames(frames, self.max_frames)
+        greys, depths = None, None
+        for t, frame in enumerate(chosen):
+            if greys is None:
+                self.shape_ = frame.depth.shape
+                h, w = self.shape_
+                self._small = (max(1, round(w * self.scale)), max(1, round(h * self.scale)))
+                greys = np.empty((count, self._small[1], self._small[0]), np.float32)
+                depths = np.empty_like(greys) if self.use_depth else None
+            self._check_frame(frame)
+            greys[t] = _grey(frame.color, self._small)
+            if self.use_depth:
+                depths[t] = cv2.resize(frame.depth, self._small, interpolation=cv2.INTER_NEAREST) \
+                    / np.float32(frame.depth_scale)
+        t, h, w = greys.shape
+        flat = greys.reshape(t, -1)
+        if self.compensate_gain:
+            sample = flat[:, ::7]
+            reference = np.maximum(np.median(sample, axis=0), 1.0)
+            flat /= np.median(sample / reference, axis=1, keepdims=True)
+        grey_spread = flat.std(axis=0)
+        centres, counts, stds = two_means(flat, n_iter=self.n_iter)
+        # the background is the cluster a pixel shows most of the time
+        centre, std = _background_cluster(centres, counts, stds, lambda c: np.argmax(c, axis=0))
+        self.grey_centre_ = centre.reshape(h, w).astype(np.float32)
+        self.grey_std_ = std.reshape(h, w).astype(np.float32)
+        motion = np.where(np.argmax(counts, axis=0) == 0, centres[1], centres[0])
+        self.motion_centre_ = motion.reshape(h, w).astype(np.float32)
+        if self.use_depth:
+            grey_changed = grey_spread > 3 * np.median(grey_spread) + 2.0
+            centre, std, seen = background_depth(depths.reshape(t, -1), grey_changed)
+            known = seen >= 0.2
+            # A pixel whose grey level changed and whose far surface showed in under a fifth of
+            # the run was covered by the arm throughout training (next to the base, say).
+            covered = grey_changed & ~known & ((depths.reshape(t, -1) > 0).mean(axis=0) >= 0.5)
+            self.always_moving_ = covered.reshape(h, w)
+            self.depth_centre_ = np.where(known, centre, np.nan).reshape(h, w).astype(np.float32)
+            self.depth_std_ = np.where(known, std, np.nan).reshape(h, w).astype(np.float32)
+        self._native = None
+        return self
+
+    # ------------------------------------------------------------------ predict
+    def _fitted(self):
+        if not hasattr(self, "grey_centre_"):
+            raise NotFittedError("this KMeansBackground is not fitted yet: call fit() or load()")
+
+    def _check_frame(self, frame):
+        if frame.depth.shape != tuple(self.shape_):
+            raise BackgroundModelError(f"frame is {frame.depth.shape[1]}x{frame.depth.shape[0]} but the "
+                                       f"background model is {self.shape_[1]}x{self.shape_[0]}")
+
+    def _native_depth_limits(self):
+        """Per-pixel depth thresholds at native size, made once (metres; NaN = unknown)."""
+        if self._native is None:
+            h, w = self.shape_
+            centre = cv2.resize(self.depth_centre_, (w, h), interpolation=cv2.INTER_NEAREST)
+            std = cv2.resize(self.depth_std_, (w, h), interpolation=cv2.INTER_NEAREST)
+            gap = np.maximum(self.depth_sigma * std, self.depth_margin)
+            # pixels always covered by the arm are in front of any background: near = infinity
+            covered = cv2.resize(self.always_moving_.astype(np.uint8), (w, h),
+                                 interpolation=cv2.INTER_NEAREST).astype(bool)
+            near = np.where(np.isfinite(centre), centre - gap, np.where(covered, np.inf, 0))
+            far = np.where(np.isfinite(centre), centre + gap, 0)
+            self._native = (near.astype(np.float32), far.astype(np.float32))
+        return self._native
+
+    def predict(self, frame):
+        """The moving-arm mask of a frame.
+
+        Parameters
+        ----------
+        frame : o3dtrack.io.Frame
+
+        Returns
+        -------
+        ndarray, shape (h, w), bool, native resolution
+        """
+        self._fitted()
+        self._check_frame(frame)
+        h, w = self.shape_
+        grey = _grey(frame.color, self._small).astype(np.float32)
+        if self.compensate_gain:
+            ratio = grey[::4, ::4] / np.maximum(self.grey_centre_[::4, ::4], 1.0)
+            grey /= max(float(np.median(ratio)), 1e-3)
+        threshold = np.maximum(self.n_sigma * self.grey_std_, self.min_contrast)
+        moving = (np.abs(grey - self.grey_centre_) > threshold).astype(np.uint8)
+        mask = cv2.resize(moving, (w, h), interpolation=cv2.INTER_NEAREST).view(bool)
+        if self.use_depth:
+            near, far = self._native_depth_limits()
+            z = frame.depth.astype(np.float32) * np.float32(1 / frame.depth_scale)
+            valid = z > 0
+            in_front = valid & (z < near)
+            at_background = valid & (z >= near) & (z <= far)
+            mask = in_front | (mask & ~at_background)
+        if self.open_size > 1:  # drop specks: noise beyond the thresholds, flying pixels
+            kernel = np.ones((self.open_size, self.open_size), np.uint8)
+            mask = cv2.morphologyEx(mask.view(np.uint8), cv2.MORPH_OPEN, kernel).view(bool)
+        return mask
+
+    def apply(self, frame):
+        """The frame's depth with the background zeroed: uint16, shape (h, w)."""
+        return np.where(self.predict(frame), frame.depth, 0).astype(np.uint16)
+
+    # ------------------------------------------------------------------ persistence
+    def save(self, path):
+        """Write the model as .npz (arrays and JSON parameters; no pickle)."""
+        self._fitted()
+        arrays = {k: getattr(self, k) for k in vars(self) if k.endswith("_") and not k.startswith("_")
+                  and isinstance(getattr(self, k), np.ndarray)}
+        meta = {"kind": "kmeans_background", "params": self.get_params(),
+                "shape": list(self.shape_), "small": list(self._small)}
+        np.savez_compressed(path, meta=np.array(json.dumps(meta)), **arrays)
+        return Path(path)
+
+    @classmethod
+    def load(cls, path):
+        """Read a model written by :meth:`save`."""
+        try:
+            with np.load(path, allow_pickle=False) as data:
+                meta = json.loads(str(data["meta"]))
+                if meta.get("kind") != "kmeans_background":
+                    raise BackgroundModelError(f"{path}: not a k-means background model")
+                model = cls(**meta["params"])
+                for key in data.files:
+                    if key != "meta":
+                        setattr(model, key, data[key])
+        except (OSError, ValueError, KeyError) as exc:
+            raise BackgroundModelError(f"{path}: cannot read background model ({exc})") from None
+        model.shape_ = tuple(meta["shape"])
+        model._small = tuple(meta["small"])
+        model._native = None
+        return model
+
+
+class MOG2Background:
+    """OpenCV's MOG2 subtractor behind the same interface, as a baseline (grey level only).
+
+    Parameters
+    ----------
+    scale : float
+        Images are resized by this factor, as for :class:`KMeansBackground`.
+    var_threshold : float
+        MOG2's squared Mahalanobis threshold.
+    max_frames : int
+    """
+
+    def __init__(self, *, scale=0.5, var_threshold=16.0, max_frames=600):
+        self.scale = scale
+        self.var_threshold = var_threshold
+        self.max_frames = max_frames
+
+    def fit(self, frames):
+        chosen, count = _training_frames(frames, self.max_frames)
+        self.model_ = cv2.createBackgroundSubtractorMOG2(history=count, varThreshold=self.var_threshold,
+                                                         detectShadows=False)
+        for frame in chosen:
+            self.shape_ = frame.depth.shape
+            h, w = self.shape_
+            self._small = (max(1, round(w * self.scale)), max(1, round(h * self.scale)))
+            self.model_.apply(_grey(frame.color, self._small))
+        return self
+
+    def predict(self, frame):
+        if not hasattr(self, "model_"):
+            raise NotFittedError("this MOG2Background is not fitted yet: call fit()")
+        h, w = self.shape_
+        moving = self.model_.apply(_grey(frame.color, self._small), learningRate=0)
+        return cv2.resize(moving, (w, h), interpolation=cv2.INTER_NEAREST) > 0
+
+    def apply(self, frame):
+        return np.where(self.predict(frame), frame.depth, 0).astype(np.uint16)
+
+
+def mask_iou(predicted, truth):
+    """Intersection over union of two boolean masks (1.0 when both are empty)."""
+    union = np.logical_or(predicted, truth).sum()
+    return float(np.logical_and(predicted, truth).sum() / union) if union else 1.0

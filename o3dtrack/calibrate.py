@@ -1,0 +1,467 @@
+"""Camera calibration: fit the arm's skeleton in a known pose to the cloud, and solve cam2robot.
+
+The robot frame has its origin on the table plane at the base axis, z up (SPEC). A calibration
+takes one or more recordings of the arm held still in known poses and:
+
+1. averages each recording's depth over its frames (the per-pixel median), which brings the D435
+   noise down by about the square root of the frame count;
+2. finds the table plane (RANSAC, then least squares);
+3. segments the arm: with a fitted background subtractor, or by geometry (everything clearly
+   above the table, split into clusters, each tried);
+4. fits the rigid transform that lays the skeleton graph (posed by the kinematics) inside the arm's
+   points, each link as a tube of unknown radius, the table points on z = 0 (robust least squares
+   from several starting headings).
+
+The result is checked: a fit whose residual exceeds ``max_residual`` (the arm not visible, or the
+pose given is not the pose held) raises :class:`CalibrationError` with the residual.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import open3d as o3d
+from scipy.optimize import least_squares
+from scipy.spatial.transform import Rotation
+
+from o3dtrack.cloud import check_transform, drop_flying_pixels, points_from_depth
+from o3dtrack.errors import O3dTrackError
+from o3dtrack.robot import EDGES
+
+
+class CalibrationError(O3dTrackError, ValueError):
+    """A calibration could not be made, or a calibration file is invalid."""
+
+
+@dataclass
+class Calibration:
+    """The contents of ``calib/<camera>.json`` (SPEC), in library units.
+
+    Attributes
+    ----------
+    camera : str
+    cam2robot : ndarray, shape (4, 4), metres
+    reference_pose_deg : list of [B, L, R]
+        The pose(s) held, degrees.
+    residual_mm : float
+        RMS distance of the arm's points from the fitted link surfaces.
+    intrinsic : dict
+        The recording's intrinsic.json entries.
+    background : str or None
+        File name of the camera's background subtractor, beside the calibration file.
+    details : dict
+        Points, frames, link radii, segmentation method.
+    """
+
+    camera: str
+    cam2robot: np.ndarray
+    reference_pose_deg: list
+    residual_mm: float
+    intrinsic: dict
+    background: str | None = None
+    details: dict = field(default_factory=dict)
+
+    def save(self, path):
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        data = asdict(self)
+        data["cam2robot"] = np.asarray(self.cam2robot).tolist()
+        path.write_text(json.dumps(data, indent=2) + "\n")
+        return path
+
+    @classmethod
+    def load(cls, path):
+        path = Path(path)
+        try:
+            data = json.loads(path.read_text())
+            T = check_transform(data["cam2robot"])
+            calib = cls(camera=data["camera"], cam2robot=T,
+                        reference_pose_deg=data["reference_pose_deg"],
+                        residual_mm=float(data["residual_mm"]), intrinsic=data["intrinsic"],
+                        background=data.get("background"), details=data.get("details", {}))
+        except FileNotFoundError:
+            raise CalibrationError(f"{path}: calibration file not found") from None
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            raise CalibrationError(f"{path}: invalid calibration file ({exc})") from None
+        calib.path = path
+        return calib
+
+    def background_path(self):
+        """Path of the stored background subtractor, or None."""
+        if self.background is None or not hasattr(self, "path"):
+            return None
+        return self.path.parent / self.background
+
+
+@dataclass
+class View:
+    """One still pose seen by the camera: its averaged depth and the pose held (radians)."""
+
+    depth: np.ndarray
+    mask: np.ndarray | None
+    angles: np.ndarray
+    intrinsic: np.ndarray
+    depth_scale: float
+    frames: int
+
+
+def still_view(recording, angles, *, frames=30, background=None):
+    """Average a still recording into one depth image (median of valid samples per pixel).
+
+    Parameters
+    ----------
+    recording : o3dtrack.io.Recording
+    angles : ndarray, shape (3,), radians
+    frames : int
+        At most this many frames, spread over the recording.
+    background : fitted background subtractor, optional
+        Its mask is voted over the frames (a pixel is arm if it is in at least half of them).
+    """
+    n = len(recording)
+    if n == 0:
+        raise CalibrationError(f"{recording.path}: no frames")
+    index = np.unique(np.linspace(0, n - 1, min(n, frames)).round().astype(int))
+    depths, votes = [], None
+    for i in index:
+        frame = recording.frame(i)
+        depths.append(frame.depth)
+        if background is not None:
+            m = background.predict(frame).astype(np.uint16)
+            votes = m if votes is None else votes + m
+    stack = np.stack(depths).astype(np.float32)
+    stack[stack == 0] = np.nan
+    enough = np.isfinite(stack).mean(axis=0) >= 0.5
+    median = np.full(stack.shape[1:], np.nan, np.float32)
+    median[enough] = np.nanmedian(stack[:, enough], axis=0)
+    depth = np.where(enough & np.isfinite(median), np.rint(median), 0).astype(np.uint16)
+    mask = None if votes is None else votes * 2 >= len(index)
+    return View(depth, mask, np.asarray(angles, float), recording.intrinsic_matrix,
+                recording.depth_scale, len(index))
+
+
+# ---------------------------------------------------------------------- geometry helpers
+def table_plane(points, camera_up=np.array([0.0, -1.0, 0.0]), threshold=0.008, tries=4):
+    """The table: the largest RANSAC plane facing the camera's up direction.
+
+    Parameters
+    ----------
+    points : ndarray, shape (n, 3), camera frame, metres
+
+    Returns
+    -------
+    normal : ndarray, shape (3,), unit, pointing from the table toward the camera
+    offset : float, the plane is ``normal . x + offset = 0``
+    inliers : ndarray of int
+    """
+    remaining = np.arange(len(points))
+    for _ in range(tries):
+        if len(remaining) < 100:
+            break
+        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points[remaining]))
+        model, inl = cloud.segment_plane(threshold, 3, 300, seed=0) if _has_seed() else \
+            cloud.segment_plane(threshold, 3, 300)
+        normal, offset = np.asarray(model[:3]), float(model[3])
+        scale = np.linalg.norm(normal)
+        normal, offset = normal / scale, offset / scale
+        if offset < 0:  # the camera (origin) on the positive side
+            normal, offset = -normal, -offset
+        inl = remaining[np.asarray(inl)]
+        if normal @ camera_up > 0.5:
+            # refine: least squares on the points near the plane
+            near = inl[np.abs(points[inl] @ normal + offset) < threshold]
+            centre = points[near].mean(axis=0)
+            normal = np.linalg.eigh(np.cov((points[near] - centre).T))[1][:, 0]
+            if normal @ centre > 0:
+                normal = -normal
+            return normal, float(-normal @ centre), near
+        remaining = np.setdiff1d(remaining, inl)
+    raise CalibrationError("no table plane found below the camera (is the table in view?)")
+
+
+def _has_seed():
+    import inspect
+    try:
+        return "seed" in inspect.signature(o3d.geometry.PointCloud.segment_plane).parameters
+    except (TypeError, ValueError):
+        return "seed" in (o3d.geometry.PointCloud.segment_plane.__doc__ or "")
+
+
+def segment_distances(points, nodes):
+    """Distance of each point to the nearest skeleton edge, that edge, and where along it.
+
+    Parameters
+    ----------
+    points : ndarray, shape (n, 3)
+    nodes : ndarray, shape (5, 3)
+
+    Returns
+    -------
+    distance : ndarray, shape (n,)
+    edge : ndarray, shape (n,), int
+    along : ndarray, shape (n,), in [0, 1]: 0 at the edge's first node, 1 at its second
+    """
+    a, b = nodes[EDGES[:, 0]], nodes[EDGES[:, 1]]
+    ab = b - a
+    t = np.clip(np.einsum("nkj,kj->nk", points[:, None, :] - a, ab) / np.einsum("kj,kj->k", ab, ab),
+                0, 1)
+    closest = a + t[..., None] * ab
+    d = np.linalg.norm(points[:, None, :] - closest, axis=-1)
+    edge = np.argmin(d, axis=1)
+    rows = np.arange(len(points))
+    return d[rows, edge], edge, t[rows, edge]
+
+
+def _transform(params):
+    params = params[:6]
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_rotvec(params[:3]).as_matrix()
+    T[:3, 3] = params[3:6]
+    return T
+
+
+# ---------------------------------------------------------------------- the fit
+@dataclass
+class SkeletonFit:
+    cam2robot: np.ndarray
+    radii: np.ndarray
+    residual: float
+    coverage: float
+    inlier_fraction: float
+    tool_gap: float
+
+    @property
+    def score(self):
+        """Lower is better: the points' residual plus how far the links are from any point."""
+        return self.residual + self.coverage
+
+
+#: The fit uses the middle of the two long links only: there a link is close to a tube around its
+#: edge, while joints (the shoulder block), the base and the end effector have shapes of their own.
+FIT_EDGES = (1, 2)
+FIT_SPAN = (0.2, 0.8)
+#: Other points only need to lie within this of some edge.
+LOOSE_RADIUS = 0.06
+
+
+def fit_skeleton(arm, clouds, table, *, f_scale=0.004, headings=8, max_points=1500,
+                 samples_per_edge=8, rng=None, start=None):
+    """Solve cam2robot from arm clouds in known poses and table points.
+
+    The cost is two-sided, as the tracker's: each point's distance to the nearest link, less that
+    link's radius; and, from points spread along each link, the distance to the nearest cloud
+    point, less the radius (so that the skeleton cannot hide links where there are no points).
+    Table points add their height above z = 0.
+
+    Parameters
+    ----------
+    arm : o3dtrack.robot.ArmModel
+    clouds : list of (points (n, 3) camera frame, angles (3,) radians)
+    table : tuple (normal, offset, points (m, 3)) from :func:`table_plane`, camera frame
+
+    Returns
+    -------
+    SkeletonFit
+    """
+    from scipy.spatial import cKDTree
+
+    rng = np.random.default_rng(0) if rng is None else rng
+    normal, offset, table_points = table
+    along = np.linspace(FIT_SPAN[0], FIT_SPAN[1], samples_per_edge)
+    sets = []
+    for points, angles in clouds:
+        if len(points) > max_points:
+            points = points[rng.choice(len(points), max_points, replace=False)]
+        nodes = arm.nodes_from_angles(angles)
+        a, b = nodes[EDGES[list(FIT_EDGES), 0]], nodes[EDGES[list(FIT_EDGES), 1]]
+        samples = (a[:, None] + along[None, :, None] * (b - a)[:, None]).reshape(-1, 3)
+        sample_edge = np.repeat(FIT_EDGES, samples_per_edge)
+        sets.append((points, nodes, cKDTree(points), samples, sample_edge))
+    if len(table_points) > max_points:
+        table_points = table_points[rng.choice(len(table_points), max_points, replace=False)]
+    n_arm = sum(len(p[0]) for p in sets)
+    n_samples = sum(len(p[3]) for p in sets)
+    table_weight = 0.5 * np.sqrt(n_arm / max(len(table_points), 1))
+    cover_weight = 0.5 * np.sqrt(n_arm / n_samples)
+
+    def parts(x):
+        T = _transform(x)
+        radii = arm.link_radii.copy()
+        radii[list(FIT_EDGES)] = x[6:]
+        arm_r, cover_r = [], []
+        for points, nodes, tree, samples, sample_edge in sets:
+            q = points @ T[:3, :3].T + T[:3, 3]
+            d, edge, t = segment_distances(q, nodes)
+            used = np.isin(edge, FIT_EDGES) & (t >= FIT_SPAN[0]) & (t <= FIT_SPAN[1])
+            arm_r.append(np.where(used, d - radii[edge], np.maximum(d - LOOSE_RADIUS, 0.0)))
+            in_camera = (samples - T[:3, 3]) @ T[:3, :3]
+            cover_r.append(tree.query(in_camera)[0] - radii[sample_edge])
+        z = table_points @ T[2, :3] + T[2, 3]
+        return np.concatenate(arm_r), np.concatenate(cover_r), z
+
+    def _used(x):
+        T = _transform(x)
+        used = []
+        for points, nodes, *_ in sets:
+            _, edge, t = segment_distances(points @ T[:3, :3].T + T[:3, 3], nodes)
+            used.append(np.isin(edge, FIT_EDGES) & (t >= FIT_SPAN[0]) & (t <= FIT_SPAN[1]))
+        return np.concatenate(used)
+
+    def residuals(x):
+        arm_r, cover_r, z = parts(x)
+        return np.concatenate([arm_r, cover_weight * cover_r, table_weight * z])
+
+    # start: robot z along the table normal, origin under the arm's points, heading searched
+    all_points = np.concatenate([p[0] for p in sets])
+    base = all_points.mean(axis=0)
+    base = base - (normal @ base + offset) * normal
+    z_axis = normal
+    ref = np.cross(z_axis, [1.0, 0.0, 0.0]) if abs(z_axis[0]) < 0.9 else np.cross(z_axis, [0, 1.0, 0])
+    ref /= np.linalg.norm(ref)
+    skeleton_centre = np.concatenate([p[1] for p in sets]).mean(axis=0)
+    scale = np.concatenate([np.full(3, 0.1), np.full(3, 0.05), np.full(len(FIT_EDGES), 0.01)])
+    lower = np.concatenate([np.full(6, -np.inf), np.full(len(FIT_EDGES), 0.005)])
+    upper = np.concatenate([np.full(6, np.inf), np.full(len(FIT_EDGES), 0.05)])
+    r0 = arm.link_radii[list(FIT_EDGES)]
+
+    def solve(x0, nfev):
+        return least_squares(residuals, x0, loss="soft_l1", f_scale=f_scale, x_scale=scale,
+                             bounds=(lower, upper), max_nfev=nfev)
+
+    starts = []
+    if start is not None:  # a known cam2robot to start from (refining an earlier calibration)
+        x0 = np.concatenate([Rotation.from_matrix(start[:3, :3]).as_rotvec(), start[:3, 3], r0])
+        starts.append(solve(x0, 40))
+    for heading in np.linspace(0, 2 * np.pi, headings if start is None else 0, endpoint=False):
+        x_axis = np.cos(heading) * ref + np.sin(heading) * np.cross(z_axis, ref)
+        R = np.column_stack([x_axis, np.cross(z_axis, x_axis), z_axis]).T  # camera -> robot
+        t = -R @ base
+        t[:2] -= skeleton_centre[:2]  # the skeleton's centre over the points' centre
+        x0 = np.concatenate([Rotation.from_matrix(R).as_rotvec(), t, r0])
+        starts.append(solve(x0, 40))
+    best = min((solve(s.x, 300) for s in sorted(starts, key=lambda s: s.cost)[:2]),
+               key=lambda s: s.cost)
+    arm_r, cover_r, _ = parts(best.x)
+    arm_r = arm_r[_used(best.x)]
+    inliers = np.abs(arm_r) < 3 * f_scale
+    T = _transform(best.x)
+    # the tool point P4 is on the arm's surface: a camera that sees the tool has points there
+    tool_gap = max(float(tree.query((nodes[4] - T[:3, 3]) @ T[:3, :3])[0])
+                   for _, nodes, tree, *_ in sets)
+    return SkeletonFit(T, best.x[6:],
+                       residual=float(np.sqrt(np.mean(arm_r[inliers] ** 2))) if inliers.any()
+                       else float("inf"),
+                       coverage=float(np.mean(np.minimum(np.abs(cover_r), 0.05))),
+                       inlier_fraction=float(inliers.mean()) if len(arm_r) else 0.0,
+                       tool_gap=tool_gap)
+
+
+def geometric_candidates(points, normal, offset, *, min_height=0.012, voxel=0.006, eps=0.02,
+                         min_points=200):
+    """Clusters of points clearly above the table (the arm among them), biggest first.
+
+    Clustering runs on a ``voxel``-sized grid (DBSCAN's memory grows with point density), and
+    each point then joins the cluster of its nearest grid point.
+    """
+    from scipy.spatial import cKDTree
+
+    height = points @ normal + offset
+    above = points[(height > min_height) & (height < 0.8)]
+    if len(above) < min_points:
+        return []
+    coarse = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(above)).voxel_down_sample(voxel)
+    grid = np.asarray(coarse.points)
+    labels = np.asarray(coarse.cluster_dbscan(eps=eps, min_points=4))
+    labels = labels[cKDTree(grid).query(above)[1]]
+    clusters = []
+    for label in np.unique(labels[labels >= 0]):
+        member = above[labels == label]
+        extent = np.ptp(member, axis=0).max()
+        if len(member) >= min_points and 0.08 < extent < 1.0:
+            clusters.append(member)
+    return sorted(clusters, key=len, reverse=True)
+
+
+def calibrate(views, arm, *, camera="camera", max_residual=0.008, min_inliers=0.6, max_tool_gap=0.015,
+              max_candidates=5):
+    """Calibrate one camera from still views of the arm.
+
+    Parameters
+    ----------
+    views : list of View
+    arm : o3dtrack.robot.ArmModel
+    max_residual : float, metres
+        Largest acceptable RMS residual of the fit (and mean distance of the links from points).
+    min_inliers : float
+        Least share of the fitted points that must lie on the links.
+    max_tool_gap : float, metres
+        Largest acceptable distance from the tool point P4 to the nearest arm point: a wrong
+        pose puts the tool where there is no arm.
+
+    Returns
+    -------
+    Calibration (without intrinsic and background; the caller adds them)
+
+    Raises
+    ------
+    CalibrationError
+    """
+    full = [points_from_depth(v.depth, v.intrinsic, v.depth_scale, 3.0) for v in views]
+    table = table_plane(np.concatenate(full)[::3])
+    normal, offset, inliers = table
+    table_points = np.concatenate(full)[::3][inliers]
+    if all(v.mask is not None for v in views):
+        method = "background"
+        arm_sets = [[points_from_depth(v.depth, v.intrinsic, v.depth_scale, 3.0,
+                                       drop_flying_pixels(v.depth, v.mask))] for v in views]
+    else:
+        method = "geometry"
+        arm_sets = [geometric_candidates(p, normal, offset)[:max_candidates] for p in full]
+    if any(len(c) == 0 for c in arm_sets):
+        raise CalibrationError("no arm found in the reference recording (nothing stands on the table "
+                               "in view)")
+    best = None
+    # with several views, candidates are paired by rank; one view tries each candidate
+    for k in range(max(len(c) for c in arm_sets)):
+        clouds = [(c[min(k, len(c) - 1)], v.angles) for c, v in zip(arm_sets, views)]
+        fit = fit_skeleton(arm, clouds, (normal, offset, table_points))
+        if best is None or fit.score < best.score:
+            best = fit
+    poses = [np.degrees(v.angles).round(3).tolist() for v in views]
+    if best.residual > max_residual or best.coverage > max_residual \
+            or best.inlier_fraction < min_inliers or best.tool_gap > max_tool_gap:
+        raise CalibrationError(
+            f"the skeleton does not fit the cloud: residual {best.residual * 1000:.1f} mm, links "
+            f"{best.coverage * 1000:.1f} mm from the points, {best.inlier_fraction:.0%} of the "
+            f"points on the links, tool {best.tool_gap * 1000:.0f} mm from the nearest point "
+            f"(limits {max_residual * 1000:.1f} mm, {min_inliers:.0%}, "
+            f"{max_tool_gap * 1000:.0f} mm); is the arm in view and held in pose "
+            f"{', '.join(map(str, poses))}?")
+    return Calibration(camera=camera, cam2robot=best.cam2robot, reference_pose_deg=poses,
+                       residual_mm=round(best.residual * 1000, 3), intrinsic={},
+                       details={"method": method, "frames": [v.frames for v in views],
+                                "arm_points": int(sum(len(c[0]) for c in arm_sets)),
+                                "inlier_fraction": round(best.inlier_fraction, 4),
+                                "coverage_mm": round(best.coverage * 1000, 3),
+                                "tool_gap_mm": round(best.tool_gap * 1000, 3),
+                                "fitted_link_radii_mm": (best.radii * 1000).round(2).tolist()})
+
+
+def pose_error(estimate, truth, reach=0.35):
+    """How far an estimated cam2robot is from the true one.
+
+    Returns
+    -------
+    rotation : float, degrees
+    origin : float, metres
+        Displacement of the robot origin (the base axis on the table).
+    workspace : float, metres
+        Largest displacement of a point within ``reach`` of the origin (the arm's working space).
+    """
+    E = estimate @ np.linalg.inv(truth)  # true robot coordinates -> estimated robot coordinates
+    angle = float(np.degrees(np.arccos(np.clip((np.trace(E[:3, :3]) - 1) / 2, -1, 1))))
+    corners = reach * np.array(np.meshgrid([-1, 1], [-1, 1], [0, 1])).reshape(3, -1).T
+    moved = corners @ E[:3, :3].T + E[:3, 3] - corners
+    return angle, float(np.linalg.norm(E[:3, 3])), float(np.linalg.norm(moved, axis=1).max())

@@ -1,0 +1,108 @@
+"""Depth to point cloud, flying-pixel removal, and the move into the robot frame."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import open3d as o3d
+
+
+def check_transform(T):
+    """Return ``T`` as a float (4, 4) rigid transform, or raise ValueError saying what is wrong."""
+    T = np.asarray(T, dtype=float)
+    if T.shape != (4, 4):
+        raise ValueError(f"Expected (4, 4) transform, got {T.shape}")
+    R = T[:3, :3]
+    if not np.allclose(R.T @ R, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
+        raise ValueError("Expected a rotation (orthogonal, det +1) in the transform")
+    if not np.allclose(T[3], [0, 0, 0, 1]):
+        raise ValueError(f"Expected last row (0, 0, 0, 1), got {T[3]}")
+    return T
+
+
+def drop_flying_pixels(depth, mask, relative_jump=0.02):
+    """Remove masked pixels that lie well behind a masked neighbour (flying pixels at edges).
+
+    A flying pixel mixes a near and a far surface, so it sits behind the nearest valid pixel of its
+    3x3 neighbourhood by more than ``relative_jump`` of its depth. Only masked pixels count as
+    neighbours, so the arm's silhouette against the background is kept.
+
+    Parameters
+    ----------
+    depth : ndarray, shape (h, w), uint16
+    mask : ndarray, shape (h, w), bool
+
+    Returns
+    -------
+    ndarray, shape (h, w), bool
+    """
+    keep = mask & (depth > 0)
+    z = np.where(keep, depth, np.uint16(65535)).astype(np.uint16)
+    nearest = cv2.erode(z, np.ones((3, 3), np.uint8))
+    return keep & (depth.astype(np.float32) - nearest <= relative_jump * depth.astype(np.float32))
+
+
+def points_from_depth(depth, intrinsic, depth_scale=1000.0, depth_max=3.0, mask=None):
+    """Back-project depth pixels to camera-frame points.
+
+    Parameters
+    ----------
+    depth : ndarray, shape (h, w), uint16, ``depth_scale`` units per metre
+    intrinsic : ndarray, shape (3, 3), pixels
+    depth_max : float, metres
+        Pixels at or beyond this are dropped (as Open3D does).
+    mask : ndarray, shape (h, w), bool, optional
+        Pixels to use (all valid pixels by default).
+
+    Returns
+    -------
+    ndarray, shape (n, 3), float64, metres, camera frame (x right, y down, z ahead)
+    """
+    if depth.ndim != 2:
+        raise ValueError(f"Expected a (h, w) depth image, got shape {depth.shape}")
+    use = depth > 0 if mask is None else mask & (depth > 0)
+    v, u = np.nonzero(use)
+    z = depth[v, u] / float(depth_scale)
+    keep = z < depth_max  # as Open3D truncates
+    v, u, z = v[keep], u[keep], z[keep]
+    K = np.asarray(intrinsic, dtype=float)
+    return np.stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z], axis=1)
+
+
+def robot_from_camera(points, cam2robot):
+    """Points (n, 3) in the camera frame moved into the robot frame by ``cam2robot`` (4, 4)."""
+    T = check_transform(cam2robot)
+    return np.asarray(points) @ T[:3, :3].T + T[:3, 3]
+
+
+def to_open3d(points):
+    """An ``open3d.t.geometry.PointCloud`` of (n, 3) points."""
+    return o3d.t.geometry.PointCloud(o3d.core.Tensor(np.asarray(points, dtype=np.float32)))
+
+
+def arm_cloud(frame, mask, cam2robot=None, depth_max=3.0, flying=True):
+    """The arm's points of a frame: masked depth, flying pixels removed, optionally in the robot frame.
+
+    Parameters
+    ----------
+    frame : o3dtrack.io.Frame
+    mask : ndarray, shape (h, w), bool
+    cam2robot : ndarray, shape (4, 4), optional
+
+    Returns
+    -------
+    ndarray, shape (n, 3), metres
+    """
+    if flying:
+        mask = drop_flying_pixels(frame.depth, mask)
+    points = points_from_depth(frame.depth, frame.intrinsic, frame.depth_scale, depth_max, mask)
+    return points if cam2robot is None else robot_from_camera(points, cam2robot)
+
+
+def mean_distance(points_a, points_b):
+    """Mean distance from each point of ``points_a`` (n, 3) to its nearest neighbour in ``points_b``."""
+    from scipy.spatial import cKDTree
+
+    if len(points_a) == 0 or len(points_b) == 0:
+        return float("nan")
+    return float(cKDTree(points_b).query(points_a)[0].mean())

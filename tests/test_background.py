@@ -1,0 +1,79 @@
+import numpy as np
+import pytest
+
+from o3dtrack.background import (
+    BackgroundModelError, KMeansBackground, MOG2Background, NotFittedError, background_depth,
+    mask_iou, two_means,
+)
+from o3dtrack.io import Recording
+
+
+def test_two_means_finds_both_clusters_per_pixel(rng):
+    t, p = 400, 50
+    low, high = rng.uniform(20, 80, p), rng.uniform(150, 220, p)
+    share = rng.uniform(0.2, 0.8, p)
+    pick = rng.random((t, p)) < share
+    x = np.where(pick, high, low) + rng.normal(0, 3.0, (t, p))
+    centres, counts, stds = two_means(x.astype(np.float32))
+    np.testing.assert_allclose(centres[0], low, atol=1.0)
+    np.testing.assert_allclose(centres[1], high, atol=1.0)
+    np.testing.assert_allclose(stds, 3.0, rtol=0.2)
+    np.testing.assert_array_equal(counts[1], pick.sum(axis=0))
+
+
+def test_background_depth_is_the_far_surface_where_things_moved(rng):
+    t, p = 300, 40
+    wall = rng.uniform(0.8, 1.5, p)
+    noise = 0.004 * wall ** 2
+    z = wall + rng.normal(0, 1, (t, p)) * noise
+    arm = rng.random((t, p)) < 0.45  # the arm in front 45% of the time, at changing depths
+    z = np.where(arm, wall - rng.uniform(0.05, 0.3, (t, p)), z).astype(np.float32)
+    centre, std, seen = background_depth(z, np.ones(p, bool))
+    np.testing.assert_allclose(centre, wall, atol=2e-3)
+    np.testing.assert_allclose(seen, 1 - arm.mean(axis=0), atol=0.05)
+
+
+@pytest.fixture(scope="module")
+def fitted(rig_runs):
+    train = Recording(rig_runs / "train" / "left")
+    return {"depth": KMeansBackground().fit(train),
+            "grey": KMeansBackground(use_depth=False).fit(train),
+            "mog2": MOG2Background().fit(train)}
+
+
+def scores(model, recording):
+    return [mask_iou(model.predict(f), f.mask == 255) for f in recording]
+
+
+def test_kmeans_with_depth_finds_the_arm(fitted, rig_runs):
+    test = Recording(rig_runs / "test" / "left")
+    iou = {name: np.mean(scores(model, test)) for name, model in fitted.items()}
+    # pixels the arm covered through all of training (beside the base) cannot be learnt, which
+    # caps any per-pixel subtractor near 0.75 on these runs; the links themselves come out whole
+    assert iou["depth"] > 0.6
+    assert iou["depth"] > iou["grey"] + 0.1 and iou["depth"] > iou["mog2"] + 0.1
+    frame = test.frame(3)
+    depth = fitted["depth"].apply(frame)
+    assert depth.dtype == np.uint16 and (depth > 0).sum() == fitted["depth"].predict(frame).sum() \
+        - (fitted["depth"].predict(frame) & (frame.depth == 0)).sum()
+
+
+def test_save_load_round_trip(fitted, rig_runs, tmp_path):
+    frame = Recording(rig_runs / "test" / "left").frame(5)
+    path = fitted["depth"].save(tmp_path / "bg.npz")
+    loaded = KMeansBackground.load(path)
+    np.testing.assert_array_equal(loaded.predict(frame), fitted["depth"].predict(frame))
+    assert loaded.get_params() == fitted["depth"].get_params()
+
+
+def test_errors(fitted, rig_runs, tmp_path):
+    frame = Recording(rig_runs / "test" / "left").frame(0)
+    with pytest.raises(NotFittedError, match="not fitted"):
+        KMeansBackground().predict(frame)
+    small = type(frame)(0, 0.0, frame.color[:100, :100], frame.depth[:100, :100], frame.intrinsic,
+                        1000.0)
+    with pytest.raises(BackgroundModelError, match="frame is 100x100 but the background model is 640x480"):
+        fitted["depth"].predict(small)
+    (tmp_path / "bad.npz").write_bytes(b"nope")
+    with pytest.raises(BackgroundModelError, match="cannot read background model"):
+        KMeansBackground.load(tmp_path / "bad.npz")
