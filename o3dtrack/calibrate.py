@@ -108,22 +108,54 @@ class View:
     frames: int
 
 
-def still_view(recording, angles, *, frames=30, background=None):
-    """Average a still recording into one depth image (median of valid samples per pixel).
+def still_segments(recording, *, tolerance_deg=0.05, min_frames=3):
+    """Runs of frames in which the robot log shows the arm still.
+
+    Returns
+    -------
+    list of (indices, angles)
+        Frame indices of each run and the pose held, (3,) degrees (the median of the log).
+    """
+    angles, inside = recording.state_at()
+    if len(angles) < min_frames:
+        return []
+    step = np.abs(np.diff(angles, axis=0)).max(axis=1)
+    still = np.zeros(len(angles), bool)
+    quiet = np.isfinite(step) & (step < tolerance_deg)
+    still[1:] |= quiet
+    still[:-1] &= np.concatenate([quiet, [True]])[:-1] | ~still[:-1]
+    still &= inside
+    runs, start = [], None
+    for i, s in enumerate(np.append(still, False)):
+        if s and start is None:
+            start = i
+        elif not s and start is not None:
+            if i - start >= min_frames:
+                index = np.arange(start, i)
+                runs.append((index, np.median(angles[index], axis=0)))
+            start = None
+    return runs
+
+
+def still_view(recording, angles, *, frames=30, background=None, indices=None):
+    """Average frames of the arm held still into one depth image (median of valid samples).
 
     Parameters
     ----------
     recording : o3dtrack.io.Recording
     angles : ndarray, shape (3,), radians
     frames : int
-        At most this many frames, spread over the recording.
+        At most this many frames, spread over ``indices``.
     background : fitted background subtractor, optional
         Its mask is voted over the frames (a pixel is arm if it is in at least half of them).
+    indices : array of int, optional
+        Frames in which the arm holds ``angles`` (default: all).
     """
-    n = len(recording)
-    if n == 0:
+    indices = np.arange(len(recording)) if indices is None else np.asarray(indices)
+    if len(indices) == 0:
         raise CalibrationError(f"{recording.path}: no frames")
-    index = np.unique(np.linspace(0, n - 1, min(n, frames)).round().astype(int))
+    index = indices[np.unique(np.linspace(0, len(indices) - 1, min(len(indices), frames))
+                              .round().astype(int))]
     depths, votes = [], None
     for i in index:
         frame = recording.frame(i)
@@ -161,8 +193,8 @@ def table_plane(points, camera_up=np.array([0.0, -1.0, 0.0]), threshold=0.008, t
         if len(remaining) < 100:
             break
         cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points[remaining]))
-        model, inl = cloud.segment_plane(threshold, 3, 300, seed=0) if _has_seed() else \
-            cloud.segment_plane(threshold, 3, 300)
+        o3d.utility.random.seed(0)  # RANSAC: same input, same plane
+        model, inl = cloud.segment_plane(threshold, 3, 300)
         normal, offset = np.asarray(model[:3]), float(model[3])
         scale = np.linalg.norm(normal)
         normal, offset = normal / scale, offset / scale
@@ -179,14 +211,6 @@ def table_plane(points, camera_up=np.array([0.0, -1.0, 0.0]), threshold=0.008, t
             return normal, float(-normal @ centre), near
         remaining = np.setdiff1d(remaining, inl)
     raise CalibrationError("no table plane found below the camera (is the table in view?)")
-
-
-def _has_seed():
-    import inspect
-    try:
-        return "seed" in inspect.signature(o3d.geometry.PointCloud.segment_plane).parameters
-    except (TypeError, ValueError):
-        return "seed" in (o3d.geometry.PointCloud.segment_plane.__doc__ or "")
 
 
 def segment_distances(points, nodes):
@@ -241,7 +265,7 @@ class SkeletonFit:
 #: The fit uses the middle of the two long links only: there a link is close to a tube around its
 #: edge, while joints (the shoulder block), the base and the end effector have shapes of their own.
 FIT_EDGES = (1, 2)
-FIT_SPAN = (0.2, 0.8)
+FIT_SPAN = (0.35, 0.8)
 #: Other points only need to lie within this of some edge.
 LOOSE_RADIUS = 0.06
 
@@ -384,6 +408,19 @@ def geometric_candidates(points, normal, offset, *, min_height=0.012, voxel=0.00
     return sorted(clusters, key=len, reverse=True)
 
 
+def pose_difference_masks(views, relative_gap=0.01, gap=0.005):
+    """The arm in each of several still views: what stands in front of the farthest view.
+
+    Between poses the arm moves and the rest of the scene stays, so at each pixel the farthest
+    of the views' depths is background (where some pose left it free), and a view's pixel clearly
+    in front of it is arm.
+    """
+    stack = np.stack([v.depth for v in views]).astype(np.float32)
+    far = stack.max(axis=0)
+    margin = relative_gap * far + gap * views[0].depth_scale
+    return [(d > 0) & (d < far - margin) for d in stack]
+
+
 def calibrate(views, arm, *, camera="camera", max_residual=0.008, min_inliers=0.6, max_tool_gap=0.015,
               max_candidates=5):
     """Calibrate one camera from still views of the arm.
@@ -414,8 +451,19 @@ def calibrate(views, arm, *, camera="camera", max_residual=0.008, min_inliers=0.
     table_points = np.concatenate(full)[::3][inliers]
     if all(v.mask is not None for v in views):
         method = "background"
-        arm_sets = [[points_from_depth(v.depth, v.intrinsic, v.depth_scale, 3.0,
-                                       drop_flying_pixels(v.depth, v.mask))] for v in views]
+        masks = [v.mask for v in views]
+    elif len(views) > 1 and len({v.depth.shape for v in views}) == 1:
+        method = "pose difference"
+        masks = pose_difference_masks(views)
+    else:
+        masks = None
+    if masks is not None:
+        arm_sets = []
+        for v, m in zip(views, masks):
+            points = points_from_depth(v.depth, v.intrinsic, v.depth_scale, 3.0,
+                                       drop_flying_pixels(v.depth, m))
+            arm_sets.append(geometric_candidates(points, normal, offset)[:1] if method != "background"
+                            else [points])
     else:
         method = "geometry"
         arm_sets = [geometric_candidates(p, normal, offset)[:max_candidates] for p in full]

@@ -70,12 +70,13 @@ def cli():
 @click.option("--trajectory", "kind", type=click.Choice(["grid", "squares", "hold"]),
               default="squares", show_default=True,
               help="grid: sweep the working area (training run); squares: the tool draws squares "
-                   "(test run); hold: stay still at --pose (calibration).")
-@click.option("--pose", default="90,60,30", show_default=True,
-              help="B,L,R in degrees for --trajectory hold.")
+                   "(test run); hold: stay still at each --pose in turn (calibration).")
+@click.option("--pose", "poses", multiple=True,
+              help="B,L,R in degrees for --trajectory hold; repeat for several poses "
+                   "[default: the arm's calibration poses 45,60,30 90,60,30 135,60,30].")
 @click.option("--frames", type=click.IntRange(min=1),
               help="Number of frames [default: the whole trajectory: grid 4240, squares 980, "
-                   "hold 30]. Fewer frames give the start of the same motion.")
+                   "hold 30 per pose]. Fewer frames give the start of the same motion.")
 @click.option("--speed", type=click.FloatRange(min=0, min_open=True), default=1.0,
               show_default=True, help="Play the motion this many times faster.")
 @click.option("--fps", type=click.FloatRange(min=1, max=90), default=6.0, show_default=True,
@@ -92,7 +93,7 @@ def cli():
               help="Seeds the clutter layout; keep it the same for runs of one rig.")
 @click.option("--arm", "arm_path", type=click.Path(dir_okay=False, exists=True, path_type=Path),
               help="Arm description TOML [default: the bundled uArm Swift Pro].")
-def simulate(out, kind, pose, frames, speed, fps, noise, cameras, clutter, seed, scene_seed,
+def simulate(out, kind, poses, frames, speed, fps, noise, cameras, clutter, seed, scene_seed,
              arm_path):
     """Simulate the arm seen by two D435-like cameras; write OUT/left and OUT/right.
 
@@ -112,9 +113,10 @@ def simulate(out, kind, pose, frames, speed, fps, noise, cameras, clutter, seed,
     unknown = [n for n in names if n not in rig]
     if unknown or not names:
         raise click.BadParameter(f"choose from {', '.join(rig)}", param_hint="--cameras")
-    natural = make_trajectory(kind, arm, pose_deg=_floats(pose, 3, "--pose"), fps=fps,
+    pose_deg = [_floats(p, 3, "--pose") for p in poses] or None
+    natural = make_trajectory(kind, arm, pose_deg=pose_deg, fps=fps,
                               toward_deg=azimuth_deg(rig["left"]))
-    motion = make_trajectory(kind, arm, pose_deg=_floats(pose, 3, "--pose"), fps=fps,
+    motion = make_trajectory(kind, arm, pose_deg=pose_deg, fps=fps,
                              toward_deg=azimuth_deg(rig["left"]), duration=natural.duration / speed)
     total = frames or int(round(motion.duration * fps)) + 1
     with tqdm(total=total, desc=f"simulate {kind}", unit="frame", file=sys.stderr) as bar:
@@ -164,15 +166,15 @@ def _background_for(calib):
 @cli.command()
 @click.argument("recordings", nargs=-1, required=True, type=click.Path(path_type=Path))
 @click.option("--pose", "poses", multiple=True,
-              help="B,L,R in degrees held in each RECORDING, in order [default: the median of its "
-                   "robot_state.csv]. The default reference pose for a new rig is 90,60,30.")
+              help="B,L,R in degrees held throughout each RECORDING, in order [default: read "
+                   "from its robot_state.csv, every still stretch a pose].")
 @click.option("--background", type=click.Path(path_type=Path),
               help="A training recording to fit the background subtractor on, or a fitted one "
                    "(.npz). Without it the arm is segmented by geometry (above the table).")
 @click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path),
               help="Calibration file [default: calib/<camera>.json, camera = recording folder name].")
 @click.option("--frames", type=click.IntRange(min=1), default=30, show_default=True,
-              help="Frames averaged per recording.")
+              help="Frames averaged per pose.")
 @click.option("--max-residual", type=click.FloatRange(min=0, min_open=True), default=8.0,
               show_default=True, help="Largest acceptable fit residual, mm.")
 @click.option("--arm", "arm_path", type=click.Path(dir_okay=False, exists=True, path_type=Path),
@@ -180,13 +182,19 @@ def _background_for(calib):
 def calibrate(recordings, poses, background, output, frames, max_residual, arm_path):
     """Solve a camera's cam2robot from recordings of the arm held still in known poses.
 
+    Hold the arm still in several poses (the arm file's reference poses, 45,60,30 90,60,30
+    135,60,30, are the default of `simulate --trajectory hold`) and log its state; each still
+    stretch of robot_state.csv becomes one pose of a joint fit. Three headings give about 0.4 deg
+    and 1 mm on the simulator, one pose about 1-2 deg.
+
     Writes the SPEC calibration JSON; with --background, also the fitted background subtractor
     beside it (<camera>.background.npz), where `track` and `cloud` find it.
     """
     import numpy as np
 
     from o3dtrack.background import KMeansBackground
-    from o3dtrack.calibrate import CalibrationError, calibrate as solve, pose_error, still_view
+    from o3dtrack.calibrate import CalibrationError, calibrate as solve, pose_error, still_segments
+    from o3dtrack.calibrate import still_view
     from o3dtrack.io.recording import Recording
     from o3dtrack.robot import ArmModel
 
@@ -207,14 +215,16 @@ def calibrate(recordings, poses, background, output, frames, max_residual, arm_p
     views = []
     for k, rec in enumerate(recs):
         if poses:
-            pose = _floats(poses[k], 3, "--pose")
+            held = [(None, np.asarray(_floats(poses[k], 3, "--pose")))]
         elif rec.robot_state is not None:
-            angles, inside = rec.state_at()
-            pose = np.median(angles[inside], axis=0).tolist()
+            held = still_segments(rec)
+            if not held:
+                raise CalibrationError(f"{rec.path}: robot_state.csv never shows the arm still")
         else:
             raise CalibrationError(f"{rec.path}: no robot_state.csv; give the pose held with --pose")
-        views.append(still_view(rec, arm.check_angles(np.radians(pose)), frames=frames,
-                                background=model))
+        for indices, pose in held:
+            views.append(still_view(rec, arm.check_angles(np.radians(pose)), frames=frames,
+                                    background=model, indices=indices))
     calib = solve(views, arm, camera=camera, max_residual=max_residual / 1000)
     calib.intrinsic = dict(recs[0].metadata)
     if model is not None:

@@ -61,6 +61,8 @@ class ArmModel:
     link_radii : ndarray, shape (4,), metres
         Each skeleton edge seen as a tube: about the distance from the edge to the surface a
         camera sees.
+    reference_poses : ndarray, shape (k, 3), radians
+        Poses to hold for calibration.
     surface : dict of str to float, metres
         Shape of the arm's surface, used by the simulator only.
     name : str
@@ -75,6 +77,7 @@ class ArmModel:
     limits: np.ndarray
     elbow_limits: np.ndarray
     link_radii: np.ndarray
+    reference_poses: np.ndarray
     surface: dict = field(default_factory=dict)
     name: str = "arm"
 
@@ -93,6 +96,7 @@ class ArmModel:
             limits = np.radians([data["limits_deg"][k] for k in ANGLE_NAMES]).astype(float)
             elbow = np.radians(data["limits_deg"]["elbow"]).astype(float)
             radii = np.asarray(data["links_mm"]["radius"], dtype=float) / 1000.0
+            poses = np.radians(np.asarray(data["calibration"]["reference_poses_deg"], dtype=float))
             surface = {k: float(v) / 1000.0 for k, v in data.get("surface_mm", {}).items()}
         except (KeyError, TypeError, ValueError) as exc:
             raise ConfigError(f"{path}: missing or malformed entry {exc}") from None
@@ -100,7 +104,10 @@ class ArmModel:
             raise ConfigError(f"{path}: each limit must be a [low, high] pair")
         if radii.shape != (len(EDGES),):
             raise ConfigError(f"{path}: links_mm.radius needs {len(EDGES)} numbers, one per edge")
-        return cls(**dims, limits=limits, elbow_limits=elbow, link_radii=radii, surface=surface,
+        if poses.ndim != 2 or poses.shape[1] != 3:
+            raise ConfigError(f"{path}: calibration.reference_poses_deg must be [B, L, R] triples")
+        return cls(**dims, limits=limits, elbow_limits=elbow, link_radii=radii,
+                   reference_poses=poses, surface=surface,
                    name=str(data.get("name", path.stem)))
 
     # ------------------------------------------------------------------ kinematics

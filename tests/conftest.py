@@ -4,8 +4,6 @@ import pytest
 from o3dtrack.robot import ArmModel
 from o3dtrack.sim.simulate import azimuth_deg, default_rig, make_trajectory, simulate
 
-REFERENCE_POSE = (90.0, 60.0, 30.0)
-
 
 @pytest.fixture(scope="session")
 def arm():
@@ -20,12 +18,12 @@ def rng():
 @pytest.fixture(scope="session")
 def rig_runs(tmp_path_factory, arm):
     """Short simulated runs of one rig, with D435 noise: a fast grid (training), a few squares
-    frames (test) and a still reference pose (calibration), for both cameras."""
+    frames (test) and the arm held still in the three calibration poses, for both cameras."""
     out = tmp_path_factory.mktemp("rig")
     rig = default_rig()
     grid = make_trajectory("grid", arm)
     simulate(out / "train", make_trajectory("grid", arm, duration=grid.duration / 40), seed=1)
     squares = make_trajectory("squares", arm, toward_deg=azimuth_deg(rig[0]))
     simulate(out / "test", squares, frames=12, fps=0.1, seed=2)
-    simulate(out / "hold", make_trajectory("hold", arm, pose_deg=REFERENCE_POSE), frames=10, seed=3)
+    simulate(out / "hold", make_trajectory("hold", arm), fps=1.5, seed=3)
     return out

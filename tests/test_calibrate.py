@@ -4,9 +4,10 @@ import sys
 import numpy as np
 import pytest
 
-from conftest import REFERENCE_POSE
 from o3dtrack.background import KMeansBackground
-from o3dtrack.calibrate import Calibration, CalibrationError, calibrate, pose_error, still_view
+from o3dtrack.calibrate import (
+    Calibration, CalibrationError, calibrate, pose_error, still_segments, still_view,
+)
 from o3dtrack.io import Recording
 
 
@@ -16,40 +17,46 @@ def backgrounds(rig_runs):
             for name in ("left", "right")}
 
 
-@pytest.mark.parametrize("camera", ["left", "right"])
-def test_calibration_with_background(rig_runs, arm, backgrounds, camera):
+def views(rig_runs, camera, background=None, poses=None):
     rec = Recording(rig_runs / "hold" / camera)
-    view = still_view(rec, np.radians(REFERENCE_POSE), frames=10, background=backgrounds[camera])
-    calib = calibrate([view], arm, camera=camera)
+    segments = still_segments(rec)
+    poses = [pose for _, pose in segments] if poses is None else poses
+    return rec, [still_view(rec, np.radians(pose), background=background, indices=index)
+                 for (index, _), pose in zip(segments, poses)]
+
+
+def test_still_segments_find_the_poses_held(rig_runs, arm):
+    segments = still_segments(Recording(rig_runs / "hold" / "left"))
+    np.testing.assert_allclose([pose for _, pose in segments], np.degrees(arm.reference_poses),
+                               atol=0.01)
+    assert all(len(index) >= 3 for index, _ in segments)
+
+
+@pytest.mark.parametrize("camera, use_background", [("left", True), ("right", True),
+                                                     ("left", False), ("right", False)])
+def test_calibration_meets_the_target(rig_runs, arm, backgrounds, camera, use_background):
+    rec, still = views(rig_runs, camera, backgrounds[camera] if use_background else None)
+    calib = calibrate(still, arm, camera=camera)
+    assert calib.details["method"] == ("background" if use_background else "pose difference")
     R = calib.cam2robot[:3, :3]
     assert abs(np.linalg.det(R) - 1) < 1e-9 and np.allclose(R.T @ R, np.eye(3), atol=1e-9)
-    rotation, origin, _ = pose_error(calib.cam2robot, rec.cam2robot)
-    # measured about 0.8 deg and 3-4 mm; an error of 2 deg or 10 mm fails
-    assert rotation < 1.5
-    assert origin < 0.006
+    rotation, origin, workspace = pose_error(calib.cam2robot, rec.cam2robot)
+    # target 0.5 deg and 3 mm; measured 0.2-0.5 deg and 1-2 mm on longer runs; 2 deg or 10 mm fails
+    assert rotation < 0.8
+    assert origin < 0.003
     assert 0 < calib.residual_mm < 8
 
 
-def test_calibration_by_geometry(rig_runs, arm):
-    rec = Recording(rig_runs / "hold" / "right")
-    calib = calibrate([still_view(rec, np.radians(REFERENCE_POSE), frames=10)], arm, camera="right")
-    rotation, origin, _ = pose_error(calib.cam2robot, rec.cam2robot)
-    assert calib.details["method"] == "geometry"
-    # measured about 1.4 deg and 8-9 mm (the static base and the joints bias the fit)
-    assert rotation < 1.9
-    assert origin < 0.0095
-
-
 def test_wrong_pose_is_refused_with_the_residual(rig_runs, arm, backgrounds):
-    rec = Recording(rig_runs / "hold" / "left")
-    view = still_view(rec, np.radians([90.0, 80.0, 30.0]), frames=10, background=backgrounds["left"])
+    wrong = [[45.0, 60.0, 30.0], [90.0, 80.0, 30.0], [135.0, 60.0, 30.0]]
+    _, still = views(rig_runs, "left", backgrounds["left"], poses=wrong)
     with pytest.raises(CalibrationError, match=r"residual \d+\.\d mm.*tool \d+ mm from the nearest"):
-        calibrate([view], arm)
+        calibrate(still, arm)
 
 
 def test_arm_not_visible_is_refused(rig_runs, arm):
     rec = Recording(rig_runs / "hold" / "left")
-    view = still_view(rec, np.radians(REFERENCE_POSE), frames=4)
+    view = still_view(rec, arm.reference_poses[1], frames=4)
     view.depth[rec.frame(0).mask > 0] = 0  # nothing of the arm has depth
     with pytest.raises(CalibrationError, match="no arm found|does not fit"):
         calibrate([view], arm)
@@ -71,7 +78,7 @@ def run_cli(*args, cwd=None):
                           cwd=cwd)
 
 
-def test_cli_calibrate_stores_the_background_and_cloud_uses_it(rig_runs, tmp_path, backgrounds):
+def test_cli_calibrate_stores_the_background_and_cloud_uses_it(rig_runs, tmp_path, backgrounds, arm):
     backgrounds["left"].save(tmp_path / "bg.npz")
     out = tmp_path / "calib" / "left.json"
     result = run_cli("calibrate", str(rig_runs / "hold" / "left"), "--background",
@@ -79,7 +86,7 @@ def test_cli_calibrate_stores_the_background_and_cloud_uses_it(rig_runs, tmp_pat
     assert result.returncode == 0, result.stderr
     assert "against camera_pose.json: rotation" in result.stdout
     calib = Calibration.load(out)
-    assert calib.reference_pose_deg == [list(REFERENCE_POSE)]  # read from robot_state.csv
+    assert calib.reference_pose_deg == np.degrees(arm.reference_poses).round(3).tolist()  # from the log
     assert calib.background_path().exists() and calib.intrinsic["width"] == 640
     result = run_cli("cloud", str(rig_runs / "test" / "left"), "--calib", str(out), "--frame", "2",
                      "-o", str(tmp_path / "arm.ply"))
@@ -92,7 +99,7 @@ def test_cli_calibrate_bad_pose_is_one_line(rig_runs, tmp_path, backgrounds):
     backgrounds["left"].save(tmp_path / "bg.npz")
     result = run_cli("calibrate", str(rig_runs / "hold" / "left"), "--pose", "90,80,30",
                      "--background", str(tmp_path / "bg.npz"), "-o", str(tmp_path / "x.json"),
-                     "--frames", "4")
+                     "--frames", "8")
     assert result.returncode == 1 and "Traceback" not in result.stderr
     lines = result.stderr.strip().splitlines()
     assert lines[-1].startswith("o3dtrack: error: the skeleton does not fit the cloud: residual")

@@ -51,9 +51,14 @@ class SimulationReport:
 
 
 def make_trajectory(kind, arm, *, duration=None, pose_deg=None, fps=6.0, toward_deg=60.0):
-    """The named motion with its default length (the paper's runs) unless ``duration`` is given."""
+    """The named motion with its default length (the paper's runs) unless ``duration`` is given.
+
+    ``pose_deg`` is one (B, L, R) pose or a list of them, for 'hold' (default: the arm's
+    calibration poses).
+    """
+    poses = np.degrees(arm.reference_poses) if pose_deg is None else np.atleast_2d(pose_deg)
     frames = {"grid": trajectories.GRID_FRAMES, "squares": trajectories.SQUARES_FRAMES,
-              "hold": trajectories.HOLD_FRAMES}
+              "hold": trajectories.HOLD_FRAMES * (len(poses) + (len(poses) - 1) / 2)}
     if kind not in frames:
         raise ValueError(f"unknown trajectory {kind!r}; expected grid, squares or hold")
     duration = frames[kind] / fps if duration is None else duration
@@ -61,9 +66,7 @@ def make_trajectory(kind, arm, *, duration=None, pose_deg=None, fps=6.0, toward_
         return trajectories.grid(arm, duration)
     if kind == "squares":
         return trajectories.squares(arm, duration, toward_deg=toward_deg)
-    if pose_deg is None:
-        raise ValueError("the hold trajectory needs a pose (B, L, R) in degrees")
-    return trajectories.hold(arm, duration, pose_deg)
+    return trajectories.hold(arm, duration, poses)
 
 
 def simulate(out, trajectory, *, frames=None, fps=6.0, cameras=None, noise=None, seed=0,

@@ -12,7 +12,7 @@ import numpy as np
 
 from o3dtrack.errors import JointLimitError
 
-GRID_FRAMES, SQUARES_FRAMES, HOLD_FRAMES = 4240, 980, 30
+GRID_FRAMES, SQUARES_FRAMES, HOLD_FRAMES = 4240, 980, 30  # hold: per pose
 
 
 @dataclass
@@ -122,7 +122,15 @@ def squares(arm, duration, *, toward_deg=60.0):
     return _checked(Trajectory(knots, _timed(knots, duration, 0.03), "tool", arm))
 
 
-def hold(arm, duration, pose_deg):
-    """The arm at rest in ``pose_deg`` (B, L, R) degrees."""
-    a = arm.check_angles(np.radians(pose_deg))
-    return Trajectory(np.stack([a, a]), np.array([0.0, duration]), "joint", arm)
+def hold(arm, duration, poses_deg):
+    """The arm at rest in each pose (B, L, R degrees) in turn, for calibration.
+
+    With several poses, each is held for an equal share of the run and the arm moves between
+    them in half that time.
+    """
+    poses = arm.check_angles(np.radians(np.atleast_2d(np.asarray(poses_deg, dtype=float))))
+    n = len(poses)
+    still = duration / (n + (n - 1) / 2)
+    knots = np.repeat(poses, 2, axis=0)
+    times = np.concatenate([[k * 1.5 * still, k * 1.5 * still + still] for k in range(n)])
+    return _checked(Trajectory(knots, times, "joint", arm))
