@@ -93,9 +93,19 @@ def arm_cloud(frame, mask, cam2robot=None, depth_max=3.0, flying=True):
     -------
     ndarray, shape (n, 3), metres
     """
+    # work inside the mask's bounding box (plus the neighbours the flying-pixel test reads)
+    u, v, w, h = cv2.boundingRect(mask.view(np.uint8))
+    if w == 0 or h == 0:
+        return np.empty((0, 3))
+    v0, u0 = max(v - 1, 0), max(u - 1, 0)
+    rows, cols = slice(v0, v + h + 1), slice(u0, u + w + 1)
+    depth, mask = frame.depth[rows, cols], mask[rows, cols]
     if flying:
-        mask = drop_flying_pixels(frame.depth, mask)
-    points = points_from_depth(frame.depth, frame.intrinsic, frame.depth_scale, depth_max, mask)
+        mask = drop_flying_pixels(depth, mask)
+    K = np.array(frame.intrinsic, dtype=float)
+    K[0, 2] -= u0
+    K[1, 2] -= v0
+    points = points_from_depth(depth, K, frame.depth_scale, depth_max, mask)
     return points if cam2robot is None else robot_from_camera(points, cam2robot)
 
 
