@@ -29,7 +29,7 @@ from scipy.spatial.transform import Rotation
 
 from o3dtrack.cloud import check_transform, drop_flying_pixels, points_from_depth
 from o3dtrack.errors import O3dTrackError
-from o3dtrack.robot import EDGES
+from o3dtrack.robot import EDGES, segment_distances
 
 
 class CalibrationError(O3dTrackError, ValueError):
@@ -211,31 +211,6 @@ def table_plane(points, camera_up=np.array([0.0, -1.0, 0.0]), threshold=0.008, t
             return normal, float(-normal @ centre), near
         remaining = np.setdiff1d(remaining, inl)
     raise CalibrationError("no table plane found below the camera (is the table in view?)")
-
-
-def segment_distances(points, nodes):
-    """Distance of each point to the nearest skeleton edge, that edge, and where along it.
-
-    Parameters
-    ----------
-    points : ndarray, shape (n, 3)
-    nodes : ndarray, shape (5, 3)
-
-    Returns
-    -------
-    distance : ndarray, shape (n,)
-    edge : ndarray, shape (n,), int
-    along : ndarray, shape (n,), in [0, 1]: 0 at the edge's first node, 1 at its second
-    """
-    a, b = nodes[EDGES[:, 0]], nodes[EDGES[:, 1]]
-    ab = b - a
-    t = np.clip(np.einsum("nkj,kj->nk", points[:, None, :] - a, ab) / np.einsum("kj,kj->k", ab, ab),
-                0, 1)
-    closest = a + t[..., None] * ab
-    d = np.linalg.norm(points[:, None, :] - closest, axis=-1)
-    edge = np.argmin(d, axis=1)
-    rows = np.arange(len(points))
-    return d[rows, edge], edge, t[rows, edge]
 
 
 def _transform(params):

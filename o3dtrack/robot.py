@@ -203,6 +203,31 @@ class ArmModel:
         return angles
 
 
+def segment_distances(points, nodes):
+    """Distance of each point to the nearest skeleton edge, that edge, and where along it.
+
+    Parameters
+    ----------
+    points : ndarray, shape (n, 3)
+    nodes : ndarray, shape (5, 3)
+
+    Returns
+    -------
+    distance : ndarray, shape (n,)
+    edge : ndarray, shape (n,), int
+    along : ndarray, shape (n,), in [0, 1]: 0 at the edge's first node, 1 at its second
+    """
+    a, b = nodes[EDGES[:, 0]], nodes[EDGES[:, 1]]
+    ab = b - a
+    t = np.clip(np.einsum("nkj,kj->nk", points[:, None, :] - a, ab) / np.einsum("kj,kj->k", ab, ab),
+                0, 1)
+    closest = a + t[..., None] * ab
+    d = np.linalg.norm(points[:, None, :] - closest, axis=-1)
+    edge = np.argmin(d, axis=1)
+    rows = np.arange(len(points))
+    return d[rows, edge], edge, t[rows, edge]
+
+
 def _check_angles_shape(angles):
     angles = np.asarray(angles, dtype=float)
     if angles.shape[-1:] != (3,):

@@ -1,0 +1,219 @@
+"""Graph fitting (paper section 2.2): the arm's skeleton graph laid into the cloud.
+
+The cloud (robot frame) is reduced by k-means to ``n_kmeans`` centres. The graph is the skeleton's
+nodes plus ``n_graph`` points spaced along each edge, posed by the three joint angles through the
+kinematics, so every fit is a valid arm. Closeness is two-sided, as in the paper's Fig. 6: from
+each graph point to its nearest centre, and from each centre to the nearest link, each less that
+link's tube radius (the camera sees the surface, not the axis). The angles are found by robust
+least squares within the joint limits, warm-started from the previous frame; with no previous
+frame, or after a poor fit, a coarse search over the whole joint space starts it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import least_squares
+
+
+#: The moving links as segments: lower arm P1-P2, forearm P2-P3, and the end effector as it is
+#: built, forward from the wrist P3 then down to the tool P4 (SPEC: P4 = P3 + forward u - down z),
+#: not the straight P3-P4 edge, which runs through air. The base (P0-P1) does not move, and
+#: background subtraction removes it. Each segment takes the tube radius of its SPEC edge.
+SEGMENT_EDGE = np.array([1, 2, 3, 3])
+
+
+def moving_segments(arm, angles):
+    """Segment end points (..., 4, 2, 3), metres, of the moving links at ``angles`` (..., 3)."""
+    nodes = arm.nodes_from_angles(angles)
+    theta = np.asarray(angles)[..., 0] - np.pi / 2
+    u = np.stack([np.cos(theta), np.sin(theta), np.zeros_like(theta)], axis=-1)
+    corner = nodes[..., 3, :] + arm.effector_forward * u
+    starts = np.stack([nodes[..., 1, :], nodes[..., 2, :], nodes[..., 3, :], corner], axis=-2)
+    ends = np.stack([nodes[..., 2, :], nodes[..., 3, :], corner, nodes[..., 4, :]], axis=-2)
+    return np.stack([starts, ends], axis=-2)
+
+
+def _segment_distance(points, segments):
+    """Distance (..., n) from points (n, 3) to the nearest of segments (..., s, 2, 3), and which."""
+    a, b = segments[..., 0, :], segments[..., 1, :]
+    ab = b - a
+    rel = points[..., :, None, :] - a[..., None, :, :]  # (..., n, s, 3)
+    length2 = np.einsum("...sj,...sj->...s", ab, ab)[..., None, :]
+    t = np.clip(np.einsum("...nsj,...sj->...ns", rel, ab) / length2, 0, 1)
+    d = np.linalg.norm(rel - t[..., None] * ab[..., None, :, :], axis=-1)
+    which = d.argmin(axis=-1)
+    return np.take_along_axis(d, which[..., None], axis=-1)[..., 0], which
+
+
+@dataclass
+class GraphFit:
+    """One frame's fit.
+
+    Attributes
+    ----------
+    angles : ndarray, shape (3,), radians
+    residual : float, metres
+        Robust spread (scaled median absolute value) of the two-sided closeness residuals.
+    centres : ndarray, shape (n_kmeans, 3)
+    restarted : bool
+        True when the fit started from the coarse search, not the previous frame.
+    """
+
+    angles: np.ndarray
+    residual: float
+    centres: np.ndarray
+    restarted: bool
+
+
+def kmeans(points, centres, n_iter=5):
+    """Lloyd's k-means from initial ``centres`` (k, 3).
+
+    A centre left without points (the arm moved away from it since the previous frame) restarts at
+    a point of the cloud, so no centre stays where the arm no longer is.
+    """
+    centres = np.array(centres, dtype=float)
+    sq = np.einsum("ij,ij->i", points, points)[:, None]
+    for _ in range(n_iter):
+        d = sq - 2 * points @ centres.T + np.einsum("ij,ij->i", centres, centres)[None]
+        label = np.argmin(d, axis=1)
+        counts = np.bincount(label, minlength=len(centres))
+        sums = np.stack([np.bincount(label, points[:, j], minlength=len(centres)) for j in range(3)],
+                        axis=1)
+        full = counts > 0
+        centres[full] = sums[full] / counts[full, None]
+        empty = np.flatnonzero(~full)
+        if empty.size:  # spread over the cloud, deterministically
+            centres[empty] = points[np.linspace(0, len(points) - 1, empty.size).astype(int)]
+    return centres
+
+
+class GraphFitter:
+    """Fit the arm's skeleton graph to clouds frame after frame.
+
+    Parameters
+    ----------
+    arm : o3dtrack.robot.ArmModel
+    n_kmeans : int
+        Centres the cloud is reduced to (the paper: 20, 40, 60).
+    n_graph : int
+        Points added along each edge (the paper: 3 to 6).
+    f_scale : float, metres
+        Scale of the robust (soft L1) loss.
+    restart_residual : float, metres
+        A warm-started fit worse than this is redone from the coarse search.
+    seed : int
+        Seeds the first k-means initialisation.
+    """
+
+    def __init__(self, arm, *, n_kmeans=40, n_graph=4, f_scale=0.004, restart_residual=0.008,
+                 kmeans_iter=5, seed=0):
+        self.arm = arm
+        self.n_kmeans = n_kmeans
+        self.n_graph = n_graph
+        self.f_scale = f_scale
+        self.restart_residual = restart_residual
+        self.kmeans_iter = kmeans_iter
+        self.seed = seed
+        # graph points: each segment's end points and n_graph points along it
+        n_seg = len(SEGMENT_EDGE)
+        self._along = np.linspace(0, 1, n_graph + 2)
+        self._segment_radius = arm.link_radii[SEGMENT_EDGE]
+        # the shoulder end of the lower arm sits in the turret, which background subtraction
+        # often loses (it hardly changes as it turns): that graph point is left out
+        self._use = np.ones(n_seg * (n_graph + 2), bool)
+        self._use[0] = False
+        self._radius = np.repeat(self._segment_radius, n_graph + 2)[self._use]
+        # centres may also lie on the turret and base around P0-P1
+        self._centre_radius = np.concatenate([self._segment_radius, arm.link_radii[:1]])
+        lower, upper = arm.limits[:, 0], arm.limits[:, 1]
+        self._bounds = (lower, upper)
+        grid = np.stack(np.meshgrid(np.radians(np.arange(0, 181, 6.0)),
+                                    np.linspace(lower[1], upper[1], 12),
+                                    np.linspace(lower[2], upper[2], 11), indexing="ij"), -1)
+        grid = grid.reshape(-1, 3)
+        grid = np.clip(grid, lower, upper)
+        self._grid = grid[arm.within_limits(grid)]
+        self.reset()
+
+    def reset(self):
+        """Forget the previous frame (the next fit starts from the coarse search)."""
+        self._previous = None
+        self._centres = None
+
+    # ------------------------------------------------------------------ geometry
+    def graph_points(self, angles):
+        """Graph points (..., m, 3): each moving segment's ends and ``n_graph`` points between."""
+        seg = moving_segments(self.arm, angles)
+        a, b = seg[..., 0, :], seg[..., 1, :]
+        points = a[..., :, None, :] + self._along[:, None] * (b - a)[..., :, None, :]
+        return points.reshape(points.shape[:-3] + (-1, 3)), seg
+
+    def _residuals(self, angles, centres):
+        graph, seg = self.graph_points(angles)
+        d = np.linalg.norm(graph[self._use, None, :] - centres[None], axis=-1)
+        to_cloud = d.min(axis=1) - self._radius
+        dist, which = _segment_distance(centres, self._with_base(seg, angles))
+        to_graph = dist - self._centre_radius[which]
+        elbow = np.pi - angles[1] - angles[2]
+        low, high = self.arm.elbow_limits
+        limit = 10.0 * (max(low - elbow, 0.0) + max(elbow - high, 0.0))
+        return np.concatenate([to_cloud, to_graph, [limit]])
+
+    def _with_base(self, seg, angles):
+        nodes01 = self.arm.nodes_from_angles(angles)[..., :2, :]
+        return np.concatenate([seg, nodes01[..., None, :, :]], axis=-3)
+
+    def _coarse_start(self, centres):
+        """The grid states whose links lie closest to the centres (centres-to-links term)."""
+        seg = self._with_base(moving_segments(self.arm, self._grid), self._grid)
+        dist, which = _segment_distance(centres, seg)
+        cost = np.minimum(np.abs(dist - self._centre_radius[which]), 0.05).mean(axis=1)
+        return self._grid[np.argsort(cost)[:3]]
+
+    # ------------------------------------------------------------------ fit
+    def reduce(self, points):
+        """k-means centres of the cloud, warm-started from the previous frame's."""
+        if len(points) < self.n_kmeans:
+            raise ValueError(f"Expected at least {self.n_kmeans} points, got {len(points)}")
+        if self._centres is None:
+            rng = np.random.default_rng(self.seed)
+            init = points[rng.choice(len(points), self.n_kmeans, replace=False)]
+        else:
+            init = self._centres
+        return kmeans(points, init, self.kmeans_iter)
+
+    def _solve(self, start, centres, nfev):
+        start = np.clip(start, self._bounds[0] + 1e-9, self._bounds[1] - 1e-9)
+        return least_squares(self._residuals, start, args=(centres,), bounds=self._bounds,
+                             loss="soft_l1", f_scale=self.f_scale, x_scale=0.05, max_nfev=nfev)
+
+    def fit(self, points):
+        """Fit one frame's arm cloud.
+
+        Parameters
+        ----------
+        points : ndarray, shape (n, 3), metres, robot frame
+
+        Returns
+        -------
+        GraphFit
+        """
+        centres = self.reduce(points)
+        best, restarted = None, False
+        if self._previous is not None:
+            best = self._solve(self._previous, centres, 30)
+        if best is None or _rms(best.fun) > self.restart_residual:
+            restarted = True
+            for start in self._coarse_start(centres):
+                sol = self._solve(start, centres, 60)
+                if best is None or sol.cost < best.cost:
+                    best = sol
+        self._previous, self._centres = best.x, centres
+        return GraphFit(best.x.copy(), _rms(best.fun), centres, restarted)
+
+
+def _rms(residuals):
+    """Robust spread of the closeness residuals: 1.4826 x their median absolute value."""
+    return float(1.4826 * np.median(np.abs(np.asarray(residuals[:-1]))))
