@@ -318,3 +318,118 @@ def bench_background(train, test, every):
               "k-means, grey only (the paper)": KMeansBackground(use_depth=False),
               "OpenCV MOG2, grey": MOG2Background()}
     click.echo(background_table(models, Recording(train), test_rec, every=every))
+
+
+def _calibration_and_background(calib_path):
+    from o3dtrack.calibrate import Calibration, CalibrationError
+
+    calib = Calibration.load(calib_path)
+    model = _background_for(calib)
+    if model is None:
+        raise CalibrationError(f"{calib_path}: no background subtractor beside it; calibrate with "
+                               "--background TRAINING_RECORDING first")
+    return calib, model
+
+
+@cli.group()
+def train():
+    """Train a model on a training recording (with its robot log)."""
+
+
+@train.command("graph")
+@click.option("--train", "train_path", required=True, type=click.Path(path_type=Path),
+              help="Training recording (the grid run), with robot_state.csv.")
+@click.option("--calib", "calib_path", required=True, type=click.Path(dir_okay=False, path_type=Path),
+              help="The camera's calibration (with its background subtractor beside it).")
+@click.option("-o", "--output", required=True, type=click.Path(file_okay=False, path_type=Path),
+              help="Model directory to write.")
+@click.option("--n-kmeans", type=click.IntRange(min=4), default=40, show_default=True)
+@click.option("--n-graph", type=click.IntRange(min=1), default=4, show_default=True)
+@click.option("--arm", "arm_path", type=click.Path(dir_okay=False, exists=True, path_type=Path))
+def train_graph_command(train_path, calib_path, output, n_kmeans, n_graph, arm_path):
+    """Fit the skeleton graph over the training run and learn its Huber/Nyström correction."""
+    from tqdm import tqdm
+
+    from o3dtrack.io.recording import Recording
+    from o3dtrack.pipeline import save_graph_model, train_graph
+    from o3dtrack.robot import ArmModel
+
+    arm = ArmModel.load(arm_path)
+    calib, background = _calibration_and_background(calib_path)
+    rec = Recording(train_path)
+    with tqdm(total=len(rec), desc="graph fit", unit="frame", file=sys.stderr) as bar:
+        tracker, metrics = train_graph(rec, arm, calib.cam2robot, background,
+                                       config={"n_kmeans": n_kmeans, "n_graph": n_graph},
+                                       progress=lambda done: bar.update(done - bar.n))
+    save_graph_model(output, tracker, training={"recording": str(train_path),
+                                                "calibration": str(calib_path), **metrics})
+    click.echo(f"{output}: trained on {metrics['frames']} frames; training MAE per angle "
+               f"{metrics['train_mae_deg_raw']} deg raw, {metrics['train_mae_deg_corrected']} deg "
+               "corrected")
+
+
+@cli.command()
+@click.argument("source", type=click.Path(path_type=Path))
+@click.option("--calib", "calib_path", required=True, type=click.Path(dir_okay=False, path_type=Path))
+@click.option("--model", "model_path", required=True, type=click.Path(file_okay=False, path_type=Path))
+@click.option("-o", "--output", required=True, type=click.Path(dir_okay=False, path_type=Path),
+              help="Output CSV (SPEC), one row per frame, flushed as it goes.")
+@click.option("--arm", "arm_path", type=click.Path(dir_okay=False, exists=True, path_type=Path))
+def track(source, calib_path, model_path, output, arm_path):
+    """Track the arm through a recording folder and write the SPEC CSV (minimal: graph models)."""
+    from tqdm import tqdm
+
+    from o3dtrack.io.output import TrackWriter
+    from o3dtrack.io.recording import Recording
+    from o3dtrack.pipeline import GraphTracker, TrackResult, load_graph_model
+    from o3dtrack.robot import ArmModel
+
+    arm = ArmModel.load(arm_path)
+    calib, background = _calibration_and_background(calib_path)
+    config, correction = load_graph_model(model_path)
+    tracker = GraphTracker(arm, calib.cam2robot, background, config, correction)
+    rec = Recording(source)
+    counts = {}
+    with TrackWriter(output) as writer, tqdm(total=len(rec), desc="track", unit="frame",
+                                             file=sys.stderr) as bar:
+        for i in range(len(rec)):
+            try:
+                frame = rec.frame(i)
+            except O3dTrackError as exc:  # a bad frame is a status, not the end of the stream
+                click.echo(f"o3dtrack: frame {i}: {exc}", err=True)
+                result, stamp = TrackResult("bad_frame"), float(rec.timestamps[i])
+            else:
+                result, stamp = tracker.track(frame), frame.timestamp
+            writer.write(i, stamp, result)
+            counts[result.status] = counts.get(result.status, 0) + 1
+            bar.update(1)
+    click.echo(f"{output}: {len(rec)} frames, " + ", ".join(f"{k} {v}" for k, v in counts.items()))
+
+
+@cli.command()
+@click.argument("track_csv", type=click.Path(dir_okay=False, path_type=Path))
+@click.option("--truth", required=True, type=click.Path(path_type=Path),
+              help="The recording tracked, with robot_state.csv.")
+@click.option("--arm", "arm_path", type=click.Path(dir_okay=False, exists=True, path_type=Path))
+def evaluate(track_csv, truth, arm_path):
+    """Compare a tracker CSV with the robot log: the paper's Table 3 metrics."""
+    import numpy as np
+
+    from o3dtrack.io.output import read_track
+    from o3dtrack.io.recording import Recording
+    from o3dtrack.metrics import tracking_errors
+    from o3dtrack.robot import ArmModel
+
+    arm = ArmModel.load(arm_path)
+    _, stamps, angles, tool, ok = read_track(track_csv)
+    truth_deg, inside = Recording(truth).state_at(stamps)
+    truth_tool = np.full_like(truth_deg, np.nan)
+    truth_tool[inside] = arm.tool_from_angles(np.radians(truth_deg[inside])) * 1000
+    m = tracking_errors(angles, truth_deg, tool, truth_tool, ok & inside)
+    click.echo(f"{'frames':<16}{m['frames']:>10}   misses (status not ok) {m['misses']}")
+    for j in range(3):
+        click.echo(f"{f'MAE alpha{j}':<16}{m[f'mae_alpha{j}_deg']:>10.2f} deg")
+    for axis in "xyz":
+        click.echo(f"{f'MAE {axis}':<16}{m[f'mae_{axis}_mm']:>10.2f} mm")
+    click.echo(f"{'err_alpha':<16}{m['err_alpha_deg']:>10.2f} deg")
+    click.echo(f"{'err_pos':<16}{m['err_pos_mm']:>10.2f} mm")

@@ -37,3 +37,28 @@ def test_graph_fit_recovers_the_angles(rig_runs, arm, camera):
     # little; a wrong solution (mirror elbow, wrong heading) is off by tens of degrees
     assert np.median(errors) < 2.5
     assert np.percentile(errors, 90) < 8.0
+
+
+def test_train_track_evaluate_chain(rig_runs, tmp_path):
+    """The commands end to end on the short rig runs: a model directory, a SPEC CSV, metrics."""
+    import subprocess
+    import sys
+
+    def run(*args):
+        result = subprocess.run([sys.executable, "-m", "o3dtrack", *args], capture_output=True, text=True)
+        assert result.returncode == 0, result.stderr
+        return result.stdout
+
+    calib = tmp_path / "left.json"
+    run("calibrate", str(rig_runs / "hold" / "left"), "--background", str(rig_runs / "train" / "left"),
+        "-o", str(calib), "--frames", "6")
+    run("train", "graph", "--train", str(rig_runs / "train" / "left"), "--calib", str(calib),
+        "-o", str(tmp_path / "model"))
+    assert (tmp_path / "model" / "manifest.json").exists()
+    run("track", str(rig_runs / "test" / "left"), "--calib", str(calib), "--model",
+        str(tmp_path / "model"), "-o", str(tmp_path / "out.csv"))
+    rows = (tmp_path / "out.csv").read_text().splitlines()
+    assert rows[0].startswith("frame,timestamp_s,alpha0_deg") and len(rows) == 13
+    out = run("evaluate", str(tmp_path / "out.csv"), "--truth", str(rig_runs / "test" / "left"))
+    err_alpha = float(out.split("err_alpha")[1].split()[0])
+    assert err_alpha < 10.0  # a working chain; the accuracy targets are issue 4's, not met yet
