@@ -144,7 +144,8 @@ def test_cli_hold_out_of_limits_is_one_clear_line(tmp_path):
 
 
 def test_cli_help_on_every_command():
-    for command in ([], ["simulate"], ["info"]):
+    for command in ([], ["simulate"], ["info"], ["calibrate"], ["cloud"], ["bench"],
+                    ["bench", "background"], ["train"], ["train", "graph"], ["track"], ["evaluate"]):
         result = run_cli(*command, "--help")
         assert result.returncode == 0 and "Usage:" in result.stdout
 
