@@ -24,9 +24,12 @@ from scipy.optimize import least_squares
 SEGMENT_EDGE = np.array([1, 2, 3, 3])
 
 
-def moving_segments(arm, angles):
-    """Segment end points (..., 4, 2, 3), metres, of the moving links at ``angles`` (..., 3)."""
-    nodes = arm.nodes_from_angles(angles)
+def moving_segments(arm, angles, nodes=None):
+    """Segment end points (..., 4, 2, 3), metres, of the moving links at ``angles`` (..., 3).
+
+    ``nodes`` (..., 5, 3) are the skeleton nodes at ``angles``, if already at hand.
+    """
+    nodes = arm.nodes_from_angles(angles) if nodes is None else nodes
     theta = np.asarray(angles)[..., 0] - np.pi / 2
     u = np.stack([np.cos(theta), np.sin(theta), np.zeros_like(theta)], axis=-1)
     corner = nodes[..., 3, :] + arm.effector_forward * u
@@ -143,31 +146,34 @@ class GraphFitter:
         self._centres = None
 
     # ------------------------------------------------------------------ geometry
-    def graph_points(self, angles):
+    def graph_points(self, angles, nodes=None):
         """Graph points (..., m, 3): each moving segment's ends and ``n_graph`` points between."""
-        seg = moving_segments(self.arm, angles)
+        seg = moving_segments(self.arm, angles, nodes)
         a, b = seg[..., 0, :], seg[..., 1, :]
         points = a[..., :, None, :] + self._along[:, None] * (b - a)[..., :, None, :]
         return points.reshape(points.shape[:-3] + (-1, 3)), seg
 
     def _residuals(self, angles, centres):
-        graph, seg = self.graph_points(angles)
+        nodes = self.arm.nodes_from_angles(angles)
+        graph, seg = self.graph_points(angles, nodes)
         d = np.linalg.norm(graph[self._use, None, :] - centres[None], axis=-1)
         to_cloud = d.min(axis=1) - self._radius
-        dist, which = _segment_distance(centres, self._with_base(seg, angles))
+        dist, which = _segment_distance(centres, self._with_base(seg, nodes))
         to_graph = dist - self._centre_radius[which]
         elbow = np.pi - angles[1] - angles[2]
         low, high = self.arm.elbow_limits
         limit = 10.0 * (max(low - elbow, 0.0) + max(elbow - high, 0.0))
         return np.concatenate([to_cloud, to_graph, [limit]])
 
-    def _with_base(self, seg, angles):
-        nodes01 = self.arm.nodes_from_angles(angles)[..., :2, :]
-        return np.concatenate([seg, nodes01[..., None, :, :]], axis=-3)
+    @staticmethod
+    def _with_base(seg, nodes):
+        """The moving segments and the base edge P0-P1 (where turret and base points lie)."""
+        return np.concatenate([seg, nodes[..., None, :2, :]], axis=-3)
 
     def _coarse_start(self, centres):
         """The grid states whose links lie closest to the centres (centres-to-links term)."""
-        seg = self._with_base(moving_segments(self.arm, self._grid), self._grid)
+        nodes = self.arm.nodes_from_angles(self._grid)
+        seg = self._with_base(moving_segments(self.arm, self._grid, nodes), nodes)
         dist, which = _segment_distance(centres, seg)
         cost = np.minimum(np.abs(dist - self._centre_radius[which]), 0.05).mean(axis=1)
         return self._grid[np.argsort(cost)[:3]]
@@ -187,7 +193,8 @@ class GraphFitter:
     def _solve(self, start, centres, nfev):
         start = np.clip(start, self._bounds[0] + 1e-9, self._bounds[1] - 1e-9)
         return least_squares(self._residuals, start, args=(centres,), bounds=self._bounds,
-                             loss="soft_l1", f_scale=self.f_scale, x_scale=0.05, max_nfev=nfev)
+                             loss="soft_l1", f_scale=self.f_scale, x_scale=0.05, max_nfev=nfev,
+                             xtol=1e-4, ftol=1e-4)  # 1e-4 rad is 0.006 deg: plenty
 
     def fit(self, points):
         """Fit one frame's arm cloud.
