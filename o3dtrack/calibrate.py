@@ -289,27 +289,20 @@ def fit_skeleton(arm, clouds, table, *, f_scale=0.004, headings=8, max_points=15
         T = _transform(x)
         radii = arm.link_radii.copy()
         radii[list(FIT_EDGES)] = x[6:]
-        arm_r, cover_r = [], []
+        arm_r, cover_r, fitted = [], [], []
         for points, nodes, tree, samples, sample_edge in sets:
             q = points @ T[:3, :3].T + T[:3, 3]
             d, edge, t = segment_distances(q, nodes)
             used = np.isin(edge, FIT_EDGES) & (t >= FIT_SPAN[0]) & (t <= FIT_SPAN[1])
             arm_r.append(np.where(used, d - radii[edge], np.maximum(d - LOOSE_RADIUS, 0.0)))
+            fitted.append(used)
             in_camera = (samples - T[:3, 3]) @ T[:3, :3]
             cover_r.append(tree.query(in_camera)[0] - radii[sample_edge])
         z = table_points @ T[2, :3] + T[2, 3]
-        return np.concatenate(arm_r), np.concatenate(cover_r), z
-
-    def _used(x):
-        T = _transform(x)
-        used = []
-        for points, nodes, *_ in sets:
-            _, edge, t = segment_distances(points @ T[:3, :3].T + T[:3, 3], nodes)
-            used.append(np.isin(edge, FIT_EDGES) & (t >= FIT_SPAN[0]) & (t <= FIT_SPAN[1]))
-        return np.concatenate(used)
+        return np.concatenate(arm_r), np.concatenate(cover_r), z, np.concatenate(fitted)
 
     def residuals(x):
-        arm_r, cover_r, z = parts(x)
+        arm_r, cover_r, z, _ = parts(x)
         return np.concatenate([arm_r, cover_weight * cover_r, table_weight * z])
 
     # start: robot z along the table normal, origin under the arm's points, heading searched
@@ -342,8 +335,8 @@ def fit_skeleton(arm, clouds, table, *, f_scale=0.004, headings=8, max_points=15
         starts.append(solve(x0, 40))
     best = min((solve(s.x, 300) for s in sorted(starts, key=lambda s: s.cost)[:2]),
                key=lambda s: s.cost)
-    arm_r, cover_r, _ = parts(best.x)
-    arm_r = arm_r[_used(best.x)]
+    arm_r, cover_r, _, fitted = parts(best.x)
+    arm_r = arm_r[fitted]
     inliers = np.abs(arm_r) < 3 * f_scale
     T = _transform(best.x)
     # the tool point P4 is on the arm's surface: a camera that sees the tool has points there
