@@ -93,8 +93,10 @@ def cli():
               help="Seeds the clutter layout; keep it the same for runs of one rig.")
 @click.option("--arm", "arm_path", type=click.Path(dir_okay=False, exists=True, path_type=Path),
               help="Arm description TOML [default: the bundled uArm Swift Pro].")
+@click.option("--overwrite", is_flag=True,
+              help="Replace recordings already in OUT (folders with an intrinsic.json only).")
 def simulate(out, kind, poses, frames, speed, fps, noise, cameras, clutter, seed, scene_seed,
-             arm_path):
+             arm_path, overwrite):
     """Simulate the arm seen by two D435-like cameras; write OUT/left and OUT/right.
 
     Each is an Open3D frame folder (SPEC.md) with robot_state.csv logged at 5 Hz, the true
@@ -114,6 +116,16 @@ def simulate(out, kind, poses, frames, speed, fps, noise, cameras, clutter, seed
     if unknown or not names:
         raise click.BadParameter(f"choose from {', '.join(rig)}", param_hint="--cameras")
     pose_deg = [_floats(p, 3, "--pose") for p in poses] or None
+    if overwrite:
+        import shutil
+
+        for name in names:
+            folder = out / name
+            if folder.exists():
+                if not (folder / "intrinsic.json").is_file():
+                    raise click.BadParameter(f"{folder} is not a recording; not replacing it",
+                                             param_hint="--overwrite")
+                shutil.rmtree(folder)
     natural = make_trajectory(kind, arm, pose_deg=pose_deg, fps=fps,
                               toward_deg=azimuth_deg(rig["left"]))
     motion = make_trajectory(kind, arm, pose_deg=pose_deg, fps=fps,

@@ -133,6 +133,11 @@ def test_cli_simulate_writes_two_recordings(tmp_path):
     assert result.returncode == 0, result.stderr
     for name in ("left", "right"):
         assert len(Recording(tmp_path / "data" / name)) == 3
+    again = run_cli("simulate", str(tmp_path / "data"), "--frames", "2")
+    assert again.returncode == 1 and "not empty" in again.stderr  # nothing is replaced silently
+    again = run_cli("simulate", str(tmp_path / "data"), "--frames", "2", "--overwrite")
+    assert again.returncode == 0, again.stderr
+    assert len(Recording(tmp_path / "data" / "left")) == 2
 
 
 def test_cli_hold_out_of_limits_is_one_clear_line(tmp_path):
