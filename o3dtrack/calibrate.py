@@ -120,11 +120,9 @@ def still_segments(recording, *, tolerance_deg=0.05, min_frames=3):
     if len(angles) < min_frames:
         return []
     step = np.abs(np.diff(angles, axis=0)).max(axis=1)
-    still = np.zeros(len(angles), bool)
-    quiet = np.isfinite(step) & (step < tolerance_deg)
-    still[1:] |= quiet
-    still[:-1] &= np.concatenate([quiet, [True]])[:-1] | ~still[:-1]
-    still &= inside
+    quiet = np.isfinite(step) & (step < tolerance_deg)  # quiet[i]: frame i to i + 1
+    # still: quiet toward both neighbours (the one neighbour at either end)
+    still = np.concatenate([[True], quiet]) & np.concatenate([quiet, [True]]) & inside
     runs, start = [], None
     for i, s in enumerate(np.append(still, False)):
         if s and start is None:
@@ -246,7 +244,7 @@ LOOSE_RADIUS = 0.06
 
 
 def fit_skeleton(arm, clouds, table, *, f_scale=0.004, headings=8, max_points=1500,
-                 samples_per_edge=8, rng=None, start=None):
+                 samples_per_edge=8, rng=None):
     """Solve cam2robot from arm clouds in known poses and table points.
 
     The cost is two-sided, as the tracker's: each point's distance to the nearest link, less that
@@ -323,10 +321,7 @@ def fit_skeleton(arm, clouds, table, *, f_scale=0.004, headings=8, max_points=15
                              bounds=(lower, upper), max_nfev=nfev)
 
     starts = []
-    if start is not None:  # a known cam2robot to start from (refining an earlier calibration)
-        x0 = np.concatenate([Rotation.from_matrix(start[:3, :3]).as_rotvec(), start[:3, 3], r0])
-        starts.append(solve(x0, 40))
-    for heading in np.linspace(0, 2 * np.pi, headings if start is None else 0, endpoint=False):
+    for heading in np.linspace(0, 2 * np.pi, headings, endpoint=False):
         x_axis = np.cos(heading) * ref + np.sin(heading) * np.cross(z_axis, ref)
         R = np.column_stack([x_axis, np.cross(z_axis, x_axis), z_axis]).T  # camera -> robot
         t = -R @ base

@@ -21,7 +21,6 @@ from o3dtrack.errors import ConfigError, JointLimitError
 
 #: Skeleton edges between nodes P0 base, P1 shoulder, P2 elbow, P3 wrist, P4 tool.
 EDGES = np.array([[0, 1], [1, 2], [2, 3], [3, 4]])
-NODE_NAMES = ("base", "shoulder", "elbow", "wrist", "tool")
 ANGLE_NAMES = ("alpha0", "alpha1", "alpha2")
 
 _DIMENSIONS = (
