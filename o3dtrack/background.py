@@ -18,6 +18,7 @@ import cv2
 import numpy as np
 
 from o3dtrack.errors import O3dTrackError
+from o3dtrack.io.recording import evenly_spaced
 
 
 class NotFittedError(O3dTrackError, RuntimeError):
@@ -38,7 +39,7 @@ def _training_frames(frames, max_frames):
     n = len(frames)
     if n == 0:
         raise BackgroundModelError("no frames to fit the background on")
-    index = np.unique(np.linspace(0, n - 1, min(n, max_frames)).round().astype(int))
+    index = evenly_spaced(n, max_frames)
     return (frames[i] if not hasattr(frames, "frame") else frames.frame(i) for i in index), len(index)
 
 

@@ -8,6 +8,7 @@ import numpy as np
 
 from o3dtrack.background import mask_iou
 from o3dtrack.cloud import arm_cloud
+from o3dtrack.io.recording import evenly_spaced
 
 
 def _table(header, rows):
@@ -21,7 +22,7 @@ def _learnable(train, samples=300, covered=0.8):
     """Pixels the training run showed free of the arm at least 1 - ``covered`` of the time."""
     if train.mask_files is None:
         return None
-    index = np.unique(np.linspace(0, len(train) - 1, min(len(train), samples)).round().astype(int))
+    index = evenly_spaced(len(train), samples)
     share = np.mean([train.frame(i).mask == 255 for i in index], axis=0)
     return share < covered
 

@@ -29,6 +29,7 @@ from scipy.spatial.transform import Rotation
 
 from o3dtrack.cloud import check_transform, drop_flying_pixels, points_from_depth
 from o3dtrack.errors import O3dTrackError
+from o3dtrack.io.recording import evenly_spaced
 from o3dtrack.robot import EDGES, segment_distances
 
 
@@ -152,8 +153,7 @@ def still_view(recording, angles, *, frames=30, background=None, indices=None):
     indices = np.arange(len(recording)) if indices is None else np.asarray(indices)
     if len(indices) == 0:
         raise CalibrationError(f"{recording.path}: no frames")
-    index = indices[np.unique(np.linspace(0, len(indices) - 1, min(len(indices), frames))
-                              .round().astype(int))]
+    index = indices[evenly_spaced(len(indices), frames)]
     depths, votes = [], None
     for i in index:
         frame = recording.frame(i)
@@ -409,9 +409,9 @@ def calibrate(views, arm, *, camera="camera", max_residual=0.008, min_inliers=0.
     CalibrationError
     """
     full = [points_from_depth(v.depth, v.intrinsic, v.depth_scale, 3.0) for v in views]
-    table = table_plane(np.concatenate(full)[::3])
-    normal, offset, inliers = table
-    table_points = np.concatenate(full)[::3][inliers]
+    sample = np.concatenate(full)[::3]
+    normal, offset, inliers = table_plane(sample)
+    table_points = sample[inliers]
     if all(v.mask is not None for v in views):
         method = "background"
         masks = [v.mask for v in views]

@@ -252,8 +252,6 @@ def calibrate(recordings, poses, background, output, frames, max_residual, arm_p
         rot, origin, workspace = pose_error(calib.cam2robot, recs[0].cam2robot)
         click.echo(f"  against camera_pose.json: rotation {rot:.2f} deg, robot origin "
                    f"{origin * 1000:.1f} mm, working space up to {workspace * 1000:.1f} mm")
-    if not np.isfinite(calib.residual_mm):
-        raise CalibrationError("the fit did not converge")
 
 
 @cli.command()

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import least_squares
 
+from o3dtrack.robot import distance_to_segments
 
 #: The moving links as segments: lower arm P1-P2, forearm P2-P3, and the end effector as it is
 #: built, forward from the wrist P3 then down to the tool P4 (SPEC: P4 = P3 + forward u - down z),
@@ -36,18 +37,6 @@ def moving_segments(arm, angles, nodes=None):
     starts = np.stack([nodes[..., 1, :], nodes[..., 2, :], nodes[..., 3, :], corner], axis=-2)
     ends = np.stack([nodes[..., 2, :], nodes[..., 3, :], corner, nodes[..., 4, :]], axis=-2)
     return np.stack([starts, ends], axis=-2)
-
-
-def _segment_distance(points, segments):
-    """Distance (..., n) from points (n, 3) to the nearest of segments (..., s, 2, 3), and which."""
-    a, b = segments[..., 0, :], segments[..., 1, :]
-    ab = b - a
-    rel = points[..., :, None, :] - a[..., None, :, :]  # (..., n, s, 3)
-    length2 = np.einsum("...sj,...sj->...s", ab, ab)[..., None, :]
-    t = np.clip(np.einsum("...nsj,...sj->...ns", rel, ab) / length2, 0, 1)
-    d = np.linalg.norm(rel - t[..., None] * ab[..., None, :, :], axis=-1)
-    which = d.argmin(axis=-1)
-    return np.take_along_axis(d, which[..., None], axis=-1)[..., 0], which
 
 
 @dataclass
@@ -158,7 +147,7 @@ class GraphFitter:
         graph, seg = self.graph_points(angles, nodes)
         d = np.linalg.norm(graph[self._use, None, :] - centres[None], axis=-1)
         to_cloud = d.min(axis=1) - self._radius
-        dist, which = _segment_distance(centres, self._with_base(seg, nodes))
+        dist, which, _ = distance_to_segments(centres, self._with_base(seg, nodes))
         to_graph = dist - self._centre_radius[which]
         elbow = np.pi - angles[1] - angles[2]
         low, high = self.arm.elbow_limits
@@ -174,7 +163,7 @@ class GraphFitter:
         """The grid states whose links lie closest to the centres (centres-to-links term)."""
         nodes = self.arm.nodes_from_angles(self._grid)
         seg = self._with_base(moving_segments(self.arm, self._grid, nodes), nodes)
-        dist, which = _segment_distance(centres, seg)
+        dist, which, _ = distance_to_segments(centres, seg)
         cost = np.minimum(np.abs(dist - self._centre_radius[which]), 0.05).mean(axis=1)
         return self._grid[np.argsort(cost)[:3]]
 

@@ -202,6 +202,32 @@ class ArmModel:
         return angles
 
 
+def distance_to_segments(points, segments):
+    """Distance from each point to the nearest of some segments, which one, and where along it.
+
+    Parameters
+    ----------
+    points : ndarray, shape (n, 3)
+    segments : ndarray, shape (..., s, 2, 3)
+        Start and end of each segment, for one or a batch of states.
+
+    Returns
+    -------
+    distance : ndarray, shape (..., n)
+    which : ndarray, shape (..., n), int
+    along : ndarray, shape (..., n), in [0, 1]: 0 at the segment's start, 1 at its end
+    """
+    a, b = segments[..., 0, :], segments[..., 1, :]
+    ab = b - a
+    rel = points[..., :, None, :] - a[..., None, :, :]  # (..., n, s, 3)
+    length2 = np.einsum("...sj,...sj->...s", ab, ab)[..., None, :]
+    t = np.clip(np.einsum("...nsj,...sj->...ns", rel, ab) / length2, 0, 1)
+    d = np.linalg.norm(rel - t[..., None] * ab[..., None, :, :], axis=-1)
+    which = d.argmin(axis=-1)[..., None]
+    pick = lambda x: np.take_along_axis(x, which, axis=-1)[..., 0]  # noqa: E731
+    return pick(d), which[..., 0], pick(t)
+
+
 def segment_distances(points, nodes):
     """Distance of each point to the nearest skeleton edge, that edge, and where along it.
 
@@ -216,15 +242,7 @@ def segment_distances(points, nodes):
     edge : ndarray, shape (n,), int
     along : ndarray, shape (n,), in [0, 1]: 0 at the edge's first node, 1 at its second
     """
-    a, b = nodes[EDGES[:, 0]], nodes[EDGES[:, 1]]
-    ab = b - a
-    t = np.clip(np.einsum("nkj,kj->nk", points[:, None, :] - a, ab) / np.einsum("kj,kj->k", ab, ab),
-                0, 1)
-    closest = a + t[..., None] * ab
-    d = np.linalg.norm(points[:, None, :] - closest, axis=-1)
-    edge = np.argmin(d, axis=1)
-    rows = np.arange(len(points))
-    return d[rows, edge], edge, t[rows, edge]
+    return distance_to_segments(points, nodes[EDGES])
 
 
 def _check_angles_shape(angles):

@@ -26,6 +26,11 @@ STATE_COLUMNS = ("timestamp_s", "alpha0_deg", "alpha1_deg", "alpha2_deg")
 _IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
 
 
+def evenly_spaced(n, count):
+    """At most ``count`` distinct indices spread evenly over 0 .. n - 1 (all of them if fewer)."""
+    return np.unique(np.linspace(0, n - 1, min(n, count)).round().astype(int))
+
+
 def metadata_from_intrinsic_matrix(K, width, height, *, depth_scale=1000.0, fps=30.0,
                                    device_name="", serial_number="", stream_length_usec=0):
     """The intrinsic.json dictionary, as Open3D's RGBDVideoMetadata writes it.
