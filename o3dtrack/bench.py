@@ -69,3 +69,123 @@ def background_table(models, train, test, *, every=3):
     return (f"{table}{note}\n\nscored on {len(frames)} frames of {test.path}\n"
             f"point cloud from the first mask: {np.median(ms):.2f} ms/frame, "
             f"{int(np.median(counts))} points/frame (median)")
+
+
+def _mae_deg(angles, truth):
+    use = np.isfinite(angles).all(axis=1) & np.isfinite(truth).all(axis=1)
+    return np.degrees(np.abs(angles[use] - truth[use]).mean(axis=0)), int((~use).sum())
+
+
+def graph_sweep_table(arm, clouds, truth, *, n_kmeans=(20, 40, 60), n_graph=(3, 4, 5, 6)):
+    """The paper's Table 2: k-means centres x graph points, ms per frame and raw per-angle MAE.
+
+    Parameters
+    ----------
+    clouds : list of ndarray (n_i, 3), robot frame, consecutive frames of a test run
+    truth : ndarray, shape (n, 3), radians
+    """
+    from o3dtrack.graphfit import GraphFitter
+    from o3dtrack.pipeline import fit_run
+
+    rows = []
+    for k in n_kmeans:
+        for g in n_graph:
+            angles, seconds = fit_run(GraphFitter(arm, n_kmeans=k, n_graph=g), clouds)
+            mae, missed = _mae_deg(angles, truth)
+            timed = seconds[seconds > 0] * 1000
+            rows.append([str(k), str(g), f"{timed.mean():.2f}", f"{np.median(timed):.2f}",
+                         *(f"{m:.2f}" for m in mae), f"{mae.mean():.2f}"])
+    return _table(["N_kmeans", "N_graph", "ms mean", "ms median", "MAE B", "MAE L", "MAE R",
+                   "mean"], rows)
+
+
+def correction_table(arm, train, test, *, config=None, kinds=("huber", "sgd", "mlp")):
+    """The paper's Fig. 7 as a table: each correction regressor's test errors.
+
+    ``train`` and ``test`` are (clouds, truth) pairs; the graph is fitted once on each, then every
+    regressor learns on the training fits and corrects the test fits.
+    """
+    from o3dtrack.correction import CORRECTIONS
+    from o3dtrack.graphfit import GraphFitter
+    from o3dtrack.pipeline import fit_run
+
+    fits = {}
+    for name, (clouds, truth) in (("train", train), ("test", test)):
+        fits[name] = fit_run(GraphFitter(arm, **(config or {})), clouds)[0], truth
+    (raw_train, y_train), (raw_test, y_test) = fits["train"], fits["test"]
+    use_train = np.isfinite(raw_train).all(axis=1) & np.isfinite(y_train).all(axis=1)
+    use_test = np.isfinite(raw_test).all(axis=1) & np.isfinite(y_test).all(axis=1)
+
+    def row(name, predicted, fit_s, ms):
+        mae = np.degrees(np.abs(predicted - y_test[use_test]).mean(axis=0))
+        pos = np.linalg.norm(arm.tool_from_angles(predicted)
+                             - arm.tool_from_angles(y_test[use_test]), axis=1).mean() * 1000
+        return [name, fit_s, ms, *(f"{m:.2f}" for m in mae), f"{mae.mean():.2f}", f"{pos:.1f}"]
+
+    rows = [row("none (raw fit)", raw_test[use_test], "-", "-")]
+    for kind in kinds:
+        t0 = time.perf_counter()
+        model = CORRECTIONS[kind]().fit(raw_train[use_train], y_train[use_train])
+        fit_s = time.perf_counter() - t0
+        x = raw_test[use_test]
+        t0 = time.perf_counter()
+        for i in range(min(len(x), 200)):  # one frame at a time, as the tracker calls it
+            model.predict(x[i:i + 1])
+        ms = 1000 * (time.perf_counter() - t0) / min(len(x), 200)
+        rows.append(row(kind, model.predict(x), f"{fit_s:.1f}", f"{ms:.3f}"))
+    return _table(["correction", "fit s", "ms/frame", "MAE B", "MAE L", "MAE R", "err_alpha",
+                   "err_pos mm"], rows) + (f"\n\ntrained on {use_train.sum()} frames, tested on "
+                                           f"{use_test.sum()} frames")
+
+
+def stage_table(recording, trackers, *, frames=200):
+    """The paper's Table 4: mean ms per frame of each stage, one thread, for each model.
+
+    Parameters
+    ----------
+    recording : o3dtrack.io.Recording
+    trackers : dict of str to (tracker, smoother or None)
+        GraphTracker or CnnTracker objects of one camera, with their Kalman smoothers.
+    frames : int
+        Consecutive frames timed (from the start of the recording).
+    """
+    from o3dtrack.pipeline import CnnTracker, GraphTracker
+
+    n = min(frames, len(recording))
+    stages = ["frame read", "background", "point cloud", "k-means", "graph fit", "correction",
+              "CNN", "Kalman (online)"]
+    columns = {}
+    for name, (tracker, smoother) in trackers.items():
+        times = {s: [] for s in stages}
+        online = smoother.online() if smoother is not None else None
+        if isinstance(tracker, GraphTracker):
+            tracker.fitter.reset()
+
+        def timed(stage, fn, *args):
+            t0 = time.perf_counter()
+            out = fn(*args)
+            times[stage].append(1000 * (time.perf_counter() - t0))
+            return out
+
+        for i in range(n):
+            frame = timed("frame read", recording.frame, i)
+            mask = timed("background", tracker.background.predict, frame)
+            points = timed("point cloud", arm_cloud, frame, mask, tracker.cam2robot)
+            result = None
+            if isinstance(tracker, GraphTracker) and len(points) >= 2 * tracker.fitter.n_kmeans:
+                centres = timed("k-means", tracker.fitter.reduce, points)
+                fit = timed("graph fit", tracker.fitter.fit_centres, centres)
+                result = timed("correction", tracker.correct, fit)
+            elif isinstance(tracker, CnnTracker):
+                result = timed("CNN", tracker.estimate, points)
+            if online is not None and result is not None and result.status == "ok":
+                timed("Kalman (online)", online.update, result.angles, frame.timestamp)
+        columns[name] = {s: (np.mean(v) if v else None) for s, v in times.items()}
+    names = list(trackers)
+    rows = [[s, *(f"{columns[m][s]:.2f}" if columns[m][s] is not None else "-" for m in names)]
+            for s in stages]
+    totals = {m: sum(v for v in columns[m].values() if v is not None) for m in names}
+    rows.append(["total", *(f"{totals[m]:.2f}" for m in names)])
+    rows.append(["FPS", *(f"{1000 / totals[m]:.1f}" for m in names)])
+    return (_table(["stage (ms per frame, one thread)", *names], rows)
+            + f"\n\n{n} frames of {recording.path}")

@@ -460,6 +460,46 @@ def calibrate(views, arm, *, camera="camera", max_residual=0.008, min_inliers=0.
                                 "fitted_link_radii_mm": (best.radii * 1000).round(2).tolist()})
 
 
+def calibrate_recordings(recordings, arm, *, poses_deg=None, background=None, frames=30,
+                         max_residual=0.008, camera=None):
+    """Calibrate one camera from recordings of the arm held still in known poses.
+
+    Parameters
+    ----------
+    recordings : list of o3dtrack.io.Recording
+    poses_deg : list of (3,) or None
+        The pose held in each recording; by default every still stretch of each recording's
+        robot_state.csv is a pose.
+    background : fitted background subtractor, optional
+        Segments the arm; without it, the poses' differences (or geometry, for one pose) do.
+    frames : int
+        Frames averaged per pose.
+
+    Returns
+    -------
+    Calibration
+    """
+    if poses_deg is not None and len(poses_deg) != len(recordings):
+        raise CalibrationError(f"give one pose per recording ({len(recordings)}), or none")
+    views = []
+    for k, rec in enumerate(recordings):
+        if poses_deg is not None:
+            held = [(None, np.asarray(poses_deg[k], dtype=float))]
+        elif rec.robot_state is not None:
+            held = still_segments(rec)
+            if not held:
+                raise CalibrationError(f"{rec.path}: robot_state.csv never shows the arm still")
+        else:
+            raise CalibrationError(f"{rec.path}: no robot_state.csv; give the pose held with --pose")
+        for indices, pose in held:
+            views.append(still_view(rec, arm.check_angles(np.radians(pose)), frames=frames,
+                                    background=background, indices=indices))
+    camera = camera or recordings[0].path.resolve().name
+    calib = calibrate(views, arm, camera=camera, max_residual=max_residual)
+    calib.intrinsic = dict(recordings[0].metadata)
+    return calib
+
+
 def pose_error(estimate, truth, reach=0.35):
     """How far an estimated cam2robot is from the true one.
 

@@ -202,11 +202,8 @@ def calibrate(recordings, poses, background, output, frames, max_residual, arm_p
     Writes the SPEC calibration JSON; with --background, also the fitted background subtractor
     beside it (<camera>.background.npz), where `track` and `cloud` find it.
     """
-    import numpy as np
-
     from o3dtrack.background import KMeansBackground
-    from o3dtrack.calibrate import CalibrationError, calibrate as solve, pose_error, still_segments
-    from o3dtrack.calibrate import still_view
+    from o3dtrack.calibrate import calibrate_recordings, pose_error
     from o3dtrack.io.recording import Recording
     from o3dtrack.robot import ArmModel
 
@@ -224,21 +221,9 @@ def calibrate(recordings, poses, background, output, frames, max_residual, arm_p
         else:
             click.echo(f"fitting the background subtractor on {background} ...", err=True)
             model = KMeansBackground().fit(Recording(background))
-    views = []
-    for k, rec in enumerate(recs):
-        if poses:
-            held = [(None, np.asarray(_floats(poses[k], 3, "--pose")))]
-        elif rec.robot_state is not None:
-            held = still_segments(rec)
-            if not held:
-                raise CalibrationError(f"{rec.path}: robot_state.csv never shows the arm still")
-        else:
-            raise CalibrationError(f"{rec.path}: no robot_state.csv; give the pose held with --pose")
-        for indices, pose in held:
-            views.append(still_view(rec, arm.check_angles(np.radians(pose)), frames=frames,
-                                    background=model, indices=indices))
-    calib = solve(views, arm, camera=camera, max_residual=max_residual / 1000)
-    calib.intrinsic = dict(recs[0].metadata)
+    poses_deg = [_floats(p, 3, "--pose") for p in poses] or None
+    calib = calibrate_recordings(recs, arm, poses_deg=poses_deg, background=model, frames=frames,
+                                 max_residual=max_residual / 1000, camera=camera)
     if model is not None:
         calib.background = f"{output.stem}.background.npz"
         output.parent.mkdir(parents=True, exist_ok=True)
@@ -301,9 +286,42 @@ def cloud(recordings, calibs, index, output, all_points):
         click.echo(f"wrote {output}")
 
 
-@cli.group()
-def bench():
-    """Benchmarks that print tables (accuracy and ms per frame, one thread)."""
+@cli.group(invoke_without_command=True)
+@click.option("--test", "test_path", type=click.Path(path_type=Path),
+              help="Recording to time the stages on.")
+@click.option("--calib", "calib_path", type=click.Path(dir_okay=False, path_type=Path),
+              help="Its camera's calibration (with the background subtractor beside it).")
+@click.option("--model", "model_paths", multiple=True, type=click.Path(file_okay=False, path_type=Path),
+              help="Model directories (graph and/or CNN); repeat for several.")
+@click.option("--frames", type=click.IntRange(min=1), default=200, show_default=True)
+@click.option("--arm", "arm_path", type=click.Path(dir_okay=False, exists=True, path_type=Path))
+@click.pass_context
+def bench(ctx, test_path, calib_path, model_paths, frames, arm_path):
+    """Benchmarks that print tables, one thread.
+
+    Without a subcommand: the paper's Table 4, mean ms per frame of each stage (frame read,
+    background, point cloud, k-means, graph fit, correction, CNN, Kalman) for each model, and FPS.
+    """
+    if ctx.invoked_subcommand is not None:
+        return
+    if test_path is None or calib_path is None or not model_paths:
+        click.echo(ctx.get_help())
+        if test_path or calib_path or model_paths:
+            raise click.UsageError("Table 4 needs --test, --calib and at least one --model")
+        return
+    from o3dtrack.bench import stage_table
+    from o3dtrack.io.recording import Recording
+    from o3dtrack.pipeline import load_smoother, load_tracker, read_manifest
+    from o3dtrack.robot import ArmModel
+
+    _one_thread()
+    arm = ArmModel.load(arm_path)
+    calib, background = _calibration_and_background(calib_path)
+    trackers = {}
+    for path in model_paths:
+        name = f"{read_manifest(path)['kind']}: {Path(path).name}"
+        trackers[name] = (load_tracker(path, arm, calib.cam2robot, background), load_smoother(path))
+    click.echo(stage_table(Recording(test_path), trackers, frames=frames))
 
 
 @bench.command("background")
@@ -330,6 +348,111 @@ def bench_background(train, test, every):
     click.echo(background_table(models, Recording(train), test_rec, every=every))
 
 
+@bench.command("graph")
+@click.option("--train", "train_path", required=True, type=click.Path(path_type=Path),
+              help="Training recording (the grid run), with robot_state.csv.")
+@click.option("--test", "test_path", required=True, type=click.Path(path_type=Path),
+              help="Test recording (the squares run), with robot_state.csv.")
+@click.option("--calib", "calib_path", required=True, type=click.Path(dir_okay=False, path_type=Path),
+              help="The camera's calibration (with its background subtractor beside it).")
+@click.option("--sweep-frames", type=click.IntRange(min=10), default=300, show_default=True,
+              help="Table 2 uses the first N test frames.")
+@click.option("--arm", "arm_path", type=click.Path(dir_okay=False, exists=True, path_type=Path))
+def bench_graph(train_path, test_path, calib_path, sweep_frames, arm_path):
+    """The graph tracker's tables: Table 2 (N_kmeans x N_graph: ms per frame and raw MAE, one
+    thread) and the correction regressors (Fig. 7: Huber/Nyström, SGD, MLP) on the test run."""
+    from o3dtrack.bench import correction_table, graph_sweep_table
+    from o3dtrack.robot import ArmModel
+
+    arm = ArmModel.load(arm_path)
+    _one_thread()
+    (train_clouds, test_clouds), (train_truth, test_truth), _ = _training_clouds(
+        [train_path, test_path], [calib_path, calib_path], "bench graph")
+    n = min(sweep_frames, len(test_clouds))
+    click.echo(f"Table 2: raw graph fit (no correction) on the first {n} frames of {test_path}\n")
+    click.echo(graph_sweep_table(arm, test_clouds[:n], test_truth[:n]))
+    click.echo(f"\nCorrection regressors (Fig. 7): fit on {train_path}, scored on {test_path}\n")
+    click.echo(correction_table(arm, (train_clouds, train_truth), (test_clouds, test_truth)))
+
+
+@cli.command()
+@click.option("-o", "--output", default="demo_out", show_default=True,
+              type=click.Path(file_okay=False, path_type=Path), help="Folder for everything it makes.")
+@click.option("--quick", is_flag=True, help="Short runs and a short training: a first look in minutes.")
+@click.option("--seed", type=int, default=0, show_default=True)
+def demo(output, quick, seed):
+    """The paper's experiment on simulated data, start to end, nothing to download.
+
+    Simulates the training (grid), test (squares) and calibration runs for two cameras, fits the
+    background subtractors, calibrates each camera, trains the graph models and the CNN, tracks
+    the runs with both and smooths them, prints Table 3 and Table 4, and writes CSVs, plots,
+    snapshots and report.txt into OUTPUT. Simulated runs already in OUTPUT are reused.
+    """
+    from o3dtrack.demo import PLANS, Demo
+
+    _require_torch()
+    plan = PLANS["quick" if quick else "full"]
+    click.echo(f"o3dtrack demo{' --quick' if quick else ''}: about {plan.minutes} minutes on a "
+               f"2-core machine; writing into {output}/")
+    bars = _Bars()
+    report = Demo(output, quick=quick, seed=seed, log=bars.write, progress=bars.new).run()
+    bars.close()
+    click.echo("\n" + report)
+    click.echo(f"\nwrote {output}/report.txt, tracks/, plots/, snapshots/, models/, calib/")
+
+
+class _Bars:
+    """One tqdm bar at a time on stderr, for the demo's steps."""
+
+    def __init__(self):
+        self._bar = None
+
+    def new(self, desc, total):
+        from tqdm import tqdm
+
+        self.close()
+        self._bar = bar = tqdm(total=total, desc=desc, unit="frame" if "epoch" not in desc else "epoch",
+                               file=sys.stderr, leave=False)
+
+        def update(done):
+            bar.n = min(done, total)
+            bar.refresh()
+        return update
+
+    def write(self, line):
+        from tqdm import tqdm
+
+        tqdm.write(line, file=sys.stderr)
+
+    def close(self):
+        if self._bar is not None:
+            self._bar.close()
+            self._bar = None
+
+
+def _one_thread():
+    """Benchmarks time one thread, as the paper did."""
+    import os
+
+    for name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ[name] = "1"
+    try:
+        from threadpoolctl import threadpool_limits
+
+        threadpool_limits(1)
+    except ImportError:
+        pass
+    import cv2
+
+    cv2.setNumThreads(1)
+    try:
+        import torch
+
+        torch.set_num_threads(1)
+    except ImportError:
+        pass
+
+
 def _calibration_and_background(calib_path):
     from o3dtrack.calibrate import Calibration, CalibrationError
 
@@ -346,6 +469,30 @@ def train():
     """Train a model on a training recording (with its robot log)."""
 
 
+def _training_clouds(train_paths, calib_paths, label):
+    """Clouds (robot frame), true angles and frame times of recordings, one calibration each."""
+    from tqdm import tqdm
+
+    from o3dtrack.io.recording import Recording
+    from o3dtrack.pipeline import clouds_from_recording
+
+    if len(calib_paths) != len(train_paths):
+        raise click.BadParameter(f"give one --calib per --train ({len(train_paths)} recordings, "
+                                 f"{len(calib_paths)} calibrations)", param_hint="--calib")
+    clouds, truth, stamps = [], [], []
+    for train_path, calib_path in zip(train_paths, calib_paths):
+        calib, background = _calibration_and_background(calib_path)
+        rec = Recording(train_path)
+        with tqdm(total=len(rec), desc=f"{label}: clouds of {rec.path.name}", unit="frame",
+                  file=sys.stderr) as bar:
+            c, angles, _ = clouds_from_recording(rec, calib.cam2robot, background,
+                                                 progress=lambda done: bar.update(done - bar.n))
+        clouds.append(c)
+        truth.append(angles)
+        stamps.append(rec.timestamps)
+    return clouds, truth, stamps
+
+
 @train.command("graph")
 @click.option("--train", "train_path", required=True, type=click.Path(path_type=Path),
               help="Training recording (the grid run), with robot_state.csv.")
@@ -355,20 +502,20 @@ def train():
               help="Model directory to write.")
 @click.option("--n-kmeans", type=click.IntRange(min=4), default=40, show_default=True)
 @click.option("--n-graph", type=click.IntRange(min=1), default=4, show_default=True)
+@click.option("--correction", type=click.Choice(["huber", "sgd", "mlp"]), default="huber",
+              show_default=True, help="Regressor that corrects the fit (huber = Huber on Nyström features).")
 @click.option("--arm", "arm_path", type=click.Path(dir_okay=False, exists=True, path_type=Path))
-def train_graph_command(train_path, calib_path, output, n_kmeans, n_graph, arm_path):
-    """Fit the skeleton graph over the training run and learn its Huber/Nyström correction."""
+def train_graph_command(train_path, calib_path, output, n_kmeans, n_graph, correction, arm_path):
+    """Fit the skeleton graph over the training run and learn its correction."""
     from tqdm import tqdm
 
-    from o3dtrack.io.recording import Recording
     from o3dtrack.pipeline import save_graph_model, train_graph
     from o3dtrack.robot import ArmModel
 
     arm = ArmModel.load(arm_path)
-    calib, background = _calibration_and_background(calib_path)
-    rec = Recording(train_path)
-    with tqdm(total=len(rec), desc="graph fit", unit="frame", file=sys.stderr) as bar:
-        tracker, metrics = train_graph(rec, arm, calib.cam2robot, background,
+    (clouds,), (truth,), (stamps,) = _training_clouds([train_path], [calib_path], "train graph")
+    with tqdm(total=len(clouds), desc="train graph: fit", unit="frame", file=sys.stderr) as bar:
+        tracker, metrics = train_graph(clouds, truth, arm, correction=correction, timestamps=stamps,
                                        config={"n_kmeans": n_kmeans, "n_graph": n_graph},
                                        progress=lambda done: bar.update(done - bar.n))
     save_graph_model(output, tracker, training={"recording": str(train_path),
@@ -378,42 +525,244 @@ def train_graph_command(train_path, calib_path, output, n_kmeans, n_graph, arm_p
                "corrected")
 
 
-@cli.command()
-@click.argument("source", type=click.Path(path_type=Path))
-@click.option("--calib", "calib_path", required=True, type=click.Path(dir_okay=False, path_type=Path))
-@click.option("--model", "model_path", required=True, type=click.Path(file_okay=False, path_type=Path))
-@click.option("-o", "--output", required=True, type=click.Path(dir_okay=False, path_type=Path),
-              help="Output CSV (SPEC), one row per frame, flushed as it goes.")
+@train.command("cnn")
+@click.option("--train", "train_paths", required=True, multiple=True, type=click.Path(path_type=Path),
+              help="Training recording with robot_state.csv; repeat for several cameras (clouds "
+                   "are in the robot frame, so one network serves them all).")
+@click.option("--calib", "calib_paths", required=True, multiple=True,
+              type=click.Path(dir_okay=False, path_type=Path),
+              help="Calibration of each --train recording, in the same order.")
+@click.option("-o", "--output", required=True, type=click.Path(file_okay=False, path_type=Path),
+              help="Model directory to write.")
+@click.option("--epochs", type=click.IntRange(min=1), default=30, show_default=True)
+@click.option("--every", type=click.IntRange(min=1), default=1, show_default=True,
+              help="Use every N-th training frame.")
+@click.option("--max-minutes", type=click.FloatRange(min=0, min_open=True), default=15.0,
+              show_default=True, help="Stop after this long and keep the best weights.")
+@click.option("--batch-size", type=click.IntRange(min=1), default=16, show_default=True)
+@click.option("--lr", type=click.FloatRange(min=0, min_open=True), default=2e-3, show_default=True)
+@click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--arm", "arm_path", type=click.Path(dir_okay=False, exists=True, path_type=Path))
-def track(source, calib_path, model_path, output, arm_path):
-    """Track the arm through a recording folder and write the SPEC CSV (minimal: graph models)."""
+def train_cnn_command(train_paths, calib_paths, output, epochs, every, max_minutes, batch_size, lr,
+                      seed, arm_path):
+    """Train the sparse 3D CNN on 1 mm voxels of the arm cloud (80/20 split, early stopping).
+
+    Ctrl-C stops training and keeps the best weights so far.
+    """
+    import numpy as np
+
+    from o3dtrack.robot import ArmModel
+
+    _require_torch()
+    from o3dtrack.cnn.train import TrainConfig, save_cnn_model
+
+    arm = ArmModel.load(arm_path)
+    clouds, truth, stamps = _training_clouds(train_paths, calib_paths, "train cnn")
+    use = [np.flatnonzero(np.isfinite(t).all(axis=1) & np.array([len(c) > 0 for c in cs]))[::every]
+           for cs, t in zip(clouds, truth)]
+    all_clouds = [cs[i] for cs, idx in zip(clouds, use) for i in idx]
+    all_truth = np.concatenate([t[idx] for t, idx in zip(truth, use)])
+    config = TrainConfig(epochs=epochs, max_minutes=max_minutes, batch_size=batch_size, lr=lr,
+                         seed=seed)
+    result = _train_with_bar(all_clouds, all_truth, arm, config)
+    training = {"recordings": [str(p) for p in train_paths],
+                "calibrations": [str(p) for p in calib_paths], "frames": len(all_clouds)}
+    save_cnn_model(output, result, config, training)
+    _fit_cnn_smoother(output, result, clouds[0], stamps[0])
+    click.echo(f"{output}: {result.stopped}; best epoch {result.best_epoch}, validation MAE per "
+               f"angle {result.best_val_mae_deg} deg")
+
+
+def _fit_cnn_smoother(output, result, clouds, stamps):
+    """Fit the model's Kalman smoother by EM on its predictions over the training run."""
+    import numpy as np
+
+    from o3dtrack.cnn.train import predict_angles
+    from o3dtrack.pipeline import SMOOTHER, fit_smoother
+
+    n = min(len(clouds), 1500)
+    has = np.array([len(c) >= 80 for c in clouds[:n]])
+    predicted = np.full((n, 3), np.nan)
+    click.echo("train cnn: fitting the Kalman smoother on the training predictions ...", err=True)
+    predicted[has] = predict_angles(result.net, result.coder, [c for c, h in zip(clouds, has) if h])
+    fit_smoother(predicted, stamps[:n]).save(Path(output) / SMOOTHER)
+
+
+def _require_torch():
+    try:
+        import torch  # noqa: F401
+    except ImportError:
+        raise click.ClickException("the CNN needs torch: pip install 'o3dtrack[cnn]' (install the "
+                                   "torch wheel you want first, e.g. the CPU one)") from None
+
+
+def _train_with_bar(clouds, truth, arm, config):
     from tqdm import tqdm
 
-    from o3dtrack.io.output import TrackWriter
-    from o3dtrack.io.recording import Recording
-    from o3dtrack.pipeline import GraphTracker, TrackResult, load_graph_model
+    from o3dtrack.cnn.train import train_cnn
+
+    bar = tqdm(total=config.epochs, desc="train cnn", unit="epoch", file=sys.stderr)
+
+    def progress(epoch, step, steps, loss):
+        bar.n = epoch + step / steps
+        bar.set_postfix_str(f"loss {loss:.4f}", refresh=False)
+        bar.refresh()
+
+    with bar:
+        return train_cnn(clouds, truth, arm, config=config, progress=progress,
+                         log=lambda line: bar.write(line, file=sys.stderr))
+
+
+@cli.command()
+@click.argument("source")
+@click.option("--calib", "calib_path", required=True, type=click.Path(dir_okay=False, path_type=Path),
+              help="The camera's calibration (its background subtractor beside it).")
+@click.option("--model", "model_path", required=True, type=click.Path(file_okay=False, path_type=Path),
+              help="A model directory: graph (train graph) or CNN (train cnn).")
+@click.option("-o", "--output", required=True, type=click.Path(dir_okay=False, path_type=Path),
+              help="Output CSV (SPEC), one row per frame, flushed as it goes.")
+@click.option("--smooth", type=click.Choice(["auto", "offline", "online", "none"]), default="auto",
+              show_default=True,
+              help="Kalman smoothing: offline for recordings (rows are written filtered, then the "
+                   "file is replaced by the smoothed run at the end), online for live cameras.")
+@click.option("--json-lines", is_flag=True, help="Also write each row to stdout as a JSON object.")
+@click.option("--snapshots", type=click.Path(file_okay=False, path_type=Path),
+              help="Folder for PNG snapshots: the cloud in the robot frame and the fitted skeleton.")
+@click.option("--every", type=click.IntRange(min=1), default=30, show_default=True,
+              help="Snapshot every N-th frame.")
+@click.option("--max-frames", type=click.IntRange(min=1), help="Stop after N frames.")
+@click.option("--size", type=click.Choice(["640x480", "848x480"]), default="640x480", show_default=True,
+              help="Depth mode of a live camera.")
+@click.option("--fps", type=click.IntRange(min=6, max=90), default=30, show_default=True,
+              help="Frame rate of a live camera.")
+@click.option("--arm", "arm_path", type=click.Path(dir_okay=False, exists=True, path_type=Path))
+def track(source, calib_path, model_path, output, smooth, json_lines, snapshots, every, max_frames,
+          size, fps, arm_path):
+    """Track the arm in SOURCE and write the SPEC CSV.
+
+    SOURCE is a recording folder, a RealSense .bag (ROS1) or .db3 (ROS2) file, or
+    realsense[:SERIAL] for a live camera. A frame that cannot be read or holds no arm is a row with
+    a status; the stream goes on. Ctrl-C stops; every row written stays.
+    """
+    from o3dtrack.io.sources import open_source
+    from o3dtrack.pipeline import load_smoother, load_tracker
     from o3dtrack.robot import ArmModel
 
     arm = ArmModel.load(arm_path)
     calib, background = _calibration_and_background(calib_path)
-    config, correction = load_graph_model(model_path)
-    tracker = GraphTracker(arm, calib.cam2robot, background, config, correction)
-    rec = Recording(source)
-    counts = {}
-    with TrackWriter(output) as writer, tqdm(total=len(rec), desc="track", unit="frame",
-                                             file=sys.stderr) as bar:
-        for i in range(len(rec)):
-            try:
-                frame = rec.frame(i)
-            except O3dTrackError as exc:  # a bad frame is a status, not the end of the stream
-                click.echo(f"o3dtrack: frame {i}: {exc}", err=True)
-                result, stamp = TrackResult("bad_frame"), float(rec.timestamps[i])
+    tracker = load_tracker(model_path, arm, calib.cam2robot, background)
+    smoother = load_smoother(model_path) if smooth != "none" else None
+    if smooth in ("offline", "online") and smoother is None:
+        raise click.ClickException(f"{model_path} has no Kalman smoother (kalman.json); "
+                                   "retrain it or use --smooth none")
+    width, height = (int(v) for v in size.split("x"))
+    with open_source(source, width=width, height=height, fps=fps) as src:
+        mode = "none" if smoother is None else smooth
+        if mode == "auto":
+            mode = "online" if src.live else "offline"
+        _track_stream(src, tracker, arm, output, smoother, mode, json_lines, snapshots, every,
+                      max_frames)
+
+
+def _track_stream(src, tracker, arm, output, smoother, mode, json_lines, snapshots, every,
+                  max_frames):
+    import json
+    import time
+
+    import numpy as np
+
+    from tqdm import tqdm
+
+    from o3dtrack.io.output import TrackWriter, rewrite_track
+    from o3dtrack.io.sources import BadFrame
+    from o3dtrack.pipeline import TrackResult, filtered, smoothed
+
+    online = smoother.online() if mode in ("online", "offline") else None
+    renderer = None
+    if snapshots is not None:
+        from o3dtrack.render import SnapshotRenderer, skeleton_points
+
+        renderer = SnapshotRenderer()
+    rows, counts = [], {}
+    total = src.length if max_frames is None or src.length is None else min(src.length, max_frames)
+    started = time.perf_counter()
+    with TrackWriter(output) as writer, tqdm(total=total, desc="track", unit="frame",
+                                             file=sys.stderr, disable=src.live) as bar:
+        for n, item in enumerate(src):
+            if max_frames is not None and n >= max_frames:
+                break
+            if isinstance(item, BadFrame):
+                click.echo(f"o3dtrack: frame {item.index}: {item.reason}", err=True)
+                raw, points, index, stamp = TrackResult("bad_frame"), None, item.index, item.timestamp
             else:
-                result, stamp = tracker.track(frame), frame.timestamp
-            writer.write(i, stamp, result)
+                index, stamp = item.index, item.timestamp
+                if not (item.depth > 0).any():
+                    raw, points = TrackResult("no_depth"), None
+                else:
+                    points = tracker.cloud(item)
+                    raw = tracker.estimate(points)
+            stamp_ok = stamp if np.isfinite(stamp) else None
+            result = filtered(raw, online, arm, stamp_ok) if online is not None else raw
+            writer.write(index, stamp, result)
+            rows.append((index, stamp, raw))
             counts[result.status] = counts.get(result.status, 0) + 1
+            if json_lines:
+                click.echo(json.dumps(writer.row_dict(index, stamp, result)))
+            if renderer is not None and n % every == 0 and points is not None:
+                skeleton = skeleton_points(arm, result.angles) if result.status == "ok" else None
+                renderer.render(points, skeleton, Path(snapshots) / f"{index:05d}.png")
             bar.update(1)
-    click.echo(f"{output}: {len(rec)} frames, " + ", ".join(f"{k} {v}" for k, v in counts.items()))
+            if src.live and n % 30 == 29:
+                rate = (n + 1) / (time.perf_counter() - started)
+                click.echo(f"\rtrack: {n + 1} frames, {rate:.1f} FPS", err=True, nl=False)
+    if renderer is not None:
+        renderer.close()
+    if src.ended:
+        click.echo(f"o3dtrack: {src.ended}; the {len(rows)} rows before it are in {output}", err=True)
+    if mode == "offline" and rows:
+        stamps = np.array([t for _, t, _ in rows], dtype=float)
+        final = smoothed([r for _, _, r in rows], smoother, arm,
+                         stamps if np.isfinite(stamps).all() else None)
+        rewrite_track(output, [(i, t, r) for (i, t, _), r in zip(rows, final)])
+    rate = len(rows) / max(time.perf_counter() - started, 1e-9)
+    summary = ", ".join(f"{k} {v}" for k, v in counts.items())
+    click.echo(f"{output}: {len(rows)} frames ({summary}), {rate:.1f} FPS, smoothing {mode}",
+               err=json_lines)
+
+
+@cli.command()
+@click.argument("track_csv", type=click.Path(dir_okay=False, path_type=Path))
+@click.option("--truth", type=click.Path(path_type=Path),
+              help="The recording tracked, with robot_state.csv, to plot against.")
+@click.option("-o", "--output", required=True, type=click.Path(file_okay=False, path_type=Path),
+              help="Folder for the PNGs.")
+@click.option("--title", default="", help="Title prefix of the plots.")
+@click.option("--arm", "arm_path", type=click.Path(dir_okay=False, exists=True, path_type=Path))
+def plot(track_csv, truth, output, title, arm_path):
+    """Angles and tool positions against time, and the 3D tool trajectory (Fig. 9-16)."""
+    from o3dtrack.io.output import read_track
+    from o3dtrack.plots import plot_run
+
+    _, stamps, angles, tool, ok = read_track(track_csv)
+    truth_deg = truth_tool = None
+    if truth is not None:
+        truth_deg, truth_tool = _truth_at(truth, stamps, arm_path)
+    for path in plot_run(output, stamps, angles, tool, truth_deg, truth_tool, title=title):
+        click.echo(f"wrote {path}")
+
+
+def _truth_at(recording, stamps, arm_path):
+    """The robot log at ``stamps``: angles (n, 3) deg and tool (n, 3) mm, NaN outside the log."""
+    import numpy as np
+
+    from o3dtrack.io.recording import Recording
+    from o3dtrack.robot import ArmModel
+
+    arm = ArmModel.load(arm_path)
+    truth_deg, inside = Recording(recording).state_at(stamps)
+    truth_tool = np.full_like(truth_deg, np.nan)
+    truth_tool[inside] = arm.tool_from_angles(np.radians(truth_deg[inside])) * 1000
+    return truth_deg, truth_tool
 
 
 @cli.command()
@@ -426,16 +775,11 @@ def evaluate(track_csv, truth, arm_path):
     import numpy as np
 
     from o3dtrack.io.output import read_track
-    from o3dtrack.io.recording import Recording
     from o3dtrack.metrics import tracking_errors
-    from o3dtrack.robot import ArmModel
 
-    arm = ArmModel.load(arm_path)
     _, stamps, angles, tool, ok = read_track(track_csv)
-    truth_deg, inside = Recording(truth).state_at(stamps)
-    truth_tool = np.full_like(truth_deg, np.nan)
-    truth_tool[inside] = arm.tool_from_angles(np.radians(truth_deg[inside])) * 1000
-    m = tracking_errors(angles, truth_deg, tool, truth_tool, ok & inside)
+    truth_deg, truth_tool = _truth_at(truth, stamps, arm_path)
+    m = tracking_errors(angles, truth_deg, tool, truth_tool, ok & np.isfinite(truth_deg).all(axis=1))
     click.echo(f"{'frames':<16}{m['frames']:>10}   misses (status not ok) {m['misses']}")
     for j in range(3):
         click.echo(f"{f'MAE alpha{j}':<16}{m[f'mae_alpha{j}_deg']:>10.2f} deg")

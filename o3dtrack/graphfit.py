@@ -95,18 +95,24 @@ class GraphFitter:
         Scale of the robust (soft L1) loss.
     restart_residual : float, metres
         A warm-started fit worse than this is redone from the coarse search.
+    kmeans_iter : int
+        Lloyd iterations per frame (warm-started, so few are needed).
+    max_points : int
+        The k-means runs on at most this many points, an even spread of the cloud (its centres
+        are means of dozens of points each, so a subset places them as well, and faster).
     seed : int
         Seeds the first k-means initialisation.
     """
 
     def __init__(self, arm, *, n_kmeans=40, n_graph=4, f_scale=0.004, restart_residual=0.008,
-                 kmeans_iter=5, seed=0):
+                 kmeans_iter=3, max_points=1500, seed=0):
         self.arm = arm
         self.n_kmeans = n_kmeans
         self.n_graph = n_graph
         self.f_scale = f_scale
         self.restart_residual = restart_residual
         self.kmeans_iter = kmeans_iter
+        self.max_points = max_points
         self.seed = seed
         # graph points: each segment's end points and n_graph points along it
         n_seg = len(SEGMENT_EDGE)
@@ -117,6 +123,14 @@ class GraphFitter:
         self._use = np.ones(n_seg * (n_graph + 2), bool)
         self._use[0] = False
         self._radius = np.repeat(self._segment_radius, n_graph + 2)[self._use]
+        # key points P0, P1, P2, P3, corner, P4: the moving segments run P1-P2, P2-P3, P3-corner,
+        # corner-P4, then the base P0-P1
+        self._segment_ends = np.array([[1, 2], [2, 3], [3, 4], [4, 5], [0, 1]])
+        weights = np.zeros((n_seg, n_graph + 2, 6))
+        for k, (i, j) in enumerate(self._segment_ends[:n_seg]):
+            weights[k, :, i] = 1 - self._along
+            weights[k, :, j] += self._along
+        self._graph_weights = weights.reshape(-1, 6)[self._use]
         # centres may also lie on the turret and base around P0-P1
         self._centre_radius = np.concatenate([self._segment_radius, arm.link_radii[:1]])
         lower, upper = arm.limits[:, 0], arm.limits[:, 1]
@@ -142,17 +156,75 @@ class GraphFitter:
         points = a[..., :, None, :] + self._along[:, None] * (b - a)[..., :, None, :]
         return points.reshape(points.shape[:-3] + (-1, 3)), seg
 
-    def _residuals(self, angles, centres):
-        nodes = self.arm.nodes_from_angles(angles)
-        graph, seg = self.graph_points(angles, nodes)
-        d = np.linalg.norm(graph[self._use, None, :] - centres[None], axis=-1)
-        to_cloud = d.min(axis=1) - self._radius
-        dist, which, _ = distance_to_segments(centres, self._with_base(seg, nodes))
+    def _key_points(self, angles):
+        """Key points (6, 3) -- P0, P1, P2, P3, the effector's corner, P4 -- and their derivatives
+        (6, 3, 3) with respect to (B, L, R), for one state."""
+        arm = self.arm
+        b, l, r = angles
+        theta = b - np.pi / 2
+        u = np.array([np.cos(theta), np.sin(theta), 0.0])
+        v = np.array([-np.sin(theta), np.cos(theta), 0.0])
+        z = np.array([0.0, 0.0, 1.0])
+        lower = arm.lower_arm * (np.cos(l) * u + np.sin(l) * z)
+        fore = arm.forearm * (np.cos(r) * u - np.sin(r) * z)
+        p1 = arm.shoulder_offset * u + arm.shoulder_height * z
+        p2 = p1 + lower
+        p3 = p2 + fore
+        corner = p3 + arm.effector_forward * u
+        p4 = corner - arm.effector_down * z
+        key = np.stack([np.zeros(3), p1, p2, p3, corner, p4])
+        jac = np.zeros((6, 3, 3))
+        jac[:, :, 0] = (key @ u)[:, None] * v  # turning about the base axis
+        jac[2:, :, 1] = arm.lower_arm * (-np.sin(l) * u + np.cos(l) * z)
+        jac[3:, :, 2] = arm.forearm * (-np.sin(r) * u - np.cos(r) * z)
+        return key, jac
+
+    def _evaluate(self, angles, centres):
+        """Closeness residuals (m,) and their Jacobian (m, 3) at ``angles``.
+
+        The Jacobian is exact: a residual is a distance between a point and its nearest partner,
+        and the partner's choice (nearest centre, nearest link and where along it) does not
+        change to first order.
+        """
+        key, dkey = self._key_points(angles)
+        graph = self._graph_weights @ key
+        dgraph = np.einsum("gk,kjp->gjp", self._graph_weights, dkey)
+        diff = graph[:, None, :] - centres[None]
+        d2 = np.einsum("gcj,gcj->gc", diff, diff)
+        nearest = d2.argmin(axis=1)
+        rel = diff[np.arange(len(graph)), nearest]
+        dist = np.sqrt(d2[np.arange(len(graph)), nearest])
+        to_cloud = dist - self._radius
+        unit = rel / np.maximum(dist, 1e-12)[:, None]
+        j_cloud = np.einsum("gj,gjp->gp", unit, dgraph)
+
+        seg = key[self._segment_ends]  # (5, 2, 3)
+        dseg = dkey[self._segment_ends]  # (5, 2, 3, 3)
+        dist, which, t = distance_to_segments(centres, seg)
         to_graph = dist - self._centre_radius[which]
+        a, b = seg[which, 0], seg[which, 1]
+        closest = a + t[:, None] * (b - a)
+        unit = (centres - closest) / np.maximum(dist, 1e-12)[:, None]
+        dclosest = (1 - t)[:, None, None] * dseg[which, 0] + t[:, None, None] * dseg[which, 1]
+        j_graph = -np.einsum("cj,cjp->cp", unit, dclosest)
+
         elbow = np.pi - angles[1] - angles[2]
         low, high = self.arm.elbow_limits
         limit = 10.0 * (max(low - elbow, 0.0) + max(elbow - high, 0.0))
-        return np.concatenate([to_cloud, to_graph, [limit]])
+        j_limit = np.zeros((1, 3))
+        j_limit[0, 1:] = 10.0 * (float(low > elbow) - float(elbow > high))
+        return (np.concatenate([to_cloud, to_graph, [limit]]),
+                np.concatenate([j_cloud, j_graph, j_limit]))
+
+    def _residuals(self, angles, centres):
+        res, self._last = self._evaluate(angles, centres), angles.copy()
+        self._last_jac = res[1]
+        return res[0]
+
+    def _jacobian(self, angles, centres):
+        if self._last is None or not np.array_equal(angles, self._last):
+            return self._evaluate(angles, centres)[1]
+        return self._last_jac
 
     @staticmethod
     def _with_base(seg, nodes):
@@ -172,6 +244,8 @@ class GraphFitter:
         """k-means centres of the cloud, warm-started from the previous frame's."""
         if len(points) < self.n_kmeans:
             raise ValueError(f"Expected at least {self.n_kmeans} points, got {len(points)}")
+        if len(points) > self.max_points:
+            points = points[np.linspace(0, len(points) - 1, self.max_points).astype(int)]
         if self._centres is None:
             rng = np.random.default_rng(self.seed)
             init = points[rng.choice(len(points), self.n_kmeans, replace=False)]
@@ -181,7 +255,9 @@ class GraphFitter:
 
     def _solve(self, start, centres, nfev):
         start = np.clip(start, self._bounds[0] + 1e-9, self._bounds[1] - 1e-9)
-        return least_squares(self._residuals, start, args=(centres,), bounds=self._bounds,
+        self._last = None
+        return least_squares(self._residuals, start, jac=self._jacobian, args=(centres,),
+                             bounds=self._bounds,
                              loss="soft_l1", f_scale=self.f_scale, x_scale=0.05, max_nfev=nfev,
                              xtol=1e-4, ftol=1e-4)  # 1e-4 rad is 0.006 deg: plenty
 
@@ -196,7 +272,10 @@ class GraphFitter:
         -------
         GraphFit
         """
-        centres = self.reduce(points)
+        return self.fit_centres(self.reduce(points))
+
+    def fit_centres(self, centres):
+        """Fit the graph to a frame's k-means centres (from :meth:`reduce`)."""
         best, restarted = None, False
         if self._previous is not None:
             best = self._solve(self._previous, centres, 30)

@@ -5,6 +5,8 @@ from o3dtrack.cloud import arm_cloud
 from o3dtrack.graphfit import GraphFitter, kmeans, moving_segments
 from o3dtrack.io import Recording
 
+from conftest import run_cli
+
 
 def test_kmeans_finds_separated_clusters(rng):
     truth = rng.uniform(-1, 1, (6, 3))
@@ -39,26 +41,16 @@ def test_graph_fit_recovers_the_angles(rig_runs, arm, camera):
     assert np.percentile(errors, 90) < 8.0
 
 
-def test_train_track_evaluate_chain(rig_runs, tmp_path):
+def test_train_track_evaluate_chain(rig_runs, left_model, tmp_path):
     """The commands end to end on the short rig runs: a model directory, a SPEC CSV, metrics."""
-    import subprocess
-    import sys
-
-    def run(*args):
-        result = subprocess.run([sys.executable, "-m", "o3dtrack", *args], capture_output=True, text=True)
-        assert result.returncode == 0, result.stderr
-        return result.stdout
-
-    calib = tmp_path / "left.json"
-    run("calibrate", str(rig_runs / "hold" / "left"), "--background", str(rig_runs / "train" / "left"),
-        "-o", str(calib), "--frames", "6")
-    run("train", "graph", "--train", str(rig_runs / "train" / "left"), "--calib", str(calib),
-        "-o", str(tmp_path / "model"))
-    assert (tmp_path / "model" / "manifest.json").exists()
-    run("track", str(rig_runs / "test" / "left"), "--calib", str(calib), "--model",
-        str(tmp_path / "model"), "-o", str(tmp_path / "out.csv"))
+    calib, model = left_model
+    assert {p.name for p in model.iterdir()} == {"manifest.json", "correction.npz", "kalman.json"}
+    run_cli("track", rig_runs / "test" / "left", "--calib", calib, "--model", model,
+            "-o", tmp_path / "out.csv")
     rows = (tmp_path / "out.csv").read_text().splitlines()
     assert rows[0].startswith("frame,timestamp_s,alpha0_deg") and len(rows) == 13
-    out = run("evaluate", str(tmp_path / "out.csv"), "--truth", str(rig_runs / "test" / "left"))
+    _, out, _ = run_cli("evaluate", tmp_path / "out.csv", "--truth", rig_runs / "test" / "left")
     err_alpha = float(out.split("err_alpha")[1].split()[0])
-    assert err_alpha < 10.0  # a working chain; the accuracy targets are issue 4's, not met yet
+    # trained on a 40x-fast grid of 106 frames and tested on frames 10 s apart (smoothing has
+    # little to work with): a working chain, not the accuracy the full runs measure
+    assert err_alpha < 5.0

@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Set up o3dtrack on Debian/Ubuntu (Python >= 3.10): the system libraries Open3D needs, a virtual
-# environment in .venv and the package in it.   Usage: tools/setup.sh [--test]
+# environment in .venv and the package in it, with what `o3dtrack demo` needs (torch for the CNN,
+# matplotlib for plots, pyrealsense2 for .db3 files and cameras).   Usage: tools/setup.sh [--test]
 #   --test    also install the test tools
 # Environment: PYTHON (default python3), O3DTRACK_OPEN3D=cpu|full (default: cpu on Linux x86-64).
 set -euo pipefail
@@ -38,6 +39,13 @@ if [ -z "$flavour" ]; then
     if [ "$(uname -s)-$(uname -m)" = "Linux-x86_64" ]; then flavour=cpu; else flavour=full; fi
 fi
 [ "$flavour" = full ] && open3d_extra="open3d" || open3d_extra="cpu"
-# The constraints pin torch to the CPU wheel for the optional CNN extra (no CUDA download).
-.venv/bin/python -m pip install -q -c .ci/constraints.txt -e ".[${open3d_extra}${extras}]"
+# pyrealsense2 has wheels for Linux x86-64 (and Windows); elsewhere build librealsense yourself
+camera_extra=""
+[ "$(uname -s)-$(uname -m)" = "Linux-x86_64" ] && camera_extra=",camera"
+# torch first, as the constraints pin it (on this project's machines, a CPU wheel), so that
+# nothing installed after it pulls another build; an installed torch is kept
+.venv/bin/python -c "import torch" 2>/dev/null \
+    || .venv/bin/python -m pip install -q -c .ci/constraints.txt torch
+.venv/bin/python -m pip install -q -c .ci/constraints.txt \
+    -e ".[${open3d_extra},cnn,plots${camera_extra}${extras}]"
 .venv/bin/o3dtrack --version

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import csv
+import os
+from pathlib import Path
 
 import numpy as np
 
@@ -22,13 +24,19 @@ class TrackWriter:
         self._file.flush()
 
     def write(self, index, timestamp, result):
-        if result.status == "ok":
-            a, p = np.degrees(result.angles), np.asarray(result.tool) * 1000
-            values = [f"{v:.3f}" for v in (*a, *p)] + ["ok", f"{result.residual * 1000:.2f}"]
-        else:
-            values = [""] * 6 + [result.status, ""]
-        self._file.write(",".join([str(index), f"{timestamp:.6f}", *values]) + "\n")
+        self._file.write(",".join(_values(index, timestamp, result)) + "\n")
         self._file.flush()
+
+    @staticmethod
+    def row_dict(index, timestamp, result):
+        """The row as a dict of the SPEC columns (numbers as numbers, empty as None)."""
+        out = {}
+        for key, value in zip(COLUMNS, _values(index, timestamp, result)):
+            if key == "status":
+                out[key] = value
+            else:
+                out[key] = None if value == "" else (int(value) if key == "frame" else float(value))
+        return out
 
     def close(self):
         self._file.close()
@@ -38,6 +46,27 @@ class TrackWriter:
 
     def __exit__(self, *exc):
         self.close()
+
+
+def _values(index, timestamp, result):
+    if result.status == "ok":
+        a, p = np.degrees(result.angles), np.asarray(result.tool) * 1000
+        residual = "" if result.residual is None else f"{result.residual * 1000:.2f}"
+        values = [f"{v:.3f}" for v in (*a, *p)] + ["ok", residual]
+    else:
+        values = [""] * 6 + [result.status, ""]
+    return [str(index), f"{timestamp:.6f}", *values]
+
+
+def rewrite_track(path, rows):
+    """Replace a tracker CSV by ``rows`` (index, timestamp, result) at once: a new file renamed
+    over the old, so an interruption leaves one or the other, whole."""
+    path = Path(path)
+    partial = path.with_name(path.name + ".partial")
+    with TrackWriter(partial) as writer:
+        for index, timestamp, result in rows:
+            writer.write(index, timestamp, result)
+    os.replace(partial, path)
 
 
 def read_track(path):

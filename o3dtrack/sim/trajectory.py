@@ -64,7 +64,7 @@ def _checked(trajectory, samples=2000):
     return trajectory
 
 
-def grid(arm, duration, *, base_deg=np.arange(20, 161, 20), lower_deg=np.arange(10, 111, 20),
+def grid(arm, duration, *, base_deg=np.arange(20, 161, 20), lower_deg=np.linspace(10, 134, 7),
          fore_deg=np.arange(0, 91, 18), clearance=0.02):
     """A serpentine sweep over a grid of (B, L, R), skipping states out of limits or near the table.
 

@@ -1,0 +1,223 @@
+"""Training the sparse CNN: split, augmentation, early stopping, and the model directory.
+
+Clouds are in the robot frame, so clouds from several cameras of one rig train one network.
+The validation set is every fifth block of 50 consecutive frames (neighbouring frames are nearly
+the same image, so a frame-by-frame random split would grade the network on its training data).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from o3dtrack import __version__
+from o3dtrack.cnn.network import ArmNet, CloudCoder
+from o3dtrack.cnn.voxels import rotate_about_z
+from o3dtrack.errors import O3dTrackError
+
+WEIGHTS = "weights.safetensors"
+
+
+class CnnModelError(O3dTrackError, ValueError):
+    """A CNN model directory is missing, of another kind, or does not match the network."""
+
+
+@dataclass
+class TrainConfig:
+    """Training parameters (all stored in the model's manifest)."""
+
+    epochs: int = 30
+    batch_size: int = 16
+    lr: float = 2e-3
+    weight_decay: float = 1e-5
+    patience: int = 5
+    max_minutes: float = 15.0
+    seed: int = 0
+    channels: tuple = (16, 32, 64, 96, 32)
+    rotate_deg: float = 10.0     # random turn about the base axis; B moves with it
+    jitter_mm: float = 1.5       # random shift of the whole cloud (calibration error)
+    drop: float = 0.2            # pepper: up to this fraction of points removed
+    salt: float = 0.02           # salt: up to this fraction of points added at random near the arm
+    block: int = 50              # frames per validation block
+
+    def to_dict(self):
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in self.__dict__.items()}
+
+
+@dataclass
+class TrainResult:
+    net: ArmNet
+    coder: CloudCoder
+    history: list = field(default_factory=list)   # per epoch: train loss, validation MAE (deg)
+    best_epoch: int = -1
+    best_val_mae_deg: list | None = None
+    stopped: str = ""
+
+
+def validation_split(n, block=50, every=5):
+    """Boolean mask (n,), True for validation frames: every ``every``-th block of ``block`` frames."""
+    return (np.arange(n) // block) % every == every - 1
+
+
+def augment(points, angles, limits, rng, config):
+    """One random variant of a training cloud and its angles (radians).
+
+    Turning the cloud about the base axis by delta turns the arm's state by delta in B (the robot
+    frame's z axis is the base axis); the shift, the dropped points and the salt change nothing
+    the label knows about.
+    """
+    delta = np.radians(rng.uniform(-config.rotate_deg, config.rotate_deg))
+    b = angles[0] + delta
+    if not limits[0, 0] <= b <= limits[0, 1]:
+        delta, b = 0.0, angles[0]
+    out = rotate_about_z(points, delta) + rng.normal(0.0, config.jitter_mm / 1000.0, 3)
+    keep = rng.random(len(out)) >= rng.uniform(0.0, config.drop)
+    out = out[keep]
+    n_salt = int(rng.uniform(0.0, config.salt) * len(points))
+    if n_salt and len(out):
+        low, high = out.min(axis=0) - 0.02, out.max(axis=0) + 0.02
+        out = np.concatenate([out, rng.uniform(low, high, (n_salt, 3))])
+    return out, np.array([b, angles[1], angles[2]])
+
+
+def predict_angles(net, coder, clouds, batch_size=32):
+    """Angles (n, 3), radians, for a list of clouds (robot frame)."""
+    net.eval()
+    out = []
+    with torch.no_grad():
+        for i in range(0, len(clouds), batch_size):
+            x, headings = coder.inputs(clouds[i:i + batch_size])
+            out.append(coder.angles(net(x).numpy(), headings))
+    return np.concatenate(out) if out else np.empty((0, 3))
+
+
+def train_cnn(clouds, angles, arm, *, config=None, progress=None, log=None):
+    """Train an ArmNet on clouds (robot frame) and their true angles.
+
+    Parameters
+    ----------
+    clouds : list of ndarray, each (n_i, 3), metres
+    angles : ndarray, shape (n, 3), radians
+    arm : o3dtrack.robot.ArmModel
+    config : TrainConfig
+    progress : callable(epoch, step, steps, loss) or None
+    log : callable(str) or None
+        Receives one line per epoch.
+
+    Returns
+    -------
+    TrainResult
+        The best network on validation. Ctrl-C ends training early and keeps it.
+    """
+    config = config or TrainConfig()
+    if len(clouds) != len(angles):
+        raise ValueError(f"Expected one angle triple per cloud, got {len(angles)} for {len(clouds)}")
+    torch.manual_seed(config.seed)
+    rng = np.random.default_rng(config.seed)
+    coder = CloudCoder.for_arm(arm)
+    val = validation_split(len(clouds), config.block)
+    train_idx, val_idx = np.flatnonzero(~val), np.flatnonzero(val)
+    if len(train_idx) < config.batch_size or len(val_idx) == 0:
+        raise ValueError(f"Expected at least {config.batch_size + config.block * 5} frames to train, "
+                         f"got {len(clouds)}")
+    net = ArmNet(coder.grid.size, config.channels)
+    optimiser = torch.optim.AdamW(net.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    steps = len(train_idx) // config.batch_size
+    schedule = torch.optim.lr_scheduler.OneCycleLR(optimiser, config.lr, total_steps=config.epochs * steps)
+    result = TrainResult(net, coder)
+    best_state, best, waited = None, math.inf, 0
+    started = time.monotonic()
+    val_clouds = [clouds[i] for i in val_idx]
+    try:
+        for epoch in range(config.epochs):
+            net.train()
+            order = rng.permutation(train_idx)
+            losses = []
+            for step in range(steps):
+                chosen = order[step * config.batch_size:(step + 1) * config.batch_size]
+                batch = [augment(clouds[i], angles[i], arm.limits, rng, config) for i in chosen]
+                x, headings = coder.inputs([b[0] for b in batch])
+                target = coder.targets(np.array([b[1] for b in batch]), headings)
+                loss = torch.nn.functional.smooth_l1_loss(net(x), target, beta=0.02)
+                optimiser.zero_grad()
+                loss.backward()
+                optimiser.step()
+                schedule.step()
+                losses.append(loss.item())
+                if progress is not None:
+                    progress(epoch, step + 1, steps, float(np.mean(losses[-20:])))
+            mae = np.degrees(np.abs(predict_angles(net, coder, val_clouds)
+                                    - angles[val_idx]).mean(axis=0))
+            result.history.append({"epoch": epoch + 1, "train_loss": float(np.mean(losses)),
+                                   "val_mae_deg": mae.round(3).tolist(),
+                                   "minutes": round((time.monotonic() - started) / 60, 2)})
+            if log is not None:
+                log(f"epoch {epoch + 1}: loss {np.mean(losses):.4f}, validation MAE "
+                    f"{' / '.join(f'{m:.2f}' for m in mae)} deg (mean {mae.mean():.2f})")
+            if mae.mean() < best:
+                best, waited = mae.mean(), 0
+                best_state = {k: v.clone() for k, v in net.state_dict().items()}
+                result.best_epoch, result.best_val_mae_deg = epoch + 1, mae.round(3).tolist()
+            else:
+                waited += 1
+            if waited >= config.patience:
+                result.stopped = f"early stop: no better validation for {config.patience} epochs"
+                break
+            if (time.monotonic() - started) / 60 > config.max_minutes:
+                result.stopped = f"time limit of {config.max_minutes:g} min"
+                break
+        else:
+            result.stopped = "all epochs"
+    except KeyboardInterrupt:
+        result.stopped = "interrupted (Ctrl-C)"
+    if best_state is not None:
+        net.load_state_dict(best_state)
+    net.eval()
+    return result
+
+
+def save_cnn_model(path, result, config, training):
+    """Write a CNN model directory: weights.safetensors and manifest.json."""
+    from safetensors.torch import save_file
+
+    path = Path(path)
+    path.mkdir(parents=True, exist_ok=True)
+    save_file({k: v.contiguous() for k, v in result.net.state_dict().items()}, str(path / WEIGHTS))
+    manifest = {"kind": "cnn", "o3dtrack_version": __version__, "input_frame": "robot",
+                "input": result.coder.to_dict(),
+                "network": {"channels": list(result.net.channels)},
+                "output": "(B - heading) / b_scale, L and R scaled to [-1, 1] over their limits",
+                "config": config.to_dict(), "training": training,
+                "history": result.history, "best_epoch": result.best_epoch,
+                "best_val_mae_deg": result.best_val_mae_deg, "stopped": result.stopped}
+    (path / "manifest.json").write_text(json.dumps(manifest, indent=2) + "\n")
+    return path
+
+
+def load_cnn_model(path, manifest=None):
+    """(net, coder, manifest) of a CNN model directory; the weights must match exactly."""
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file
+
+    path = Path(path)
+    if manifest is None:
+        manifest = json.loads((path / "manifest.json").read_text())
+    if manifest.get("kind") != "cnn":
+        raise CnnModelError(f"{path}: a {manifest.get('kind')!r} model, not a CNN model")
+    try:
+        coder = CloudCoder.from_dict(manifest["input"])
+        net = ArmNet(coder.grid.size, manifest["network"]["channels"])
+        state = load_file(str(path / WEIGHTS))
+        net.load_state_dict(state, strict=True)
+    except FileNotFoundError:
+        raise CnnModelError(f"{path}: no {WEIGHTS}") from None
+    except (KeyError, RuntimeError, ValueError, SafetensorError) as exc:
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise CnnModelError(f"{path}: weights do not match the network ({first})") from None
+    return net.eval(), coder, manifest

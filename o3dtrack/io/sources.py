@@ -1,0 +1,348 @@
+"""Frame sources behind one interface: a frame folder, a ROS1 .bag, a ROS2 .db3, a live RealSense.
+
+:func:`open_source` picks the source from its argument. Iterating a source yields
+:class:`~o3dtrack.io.recording.Frame` objects, or :class:`BadFrame` for a frame that could not be
+read (the stream goes on). A file that ends early (truncated, corrupt) ends the stream; the reason
+is left in ``source.ended``. Colour comes aligned to depth.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from o3dtrack.errors import RecordingError
+from o3dtrack.io.recording import Frame, Recording
+
+
+class SourceError(RecordingError):
+    """A source cannot be opened: a missing file, no camera, an unknown kind of source."""
+
+
+@dataclass
+class BadFrame:
+    """A frame of the stream that could not be read: its place and why."""
+
+    index: int
+    timestamp: float
+    reason: str
+
+
+class Source:
+    """Base of the frame sources.
+
+    Attributes
+    ----------
+    name : str
+    live : bool
+        True for a camera (online smoothing, no end).
+    length : int or None
+        Frames in the stream, where known.
+    ended : str or None
+        Why the stream stopped before its end (truncated or corrupt file), or None.
+    recording : Recording or None
+        The frame folder, for a folder source (its robot log, camera pose...).
+    """
+
+    live = False
+    length = None
+    recording = None
+
+    def __init__(self, name):
+        self.name = name
+        self.ended = None
+
+    def __iter__(self):
+        raise NotImplementedError
+
+    def close(self):
+        pass
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+class FolderSource(Source):
+    """An Open3D frame folder (o3dtrack's recording format)."""
+
+    def __init__(self, path):
+        super().__init__(str(path))
+        self.recording = Recording(path)
+        self.length = len(self.recording)
+
+    def __iter__(self):
+        rec = self.recording
+        for i in range(len(rec)):
+            try:
+                yield rec.frame(i)
+            except RecordingError as exc:
+                yield BadFrame(i, float(rec.timestamps[i]), str(exc))
+
+
+class BagSource(Source):
+    """A ROS1 .bag recorded by a RealSense, read with ``open3d.t.io.RSBagReader``."""
+
+    def __init__(self, path):
+        import open3d as o3d
+
+        super().__init__(str(path))
+        if not Path(path).is_file():
+            raise SourceError(f"{path}: file not found")
+        self._reader = o3d.t.io.RSBagReader()
+        if not self._reader.open(str(path)):
+            raise SourceError(f"{path}: not a readable RealSense .bag file")
+        meta = self._reader.metadata
+        self._intrinsic = np.asarray(meta.intrinsics.intrinsic_matrix, dtype=float)
+        self._depth_scale = float(meta.depth_scale)
+        fps = float(meta.fps) or 30.0
+        self.length = int(round(meta.stream_length_usec * 1e-6 * fps)) or None
+
+    def __iter__(self):
+        i = 0
+        while True:
+            try:
+                if self._reader.is_eof():
+                    return
+                image = self._reader.next_frame()
+                stamp = self._reader.get_timestamp() * 1e-6
+            except RuntimeError as exc:
+                self.ended = f"{self.name}: the file ends early ({exc})"
+                return
+            depth = np.asarray(image.depth)
+            if depth.size == 0:
+                if self._reader.is_eof():
+                    return
+                yield BadFrame(i, float("nan"), "empty frame")
+            else:
+                yield Frame(i, float(stamp), np.asarray(image.color)[..., :3].copy(),
+                            depth.reshape(depth.shape[:2]).astype(np.uint16), self._intrinsic,
+                            self._depth_scale)
+            i += 1
+
+    def close(self):
+        self._reader.close()
+
+
+class _PipelineSource(Source):
+    """Frames from a pyrealsense2 pipeline (a played-back file or a camera), colour aligned to depth."""
+
+    timeout_ms = 2000
+
+    def _start(self, config):
+        rs = self._rs
+        self._pipeline = rs.pipeline()
+        try:
+            profile = self._pipeline.start(config)
+        except RuntimeError as exc:
+            raise SourceError(f"{self.name}: cannot start ({exc})") from None
+        self._profile = profile
+        depth = profile.get_stream(rs.stream.depth).as_video_stream_profile()
+        k = depth.get_intrinsics()
+        self._intrinsic = np.array([[k.fx, 0, k.ppx], [0, k.fy, k.ppy], [0, 0, 1]], dtype=float)
+        scale = 1.0 / profile.get_device().first_depth_sensor().get_depth_scale()
+        # the SDK stores the depth unit as float32: 1 mm comes back as 999.99995 per metre
+        self._depth_scale = float(round(scale)) if abs(scale - round(scale)) < 1e-4 * scale else scale
+        color = [s for s in profile.get_streams() if s.stream_type() == rs.stream.color]
+        self._has_color = bool(color)
+        # colour is reprojected onto depth unless it already is (same size and intrinsics)
+        self._align = None
+        if color:
+            c = color[0].as_video_stream_profile().get_intrinsics()
+            same = (c.width, c.height, c.fx, c.fy, c.ppx, c.ppy) == (k.width, k.height, k.fx, k.fy,
+                                                                        k.ppx, k.ppy)
+            self._align = None if same else rs.align(rs.stream.depth)
+
+    def _frames(self, stop):
+        rs = self._rs
+        i = 0
+        while True:
+            try:
+                ok, frames = self._pipeline.try_wait_for_frames(self.timeout_ms)
+            except RuntimeError as exc:
+                self.ended = f"{self.name}: stream ended ({exc})"
+                return
+            if not ok:
+                if not stop():
+                    self.ended = f"{self.name}: no frame for {self.timeout_ms / 1000:g} s"
+                return
+            try:
+                frames = self._align.process(frames) if self._align is not None else frames
+                depth = frames.get_depth_frame()
+                color = frames.get_color_frame() if self._has_color else None
+                depth_image = np.asanyarray(depth.get_data()).copy()
+                if color:
+                    color_image = np.asanyarray(color.get_data())[..., :3].copy()
+                    if color.get_profile().format() == rs.format.bgr8:
+                        color_image = color_image[..., ::-1].copy()
+                else:
+                    color_image = np.zeros(depth_image.shape + (3,), np.uint8)
+                stamp = frames.get_timestamp() / 1000.0
+            except RuntimeError as exc:
+                yield BadFrame(i, float("nan"), f"unreadable frame ({exc})")
+            else:
+                yield Frame(i, float(stamp), color_image, depth_image, self._intrinsic,
+                            self._depth_scale)
+            i += 1
+
+    def close(self):
+        try:
+            self._pipeline.stop()
+        except (RuntimeError, AttributeError):
+            pass
+
+
+def _pyrealsense():
+    try:
+        import pyrealsense2 as rs
+    except ImportError:
+        raise SourceError("reading .db3 files and RealSense cameras needs pyrealsense2: "
+                          "pip install 'o3dtrack[camera]'") from None
+    return rs
+
+
+class Db3Source(_PipelineSource):
+    """A ROS2 .db3 (or .bag) file played back through pyrealsense2, as fast as it can be read."""
+
+    def __init__(self, path):
+        super().__init__(str(path))
+        self._rs = rs = _pyrealsense()
+        if not Path(path).is_file():
+            raise SourceError(f"{path}: file not found")
+        config = rs.config()
+        try:
+            config.enable_device_from_file(str(path), repeat_playback=False)
+        except RuntimeError as exc:
+            raise SourceError(f"{path}: not a readable RealSense recording ({exc})") from None
+        self._start(config)
+        self._playback = self._profile.get_device().as_playback()
+        self._playback.set_real_time(False)
+
+    def __iter__(self):
+        stopped = lambda: self._playback.current_status() == self._rs.playback_status.stopped  # noqa: E731
+        return self._frames(stopped)
+
+
+class RealSenseSource(_PipelineSource):
+    """A live RealSense camera: depth (z16) and colour (rgb8) at the same size, colour aligned to depth.
+
+    Parameters
+    ----------
+    serial : str or None
+        The camera's serial number (the first camera when None).
+    width, height : int
+        640x480 or 848x480 (the D435's depth modes used here).
+    fps : int
+    """
+
+    live = True
+
+    def __init__(self, serial=None, width=640, height=480, fps=30):
+        super().__init__(f"realsense:{serial}" if serial else "realsense")
+        self._rs = rs = _pyrealsense()
+        if (width, height) not in ((640, 480), (848, 480)):
+            raise SourceError(f"depth mode {width}x{height} not supported: use 640x480 or 848x480")
+        devices = rs.context().query_devices()
+        serials = [d.get_info(rs.camera_info.serial_number) for d in devices]
+        if not serials:
+            raise SourceError("no RealSense camera connected")
+        if serial and serial not in serials:
+            raise SourceError(f"no RealSense camera with serial {serial} (connected: "
+                              f"{', '.join(serials)})")
+        config = rs.config()
+        if serial:
+            config.enable_device(serial)
+        config.enable_stream(rs.stream.depth, width, height, rs.format.z16, fps)
+        config.enable_stream(rs.stream.color, width, height, rs.format.rgb8, fps)
+        self._start(config)
+
+    def __iter__(self):
+        return self._frames(lambda: False)
+
+
+def open_source(spec, *, width=640, height=480, fps=30):
+    """The source named by ``spec``: a folder, ``*.bag``, ``*.db3`` or ``realsense[:SERIAL]``."""
+    text = str(spec)
+    if text == "realsense" or text.startswith("realsense:"):
+        serial = text.partition(":")[2] or None
+        return RealSenseSource(serial, width, height, fps)
+    path = Path(text)
+    if path.is_dir():
+        return FolderSource(path)
+    suffix = path.suffix.lower()
+    if suffix == ".bag":
+        return BagSource(path)
+    if suffix == ".db3":
+        return Db3Source(path)
+    if not path.exists():
+        raise SourceError(f"{path}: not found (expected a recording folder, a .bag, a .db3 or "
+                          "realsense[:SERIAL])")
+    raise SourceError(f"{path}: unknown source (expected a recording folder, a .bag, a .db3 or "
+                      "realsense[:SERIAL])")
+
+
+def write_db3(path, frames, fps=30):
+    """Record frames into a RealSense .db3 through pyrealsense2's software device and recorder.
+
+    What a D435 would have recorded: a z16 depth stream and an rgb8 colour stream of the same
+    size and intrinsics (colour already aligned to depth). Used to make test files that the
+    real SDK plays back.
+
+    Parameters
+    ----------
+    path : str or Path, ending in .db3
+    frames : iterable of Frame
+    fps : int
+    """
+    import time
+
+    rs = _pyrealsense()
+    frames = iter(frames)
+    first = next(frames)
+    h, w = first.depth.shape
+    K = first.intrinsic
+    intrinsics = rs.intrinsics()
+    intrinsics.width, intrinsics.height = w, h
+    intrinsics.fx, intrinsics.fy, intrinsics.ppx, intrinsics.ppy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    intrinsics.model, intrinsics.coeffs = rs.distortion.none, [0.0] * 5
+    device = rs.software_device()
+    sensors, profiles = [], []
+    for uid, (name, kind, fmt, bpp) in enumerate([("Depth", rs.stream.depth, rs.format.z16, 2),
+                                                   ("Color", rs.stream.color, rs.format.rgb8, 3)]):
+        stream = rs.video_stream()
+        stream.type, stream.index, stream.uid = kind, 0, uid
+        stream.width, stream.height, stream.fps, stream.bpp, stream.fmt = w, h, fps, bpp, fmt
+        stream.intrinsics = intrinsics
+        sensor = device.add_sensor(name)
+        profiles.append(sensor.add_video_stream(stream))
+        sensors.append(sensor)
+    units = 1.0 / first.depth_scale
+    sensors[0].add_read_only_option(rs.option.depth_units, units)
+    recorder = rs.recorder(str(path), device)
+    for sensor, profile in zip(sensors, profiles):
+        sensor.open(profile)
+        sensor.start(lambda f: None)
+    keep = []  # the SDK reads the pixels after on_video_frame returns
+    for frame in [first, *frames]:
+        images = (np.ascontiguousarray(frame.depth, np.uint16), np.ascontiguousarray(frame.color))
+        for sensor, profile, image, bpp in zip(sensors, profiles, images, (2, 3)):
+            out = rs.software_video_frame()
+            out.pixels, out.stride, out.bpp = image, w * bpp, bpp
+            out.timestamp = frame.timestamp * 1000.0
+            out.domain = rs.timestamp_domain.hardware_clock
+            out.frame_number = frame.index
+            out.profile = profile.as_video_stream_profile()
+            if bpp == 2:
+                out.depth_units = units
+            sensor.on_video_frame(out)
+            keep.append(image)
+        time.sleep(0.002)
+    time.sleep(0.1)
+    for sensor in sensors:
+        sensor.stop()
+        sensor.close()
+    del recorder

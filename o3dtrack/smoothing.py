@@ -1,0 +1,203 @@
+"""Kalman smoothing of the angle estimates (pykalman), with parameters fitted by EM.
+
+The state is the three angles and their rates (constant-velocity model, one frame interval per
+step); the estimates are noisy observations of the angles. EM fits the process and observation
+noise on a model's predictions over its training run; the result is stored with the model
+(``kalman.json``). Recordings are smoothed offline (forward filter and backward pass); live
+streams are filtered online, one update per frame with no look-ahead. Frames without an estimate
+(misses) are steps with no observation.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+from o3dtrack.errors import O3dTrackError
+
+
+class SmootherError(O3dTrackError, ValueError):
+    """A smoother is unfitted or its file is unreadable."""
+
+
+class KalmanSmoother:
+    """Constant-velocity Kalman model of the three angles, fitted by EM.
+
+    Parameters
+    ----------
+    dt : float, seconds
+        The frame interval of one step.
+    n_iter : int
+        EM iterations.
+
+    Attributes
+    ----------
+    transition_covariance_ : ndarray, shape (6, 6)
+    observation_covariance_ : ndarray, shape (3, 3)
+    """
+
+    def __init__(self, *, dt=1 / 6, n_iter=10):
+        self.dt = dt
+        self.n_iter = n_iter
+
+    def _matrices(self, dt=None):
+        F = np.eye(6)
+        F[:3, 3:] = (self.dt if dt is None else dt) * np.eye(3)
+        H = np.hstack([np.eye(3), np.zeros((3, 3))])
+        return F, H
+
+    def _step(self, dt):
+        """Transition matrix and process noise of a step of ``dt`` seconds.
+
+        EM fits the noise of one training frame interval; a longer step (a dropped frame, a slower
+        camera) gets proportionally more, so the estimates are trusted more after a gap.
+        """
+        dt = self.dt if dt is None or not np.isfinite(dt) or dt <= 0 else float(dt)
+        return self._matrices(dt)[0], self.transition_covariance_ * (dt / self.dt)
+
+    def _filter(self, first, timestamps=None):
+        from pykalman import KalmanFilter
+
+        if not hasattr(self, "observation_covariance_"):
+            raise SmootherError("this smoother is not fitted yet: call fit() or from_dict()")
+        F, H = self._matrices()
+        Q = self.transition_covariance_
+        if timestamps is not None and len(timestamps) > 1:
+            steps = [self._step(dt) for dt in np.diff(np.asarray(timestamps, dtype=float))]
+            F, Q = np.array([f for f, _ in steps]), np.array([q for _, q in steps])
+        return KalmanFilter(transition_matrices=F, observation_matrices=H,
+                            transition_covariance=Q,
+                            observation_covariance=self.observation_covariance_,
+                            initial_state_mean=np.concatenate([first, np.zeros(3)]),
+                            initial_state_covariance=np.diag([1e-2] * 3 + [1.0] * 3))
+
+    def fit(self, angles):
+        """Fit the noise covariances by EM on a run of estimates (n, 3), radians, NaN for misses."""
+        from pykalman import KalmanFilter
+
+        obs = _masked(angles)
+        if obs.count(axis=0).min() < 10:
+            raise SmootherError("need at least 10 estimates to fit the smoother")
+        F, H = self._matrices()
+        first = np.ma.median(obs, axis=0).filled(0.0)
+        kf = KalmanFilter(transition_matrices=F, observation_matrices=H,
+                          transition_covariance=np.diag([1e-6] * 3 + [1e-4] * 3),
+                          observation_covariance=1e-4 * np.eye(3),
+                          initial_state_mean=np.concatenate([first, np.zeros(3)]),
+                          initial_state_covariance=np.diag([1e-2] * 3 + [1.0] * 3),
+                          em_vars=["transition_covariance", "observation_covariance"])
+        kf = kf.em(obs, n_iter=self.n_iter)
+        self.transition_covariance_ = np.asarray(kf.transition_covariance)
+        self.observation_covariance_ = np.asarray(kf.observation_covariance)
+        return self
+
+    def smooth(self, angles, timestamps=None):
+        """Offline: smoothed angles (n, 3) of a whole run of estimates (n, 3), NaN for misses.
+
+        ``timestamps`` (n,) seconds: the frame times; by default one ``dt`` apart.
+        """
+        obs = _masked(angles)
+        if obs.count() == 0:
+            return np.full(obs.shape, np.nan)
+        means, _ = self._filter(_first(obs), timestamps).smooth(obs)
+        return means[:, :3]
+
+    def filter(self, angles, timestamps=None):
+        """Causal: the online filter's output for each frame of a run (n, 3)."""
+        online = self.online()
+        stamps = [None] * len(angles) if timestamps is None else timestamps
+        return np.array([online.update(a, t) for a, t in zip(np.asarray(angles, dtype=float), stamps)])
+
+    def online(self):
+        """An :class:`OnlineFilter` that takes one estimate per frame."""
+        return OnlineFilter(self)
+
+    def to_dict(self):
+        return {"kind": "kalman_constant_velocity", "dt_s": self.dt, "n_iter": self.n_iter,
+                "transition_covariance": self.transition_covariance_.tolist(),
+                "observation_covariance": self.observation_covariance_.tolist()}
+
+    @classmethod
+    def from_dict(cls, data):
+        try:
+            model = cls(dt=float(data["dt_s"]), n_iter=int(data["n_iter"]))
+            model.transition_covariance_ = np.asarray(data["transition_covariance"], dtype=float)
+            model.observation_covariance_ = np.asarray(data["observation_covariance"], dtype=float)
+        except (KeyError, TypeError, ValueError) as exc:
+            raise SmootherError(f"malformed smoother parameters ({exc})") from None
+        if model.transition_covariance_.shape != (6, 6) or model.observation_covariance_.shape != (3, 3):
+            raise SmootherError("malformed smoother parameters (covariance shapes)")
+        return model
+
+    def save(self, path):
+        with open(path, "w") as f:
+            json.dump(self.to_dict(), f, indent=2)
+
+    @classmethod
+    def load(cls, path):
+        try:
+            with open(path) as f:
+                return cls.from_dict(json.load(f))
+        except (OSError, ValueError) as exc:
+            raise SmootherError(f"{path}: cannot read smoother ({exc})") from None
+
+
+class OnlineFilter:
+    """One Kalman update per frame; ``update(None)`` or NaN angles for a frame without estimate.
+
+    The same model as the offline smoother, written out in numpy (a predict and an update step)
+    so that a frame costs microseconds, not pykalman's per-call overhead.
+    """
+
+    def __init__(self, smoother):
+        if not hasattr(smoother, "observation_covariance_"):
+            raise SmootherError("this smoother is not fitted yet: call fit() or from_dict()")
+        self.smoother = smoother
+        self._H = smoother._matrices()[1]
+        self._R = smoother.observation_covariance_
+        self._mean = self._cov = self._time = None
+
+    def update(self, angles, timestamp=None):
+        """Filtered angles (3,) after this frame's estimate (3,) radians, or NaN before the first.
+
+        ``timestamp`` (seconds): the frame's time; by default one ``dt`` after the last.
+        """
+        dt = None
+        if timestamp is not None:
+            dt = None if self._time is None else timestamp - self._time
+            self._time = timestamp
+        angles = None if angles is None else np.asarray(angles, dtype=float)
+        missing = angles is None or not np.isfinite(angles).all()
+        if self._mean is None:
+            if missing:
+                return np.full(3, np.nan)
+            self._mean = np.concatenate([angles, np.zeros(3)])
+            self._cov = np.diag([1e-2] * 3 + [1.0] * 3)
+            self._update(angles)
+            return self._mean[:3].copy()
+        F, Q = self.smoother._step(dt)
+        self._mean = F @ self._mean
+        self._cov = F @ self._cov @ F.T + Q
+        if not missing:
+            self._update(angles)
+        return self._mean[:3].copy()
+
+    def _update(self, angles):
+        H = self._H
+        S = H @ self._cov @ H.T + self._R
+        K = np.linalg.solve(S, H @ self._cov).T
+        self._mean = self._mean + K @ (angles - H @ self._mean)
+        self._cov = self._cov - K @ H @ self._cov
+
+
+def _masked(angles):
+    angles = np.asarray(angles, dtype=float)
+    if angles.ndim != 2 or angles.shape[1] != 3:
+        raise ValueError(f"Expected angles of shape (n, 3), got {angles.shape}")
+    return np.ma.masked_invalid(angles)
+
+
+def _first(obs):
+    first = np.flatnonzero(~np.ma.getmaskarray(obs).any(axis=1))
+    return obs[first[0]].filled(0.0) if len(first) else np.zeros(3)

@@ -1,0 +1,81 @@
+"""Voxels, the heading the network is turned to, and a small network that learns a short run."""
+
+import json
+
+import numpy as np
+import pytest
+
+from o3dtrack.cloud import arm_cloud
+from o3dtrack.cnn.voxels import VoxelGrid, heading_of_cloud, rotate_about_z
+from o3dtrack.io import Recording
+
+
+def _skeleton_cloud(arm, angles, rng, n=600, noise=0.003):
+    """Points along the moving links (and a blob for the base), like an arm cloud."""
+    nodes = arm.nodes_from_angles(angles)
+    edge = rng.integers(1, 4, n)
+    t = rng.random(n)[:, None]
+    points = nodes[edge] + t * (nodes[edge + 1] - nodes[edge])
+    base = rng.normal(0, 0.03, (100, 3)) * [1, 1, 0.5] + [0, 0, 0.05]
+    return np.concatenate([points + rng.normal(0, noise, points.shape), base])
+
+
+def test_voxels_are_unique_and_hold_their_points(arm, rng):
+    grid = VoxelGrid.for_arm(arm)
+    points = rng.uniform(-0.3, 0.3, (2000, 3)) * [1, 1, 0.5] + [0, 0, 0.15]
+    points = np.concatenate([points, points[:100] + 1e-5])  # some land in the same voxel
+    ijk = grid.voxels_from_cloud(np.concatenate([points, [[5.0, 0, 0]]]))  # one far outside
+    assert len(np.unique(ijk, axis=0)) == len(ijk) <= len(points)
+    assert (ijk >= 0).all() and (ijk < grid.size).all()
+    # every point lies within its voxel: the nearest voxel centre is at most half a diagonal away
+    from scipy.spatial import cKDTree
+
+    d, _ = cKDTree(grid.centres(ijk)).query(points)
+    assert d.max() <= np.sqrt(3) / 2 * grid.voxel + 1e-12
+
+
+@pytest.mark.parametrize("b_deg", [25.0, 60.0, 90.0, 135.0, 172.0])
+def test_heading_of_cloud_follows_the_base_angle(arm, rng, b_deg):
+    for l_deg, r_deg in [(60.0, 30.0), (120.0, 30.0), (90.0, 0.0)]:
+        angles = np.radians([b_deg, l_deg, r_deg])
+        heading = heading_of_cloud(_skeleton_cloud(arm, angles, rng), 1.5 * arm.link_radii[0])
+        assert abs(np.degrees(heading) - b_deg) < 2.0
+    turned = rotate_about_z(_skeleton_cloud(arm, angles, rng), np.radians(-10))
+    assert abs(np.degrees(heading_of_cloud(turned, 0.07)) - (b_deg - 10)) < 2.0
+
+
+def test_a_small_network_learns_a_short_run(rig_runs, arm, tmp_path):
+    torch = pytest.importorskip("torch")
+    pytest.importorskip("safetensors")
+    from o3dtrack.cnn.train import (CnnModelError, TrainConfig, load_cnn_model, predict_angles,
+                                    save_cnn_model, train_cnn)
+
+    clouds, truth = [], []
+    for camera in ("left", "right"):
+        rec = Recording(rig_runs / "train" / camera)
+        angles, inside = rec.state_at()
+        for frame in rec:
+            if inside[frame.index]:
+                clouds.append(arm_cloud(frame, frame.mask == 255, rec.cam2robot))
+                truth.append(np.radians(angles[frame.index]))
+    truth = np.array(truth)
+    config = TrainConfig(epochs=12, batch_size=8, lr=3e-3, channels=(8, 16, 16, 32, 16), block=10,
+                         patience=12)
+    torch.set_num_threads(2)
+    result = train_cnn(clouds, truth, arm, config=config)
+    predicted = predict_angles(result.net, result.coder, clouds)
+    mae = np.degrees(np.abs(predicted - truth).mean(axis=0))
+    guess = np.degrees(np.abs(truth - truth.mean(axis=0)).mean(axis=0))  # always the mean state
+    # loose: a network that learnt nothing stays near the constant guess (15-30 deg here)
+    assert (mae < 0.5 * guess).all(), (mae, guess)
+    assert 1 <= result.best_epoch <= len(result.history)
+
+    save_cnn_model(tmp_path / "cnn", result, config, {"frames": len(clouds)})
+    net, coder, manifest = load_cnn_model(tmp_path / "cnn")
+    assert manifest["kind"] == "cnn" and manifest["history"]
+    np.testing.assert_allclose(predict_angles(net, coder, clouds[:5]), predicted[:5], atol=1e-4)  # float32
+    # weights of another network shape are refused, with the model named
+    manifest["network"]["channels"] = [8, 16, 16, 32, 24]
+    (tmp_path / "cnn" / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(CnnModelError, match="do not match"):
+        load_cnn_model(tmp_path / "cnn")

@@ -1,0 +1,117 @@
+"""The sparse layers against torch's dense Conv3d / MaxPool3d on the same input: forward and gradients."""
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+from o3dtrack.cnn.sparse import (SparseConv3d, SparseMaxPool3d, SparseTensor,  # noqa: E402
+                                 SubMConv3d)
+
+SHAPE = (12, 8, 16)  # multiples of 4, so the dense stride-2 layers cover every voxel
+
+
+def _random_sparse(rng, batch=2, n=60, channels=3):
+    coords = []
+    for b in range(batch):
+        flat = rng.choice(np.prod(SHAPE), n, replace=False)
+        xyz = np.stack(np.unravel_index(flat, SHAPE), axis=1)
+        coords.append(np.concatenate([np.full((n, 1), b), xyz], axis=1))
+    coords = torch.from_numpy(np.concatenate(coords)).long()
+    features = torch.from_numpy(rng.normal(size=(len(coords), channels))).requires_grad_()
+    return SparseTensor(features, coords, batch)
+
+
+def _dense_input(x):
+    """The dense tensor of x, differentiable back to x.features."""
+    return x.dense(SHAPE)
+
+
+def _at(dense, coords):
+    """Features (n, C) of a dense (B, C, X, Y, Z) tensor at voxel coordinates (n, 4)."""
+    b, i, j, k = coords.unbind(1)
+    return dense.permute(0, 2, 3, 4, 1)[b, i, j, k]
+
+
+def _compare(sparse_out, dense_out, x):
+    expected = _at(dense_out, sparse_out.coords)
+    assert torch.allclose(sparse_out.features, expected, atol=1e-5)
+    # gradients of the same scalar function of the active outputs
+    g = torch.from_numpy(np.random.default_rng(1).normal(size=tuple(expected.shape)))
+    (grad_sparse,) = torch.autograd.grad((sparse_out.features * g).sum(), x.features, retain_graph=True)
+    (grad_dense,) = torch.autograd.grad((expected * g).sum(), x.features)
+    assert torch.allclose(grad_sparse, grad_dense, atol=1e-5)
+    return grad_sparse
+
+
+def test_submanifold_conv_matches_dense_conv3d_at_active_voxels():
+    rng = np.random.default_rng(0)
+    x = _random_sparse(rng)
+    conv = SubMConv3d(3, 4).double()
+    dense = torch.nn.Conv3d(3, 4, 3, padding=1).double()
+    with torch.no_grad():
+        dense.weight.copy_(conv.weight.permute(0, 4, 1, 2, 3))
+        conv.bias.copy_(torch.arange(4.0))
+        dense.bias.copy_(conv.bias)
+    y = conv(x)
+    assert torch.equal(y.coords, x.coords)
+    _compare(y, dense(_dense_input(x)), x)
+    (gw_sparse,) = torch.autograd.grad(conv(x).features.sum(), conv.weight)
+    (gw_dense,) = torch.autograd.grad(_at(dense(_dense_input(x)), x.coords).sum(), dense.weight)
+    assert torch.allclose(gw_sparse.permute(0, 4, 1, 2, 3), gw_dense, atol=1e-5)
+
+
+@pytest.mark.parametrize("k", [2, 4])
+def test_strided_conv_matches_dense_conv3d(k):
+    rng = np.random.default_rng(2)
+    x = _random_sparse(rng, n=150)
+    conv = SparseConv3d(3, 5, kernel_size=k).double()
+    dense = torch.nn.Conv3d(3, 5, k, stride=k).double()
+    with torch.no_grad():
+        dense.weight.copy_(conv.weight.permute(0, 4, 1, 2, 3))
+        dense.bias.copy_(conv.bias)
+    y = conv(x)
+    # the active outputs are exactly the coarse voxels that hold an active input
+    coarse = torch.unique(torch.cat([x.coords[:, :1], x.coords[:, 1:] // k], 1), dim=0)
+    assert torch.equal(y.coords, coarse)
+    _compare(y, dense(_dense_input(x)), x)
+    (gw_sparse,) = torch.autograd.grad(conv(x).features.sum(), conv.weight)
+    (gw_dense,) = torch.autograd.grad(_at(dense(_dense_input(x)), y.coords).sum(), dense.weight)
+    assert torch.allclose(gw_sparse.permute(0, 4, 1, 2, 3), gw_dense, atol=1e-5)
+
+
+def test_max_pool_matches_dense_max_pool_over_active_voxels():
+    rng = np.random.default_rng(3)
+    x = _random_sparse(rng)
+    y = SparseMaxPool3d()(x)
+    # inactive voxels must not win the maximum: fill them with -inf in the dense input
+    active = x.replace(torch.ones_like(x.features)).dense(SHAPE) > 0
+    dense_in = torch.where(active, x.dense(SHAPE), torch.tensor(-torch.inf, dtype=torch.float64))
+    pooled = torch.nn.functional.max_pool3d(dense_in, 2, 2)
+    _compare(y, pooled, x)
+
+
+def test_hashed_and_windowed_neighbour_tables_agree():
+    from o3dtrack.cnn import sparse
+
+    x = _random_sparse(np.random.default_rng(4), batch=3, n=200)
+    windowed = sparse._submanifold_rulebook(x)
+    assert torch.equal(windowed, sparse._hashed_neighbours(x))
+    # the centre offset of every voxel is the voxel itself
+    assert torch.equal(windowed[:, 13], torch.arange(len(x.coords)))
+
+
+def test_a_sample_gives_the_same_output_in_any_batch():
+    """Each sample's voxels are keyed with its batch index: large batches must not mix them."""
+    rng = np.random.default_rng(5)
+    x = _random_sparse(rng, batch=40, n=80)
+    layers = torch.nn.Sequential(SparseConv3d(3, 4, kernel_size=4), SubMConv3d(4, 4),
+                                 SparseMaxPool3d()).double()
+    together = layers(x)
+    for b in (0, 17, 39):
+        pick = x.coords[:, 0] == b
+        coords = x.coords[pick].clone()
+        coords[:, 0] = 0
+        alone = layers(SparseTensor(x.features[pick], coords, 1))
+        mine = together.coords[:, 0] == b
+        assert torch.equal(together.coords[mine][:, 1:], alone.coords[:, 1:])
+        assert torch.allclose(together.features[mine], alone.features, atol=1e-12)

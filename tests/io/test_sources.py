@@ -1,0 +1,95 @@
+"""Frame sources: a .db3 written and played back through the real RealSense SDK, bad inputs."""
+
+import json
+
+import numpy as np
+import pytest
+
+from conftest import run_cli
+from o3dtrack.io import Recording
+from o3dtrack.io.sources import BadFrame, FolderSource, SourceError, open_source
+
+pytest.importorskip("pyrealsense2")
+
+
+@pytest.fixture(scope="module")
+def db3(rig_runs, tmp_path_factory):
+    from o3dtrack.io.sources import write_db3
+
+    path = tmp_path_factory.mktemp("db3") / "test-left.db3"
+    write_db3(path, Recording(rig_runs / "test" / "left"))
+    return path
+
+
+def test_db3_plays_back_the_frames_recorded(rig_runs, db3):
+    rec = Recording(rig_runs / "test" / "left")
+    with open_source(db3) as source:
+        frames = list(source)
+        assert source.ended is None
+    assert len(frames) == len(rec)
+    for frame in frames:
+        truth = rec.frame(frame.index)
+        np.testing.assert_array_equal(frame.depth, truth.depth)
+        np.testing.assert_array_equal(frame.color, truth.color)
+        np.testing.assert_allclose(frame.intrinsic, rec.intrinsic_matrix, atol=1e-4)
+        assert frame.depth_scale == rec.depth_scale
+        assert abs(frame.timestamp - truth.timestamp) < 1e-6
+
+
+def test_tracking_a_db3_gives_the_rows_of_its_folder(rig_runs, left_model, db3, tmp_path):
+    calib, model = left_model
+    for name, source in (("folder", rig_runs / "test" / "left"), ("db3", db3)):
+        _, out, _ = run_cli("track", source, "--calib", calib, "--model", model, "--smooth", "none",
+                            "-o", tmp_path / f"{name}.csv", "--json-lines")
+    folder = (tmp_path / "folder.csv").read_text().splitlines()
+    played = (tmp_path / "db3.csv").read_text().splitlines()
+    assert len(played) == len(folder) == 13
+    # same frames, same estimates (the angle, position, status and residual columns)
+    assert [r.split(",")[2:] for r in played] == [r.split(",")[2:] for r in folder]
+    rows = [json.loads(line) for line in out.splitlines()]
+    assert len(rows) == 12 and rows[0]["status"] in ("ok", "no_arm")
+    truth, _ = Recording(rig_runs / "test" / "left").state_at()
+    ok = [r for r in rows if r["status"] == "ok"]
+    errors = [abs(r["alpha0_deg"] - truth[r["frame"], 0]) for r in ok]
+    assert len(ok) >= 10 and np.median(errors) < 5.0
+
+
+def test_a_truncated_db3_keeps_the_rows_before_the_cut(left_model, db3, tmp_path):
+    calib, model = left_model
+    cut = tmp_path / "cut.db3"
+    data = db3.read_bytes()
+    cut.write_bytes(data[: len(data) // 2])
+    code, _, err = run_cli("track", cut, "--calib", calib, "--model", model, "-o",
+                           tmp_path / "cut.csv", check=False)
+    if code == 0:  # the SDK read part of it: the rows read are there, the end is reported
+        rows = (tmp_path / "cut.csv").read_text().splitlines()
+        assert 1 <= len(rows) <= 13
+    else:  # or the SDK refused the file at once: one line saying so
+        assert err.strip().startswith("o3dtrack: error:") and len(err.strip().splitlines()) == 1
+
+
+def test_bad_sources_give_one_line(tmp_path, left_model):
+    calib, model = left_model
+    junk = tmp_path / "junk.bag"
+    junk.write_bytes(b"not a bag")
+    for source, message in ((junk, "not a readable RealSense .bag"),
+                            (tmp_path / "missing", "not found"),
+                            ("realsense:12345", "RealSense camera")):
+        code, _, err = run_cli("track", source, "--calib", calib, "--model", model, "-o",
+                               tmp_path / "o.csv", check=False)
+        assert code == 1 and message in err and len(err.strip().splitlines()) == 1, err
+    with pytest.raises(SourceError, match="unknown source"):
+        (tmp_path / "x.txt").write_text("x")
+        open_source(tmp_path / "x.txt")
+
+
+def test_an_unreadable_frame_is_a_status_not_the_end(rig_runs, tmp_path):
+    import shutil
+
+    copy = tmp_path / "rec"
+    shutil.copytree(rig_runs / "test" / "left", copy)
+    (copy / "depth" / "00003.png").write_bytes(b"broken")
+    items = list(FolderSource(copy))
+    assert len(items) == 12
+    assert isinstance(items[3], BadFrame) and "unreadable" in items[3].reason
+    assert not any(isinstance(i, BadFrame) for i in items[:3] + items[4:])

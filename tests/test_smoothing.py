@@ -1,0 +1,50 @@
+import numpy as np
+import pytest
+
+from o3dtrack.smoothing import KalmanSmoother, SmootherError
+
+
+def _run(rng, n=900, noise=0.01):
+    t = np.arange(n) / 6.0
+    truth = np.stack([1.5 + 0.6 * np.sin(0.2 * t), 0.9 + 0.3 * np.sin(0.13 * t + 1),
+                      0.5 + 0.2 * np.cos(0.17 * t)], axis=1)
+    measured = truth + rng.normal(0, noise, truth.shape)
+    measured[::40] = np.nan  # misses
+    return truth, measured
+
+
+def test_em_learns_the_noise_and_smoothing_beats_the_raw_estimates(rng):
+    truth, measured = _run(rng)
+    model = KalmanSmoother(dt=1 / 6).fit(measured)
+    # the observation noise EM finds is the noise put in (0.01 rad per angle)
+    np.testing.assert_allclose(np.sqrt(np.diag(model.observation_covariance_)), 0.01, rtol=0.25)
+    raw = np.nanmean(np.abs(measured - truth))
+    offline = np.abs(model.smooth(measured) - truth).mean()
+    online = np.abs(model.filter(measured)[20:] - truth[20:]).mean()
+    assert offline < 0.5 * raw and online < 0.8 * raw and offline < online
+    # misses get an estimate too (interpolated offline)
+    assert np.isfinite(model.smooth(measured)).all()
+
+
+def test_online_filter_never_looks_ahead(rng):
+    truth, measured = _run(rng, n=200)
+    model = KalmanSmoother(dt=1 / 6).fit(measured)
+    changed = measured.copy()
+    changed[150:] += 0.5
+    np.testing.assert_array_equal(model.filter(measured)[:150], model.filter(changed)[:150])
+    assert not np.allclose(model.smooth(measured)[140:150], model.smooth(changed)[140:150])
+
+
+def test_round_trip_and_errors(rng, tmp_path):
+    _, measured = _run(rng, n=200)
+    model = KalmanSmoother(dt=1 / 6).fit(measured)
+    model.save(tmp_path / "k.json")
+    loaded = KalmanSmoother.load(tmp_path / "k.json")
+    np.testing.assert_allclose(loaded.smooth(measured), model.smooth(measured))
+    with pytest.raises(SmootherError, match="not fitted"):
+        KalmanSmoother().smooth(measured)
+    with pytest.raises(SmootherError, match="at least 10"):
+        KalmanSmoother().fit(np.full((30, 3), np.nan))
+    (tmp_path / "bad.json").write_text("{}")
+    with pytest.raises(SmootherError, match="cannot read smoother|malformed"):
+        KalmanSmoother.load(tmp_path / "bad.json")
