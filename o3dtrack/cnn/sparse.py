@@ -155,16 +155,44 @@ def _downsample_rulebook(x, k):
     return x.cache[name]
 
 
+def _offsets_of_inputs(x, k):
+    """Each fine voxel's cell in its k x k x k footprint (x slowest), as in the weights."""
+    corner = torch.remainder(x.coords[:, 1:], k)
+    return (corner[:, 0] * k + corner[:, 1]) * k + corner[:, 2]
+
+
 def _gather_matmul(features, weight, table):
     """Convolution through a neighbour table: out[o] = sum_k features[table[o, k]] @ weight[k].
 
-    ``weight`` is (K, C_in, C_out); a table entry equal to len(features) reads a zero row. The
-    gather builds an (m, K * C_in) matrix, one matmul applies every offset's weights at once, and
-    autograd scatters the gradient back through the gather.
+    ``weight`` is (K, C_in, C_out); a table entry equal to len(features) means no voxel there.
+    Two exact ways, picked by how full the table is: a full table gathers an (m, K * C_in)
+    matrix and applies every offset's weights in one matmul; a sparse one (a surface seen by one
+    camera fills a few of the 27 offsets) gathers, multiplies and scatter-adds offset by offset,
+    only the pairs that exist. Autograd differentiates either as written.
     """
-    padded = torch.cat([features, features.new_zeros((1, features.shape[1]))])
-    columns = padded.index_select(0, table.reshape(-1)).reshape(len(table), -1)
-    return columns @ weight.reshape(-1, weight.shape[2])
+    n, m, k = len(features), table.shape[0], table.shape[1]
+    present = table < n
+    if present.sum() > 0.3 * table.numel():
+        padded = torch.cat([features, features.new_zeros((1, features.shape[1]))])
+        columns = padded.index_select(0, table.reshape(-1)).reshape(m, -1)
+        return columns @ weight.reshape(-1, weight.shape[2])
+    out = features.new_zeros((m, weight.shape[2]))
+    for offset in range(k):
+        rows = torch.nonzero(present[:, offset]).squeeze(1)
+        if rows.numel():
+            inputs = features.index_select(0, table.index_select(0, rows)[:, offset])
+            out = out.index_add(0, rows, inputs @ weight[offset])
+    return out
+
+
+def _scatter_matmul(features, weight, out_of_in, offset_of_in, n_out):
+    """A strided convolution input by input: out[o] += features[i] @ weight[offset of i].
+
+    Each fine voxel feeds exactly one coarse voxel, so this is one batched product and one
+    scatter-add; it suits a first layer with few channels and many kernel offsets.
+    """
+    per_input = torch.bmm(features[:, None, :], weight.index_select(0, offset_of_in))[:, 0]
+    return features.new_zeros((n_out, weight.shape[2])).index_add(0, out_of_in, per_input)
 
 
 class _SparseConv(nn.Module):
@@ -180,8 +208,18 @@ class _SparseConv(nn.Module):
         nn.init.uniform_(self.weight, -math.sqrt(6.0) * bound, math.sqrt(6.0) * bound)
 
     def _matrices(self):
-        """(K, C_in, C_out) weight matrices in the kernel's offset order (x slowest, z fastest)."""
-        return self.weight.permute(1, 2, 3, 4, 0).reshape(-1, self.in_channels, self.out_channels)
+        """(K, C_in, C_out) weight matrices in the kernel's offset order (x slowest, z fastest).
+
+        Without autograd (inference), the rearranged copy is kept until the weights change.
+        """
+        if torch.is_grad_enabled():
+            return self.weight.permute(1, 2, 3, 4, 0).reshape(-1, self.in_channels, self.out_channels)
+        key = (self.weight._version, self.weight.data_ptr())
+        if getattr(self, "_cached_key", None) != key:
+            self._cached = self.weight.detach().permute(1, 2, 3, 4, 0).reshape(
+                -1, self.in_channels, self.out_channels).contiguous()
+            self._cached_key = key
+        return self._cached
 
     def extra_repr(self):
         return f"{self.in_channels}, {self.out_channels}, kernel_size={self.kernel}"
@@ -207,8 +245,13 @@ class SparseConv3d(_SparseConv):
         super().__init__(in_channels, out_channels, bias)
 
     def forward(self, x):
-        out_coords, _, table = _downsample_rulebook(x, self.kernel)
-        out = _gather_matmul(x.features, self._matrices(), table)
+        out_coords, out_of_in, table = _downsample_rulebook(x, self.kernel)
+        if self.in_channels * self.out_channels <= 256:
+            offset_of_in = _offsets_of_inputs(x, self.kernel)
+            out = _scatter_matmul(x.features, self._matrices(), out_of_in, offset_of_in,
+                                  len(out_coords))
+        else:
+            out = _gather_matmul(x.features, self._matrices(), table)
         if self.bias is not None:
             out = out + self.bias
         return SparseTensor(out, out_coords, x.batch_size)

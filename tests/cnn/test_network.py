@@ -22,7 +22,7 @@ def _skeleton_cloud(arm, angles, rng, n=600, noise=0.003):
 
 def test_voxels_are_unique_and_hold_their_points(arm, rng):
     grid = VoxelGrid.for_arm(arm)
-    points = rng.uniform(-0.3, 0.3, (2000, 3)) * [1, 1, 0.5] + [0, 0, 0.15]
+    points = rng.uniform(grid.origin, grid.origin + grid.size * grid.voxel, (2000, 3))
     points = np.concatenate([points, points[:100] + 1e-5])  # some land in the same voxel
     ijk = grid.voxels_from_cloud(np.concatenate([points, [[5.0, 0, 0]]]))  # one far outside
     assert len(np.unique(ijk, axis=0)) == len(ijk) <= len(points)
@@ -79,3 +79,11 @@ def test_a_small_network_learns_a_short_run(rig_runs, arm, tmp_path):
     (tmp_path / "cnn" / "manifest.json").write_text(json.dumps(manifest))
     with pytest.raises(CnnModelError, match="do not match"):
         load_cnn_model(tmp_path / "cnn")
+
+
+def test_the_box_holds_the_arm_pointing_along_x(arm, rng):
+    grid = VoxelGrid.for_arm(arm)
+    high = grid.origin + grid.size * grid.voxel
+    for l_deg, r_deg in [(134.0, 30.0), (30.0, 0.0), (90.0, -4.0), (60.0, 110.0)]:
+        nodes = arm.nodes_from_angles(np.radians([90.0, l_deg, r_deg]))
+        assert (nodes >= grid.origin).all() and (nodes <= high).all(), (l_deg, r_deg)

@@ -43,9 +43,10 @@ def _compare(sparse_out, dense_out, x):
     return grad_sparse
 
 
-def test_submanifold_conv_matches_dense_conv3d_at_active_voxels():
+@pytest.mark.parametrize("n", [60, 1200])  # a sparse and a nearly full grid: both code paths
+def test_submanifold_conv_matches_dense_conv3d_at_active_voxels(n):
     rng = np.random.default_rng(0)
-    x = _random_sparse(rng)
+    x = _random_sparse(rng, n=n)
     conv = SubMConv3d(3, 4).double()
     dense = torch.nn.Conv3d(3, 4, 3, padding=1).double()
     with torch.no_grad():
@@ -60,12 +61,12 @@ def test_submanifold_conv_matches_dense_conv3d_at_active_voxels():
     assert torch.allclose(gw_sparse.permute(0, 4, 1, 2, 3), gw_dense, atol=1e-5)
 
 
-@pytest.mark.parametrize("k", [2, 4])
-def test_strided_conv_matches_dense_conv3d(k):
+@pytest.mark.parametrize("k, channels", [(2, 5), (4, 5), (2, 120)])  # scatter and gather paths
+def test_strided_conv_matches_dense_conv3d(k, channels):
     rng = np.random.default_rng(2)
     x = _random_sparse(rng, n=150)
-    conv = SparseConv3d(3, 5, kernel_size=k).double()
-    dense = torch.nn.Conv3d(3, 5, k, stride=k).double()
+    conv = SparseConv3d(3, channels, kernel_size=k).double()
+    dense = torch.nn.Conv3d(3, channels, k, stride=k).double()
     with torch.no_grad():
         dense.weight.copy_(conv.weight.permute(0, 4, 1, 2, 3))
         dense.bias.copy_(conv.bias)
