@@ -731,6 +731,55 @@ def _track_stream(src, tracker, arm, output, smoother, mode, json_lines, snapsho
 
 
 @cli.command()
+@click.argument("recording", type=click.Path(path_type=Path))
+@click.option("--calib", "calib_path", required=True, type=click.Path(dir_okay=False, path_type=Path))
+@click.option("--model", "model_path", type=click.Path(file_okay=False, path_type=Path),
+              help="Draw this model's estimate of the frame (graph or CNN).")
+@click.option("--logged", is_flag=True, help="Draw the robot log's state at the frame instead.")
+@click.option("--frame", "index", type=click.IntRange(min=0), default=0, show_default=True)
+@click.option("-o", "--output", required=True, type=click.Path(dir_okay=False, path_type=Path),
+              help="PNG to write.")
+@click.option("--size", default="800x600", show_default=True, help="Image size, WxH.")
+@click.option("--arm", "arm_path", type=click.Path(dir_okay=False, exists=True, path_type=Path))
+def snapshot(recording, calib_path, model_path, logged, index, output, size, arm_path):
+    """Render one frame headless: its arm cloud in the robot frame and the skeleton over it."""
+    import numpy as np
+
+    from o3dtrack.cloud import arm_cloud
+    from o3dtrack.io.recording import Recording
+    from o3dtrack.pipeline import load_tracker
+    from o3dtrack.render import SnapshotRenderer, skeleton_points
+    from o3dtrack.robot import ArmModel
+
+    arm = ArmModel.load(arm_path)
+    calib, background = _calibration_and_background(calib_path)
+    rec = Recording(recording)
+    if index >= len(rec):
+        raise click.BadParameter(f"{recording} has {len(rec)} frames", param_hint="--frame")
+    frame = rec.frame(index)
+    points = arm_cloud(frame, background.predict(frame), calib.cam2robot)
+    angles = None
+    if logged:
+        truth, inside = rec.state_at()
+        if not inside[index]:
+            raise click.ClickException(f"{recording}: no robot state at frame {index}")
+        angles = np.radians(truth[index])
+    elif model_path is not None:
+        result = load_tracker(model_path, arm, calib.cam2robot, background).estimate(points)
+        if result.status != "ok":
+            click.echo(f"o3dtrack: frame {index}: {result.status}; drawing the cloud only", err=True)
+        angles = result.angles
+    try:
+        width, height = (int(v) for v in size.lower().split("x"))
+    except ValueError:
+        raise click.BadParameter(f"expected WxH, got {size!r}", param_hint="--size") from None
+    with SnapshotRenderer(width, height) as renderer:
+        renderer.render(points, None if angles is None else skeleton_points(arm, angles), output)
+    click.echo(f"wrote {output} ({len(points)} points"
+               + ("" if angles is None else ", angles " + ", ".join(f"{a:.1f}" for a in np.degrees(angles)) + " deg") + ")")
+
+
+@cli.command()
 @click.argument("track_csv", type=click.Path(dir_okay=False, path_type=Path))
 @click.option("--truth", type=click.Path(path_type=Path),
               help="The recording tracked, with robot_state.csv, to plot against.")

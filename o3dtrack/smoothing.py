@@ -37,6 +37,9 @@ class KalmanSmoother:
     observation_covariance_ : ndarray, shape (3, 3)
     """
 
+    #: a step longer than this many frame intervals is a gap: the model starts afresh after it
+    GAP = 5.0
+
     def __init__(self, *, dt=1 / 6, n_iter=10):
         self.dt = dt
         self.n_iter = n_iter
@@ -95,13 +98,26 @@ class KalmanSmoother:
     def smooth(self, angles, timestamps=None):
         """Offline: smoothed angles (n, 3) of a whole run of estimates (n, 3), NaN for misses.
 
-        ``timestamps`` (n,) seconds: the frame times; by default one ``dt`` apart.
+        ``timestamps`` (n,) seconds: the frame times; by default one ``dt`` apart. A gap of more
+        than ``GAP`` frame intervals starts a new stretch (the rates before it say nothing about
+        the state after it), smoothed on its own.
         """
         obs = _masked(angles)
-        if obs.count() == 0:
-            return np.full(obs.shape, np.nan)
-        means, _ = self._filter(_first(obs), timestamps).smooth(obs)
-        return means[:, :3]
+        out = np.full(obs.shape, np.nan)
+        if timestamps is None:
+            bounds = [0, len(obs)]
+        else:
+            stamps = np.asarray(timestamps, dtype=float)
+            cut = np.flatnonzero(np.diff(stamps) > self.GAP * self.dt) + 1
+            bounds = [0, *cut.tolist(), len(obs)]
+        for a, b in zip(bounds[:-1], bounds[1:]):
+            part = obs[a:b]
+            if part.count() == 0:
+                continue
+            times = None if timestamps is None else stamps[a:b]
+            means, _ = self._filter(_first(part), times).smooth(part)
+            out[a:b] = means[:, :3]
+        return out
 
     def filter(self, angles, timestamps=None):
         """Causal: the online filter's output for each frame of a run (n, 3)."""
@@ -169,6 +185,8 @@ class OnlineFilter:
             self._time = timestamp
         angles = None if angles is None else np.asarray(angles, dtype=float)
         missing = angles is None or not np.isfinite(angles).all()
+        if dt is not None and dt > self.smoother.GAP * self.smoother.dt:
+            self._mean = None  # a gap: start afresh at the next estimate
         if self._mean is None:
             if missing:
                 return np.full(3, np.nan)

@@ -51,3 +51,17 @@ def test_plots_are_written(tmp_path, rng):
     for p in paths:
         image = cv2.imread(str(p))
         assert image is not None and image.shape[0] > 300 and image.std() > 10
+
+
+def test_snapshot_command_writes_the_frame(rig_runs, left_model, tmp_path):
+    from conftest import run_cli
+
+    calib, model = left_model
+    _, out, _ = run_cli("snapshot", rig_runs / "test" / "left", "--calib", calib, "--model", model,
+                        "--frame", 5, "-o", tmp_path / "s.png", "--size", "320x240")
+    import cv2
+
+    image = cv2.imread(str(tmp_path / "s.png"))
+    assert image.shape == (240, 320, 3) and "angles" in out
+    red = (image[..., 2] > 150) & (image[..., 1] < 90)  # BGR: the skeleton
+    assert red.sum() > 50

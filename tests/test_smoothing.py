@@ -48,3 +48,21 @@ def test_round_trip_and_errors(rng, tmp_path):
     (tmp_path / "bad.json").write_text("{}")
     with pytest.raises(SmootherError, match="cannot read smoother|malformed"):
         KalmanSmoother.load(tmp_path / "bad.json")
+
+
+def test_after_a_gap_in_the_frame_times_the_filter_starts_afresh(rng):
+    """After a 10 s gap the arm may be anywhere: with the frame times, the filter follows the new
+    estimates at once; assuming one frame interval, it lags behind them."""
+    truth, measured = _run(rng, n=400)
+    model = KalmanSmoother(dt=1 / 6).fit(measured)
+    stamps = np.arange(400) / 6.0
+    stamps[200:] += 10.0
+    jumped = measured.copy()
+    jumped[200:] += 0.4  # the arm moved during the gap
+    with_times = model.filter(jumped, stamps)
+    without = model.filter(jumped)
+    err = lambda out: np.nanmean(np.abs(out[200:205] - (truth[200:205] + 0.4)))  # noqa: E731
+    assert err(with_times) < 0.03 < err(without)
+    smoothed = model.smooth(jumped, stamps)
+    assert np.nanmean(np.abs(smoothed[195:205] - np.where(np.arange(195, 205)[:, None] >= 200,
+                                                          truth[195:205] + 0.4, truth[195:205]))) < 0.01
