@@ -12,7 +12,8 @@ from o3dtrack.errors import O3dTrackError
 
 
 def main():
-    """Entry point: every O3dTrackError becomes one line on stderr and exit status 1.
+    """Entry point: every O3dTrackError becomes one line on stderr and exit status 1 (any other
+    exception, a bug, one line and status 2; O3DTRACK_DEBUG=1 shows its traceback).
 
     Ctrl-C stops with status 130; what a command had written stays on disk (writers flush per frame).
     """
@@ -30,6 +31,14 @@ def main():
     except ImportError as exc:
         click.echo(f"o3dtrack: error: {_missing_dependency(exc)}", err=True)
         sys.exit(1)
+    except Exception as exc:  # a bug: one line, unless asked for the traceback
+        import os
+
+        if os.environ.get("O3DTRACK_DEBUG"):
+            raise
+        click.echo(f"o3dtrack: internal error: {type(exc).__name__}: {exc} (rerun with "
+                   "O3DTRACK_DEBUG=1 for the traceback, and please report it)", err=True)
+        sys.exit(2)
 
 
 _SYSTEM_LIBRARIES = {"libusb-1.0": "libusb-1.0-0", "libEGL": "libegl1 libegl-mesa0",

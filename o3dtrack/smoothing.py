@@ -69,8 +69,8 @@ class KalmanSmoother:
         if timestamps is not None and len(timestamps) > 1:
             steps = [self._step(dt) for dt in np.diff(np.asarray(timestamps, dtype=float))]
             F, Q = np.array([f for f, _ in steps]), np.array([q for _, q in steps])
-        return KalmanFilter(transition_matrices=F, observation_matrices=H,
-                            transition_covariance=Q,
+        return KalmanFilter(transition_matrices=F, observation_matrices=H, n_dim_state=6,
+                            n_dim_obs=3, transition_covariance=Q,
                             observation_covariance=self.observation_covariance_,
                             initial_state_mean=np.concatenate([first, np.zeros(3)]),
                             initial_state_covariance=np.diag([1e-2] * 3 + [1.0] * 3))
@@ -113,6 +113,9 @@ class KalmanSmoother:
         for a, b in zip(bounds[:-1], bounds[1:]):
             part = obs[a:b]
             if part.count() == 0:
+                continue
+            if b - a < 3:  # a stretch of one or two frames: nothing to smooth
+                out[a:b] = part.filled(np.nan)
                 continue
             times = None if timestamps is None else stamps[a:b]
             means, _ = self._filter(_first(part), times).smooth(part)

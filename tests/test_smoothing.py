@@ -66,3 +66,11 @@ def test_after_a_gap_in_the_frame_times_the_filter_starts_afresh(rng):
     smoothed = model.smooth(jumped, stamps)
     assert np.nanmean(np.abs(smoothed[195:205] - np.where(np.arange(195, 205)[:, None] >= 200,
                                                           truth[195:205] + 0.4, truth[195:205]))) < 0.01
+
+
+def test_stretches_of_one_or_two_frames_pass_through(rng):
+    _, measured = _run(rng, n=200)
+    model = KalmanSmoother(dt=1 / 6).fit(measured)
+    few = measured[1:4]
+    stamps = np.array([0.0, 10.0, 10.2])  # a lone frame, then a stretch of two
+    np.testing.assert_allclose(model.smooth(few, stamps), few)
