@@ -2,6 +2,6 @@
 
 from o3dtrack.errors import ConfigError, JointLimitError, O3dTrackError, RecordingError
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
 
 __all__ = ["ConfigError", "JointLimitError", "O3dTrackError", "RecordingError", "__version__"]

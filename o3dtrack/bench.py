@@ -11,6 +11,21 @@ from o3dtrack.cloud import arm_cloud
 from o3dtrack.io.recording import evenly_spaced
 
 
+def one_thread():
+    """Benchmarks time one thread, as the paper did: BLAS, OpenCV and torch pools set to one."""
+    import cv2
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(1)
+    cv2.setNumThreads(1)
+    try:
+        import torch
+
+        torch.set_num_threads(1)
+    except ImportError:
+        pass
+
+
 def _table(header, rows):
     widths = [max(len(str(r[i])) for r in [header] + rows) for i in range(len(header))]
     line = lambda r: "  ".join(str(v).ljust(w) if i == 0 else str(v).rjust(w)  # noqa: E731

@@ -440,26 +440,9 @@ class _Bars:
 
 
 def _one_thread():
-    """Benchmarks time one thread, as the paper did."""
-    import os
+    from o3dtrack.bench import one_thread
 
-    for name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-        os.environ[name] = "1"
-    try:
-        from threadpoolctl import threadpool_limits
-
-        threadpool_limits(1)
-    except ImportError:
-        pass
-    import cv2
-
-    cv2.setNumThreads(1)
-    try:
-        import torch
-
-        torch.set_num_threads(1)
-    except ImportError:
-        pass
+    one_thread()
 
 
 def _calibration_and_background(calib_path):

@@ -16,8 +16,10 @@ numpy lines over those arrays.
 from __future__ import annotations
 
 import json
+import warnings
 
 import numpy as np
+from sklearn.exceptions import ConvergenceWarning
 from sklearn.kernel_approximation import Nystroem
 from sklearn.linear_model import HuberRegressor, SGDRegressor
 from sklearn.neural_network import MLPRegressor
@@ -45,7 +47,9 @@ class _Correction:
         if len(X) != len(y):
             raise ValueError(f"Expected as many targets as inputs, got {len(y)} and {len(X)}")
         self.mean_, self.scale_ = X.mean(axis=0), X.std(axis=0) + 1e-9
-        self._fit_delta((X - self.mean_) / self.scale_, y - X)
+        with warnings.catch_warnings():  # an iteration cap reached is no reason to alarm the user
+            warnings.simplefilter("ignore", ConvergenceWarning)
+            self._fit_delta((X - self.mean_) / self.scale_, y - X)
         return self
 
     def predict(self, X):

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from o3dtrack.background import KMeansBackground
-from o3dtrack.bench import _table, stage_table
+from o3dtrack.bench import _table, one_thread, stage_table
 from o3dtrack.calibrate import calibrate_recordings, pose_error
 from o3dtrack.io.output import TrackWriter
 from o3dtrack.io.recording import Recording
@@ -251,6 +251,7 @@ class Demo:
             for i in range(0, len(clouds), max(len(clouds) // 8, 1)):
                 skeleton = skeleton_points(self.arm, np.radians(angles[i])) if ok[i] else None
                 renderer.render(clouds[i], skeleton, self.out / "snapshots" / f"graph-left-{i:05d}.png")
+        one_thread()  # the paper's Table 4 is one thread; everything after this step is light
         self.table4 = stage_table(rec, {"graph": (self.graph["left"], self.graph["left"].smoother),
                                         "cnn": (self.cnn["left"], self.cnn_smoother)},
                                   frames=100 if self.quick else 300)
