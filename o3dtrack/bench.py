@@ -204,3 +204,86 @@ def stage_table(recording, trackers, *, frames=200):
     rows.append(["FPS", *(f"{1000 / totals[m]:.1f}" for m in names)])
     return (_table(["stage (ms per frame, one thread)", *names], rows)
             + f"\n\n{n} frames of {recording.path}")
+
+
+def _dense_twin(net, grid_shape):
+    """A dense torch.nn.Conv3d network of the same widths as ``net`` (an ArmNet), for a grid at
+    4 mm: the same levels (4, 8, 16, 32, 64 mm) with dense layers. Untrained: it is timed only."""
+    import torch
+    from torch import nn
+
+    c0, c1, c2, c3, c4 = net.channels
+    layers = nn.Sequential(
+        nn.Conv3d(4, c0, 3, padding=1), nn.ReLU(),
+        nn.Conv3d(c0, c1, 2, stride=2), nn.ReLU(), nn.Conv3d(c1, c1, 3, padding=1), nn.ReLU(),
+        nn.Conv3d(c1, c2, 2, stride=2), nn.ReLU(), nn.Conv3d(c2, c3, 3, padding=1), nn.ReLU(),
+        nn.MaxPool3d(2, ceil_mode=True), nn.Conv3d(c3, c3, 3, padding=1), nn.ReLU(),
+        nn.Conv3d(c3, c4, 2, stride=2), nn.ReLU())
+    with torch.no_grad():
+        cells = layers(torch.zeros((1, 4, *grid_shape))).numel()
+    return nn.Sequential(layers, nn.Flatten(), nn.Linear(cells, 128), nn.ReLU(), nn.Linear(128, 3))
+
+
+def cnn_table(net, coder, clouds, *, repeat=1):
+    """The CNN's inference, one frame at a time: the native sparse layers on 1 mm voxels, the same
+    widths as dense Conv3d on a 4 mm grid, and spconv if it is installed.
+
+    Returns a printable table of ms per frame (voxelisation included) and voxels per frame.
+    """
+    import torch
+
+    from o3dtrack.cnn.voxels import rotate_about_z
+
+    rows = []
+    net.eval()
+    with torch.no_grad():
+        x, _ = coder.inputs([clouds[0]])
+        net(x)  # warm-up
+        ms, voxels = [], []
+        for _ in range(repeat):
+            for points in clouds:
+                t0 = time.perf_counter()
+                x, _ = coder.inputs([points])
+                net(x)
+                ms.append(1000 * (time.perf_counter() - t0))
+                voxels.append(len(x.coords))
+        rows.append(["sparse, native PyTorch layers", "1 mm", f"{np.mean(ms):.2f}",
+                     f"{np.median(ms):.2f}", str(int(np.median(voxels)))])
+
+        grid = coder.grid
+        shape = tuple(int(-(-int(n) // 4)) for n in grid.size)
+        dense = _dense_twin(net, shape).eval()
+        ms = []
+        for points in clouds[:max(3, len(clouds) // 10)]:
+            t0 = time.perf_counter()
+            heading = coder.inputs([points])[1][0]
+            ijk = grid.voxels_from_cloud(rotate_about_z(points, np.pi / 2 - heading)) // 4
+            cube = torch.zeros((1, 4, *shape))
+            i, j, k = (torch.as_tensor(a) for a in ijk.T)
+            cube[0, 0, i, j, k] = 1.0
+            cube[0, 1:, i, j, k] = torch.as_tensor(ijk / (np.array(shape) / 2.0) - 1.0,
+                                                   dtype=torch.float32).T
+            dense(cube)
+            ms.append(1000 * (time.perf_counter() - t0))
+        rows.append(["dense torch Conv3d (untrained twin)", "4 mm", f"{np.mean(ms):.2f}",
+                     f"{np.median(ms):.2f}", f"{int(np.prod(shape))} cells"])
+        try:
+            from o3dtrack.cnn.spconv_backend import SpconvArmNet
+
+            twin = SpconvArmNet(net).eval()
+            x, _ = coder.inputs([clouds[0]])
+            twin(x)
+        except Exception as exc:  # not installed, or a build that cannot run here
+            rows.append(["spconv", "1 mm", "-", "-", f"unavailable ({str(exc).splitlines()[0][:60]})"])
+        else:
+            ms, worst = [], 0.0
+            for points in clouds:
+                t0 = time.perf_counter()
+                x, _ = coder.inputs([points])
+                out = twin(x)
+                ms.append(1000 * (time.perf_counter() - t0))
+                worst = max(worst, float((out - net(x)).abs().max()))
+            rows.append(["spconv (same weights)", "1 mm", f"{np.mean(ms):.2f}", f"{np.median(ms):.2f}",
+                         f"outputs within {worst:.1e} of native"])
+    return _table(["layers", "grid", "ms mean", "ms median", "voxels"], rows) + (
+        f"\n\n{len(clouds)} frames, one at a time, one thread")

@@ -439,6 +439,32 @@ class _Bars:
             self._bar = None
 
 
+@bench.command("cnn")
+@click.option("--test", "test_path", required=True, type=click.Path(path_type=Path),
+              help="Recording whose clouds are fed to the network.")
+@click.option("--calib", "calib_path", required=True, type=click.Path(dir_okay=False, path_type=Path))
+@click.option("--model", "model_path", required=True, type=click.Path(file_okay=False, path_type=Path),
+              help="A CNN model directory.")
+@click.option("--frames", type=click.IntRange(min=3), default=100, show_default=True)
+def bench_cnn(test_path, calib_path, model_path, frames):
+    """The CNN's layers, one thread: native sparse layers, spconv with the same weights (if
+    installed), and dense Conv3d at 4 mm."""
+    from o3dtrack.bench import cnn_table
+    from o3dtrack.cloud import arm_cloud
+    from o3dtrack.io.recording import Recording
+
+    _require_torch()
+    from o3dtrack.cnn.train import load_cnn_model
+
+    _one_thread()
+    calib, background = _calibration_and_background(calib_path)
+    net, coder, _ = load_cnn_model(model_path)
+    rec = Recording(test_path)
+    clouds = [arm_cloud(f, background.predict(f), calib.cam2robot)
+              for f in (rec.frame(i) for i in range(min(frames, len(rec))))]
+    click.echo(cnn_table(net, coder, [c for c in clouds if len(c) >= 80]))
+
+
 def _one_thread():
     from o3dtrack.bench import one_thread
 
@@ -627,9 +653,11 @@ def _train_with_bar(clouds, truth, arm, config):
               help="Depth mode of a live camera.")
 @click.option("--fps", type=click.IntRange(min=6, max=90), default=30, show_default=True,
               help="Frame rate of a live camera.")
+@click.option("--cnn-backend", type=click.Choice(["native", "spconv"]), default="native",
+              show_default=True, help="Sparse layers for a CNN model: o3dtrack's own or spconv's.")
 @click.option("--arm", "arm_path", type=click.Path(dir_okay=False, exists=True, path_type=Path))
 def track(source, calib_path, model_path, output, smooth, json_lines, snapshots, every, max_frames,
-          size, fps, arm_path):
+          size, fps, cnn_backend, arm_path):
     """Track the arm in SOURCE and write the SPEC CSV.
 
     SOURCE is a recording folder, a RealSense .bag (ROS1) or .db3 (ROS2) file, or
@@ -642,7 +670,7 @@ def track(source, calib_path, model_path, output, smooth, json_lines, snapshots,
 
     arm = ArmModel.load(arm_path)
     calib, background = _calibration_and_background(calib_path)
-    tracker = load_tracker(model_path, arm, calib.cam2robot, background)
+    tracker = load_tracker(model_path, arm, calib.cam2robot, background, cnn_backend=cnn_backend)
     smoother = load_smoother(model_path) if smooth != "none" else None
     if smooth in ("offline", "online") and smoother is None:
         raise click.ClickException(f"{model_path} has no Kalman smoother (kalman.json); "

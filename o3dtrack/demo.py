@@ -40,12 +40,11 @@ class DemoPlan:
     cnn_epochs: int
     cnn_minutes: float
     cnn_every: int
-    train_track_every: int  # track every N-th training frame run for Table 3's train rows
     minutes: str
 
 
-PLANS = {"quick": DemoPlan(10.0, 4.0, 6.0, 8, 1.5, 1, 1, "3-5"),
-         "full": DemoPlan(1.0, 1.0, 6.0, 30, 15.0, 2, 1, "35-45")}
+PLANS = {"quick": DemoPlan(10.0, 4.0, 6.0, 8, 1.5, 1, "3-5"),
+         "full": DemoPlan(1.0, 1.0, 6.0, 30, 15.0, 2, "30-40")}
 
 
 class Demo:

@@ -117,11 +117,20 @@ class CnnTracker:
     net, coder : from :func:`o3dtrack.cnn.train.load_cnn_model`
     min_points : int
         Fewer arm points than this is a ``no_arm`` frame.
+    backend : {'native', 'spconv'}
+        The sparse layers that run the network: o3dtrack's own, or spconv's (same weights).
     """
 
-    def __init__(self, arm, cam2robot, background, net, coder, min_points=80):
+    def __init__(self, arm, cam2robot, background, net, coder, min_points=80, backend="native"):
         self.arm, self.cam2robot, self.background = arm, cam2robot, background
-        self.net, self.coder = net, coder
+        self.coder = coder
+        if backend == "spconv":
+            from o3dtrack.cnn.spconv_backend import SpconvArmNet
+
+            net = SpconvArmNet(net).eval()
+        elif backend != "native":
+            raise ValueError(f"Expected backend 'native' or 'spconv', got {backend!r}")
+        self.net = net
         self.min_points = min_points
 
     def cloud(self, frame):
@@ -282,7 +291,7 @@ def read_manifest(path):
     return manifest
 
 
-def load_tracker(path, arm, cam2robot, background):
+def load_tracker(path, arm, cam2robot, background, *, cnn_backend="native"):
     """The tracker of a model directory, graph or CNN, for one calibrated camera."""
     manifest = read_manifest(path)
     if manifest["kind"] == "graph":
@@ -292,7 +301,7 @@ def load_tracker(path, arm, cam2robot, background):
         from o3dtrack.cnn.train import load_cnn_model
 
         net, coder, _ = load_cnn_model(path, manifest)
-        return CnnTracker(arm, cam2robot, background, net, coder)
+        return CnnTracker(arm, cam2robot, background, net, coder, backend=cnn_backend)
     raise ModelError(f"{path}: unknown model kind {manifest['kind']!r} (expected graph or cnn)")
 
 

@@ -116,3 +116,22 @@ def test_a_sample_gives_the_same_output_in_any_batch():
         mine = together.coords[:, 0] == b
         assert torch.equal(together.coords[mine][:, 1:], alone.coords[:, 1:])
         assert torch.allclose(together.features[mine], alone.features, atol=1e-12)
+
+
+def test_spconv_backend_gives_the_same_outputs():
+    pytest.importorskip("spconv.pytorch")
+    from o3dtrack.cnn.network import ArmNet
+    from o3dtrack.cnn.spconv_backend import SpconvArmNet
+
+    rng = np.random.default_rng(6)
+    grid_size = (200, 130, 150)
+    net = ArmNet(grid_size, (8, 16, 16, 32, 8)).eval()
+    coords = []
+    for b in range(3):
+        centre = rng.uniform(20, 110, 3)
+        xyz = np.unique((centre + rng.normal(0, 15, (400, 3))).astype(int).clip(0, 129), axis=0)
+        coords.append(np.concatenate([np.full((len(xyz), 1), b), xyz], axis=1))
+    coords = torch.from_numpy(np.concatenate(coords)).long()
+    x = SparseTensor(torch.randn(len(coords), 4), coords, 3)
+    with torch.no_grad():
+        np.testing.assert_allclose(SpconvArmNet(net)(x).numpy(), net(x).numpy(), atol=1e-4)
