@@ -306,8 +306,9 @@ class Demo:
             check(f"calibration {row[0]} rotation", float(row[2]), 0.5, "deg")
             check(f"calibration {row[0]} origin", float(row[3]), 3.0, "mm")
         if self.quick:
-            lines.append("(quick runs: short training, the CNN especially is under-trained; "
-                         "the full demo measures the targets)")
+            lines.append("(quick runs play the motions 4-10x faster, with up to 10 deg between "
+                         "frames, and train on 425 frames: a first look at the chain, not the "
+                         "accuracy; the full demo measures the targets)")
         return "\n".join(lines)
 
     def run(self):
