@@ -28,6 +28,10 @@ class CnnModelError(O3dTrackError, ValueError):
     """A CNN model directory is missing, of another kind, or does not match the network."""
 
 
+class TrainingError(O3dTrackError, ValueError):
+    """Training cannot start: too few frames, or clouds and angles that do not pair up."""
+
+
 @dataclass
 class TrainConfig:
     """Training parameters (all stored in the model's manifest)."""
@@ -61,7 +65,11 @@ class TrainResult:
 
 
 def validation_split(n, block=50, every=5):
-    """Boolean mask (n,), True for validation frames: every ``every``-th block of ``block`` frames."""
+    """Boolean mask (n,), True for validation frames: every ``every``-th block of ``block`` frames.
+
+    A short run gets shorter blocks, so that it still has five of them at least.
+    """
+    block = max(1, min(block, n // (5 * every)))
     return (np.arange(n) // block) % every == every - 1
 
 
@@ -117,15 +125,15 @@ def train_cnn(clouds, angles, arm, *, config=None, progress=None, log=None):
     """
     config = config or TrainConfig()
     if len(clouds) != len(angles):
-        raise ValueError(f"Expected one angle triple per cloud, got {len(angles)} for {len(clouds)}")
+        raise TrainingError(f"Expected one angle triple per cloud, got {len(angles)} for {len(clouds)}")
     torch.manual_seed(config.seed)
     rng = np.random.default_rng(config.seed)
     coder = CloudCoder.for_arm(arm)
     val = validation_split(len(clouds), config.block)
     train_idx, val_idx = np.flatnonzero(~val), np.flatnonzero(val)
     if len(train_idx) < config.batch_size or len(val_idx) == 0:
-        raise ValueError(f"Expected at least {config.batch_size + config.block * 5} frames to train, "
-                         f"got {len(clouds)}")
+        raise TrainingError(f"only {len(clouds)} training frames with an arm and a robot state; "
+                            f"need at least {2 * config.batch_size}")
     net = ArmNet(coder.grid.size, config.channels)
     optimiser = torch.optim.AdamW(net.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     steps = len(train_idx) // config.batch_size

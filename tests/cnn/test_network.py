@@ -87,3 +87,28 @@ def test_the_box_holds_the_arm_pointing_along_x(arm, rng):
     for l_deg, r_deg in [(134.0, 30.0), (30.0, 0.0), (90.0, -4.0), (60.0, 110.0)]:
         nodes = arm.nodes_from_angles(np.radians([90.0, l_deg, r_deg]))
         assert (nodes >= grid.origin).all() and (nodes <= high).all(), (l_deg, r_deg)
+
+
+def test_train_cnn_and_track_with_it(rig_runs, left_model, tmp_path):
+    """The CNN through the commands: a model directory (weights, manifest, Kalman), then track."""
+    pytest.importorskip("torch")
+    from conftest import run_cli
+
+    calib, _ = left_model
+    model = tmp_path / "cnn"
+    _, out, _ = run_cli("train", "cnn", "--train", rig_runs / "train" / "left", "--calib", calib,
+                        "-o", model, "--epochs", 2, "--batch-size", 8, "--max-minutes", 2)
+    assert "best epoch" in out
+    assert {p.name for p in model.iterdir()} == {"manifest.json", "weights.safetensors", "kalman.json"}
+    manifest = json.loads((model / "manifest.json").read_text())
+    assert manifest["kind"] == "cnn" and len(manifest["history"]) == 2
+    run_cli("track", rig_runs / "test" / "left", "--calib", calib, "--model", model,
+            "-o", tmp_path / "out.csv")
+    rows = (tmp_path / "out.csv").read_text().splitlines()[1:]
+    assert len(rows) == 12 and sum(r.split(",")[8] == "ok" for r in rows) >= 10
+    # a model directory with weights of another shape is refused in one line
+    manifest["network"]["channels"] = [8, 8, 8, 8, 8]
+    (model / "manifest.json").write_text(json.dumps(manifest))
+    code, _, err = run_cli("track", rig_runs / "test" / "left", "--calib", calib, "--model", model,
+                           "-o", tmp_path / "bad.csv", check=False)
+    assert code == 1 and "do not match" in err and len(err.strip().splitlines()) == 1
