@@ -593,17 +593,10 @@ def train_cnn_command(train_paths, calib_paths, output, epochs, every, max_minut
 
 def _fit_cnn_smoother(output, result, clouds, stamps):
     """Fit the model's Kalman smoother by EM on its predictions over the training run."""
-    import numpy as np
+    from o3dtrack.pipeline import SMOOTHER, fit_cnn_smoother
 
-    from o3dtrack.cnn.train import predict_angles
-    from o3dtrack.pipeline import SMOOTHER, fit_smoother
-
-    n = min(len(clouds), 1500)
-    has = np.array([len(c) >= 80 for c in clouds[:n]])
-    predicted = np.full((n, 3), np.nan)
     click.echo("train cnn: fitting the Kalman smoother on the training predictions ...", err=True)
-    predicted[has] = predict_angles(result.net, result.coder, [c for c, h in zip(clouds, has) if h])
-    fit_smoother(predicted, stamps[:n]).save(Path(output) / SMOOTHER)
+    fit_cnn_smoother(result.net, result.coder, clouds, stamps).save(Path(output) / SMOOTHER)
 
 
 def _require_torch():
@@ -822,16 +815,13 @@ def plot(track_csv, truth, output, title, arm_path):
 
 def _truth_at(recording, stamps, arm_path):
     """The robot log at ``stamps``: angles (n, 3) deg and tool (n, 3) mm, NaN outside the log."""
-    import numpy as np
-
     from o3dtrack.io.recording import Recording
+    from o3dtrack.metrics import tool_mm_from_deg
     from o3dtrack.robot import ArmModel
 
     arm = ArmModel.load(arm_path)
-    truth_deg, inside = Recording(recording).state_at(stamps)
-    truth_tool = np.full_like(truth_deg, np.nan)
-    truth_tool[inside] = arm.tool_from_angles(np.radians(truth_deg[inside])) * 1000
-    return truth_deg, truth_tool
+    truth_deg, _ = Recording(recording).state_at(stamps)
+    return truth_deg, tool_mm_from_deg(arm, truth_deg)
 
 
 @cli.command()

@@ -21,7 +21,7 @@ from o3dtrack.bench import _table, one_thread, stage_table
 from o3dtrack.calibrate import calibrate_recordings, pose_error
 from o3dtrack.io.output import TrackWriter
 from o3dtrack.io.recording import Recording
-from o3dtrack.metrics import tracking_errors
+from o3dtrack.metrics import tool_mm_from_deg, tracking_errors
 from o3dtrack.pipeline import (GraphTracker, clouds_from_recording, filtered, save_graph_model,
                                smoothed, train_graph)
 from o3dtrack.robot import ArmModel
@@ -142,8 +142,8 @@ class Demo:
         self._done("train graph")
 
     def train_cnn(self):
-        from o3dtrack.cnn.train import TrainConfig, predict_angles, save_cnn_model, train_cnn
-        from o3dtrack.pipeline import SMOOTHER, CnnTracker, fit_smoother
+        from o3dtrack.cnn.train import TrainConfig, save_cnn_model, train_cnn
+        from o3dtrack.pipeline import SMOOTHER, CnnTracker, fit_cnn_smoother
 
         self._step(f"train the CNN on both cameras' clouds (up to {self.plan.cnn_epochs} epochs, "
                    f"{self.plan.cnn_minutes:g} min)")
@@ -164,11 +164,7 @@ class Demo:
                               {"recordings": [str(self.data["train", c][0].path) for c in CAMERAS],
                                "frames": len(clouds)})
         rec, c, _ = self.data["train", "left"]
-        n = min(len(c), 1500)
-        has = np.array([len(p) >= 80 for p in c[:n]])
-        predicted = np.full((n, 3), np.nan)
-        predicted[has] = predict_angles(result.net, result.coder, [p for p, h in zip(c, has) if h])
-        smoother = fit_smoother(predicted, rec.timestamps[:n])
+        smoother = fit_cnn_smoother(result.net, result.coder, c, rec.timestamps)
         smoother.save(path / SMOOTHER)
         self.cnn = {cam: CnnTracker(self.arm, self.calib[cam].cam2robot, self.background[cam],
                                     result.net, result.coder) for cam in CAMERAS}
@@ -221,8 +217,7 @@ class Demo:
         tool = np.array([r.tool * 1000 if r.status == "ok" else np.full(3, np.nan)
                          for r in results])
         inside = np.isfinite(truth).all(axis=1)
-        truth_tool = np.full_like(truth, np.nan)
-        truth_tool[inside] = self.arm.tool_from_angles(truth[inside]) * 1000
+        truth_tool = tool_mm_from_deg(self.arm, np.degrees(truth))
         if select is not None:
             keep = select & inside
             angles, tool, ok, truth, truth_tool = (a[keep] for a in (angles, tool, ok, truth,
@@ -239,9 +234,8 @@ class Demo:
             for cam in CAMERAS:
                 rec = self.data["test", cam][0]
                 _, stamps, angles, tool, _ = read_track(self.out / "tracks" / f"{model}-{cam}-test.csv")
-                truth_deg, inside = rec.state_at(stamps)
-                truth_tool = np.full_like(truth_deg, np.nan)
-                truth_tool[inside] = self.arm.tool_from_angles(np.radians(truth_deg[inside])) * 1000
+                truth_deg, _ = rec.state_at(stamps)
+                truth_tool = tool_mm_from_deg(self.arm, truth_deg)
                 plot_run(self.out / "plots", stamps, angles, tool, truth_deg, truth_tool,
                          title=f"{model}, {cam} camera, test run:", prefix=f"{model}-{cam}-")
         rec, clouds, _ = self.data["test", "left"]

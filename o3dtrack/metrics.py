@@ -31,3 +31,12 @@ def tracking_errors(angles_deg, truth_deg, tool_mm, truth_tool_mm, ok):
     out["frames"] = int(len(ok))
     out["misses"] = int((~ok).sum())
     return out
+
+
+def tool_mm_from_deg(arm, angles_deg):
+    """Tool positions (n, 3) mm of joint states (n, 3) degrees; NaN rows stay NaN."""
+    angles_deg = np.asarray(angles_deg, dtype=float)
+    tool = np.full_like(angles_deg, np.nan)
+    known = np.isfinite(angles_deg).all(axis=1)
+    tool[known] = arm.tool_from_angles(np.radians(angles_deg[known])) * 1000
+    return tool

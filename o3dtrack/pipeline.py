@@ -249,6 +249,17 @@ def fit_smoother(predicted, timestamps):
     return KalmanSmoother(dt=dt).fit(predicted[:_SMOOTHER_FRAMES])
 
 
+def fit_cnn_smoother(net, coder, clouds, timestamps, min_points=80):
+    """A KalmanSmoother fitted on a CNN's predictions over consecutive training clouds."""
+    from o3dtrack.cnn.train import predict_angles
+
+    n = min(len(clouds), _SMOOTHER_FRAMES)
+    has = np.array([len(c) >= min_points for c in clouds[:n]])
+    predicted = np.full((n, 3), np.nan)
+    predicted[has] = predict_angles(net, coder, [c for c, h in zip(clouds[:n], has) if h])
+    return fit_smoother(predicted, np.asarray(timestamps)[:n])
+
+
 def smoothed(results, smoother, arm, timestamps=None):
     """Offline: the results of a whole run with the angles of the ok frames smoothed."""
     angles = np.array([r.angles if r.status == "ok" else np.full(3, np.nan) for r in results])
