@@ -318,12 +318,12 @@ def bench(ctx, test_path, calib_path, model_paths, frames, arm_path):
         if test_path or calib_path or model_paths:
             raise click.UsageError("Table 4 needs --test, --calib and at least one --model")
         return
-    from o3dtrack.bench import stage_table
+    from o3dtrack.bench import one_thread, stage_table
     from o3dtrack.io.recording import Recording
     from o3dtrack.pipeline import load_smoother, load_tracker, read_manifest
     from o3dtrack.robot import ArmModel
 
-    _one_thread()
+    one_thread()
     arm = ArmModel.load(arm_path)
     calib, background = _calibration_and_background(calib_path)
     trackers = {}
@@ -370,11 +370,11 @@ def bench_background(train, test, every):
 def bench_graph(train_path, test_path, calib_path, sweep_frames, arm_path):
     """The graph tracker's tables: Table 2 (N_kmeans x N_graph: ms per frame and raw MAE, one
     thread) and the correction regressors (Fig. 7: Huber/Nyström, SGD, MLP) on the test run."""
-    from o3dtrack.bench import correction_table, graph_sweep_table
+    from o3dtrack.bench import correction_table, graph_sweep_table, one_thread
     from o3dtrack.robot import ArmModel
 
     arm = ArmModel.load(arm_path)
-    _one_thread()
+    one_thread()
     (train_clouds, test_clouds), (train_truth, test_truth), _ = _training_clouds(
         [train_path, test_path], [calib_path, calib_path], "bench graph")
     n = min(sweep_frames, len(test_clouds))
@@ -449,26 +449,20 @@ class _Bars:
 def bench_cnn(test_path, calib_path, model_path, frames):
     """The CNN's layers, one thread: native sparse layers, spconv with the same weights (if
     installed), and dense Conv3d at 4 mm."""
-    from o3dtrack.bench import cnn_table
+    from o3dtrack.bench import cnn_table, one_thread
     from o3dtrack.cloud import arm_cloud
     from o3dtrack.io.recording import Recording
 
     _require_torch()
     from o3dtrack.cnn.train import load_cnn_model
 
-    _one_thread()
+    one_thread()
     calib, background = _calibration_and_background(calib_path)
     net, coder, _ = load_cnn_model(model_path)
     rec = Recording(test_path)
     clouds = [arm_cloud(f, background.predict(f), calib.cam2robot)
               for f in (rec.frame(i) for i in range(min(frames, len(rec))))]
     click.echo(cnn_table(net, coder, [c for c in clouds if len(c) >= 80]))
-
-
-def _one_thread():
-    from o3dtrack.bench import one_thread
-
-    one_thread()
 
 
 def _calibration_and_background(calib_path):

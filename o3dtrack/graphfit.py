@@ -149,13 +149,6 @@ class GraphFitter:
         self._centres = None
 
     # ------------------------------------------------------------------ geometry
-    def graph_points(self, angles, nodes=None):
-        """Graph points (..., m, 3): each moving segment's ends and ``n_graph`` points between."""
-        seg = moving_segments(self.arm, angles, nodes)
-        a, b = seg[..., 0, :], seg[..., 1, :]
-        points = a[..., :, None, :] + self._along[:, None] * (b - a)[..., :, None, :]
-        return points.reshape(points.shape[:-3] + (-1, 3)), seg
-
     def _key_points(self, angles):
         """Key points (6, 3) -- P0, P1, P2, P3, the effector's corner, P4 -- and their derivatives
         (6, 3, 3) with respect to (B, L, R), for one state."""

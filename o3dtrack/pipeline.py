@@ -36,7 +36,21 @@ class TrackResult:
     residual: float | None = None
 
 
-class GraphTracker:
+class _Tracker:
+    """What both trackers share: a frame's arm cloud in the robot frame, and ``track`` =
+    ``estimate(cloud(frame))``; subclasses give ``estimate(points) -> TrackResult``."""
+
+    def cloud(self, frame):
+        """The frame's arm cloud (n, 3), metres, robot frame."""
+        return arm_cloud(frame, self.background.predict(frame), self.cam2robot)
+
+    def track(self, frame):
+        if not (frame.depth > 0).any():
+            return TrackResult("no_depth")
+        return self.estimate(self.cloud(frame))
+
+
+class GraphTracker(_Tracker):
     """Frame-by-frame tracking with the graph fit and its learnt correction.
 
     Parameters
@@ -55,10 +69,6 @@ class GraphTracker:
         self.fitter = GraphFitter(arm, **self.config)
         self.correction = correction
         self.smoother = None
-
-    def cloud(self, frame):
-        """The frame's arm cloud (n, 3), metres, robot frame."""
-        return arm_cloud(frame, self.background.predict(frame), self.cam2robot)
 
     def raw(self, points):
         """The uncorrected fit of a cloud (robot frame), or None when too few points."""
@@ -79,11 +89,6 @@ class GraphTracker:
         """A TrackResult from a cloud (robot frame)."""
         fit = self.raw(points)
         return TrackResult("no_arm") if fit is None else self.correct(fit)
-
-    def track(self, frame):
-        if not (frame.depth > 0).any():
-            return TrackResult("no_depth")
-        return self.estimate(self.cloud(frame))
 
 
 def clouds_from_recording(recording, cam2robot, background, *, progress=None):
@@ -106,7 +111,7 @@ def clouds_from_recording(recording, cam2robot, background, *, progress=None):
     return clouds, np.radians(truth), inside
 
 
-class CnnTracker:
+class CnnTracker(_Tracker):
     """Frame-by-frame tracking with the sparse CNN.
 
     Parameters
@@ -133,9 +138,6 @@ class CnnTracker:
         self.net = net
         self.min_points = min_points
 
-    def cloud(self, frame):
-        return arm_cloud(frame, self.background.predict(frame), self.cam2robot)
-
     def estimate(self, points):
         """A TrackResult from a cloud (robot frame)."""
         import torch
@@ -148,11 +150,6 @@ class CnnTracker:
         angles = np.clip(self.coder.angles(out, headings)[0], self.arm.limits[:, 0],
                          self.arm.limits[:, 1])
         return TrackResult("ok", angles, self.arm.tool_from_angles(angles))
-
-    def track(self, frame):
-        if not (frame.depth > 0).any():
-            return TrackResult("no_depth")
-        return self.estimate(self.cloud(frame))
 
 
 def fit_run(fitter, clouds, *, progress=None):
@@ -306,7 +303,7 @@ def load_tracker(path, arm, cam2robot, background, *, cnn_backend="native"):
     """The tracker of a model directory, graph or CNN, for one calibrated camera."""
     manifest = read_manifest(path)
     if manifest["kind"] == "graph":
-        config, correction = load_graph_model(path)
+        config, correction = load_graph_model(path, manifest)
         return GraphTracker(arm, cam2robot, background, config, correction)
     if manifest["kind"] == "cnn":
         from o3dtrack.cnn.train import load_cnn_model
@@ -316,10 +313,10 @@ def load_tracker(path, arm, cam2robot, background, *, cnn_backend="native"):
     raise ModelError(f"{path}: unknown model kind {manifest['kind']!r} (expected graph or cnn)")
 
 
-def load_graph_model(path):
-    """(config, correction) of a graph model directory."""
+def load_graph_model(path, manifest=None):
+    """(config, correction) of a graph model directory (its manifest, if already read)."""
     path = Path(path)
-    manifest = read_manifest(path)
+    manifest = read_manifest(path) if manifest is None else manifest
     if manifest.get("kind") != "graph":
         raise ModelError(f"{path}: a {manifest.get('kind')!r} model, not a graph model")
     return manifest["config"], load_correction(path / "correction.npz")

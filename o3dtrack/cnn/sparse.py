@@ -135,8 +135,9 @@ def _hashed_neighbours(x):
 def _downsample_rulebook(x, k):
     """Coarse voxels for a k x k x k footprint with stride k.
 
-    Returns the coarse voxels (m, 4), each fine voxel's coarse index (n,), and the neighbour table
-    (m, k**3): the fine voxel at each cell of the footprint (x slowest), or n where there is none.
+    Returns the coarse voxels (m, 4), each fine voxel's coarse index (n,) and its cell in the
+    footprint (n,), and the neighbour table (m, k**3): the fine voxel at each cell of the footprint
+    (x slowest, as in the weights), or n where there is none.
     """
     name = f"down{k}"
     if name not in x.cache:
@@ -151,14 +152,8 @@ def _downsample_rulebook(x, k):
         offset_of_in = (corner[:, 0] * k + corner[:, 1]) * k + corner[:, 2]
         table = torch.full((len(unique_keys), k ** 3), n, dtype=torch.long)
         table[out_of_in, offset_of_in] = torch.arange(n)
-        x.cache[name] = (out_coords, out_of_in, table)
+        x.cache[name] = (out_coords, out_of_in, offset_of_in, table)
     return x.cache[name]
-
-
-def _offsets_of_inputs(x, k):
-    """Each fine voxel's cell in its k x k x k footprint (x slowest), as in the weights."""
-    corner = torch.remainder(x.coords[:, 1:], k)
-    return (corner[:, 0] * k + corner[:, 1]) * k + corner[:, 2]
 
 
 def _gather_matmul(features, weight, table):
@@ -245,9 +240,8 @@ class SparseConv3d(_SparseConv):
         super().__init__(in_channels, out_channels, bias)
 
     def forward(self, x):
-        out_coords, out_of_in, table = _downsample_rulebook(x, self.kernel)
+        out_coords, out_of_in, offset_of_in, table = _downsample_rulebook(x, self.kernel)
         if self.in_channels * self.out_channels <= 256:
-            offset_of_in = _offsets_of_inputs(x, self.kernel)
             out = _scatter_matmul(x.features, self._matrices(), out_of_in, offset_of_in,
                                   len(out_coords))
         else:
@@ -265,7 +259,7 @@ class SparseMaxPool3d(nn.Module):
         self.kernel = int(kernel_size)
 
     def forward(self, x):
-        out_coords, out_of_in, _ = _downsample_rulebook(x, self.kernel)
+        out_coords, out_of_in, _, _ = _downsample_rulebook(x, self.kernel)
         index = out_of_in[:, None].expand_as(x.features)
         out = x.features.new_full((len(out_coords), x.features.shape[1]), -torch.inf)
         out = out.scatter_reduce(0, index, x.features, reduce="amax", include_self=True)
