@@ -154,6 +154,9 @@ def background_depth(z, moved, tail=0.05, n_iter=3, floor=1e-3):
             band.sum(axis=0) / t)
 
 
+_NEAR_ARM = np.ones((5, 5), np.uint8)  # "next to": within two pixels
+
+
 class KMeansBackground:
     """Per-pixel k-means (k = 2) background subtractor on grey level and, optionally, depth.
 
@@ -178,8 +181,9 @@ class KMeansBackground:
         Training frames used, spread evenly over the recording.
     n_iter : int
         k-means iterations.
-    open_size : int, pixels
-        Morphological opening of the final mask (1 turns it off).
+    clean_size : int, pixels
+        Median filter of the final mask (1 turns it off): drops specks of depth noise and flying
+        pixels but, unlike an opening, keeps arm parts two pixels wide.
 
     Attributes
     ----------
@@ -197,11 +201,11 @@ class KMeansBackground:
     """
 
     _PARAMS = ("scale", "n_sigma", "min_contrast", "use_depth", "depth_sigma", "depth_margin",
-               "compensate_gain", "max_frames", "n_iter", "open_size")
+               "compensate_gain", "max_frames", "n_iter", "clean_size")
 
     def __init__(self, *, scale=0.5, n_sigma=4.0, min_contrast=12.0, use_depth=True,
                  depth_sigma=4.0, depth_margin=0.012, compensate_gain=True, max_frames=600,
-                 n_iter=12, open_size=3):
+                 n_iter=12, clean_size=3):
         self.scale = scale
         self.n_sigma = n_sigma
         self.min_contrast = min_contrast
@@ -211,7 +215,7 @@ class KMeansBackground:
         self.compensate_gain = compensate_gain
         self.max_frames = max_frames
         self.n_iter = n_iter
-        self.open_size = open_size
+        self.clean_size = clean_size
 
     def get_params(self):
         return {k: getattr(self, k) for k in self._PARAMS}
@@ -321,11 +325,13 @@ class KMeansBackground:
             z = frame.depth.astype(np.float32) * np.float32(1 / frame.depth_scale)
             valid = z > 0
             in_front = valid & (z < near)
-            at_background = valid & (z >= near) & (z <= far)
-            mask = in_front | (mask & ~at_background)
-        if self.open_size > 1:  # drop specks: noise beyond the thresholds, flying pixels
-            kernel = np.ones((self.open_size, self.open_size), np.uint8)
-            mask = cv2.morphologyEx(mask.view(np.uint8), cv2.MORPH_OPEN, kernel).view(bool)
+            # colour decides where depth cannot: at a background of unknown depth, and where the
+            # depth is missing -- but there only next to arm that depth confirms (a pixel without
+            # depth far from the arm is a stereo shadow or out of range, not the arm)
+            near_arm = cv2.dilate(in_front.view(np.uint8), _NEAR_ARM).view(bool)
+            mask = in_front | (mask & np.where(valid, ~((z >= near) & (z <= far)), near_arm))
+        if self.clean_size > 1:  # drop specks: noise beyond the thresholds, flying pixels
+            mask = cv2.medianBlur(mask.view(np.uint8) * np.uint8(255), self.clean_size) > 0
         return mask
 
     def apply(self, frame):
@@ -351,7 +357,9 @@ class KMeansBackground:
                 meta = json.loads(str(data["meta"]))
                 if meta.get("kind") != "kmeans_background":
                     raise BackgroundModelError(f"{path}: not a k-means background model")
-                model = cls(**meta["params"])
+                params = meta["params"]
+                params.pop("open_size", None)  # models of 0.2: an opening, now a median filter
+                model = cls(**params)
                 for key in data.files:
                     if key != "meta":
                         setattr(model, key, data[key])

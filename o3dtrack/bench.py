@@ -33,13 +33,38 @@ def _table(header, rows):
     return "\n".join([line(header), line(["-" * w for w in widths])] + [line(r) for r in rows])
 
 
-def _learnable(train, samples=300, covered=0.8):
+def learnable_pixels(train, samples=300, covered=0.8):
     """Pixels the training run showed free of the arm at least 1 - ``covered`` of the time."""
     if train.mask_files is None:
         return None
     index = evenly_spaced(len(train), samples)
     share = np.mean([train.frame(i).mask == 255 for i in index], axis=0)
     return share < covered
+
+
+def mask_scores(model, frames, learnable):
+    """A fitted subtractor on frames with ground-truth masks.
+
+    Returns
+    -------
+    masks : list of ndarray
+    scores : dict
+        ``iou`` and ``iou_min`` (mean and worst arm-mask IoU), ``iou_learnable`` (on the pixels of
+        ``learnable`` only; NaN without it) and ``ms`` (median per frame).
+    """
+    ious, known, ms, masks = [], [], [], []
+    for frame in frames:
+        t0 = time.perf_counter()
+        mask = model.predict(frame)
+        ms.append(1000 * (time.perf_counter() - t0))
+        truth = frame.mask == 255
+        ious.append(mask_iou(mask, truth))
+        if learnable is not None:
+            known.append(mask_iou(mask & learnable, truth & learnable))
+        masks.append(mask)
+    return masks, {"iou": float(np.mean(ious)), "iou_min": float(np.min(ious)),
+                   "iou_learnable": float(np.mean(known)) if known else float("nan"),
+                   "ms": float(np.median(ms))}
 
 
 def background_table(models, train, test, *, every=3):
@@ -53,24 +78,16 @@ def background_table(models, train, test, *, every=3):
     """
     rows, first = [], None
     frames = [test.frame(i) for i in range(0, len(test), every)]
-    learnable = _learnable(train)
+    learnable = learnable_pixels(train)
     for name, model in models.items():
         t0 = time.perf_counter()
         model.fit(train)
         fit_s = time.perf_counter() - t0
-        ious, known, ms, masks = [], [], [], []
-        for frame in frames:
-            t0 = time.perf_counter()
-            mask = model.predict(frame)
-            ms.append(1000 * (time.perf_counter() - t0))
-            truth = frame.mask == 255
-            ious.append(mask_iou(mask, truth))
-            if learnable is not None:
-                known.append(mask_iou(mask & learnable, truth & learnable))
-            masks.append(mask)
+        masks, score = mask_scores(model, frames, learnable)
         first = masks if first is None else first
-        rows.append([name, f"{fit_s:.1f}", f"{np.mean(ious):.3f}", f"{np.min(ious):.3f}",
-                     f"{np.mean(known):.3f}" if known else "-", f"{np.median(ms):.2f}"])
+        rows.append([name, f"{fit_s:.1f}", f"{score['iou']:.3f}", f"{score['iou_min']:.3f}",
+                     "-" if learnable is None else f"{score['iou_learnable']:.3f}",
+                     f"{score['ms']:.2f}"])
     table = _table(["subtractor", "fit s", "IoU mean", "IoU min", "IoU learnable", "ms/frame"], rows)
     ms, counts = [], []
     for frame, mask in zip(frames, first):
@@ -208,17 +225,29 @@ def stage_table(recording, trackers, *, frames=200):
 
 def _dense_twin(net, grid_shape):
     """A dense torch.nn.Conv3d network of the same widths as ``net`` (an ArmNet), for a grid at
-    4 mm: the same levels (4, 8, 16, 32, 64 mm) with dense layers. Untrained: it is timed only."""
+    its patch size: the same levels with dense layers, layer for layer (the patch conv becomes a
+    3x3x3 conv on the coarse grid). Untrained: it is timed only."""
     import torch
     from torch import nn
 
-    c0, c1, c2, c3, c4 = net.channels
-    layers = nn.Sequential(
-        nn.Conv3d(4, c0, 3, padding=1), nn.ReLU(),
-        nn.Conv3d(c0, c1, 2, stride=2), nn.ReLU(), nn.Conv3d(c1, c1, 3, padding=1), nn.ReLU(),
-        nn.Conv3d(c1, c2, 2, stride=2), nn.ReLU(), nn.Conv3d(c2, c3, 3, padding=1), nn.ReLU(),
-        nn.MaxPool3d(2, ceil_mode=True), nn.Conv3d(c3, c3, 3, padding=1), nn.ReLU(),
-        nn.Conv3d(c3, c4, 2, stride=2), nn.ReLU())
+    from o3dtrack.cnn.sparse import (
+        SparseConv3d,
+        SparseMaxPool3d,
+        SparseReLU,
+        SubMConv3d,
+    )
+
+    layers = [nn.Conv3d(4, net.channels[0], 3, padding=1)]
+    for layer in list(net.stages)[1:]:
+        if isinstance(layer, SubMConv3d):
+            layers.append(nn.Conv3d(layer.in_channels, layer.out_channels, 3, padding=1))
+        elif isinstance(layer, SparseConv3d):
+            layers.append(nn.Conv3d(layer.in_channels, layer.out_channels, 2, stride=2))
+        elif isinstance(layer, SparseMaxPool3d):
+            layers.append(nn.MaxPool3d(2, ceil_mode=True))
+        elif isinstance(layer, SparseReLU):
+            layers.append(nn.ReLU())
+    layers = nn.Sequential(*layers)
     with torch.no_grad():
         cells = layers(torch.zeros((1, 4, *grid_shape))).numel()
     return nn.Sequential(layers, nn.Flatten(), nn.Linear(cells, 128), nn.ReLU(), nn.Linear(128, 3))
@@ -226,7 +255,7 @@ def _dense_twin(net, grid_shape):
 
 def cnn_table(net, coder, clouds, *, repeat=1):
     """The CNN's inference, one frame at a time: the native sparse layers on 1 mm voxels, the same
-    widths as dense Conv3d on a 4 mm grid, and spconv if it is installed.
+    widths as dense Conv3d on a grid at the network's patch size, and spconv if it is installed.
 
     Returns a printable table of ms per frame (voxelisation included) and voxels per frame.
     """
@@ -251,13 +280,13 @@ def cnn_table(net, coder, clouds, *, repeat=1):
                      f"{np.median(ms):.2f}", str(int(np.median(voxels)))])
 
         grid = coder.grid
-        shape = tuple(int(-(-int(n) // 4)) for n in grid.size)
+        shape = tuple(int(-(-int(n) // net.patch)) for n in grid.size)
         dense = _dense_twin(net, shape).eval()
         ms = []
         for points in clouds[:max(3, len(clouds) // 10)]:
             t0 = time.perf_counter()
             heading = coder.inputs([points])[1][0]
-            ijk = grid.voxels_from_cloud(rotate_about_z(points, np.pi / 2 - heading)) // 4
+            ijk = grid.voxels_from_cloud(rotate_about_z(points, np.pi / 2 - heading)) // net.patch
             cube = torch.zeros((1, 4, *shape))
             i, j, k = (torch.as_tensor(a) for a in ijk.T)
             cube[0, 0, i, j, k] = 1.0
@@ -265,7 +294,7 @@ def cnn_table(net, coder, clouds, *, repeat=1):
                                                    dtype=torch.float32).T
             dense(cube)
             ms.append(1000 * (time.perf_counter() - t0))
-        rows.append(["dense torch Conv3d (untrained twin)", "4 mm", f"{np.mean(ms):.2f}",
+        rows.append(["dense torch Conv3d (untrained twin)", f"{net.patch} mm", f"{np.mean(ms):.2f}",
                      f"{np.median(ms):.2f}", f"{int(np.prod(shape))} cells"])
         try:
             from o3dtrack.cnn.spconv_backend import SpconvArmNet

@@ -448,7 +448,7 @@ class _Bars:
 @click.option("--frames", type=click.IntRange(min=3), default=100, show_default=True)
 def bench_cnn(test_path, calib_path, model_path, frames):
     """The CNN's layers, one thread: native sparse layers, spconv with the same weights (if
-    installed), and dense Conv3d at 4 mm."""
+    installed), and dense Conv3d at the network's patch size."""
     from o3dtrack.bench import cnn_table, one_thread
     from o3dtrack.cloud import arm_cloud
     from o3dtrack.io.recording import Recording
@@ -554,9 +554,15 @@ def train_graph_command(train_path, calib_path, output, n_kmeans, n_graph, corre
 @click.option("--batch-size", type=click.IntRange(min=1), default=16, show_default=True)
 @click.option("--lr", type=click.FloatRange(min=0, min_open=True), default=2e-3, show_default=True)
 @click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--patch", type=click.Choice(["2", "4", "8", "16"]), default=None,
+              help="Footprint (voxels) of the first strided conv, the finest level the network "
+                   "sees.  [default: 8]")
+@click.option("--channels", default=None,
+              help="Comma-separated widths of the stages, log2(16 / patch) + 3 of them.  "
+                   "[default: 16,32,48,32 for patch 8; 16,32,64,96,32 for patch 4]")
 @click.option("--arm", "arm_path", type=click.Path(dir_okay=False, exists=True, path_type=Path))
 def train_cnn_command(train_paths, calib_paths, output, epochs, every, max_minutes, batch_size, lr,
-                      seed, arm_path):
+                      seed, patch, channels, arm_path):
     """Train the sparse 3D CNN on 1 mm voxels of the arm cloud (80/20 split, early stopping).
 
     Ctrl-C stops training and keeps the best weights so far.
@@ -566,16 +572,31 @@ def train_cnn_command(train_paths, calib_paths, output, epochs, every, max_minut
     from o3dtrack.robot import ArmModel
 
     _require_torch()
+    from o3dtrack.cnn.network import WIDTHS, check_widths
     from o3dtrack.cnn.train import TrainConfig, save_cnn_model
 
+    network = {}
+    if patch is not None:
+        network["patch"] = int(patch)
+        network["channels"] = WIDTHS.get(int(patch), ())
+    if channels is not None:
+        try:
+            network["channels"] = tuple(int(c) for c in channels.split(","))
+        except ValueError:
+            raise click.BadParameter(f"expected comma-separated integers, got {channels!r}",
+                                     param_hint="--channels") from None
+    config = TrainConfig(epochs=epochs, max_minutes=max_minutes, batch_size=batch_size, lr=lr,
+                         seed=seed, **network)
+    try:  # before the clouds, which take minutes
+        check_widths(config.channels, config.patch)
+    except ValueError as exc:
+        raise click.BadParameter(str(exc), param_hint="--channels") from None
     arm = ArmModel.load(arm_path)
     clouds, truth, stamps = _training_clouds(train_paths, calib_paths, "train cnn")
     use = [np.flatnonzero(np.isfinite(t).all(axis=1) & np.array([len(c) > 0 for c in cs]))[::every]
            for cs, t in zip(clouds, truth)]
     all_clouds = [cs[i] for cs, idx in zip(clouds, use) for i in idx]
     all_truth = np.concatenate([t[idx] for t, idx in zip(truth, use)])
-    config = TrainConfig(epochs=epochs, max_minutes=max_minutes, batch_size=batch_size, lr=lr,
-                         seed=seed)
     result = _train_with_bar(all_clouds, all_truth, arm, config)
     training = {"recordings": [str(p) for p in train_paths],
                 "calibrations": [str(p) for p in calib_paths], "frames": len(all_clouds)}
@@ -608,7 +629,8 @@ def _train_with_bar(clouds, truth, arm, config):
 
     bar = tqdm(total=config.epochs, desc="train cnn", unit="epoch", file=sys.stderr)
 
-    def progress(epoch, step, steps, loss):
+    def progress(epoch, step, steps, loss, planned):
+        bar.total = planned  # the schedule, cut to what the time limit allows
         bar.n = epoch + step / steps
         bar.set_postfix_str(f"loss {loss:.4f}", refresh=False)
         bar.refresh()

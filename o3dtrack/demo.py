@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from o3dtrack.background import KMeansBackground
-from o3dtrack.bench import _table, one_thread, stage_table
+from o3dtrack.bench import _table, learnable_pixels, mask_scores, one_thread, stage_table
 from o3dtrack.calibrate import calibrate_recordings, pose_error
 from o3dtrack.io.output import TrackWriter
 from o3dtrack.io.recording import Recording
@@ -27,6 +27,7 @@ from o3dtrack.pipeline import (GraphTracker, clouds_from_recording, filtered, sa
 from o3dtrack.robot import ArmModel
 from o3dtrack.sim.simulate import azimuth_deg, default_rig, make_trajectory, simulate
 
+BACKGROUND_HEADER = ["camera", "IoU mean", "IoU min", "IoU learnable", "ms/frame"]
 CAMERAS = ("left", "right")
 
 
@@ -95,9 +96,15 @@ class Demo:
 
     def calibrate(self):
         self._step("fit the background subtractors and calibrate each camera")
-        self.calib, self.background, self.calib_rows = {}, {}, []
+        self.calib, self.background, self.calib_rows, self.background_rows = {}, {}, [], []
         for cam in CAMERAS:
-            background = KMeansBackground().fit(Recording(self.out / "data" / "train" / cam))
+            train = Recording(self.out / "data" / "train" / cam)
+            background = KMeansBackground().fit(train)
+            test = Recording(self.out / "data" / "test" / cam)
+            _, score = mask_scores(background, (test.frame(i) for i in range(0, len(test), 5)),
+                                   learnable_pixels(train))
+            self.background_rows.append([cam, f"{score['iou']:.3f}", f"{score['iou_min']:.3f}",
+                                         f"{score['iou_learnable']:.3f}", f"{score['ms']:.2f}"])
             rec = Recording(self.out / "data" / "calib" / cam)
             calib = calibrate_recordings([rec], self.arm, background=background)
             calib.background = f"{cam}.background.npz"
@@ -109,6 +116,7 @@ class Demo:
             self.calib[cam], self.background[cam] = calib, background
             self.calib_rows.append([cam, f"{calib.residual_mm:.2f}", f"{rot:.2f}",
                                     f"{origin * 1000:.1f}", f"{workspace * 1000:.1f}"])
+        self.log(_table(BACKGROUND_HEADER, self.background_rows))
         table = _table(["camera", "residual mm", "rotation err deg", "origin err mm",
                         "worst in working space mm"], self.calib_rows)
         self.log(table)
@@ -158,7 +166,7 @@ class Demo:
                              seed=self.seed)
         bar = self._bar("train cnn (epochs)", config.epochs)
         result = train_cnn(clouds, np.concatenate(truth), self.arm, config=config,
-                           progress=lambda epoch, step, steps, loss: bar(epoch + step / steps),
+                           progress=lambda epoch, step, steps, *_: bar(epoch + step / steps),
                            log=lambda line: self.log(f"   {line}"))
         path = save_cnn_model(self.out / "models" / "cnn", result, config,
                               {"recordings": [str(self.data["train", c][0].path) for c in CAMERAS],
@@ -269,6 +277,11 @@ class Demo:
         targets = self._targets()
         text = "\n\n".join([
             f"o3dtrack demo ({'quick' if self.quick else 'full'}), simulated D435 data",
+            "Background subtractor (k-means, grey + depth; every 5th test frame against the "
+            "simulator's masks)\n" + _table(BACKGROUND_HEADER, self.background_rows)
+            + "\nlearnable: pixels the training run showed free of the arm at least a fifth of the "
+            "time; no per-pixel model can know the others (the turret on the base, which looks "
+            "the same at every B)",
             "Calibration (3 poses, against the simulator's camera_pose.json)\n"
             + _table(["camera", "residual mm", "rotation err deg", "origin err mm",
                       "worst in working space mm"], self.calib_rows),
@@ -287,15 +300,20 @@ class Demo:
     def _targets(self):
         lines = []
 
-        def check(name, value, limit, unit):
-            verdict = "met" if value <= limit else "NOT met"
-            lines.append(f"{name}: {value:.2f} {unit} (target <= {limit:g} {unit}): {verdict}")
+        def check(name, value, limit, unit, at_least=False):
+            met = value >= limit if at_least else value <= limit
+            unit = f" {unit}" if unit else ""
+            lines.append(f"{name}: {value:.2f}{unit} (target {'>=' if at_least else '<='} "
+                         f"{limit:g}{unit}): {'met' if met else 'NOT met'}")
 
         for model, (alpha, pos) in {"graph": (1.0, 5.0), "cnn": (1.5, 8.0)}.items():
             for cam in CAMERAS:
                 m = self.metrics[model, cam, "test"]["offline"]
                 check(f"{model} {cam} err_alpha", m["err_alpha_deg"], alpha, "deg")
                 check(f"{model} {cam} err_pos", m["err_pos_mm"], pos, "mm")
+        for row in self.background_rows:
+            check(f"background {row[0]} IoU", float(row[1]), 0.9, "", at_least=True)
+            check(f"background {row[0]} ms per frame", float(row[4]), 2.0, "ms")
         for row in self.calib_rows:
             check(f"calibration {row[0]} rotation", float(row[2]), 0.5, "deg")
             check(f"calibration {row[0]} origin", float(row[3]), 3.0, "mm")

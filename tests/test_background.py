@@ -58,6 +58,18 @@ def test_kmeans_with_depth_finds_the_arm(fitted, rig_runs):
         - (fitted["depth"].predict(frame) & (frame.depth == 0)).sum()
 
 
+def test_kmeans_gets_the_pixels_it_can_learn(fitted, rig_runs):
+    """On pixels the training run showed free of the arm, the mask matches the simulator's."""
+    from o3dtrack.bench import learnable_pixels, mask_scores
+
+    train, test = (Recording(rig_runs / run / "left") for run in ("train", "test"))
+    learnable = learnable_pixels(train)
+    _, score = mask_scores(fitted["depth"], test, learnable)
+    _, grey = mask_scores(fitted["grey"], test, learnable)
+    assert score["iou_learnable"] > 0.8 and score["iou_learnable"] > score["iou"]
+    assert score["iou_learnable"] > grey["iou_learnable"] + 0.2
+
+
 def test_save_load_round_trip(fitted, rig_runs, tmp_path):
     frame = Recording(rig_runs / "test" / "left").frame(5)
     path = fitted["depth"].save(tmp_path / "bg.npz")

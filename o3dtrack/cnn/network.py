@@ -2,11 +2,13 @@
 
 Input: the occupied 1 mm voxels, each with the value 1 and, so that the head knows *where* the
 arm is and not only its shape, the voxel's position in the box scaled to [-1, 1] (CoordConv).
-A strided sparse conv with a 4 mm footprint (one weight per 1 mm cell of it, so no detail is
-averaged away) starts at 4 mm; stride-2 stages (sparse conv, sparse conv, max pool, sparse conv)
-take the grid to 64 mm, with submanifold convs between; the 64 mm grid becomes a dense tensor
-(a few hundred cells over the box the arm reaches) that two dense layers turn into the outputs. (At 1 m a D435 samples the arm every 2-3 mm, so submanifold convs
-on the 1 and 2 mm grids would find few neighbours and cost the most.)
+A strided sparse conv with an 8 mm footprint (one weight per 1 mm cell of it, so no detail is
+averaged away) starts at 8 mm; stride-2 stages (sparse conv, max pool, sparse conv) take the grid
+to 64 mm, with submanifold convs between; the 64 mm grid becomes a dense tensor (a few hundred
+cells over the box the arm reaches) that two dense layers turn into the outputs. At 1 m a D435
+samples the arm every 2-3 mm, so finer levels find few neighbours: the first release's network
+started at 4 mm (``patch=4``), where 1 mm voxels fill 1.4 cells in 64 and the 4 mm level cost
+half the time for no gain in accuracy.
 
 The cloud arrives turned so that the arm's heading points along +x; the outputs are B's
 remainder from that heading, and L and R normalised to [-1, 1] over their limits (see
@@ -24,8 +26,21 @@ from o3dtrack.cnn.voxels import VoxelGrid, heading_of_cloud, rotate_about_z
 from o3dtrack.cnn.sparse import (SparseConv3d, SparseMaxPool3d, SparseReLU, SparseTensor,
                                  SubMConv3d)
 
-DEFAULT_CHANNELS = (16, 32, 64, 96, 32)
+#: Stage widths by patch size (the 4-voxel one is the first release's network).
+WIDTHS = {4: (16, 32, 64, 96, 32), 8: (16, 32, 48, 32)}
+DEFAULT_PATCH = 8
+DEFAULT_CHANNELS = WIDTHS[DEFAULT_PATCH]
 _COARSEST = 64  # voxels per cell of the dense head's grid (64 mm at 1 mm voxels)
+
+
+def check_widths(channels, patch):
+    """Raise ValueError unless ``channels`` suits an ArmNet with a ``patch``-voxel first conv."""
+    if int(patch) not in (2, 4, 8, 16):
+        raise ValueError(f"Expected a patch of 2, 4, 8 or 16 voxels, got {patch}")
+    expected = int(np.log2(16 // int(patch))) + 3
+    if len(channels) != expected or min(channels) < 1:
+        raise ValueError(f"Expected {expected} positive stage widths for a {patch}-voxel patch, "
+                         f"got {list(channels)}")
 
 
 class ArmNet(nn.Module):
@@ -35,33 +50,56 @@ class ArmNet(nn.Module):
     ----------
     grid_size : sequence of 3 int
         Voxels along x, y, z of the input grid.
-    channels : sequence of 5 int
-        Channels at the 4, 8, 16, 32 and 64 mm levels.
+    channels : sequence of int
+        Channels of each stage: the patch level, every level up to 16 mm (one more there, for the
+        widening submanifold conv), and 64 mm. ``log2(16 / patch) + 3`` values: 5 for a 4-voxel
+        patch (4, 8, 16, 32, 64 mm), 4 for an 8-voxel one (8, 16, 32, 64 mm).
     hidden : int
         Width of the dense head.
+    patch : int
+        Footprint of the first, strided conv in voxels (2, 4, 8 or 16): the finest level the
+        submanifold convs see. Each of its 1 mm cells has its own weight, so no detail is averaged
+        away; a larger patch costs fewer active cells downstream.
     """
 
-    def __init__(self, grid_size, channels=DEFAULT_CHANNELS, hidden=128):
+    def __init__(self, grid_size, channels=DEFAULT_CHANNELS, hidden=128, patch=DEFAULT_PATCH):
         super().__init__()
-        self.channels = tuple(int(c) for c in channels)
-        if len(self.channels) != 5:
-            raise ValueError(f"Expected 5 level widths, got {len(self.channels)}")
+        check_widths(channels, patch)
+        self.channels, self.patch = tuple(int(c) for c in channels), int(patch)
         self.dense_shape = tuple(int(-(-int(n) // _COARSEST)) for n in grid_size)
-        c0, c1, c2, c3, c4 = self.channels
-        self.stages = nn.Sequential(
-            SparseConv3d(4, c0, kernel_size=4), SparseReLU(),  # occupancy + 3 coordinates
-            SubMConv3d(c0, c0), SparseReLU(),
-            SparseConv3d(c0, c1), SparseReLU(), SubMConv3d(c1, c1), SparseReLU(),
-            SparseConv3d(c1, c2), SparseReLU(), SubMConv3d(c2, c3), SparseReLU(),
-            SparseMaxPool3d(), SubMConv3d(c3, c3), SparseReLU(),
-            SparseConv3d(c3, c4), SparseReLU())
-        cells = c4 * int(np.prod(self.dense_shape))
+        c = self.channels
+        layers = [SparseConv3d(4, c[0], kernel_size=self.patch), SparseReLU(),  # occupancy + xyz
+                  SubMConv3d(c[0], c[0]), SparseReLU()]
+        i, level = 0, self.patch
+        while level < 16:
+            level *= 2
+            layers += [SparseConv3d(c[i], c[i + 1]), SparseReLU()]
+            i += 1
+            widen = i + 1 if level == 16 else i
+            layers += [SubMConv3d(c[i], c[widen]), SparseReLU()]
+            i = widen
+        layers += [SparseMaxPool3d(), SubMConv3d(c[i], c[i]), SparseReLU(),
+                   SparseConv3d(c[i], c[i + 1]), SparseReLU()]
+        self.stages = nn.Sequential(*layers)
+        cells = c[-1] * int(np.prod(self.dense_shape))
         self.head = nn.Sequential(nn.Flatten(), nn.Linear(cells, hidden), nn.ReLU(),
                                   nn.Linear(hidden, 3))
 
     def forward(self, x):
         """Targets (batch, 3) of a SparseTensor of occupied voxels."""
-        return self.head(self.stages(x).dense(self.dense_shape))
+        y = self.stages(x)
+        # The head's first layer reads the flattened dense (C, X, Y, Z) grid; only the few
+        # active cells are non-zero, so their columns of its weight do all the work.
+        _, first, *rest = self.head  # Flatten, Linear, ReLU, Linear
+        b, i, j, k = y.coords.unbind(1)
+        X, Y, Z = self.dense_shape
+        weight = first.weight.view(first.out_features, -1, X * Y * Z)
+        columns = weight.index_select(2, (i * Y + j) * Z + k)  # (hidden, C, active cells)
+        per_cell = torch.einsum("hcm,mc->mh", columns, y.features)
+        out = first.bias.expand(x.batch_size, -1).index_add(0, b, per_cell)
+        for layer in rest:
+            out = layer(out)
+        return out
 
 
 def input_from_voxels(voxel_sets, grid_size, dtype=torch.float32):
@@ -69,15 +107,18 @@ def input_from_voxels(voxel_sets, grid_size, dtype=torch.float32):
 
     Features: 1, then each coordinate scaled to [-1, 1] over the grid.
     """
-    coords = np.concatenate([np.concatenate([np.full((len(v), 1), b), v], axis=1)
-                             for b, v in enumerate(voxel_sets)]).astype(np.int64)
+    coords = np.empty((sum(len(v) for v in voxel_sets), 4), dtype=np.int64)
+    start = 0
+    for b, v in enumerate(voxel_sets):
+        coords[start:start + len(v), 0] = b
+        coords[start:start + len(v), 1:] = v
+        start += len(v)
     if len(coords) and (coords[:, 1:].min() < 0 or coords[:, 1:].max() >= (1 << 16) - 2):
         raise ValueError("Expected voxel coordinates in [0, 65534)")
-    coords = torch.from_numpy(coords)
-    scale = torch.as_tensor(np.asarray(grid_size, float) / 2.0, dtype=dtype)
-    position = coords[:, 1:].to(dtype) / scale - 1.0
-    features = torch.cat([torch.ones((len(coords), 1), dtype=dtype), position], dim=1)
-    return SparseTensor(features, coords, len(voxel_sets))
+    features = np.ones((len(coords), 4), dtype=np.float64)
+    features[:, 1:] = coords[:, 1:] / (np.asarray(grid_size, float) / 2.0) - 1.0
+    return SparseTensor(torch.from_numpy(features).to(dtype), torch.from_numpy(coords),
+                        len(voxel_sets))
 
 
 class AngleCoder:

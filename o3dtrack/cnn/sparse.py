@@ -23,8 +23,10 @@ from __future__ import annotations
 
 import itertools
 import math
+import threading
 from dataclasses import dataclass, field
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -72,87 +74,132 @@ class SparseTensor:
 
 
 def keys_from_coords(coords):
-    """int64 hash keys of (n, 4) voxel coordinates (batch, x, y, z): unique per voxel.
+    """int64 hash keys of (n, 4) voxel coordinates (batch, x, y, z): unique per voxel, in the
+    coordinates' lexicographic order.
 
     Each spatial axis is stored plus one, so a neighbour's key is the key plus a constant (no
-    borrow between the fields for offsets of -1).
+    borrow between the fields for offsets of -1). Takes and returns a Tensor or an ndarray.
     """
-    c = coords.long()
+    c = coords.long() if isinstance(coords, torch.Tensor) else np.asarray(coords, np.int64)
     return ((c[:, 0] << _BITS | (c[:, 1] + 1)) << _BITS | (c[:, 2] + 1)) << _BITS | (c[:, 3] + 1)
 
 
-_OFFSETS3 = torch.tensor(list(itertools.product((-1, 0, 1), repeat=3)))  # x slowest, z fastest
+_OFFSETS3 = np.array(list(itertools.product((-1, 0, 1), repeat=3)))  # x slowest, z fastest
 _OFFSET_KEYS3 = (_OFFSETS3[:, 0] << 2 * _BITS) + (_OFFSETS3[:, 1] << _BITS) + _OFFSETS3[:, 2]
 
-
 _WINDOW_CELLS = 1 << 25  # largest dense lookup window (int64 cells) before falling back to sorting
+_scratch = threading.local()
+
+
+def _window(cells):
+    """A reusable int64 buffer of at least ``cells`` entries, one per thread; never cleared."""
+    buffer = getattr(_scratch, "window", None)
+    if buffer is None or len(buffer) < cells:
+        buffer = _scratch.window = np.empty(max(cells, 1 << 20), dtype=np.int64)
+    return buffer
 
 
 def _submanifold_rulebook(x):
     """Neighbour table (n, 27): index of the voxel at each kernel offset, or n where there is none.
 
-    Voxel indices are written into a dense window around each sample's voxels (its bounding box,
-    padded by one), and each neighbour is read at a constant offset in that window: n x 27 reads,
-    no search. A sample whose window would be huge (scattered clutter) falls back to hashing:
-    sorted keys and ``searchsorted``.
+    Every voxel's index is written into a dense window over the voxels' bounding box (padded by
+    one cell, batch as the slowest axis), and each neighbour is read at a constant offset in that
+    window: n x 27 reads, no search. The window is a buffer kept between calls and never cleared;
+    a read counts only where the voxel it names sits at the cell read, so stale entries are
+    harmless. A huge box (scattered clutter) falls back to hashing: sorted keys and
+    ``searchsorted``. Rulebooks are integer work done in NumPy (no autograd needed), where each
+    operation costs a fraction of a torch call.
     """
     if "subm3" not in x.cache:
-        n = len(x.coords)
-        coords = x.coords
-        batch = coords[:, 0]
-        low = torch.full((x.batch_size, 3), 1 << _BITS, dtype=torch.long)
-        low = low.scatter_reduce(0, batch[:, None].expand(-1, 3), coords[:, 1:], reduce="amin")
-        high = torch.zeros((x.batch_size, 3), dtype=torch.long)
-        high = high.scatter_reduce(0, batch[:, None].expand(-1, 3), coords[:, 1:], reduce="amax")
-        dims = (high - low + 3).clamp(min=1)  # padded by one cell on each side
-        volume = dims.prod(dim=1)
-        if int(volume.sum()) > _WINDOW_CELLS:
+        coords = x.coords.numpy()
+        n = len(coords)
+        if n == 0:
+            x.cache["subm3"] = torch.zeros((0, 27), dtype=torch.long)
+            return x.cache["subm3"]
+        low, high = coords.min(axis=0), coords.max(axis=0)
+        dims = high - low + 3
+        dims[0] = high[0] - low[0] + 1  # no padding along the batch: offsets never cross it
+        if int(np.prod(dims)) > _WINDOW_CELLS:
             x.cache["subm3"] = _hashed_neighbours(x)
             return x.cache["subm3"]
-        start = torch.cumsum(volume, 0) - volume
-        local = coords[:, 1:] - low[batch] + 1
-        d = dims[batch]
-        flat = start[batch] + (local[:, 0] * d[:, 1] + local[:, 1]) * d[:, 2] + local[:, 2]
-        window = torch.full((int(volume.sum()),), n, dtype=torch.long)
-        window[flat] = torch.arange(n)
-        step = torch.stack([d[:, 1] * d[:, 2], d[:, 2], torch.ones_like(d[:, 2])], dim=1)  # (n, 3)
-        shift = step @ _OFFSETS3.T  # (n, 27)
-        x.cache["subm3"] = window[flat[:, None] + shift]
+        step = np.array([dims[1] * dims[2] * dims[3], dims[2] * dims[3], dims[3], 1])
+        flat = (coords - low + [0, 1, 1, 1]) @ step
+        window = _window(int(np.prod(dims)))
+        window[flat] = np.arange(n)
+        where = flat[:, None] + _OFFSETS3 @ step[1:]
+        candidate = window[where]
+        np.clip(candidate, 0, n - 1, out=candidate)
+        candidate[flat[candidate] != where] = n
+        x.cache["subm3"] = torch.from_numpy(candidate)
     return x.cache["subm3"]
 
 
 def _hashed_neighbours(x):
     """The neighbour table of _submanifold_rulebook by hashing (any extent, slower)."""
     n = len(x.coords)
-    keys = keys_from_coords(x.coords)
-    sorted_keys, order = torch.sort(keys)
-    queries = (keys[:, None] + _OFFSET_KEYS3[None]).reshape(-1)
-    pos = torch.searchsorted(sorted_keys, queries).clamp_(max=n - 1)
-    found = sorted_keys[pos] == queries
-    return torch.where(found, order[pos], n).reshape(n, 27)
+    keys = keys_from_coords(x.coords.numpy())
+    order = np.argsort(keys)
+    sorted_keys = keys[order]
+    queries = keys[:, None] + _OFFSET_KEYS3[None]
+    pos = np.minimum(np.searchsorted(sorted_keys, queries), n - 1)
+    return torch.from_numpy(np.where(sorted_keys[pos] == queries, order[pos], n))
+
+
+def _unique_rows(keys):
+    """(first, inverse) of int64 keys, as np.unique's return_index and return_inverse give them
+    (distinct keys in ascending order), without its overhead on small arrays."""
+    order = np.argsort(keys, kind="stable")
+    ordered = keys[order]
+    new = np.empty(len(keys), dtype=bool)
+    new[:1] = True
+    np.not_equal(ordered[1:], ordered[:-1], out=new[1:])
+    inverse = np.empty(len(keys), dtype=np.int64)
+    inverse[order] = np.cumsum(new) - 1
+    return order[new], inverse
+
+
+class _Downsampled:
+    """The rulebook of a k x k x k footprint with stride k.
+
+    Attributes
+    ----------
+    out_coords : Tensor (m, 4)
+        The coarse voxels, in key order.
+    out_of_in : Tensor (n,)
+        Each fine voxel's coarse voxel.
+    offset_of_in : Tensor (n,)
+        Each fine voxel's cell in the footprint (x slowest, as in the weights).
+    table : Tensor (m, k**3)
+        The fine voxel at each cell of each footprint, or n where there is none (made when first
+        asked for: the scatter path and pooling do not need it).
+    """
+
+    def __init__(self, coords, k):
+        fine = coords.numpy()
+        coarse = fine.copy()
+        coarse[:, 1:] //= k
+        first, inverse = _unique_rows(keys_from_coords(coarse))
+        corner = fine[:, 1:] - k * coarse[:, 1:]
+        self.k, self.n = k, len(fine)
+        self.out_coords = torch.from_numpy(coarse[first])
+        self.out_of_in = torch.from_numpy(inverse.reshape(-1))
+        self.offset_of_in = torch.from_numpy((corner[:, 0] * k + corner[:, 1]) * k + corner[:, 2])
+        self._table = None
+
+    @property
+    def table(self):
+        if self._table is None:
+            table = np.full((len(self.out_coords), self.k ** 3), self.n, dtype=np.int64)
+            table[self.out_of_in.numpy(), self.offset_of_in.numpy()] = np.arange(self.n)
+            self._table = torch.from_numpy(table)
+        return self._table
 
 
 def _downsample_rulebook(x, k):
-    """Coarse voxels for a k x k x k footprint with stride k.
-
-    Returns the coarse voxels (m, 4), each fine voxel's coarse index (n,) and its cell in the
-    footprint (n,), and the neighbour table (m, k**3): the fine voxel at each cell of the footprint
-    (x slowest, as in the weights), or n where there is none.
-    """
+    """The :class:`_Downsampled` rulebook of a footprint of k voxels, cached on ``x``."""
     name = f"down{k}"
     if name not in x.cache:
-        n = len(x.coords)
-        coarse = x.coords.clone()
-        coarse[:, 1:] = torch.div(coarse[:, 1:], k, rounding_mode="floor")
-        unique_keys, out_of_in = torch.unique(keys_from_coords(coarse), return_inverse=True)
-        first = torch.full((len(unique_keys),), n, dtype=torch.long)
-        first = first.scatter_reduce(0, out_of_in, torch.arange(n), reduce="amin")
-        out_coords = coarse[first]
-        corner = x.coords[:, 1:] - k * coarse[:, 1:]
-        offset_of_in = (corner[:, 0] * k + corner[:, 1]) * k + corner[:, 2]
-        table = torch.full((len(unique_keys), k ** 3), n, dtype=torch.long)
-        table[out_of_in, offset_of_in] = torch.arange(n)
-        x.cache[name] = (out_coords, out_of_in, offset_of_in, table)
+        x.cache[name] = _Downsampled(x.coords, k)
     return x.cache[name]
 
 
@@ -160,14 +207,15 @@ def _gather_matmul(features, weight, table):
     """Convolution through a neighbour table: out[o] = sum_k features[table[o, k]] @ weight[k].
 
     ``weight`` is (K, C_in, C_out); a table entry equal to len(features) means no voxel there.
-    Two exact ways, picked by how full the table is: a full table gathers an (m, K * C_in)
-    matrix and applies every offset's weights in one matmul; a sparse one (a surface seen by one
-    camera fills a few of the 27 offsets) gathers, multiplies and scatter-adds offset by offset,
-    only the pairs that exist. Autograd differentiates either as written.
+    Two exact ways: a full table, and any table in inference (one large operation beats many
+    small ones there), gathers an (m, K * C_in) matrix and applies every offset's weights in one
+    matmul; a sparse one in training (a surface seen by one camera fills a few of the 27 offsets)
+    gathers, multiplies and scatter-adds offset by offset, only the pairs that exist, which keeps
+    the backward small. Autograd differentiates either as written.
     """
     n, m, k = len(features), table.shape[0], table.shape[1]
-    present = table < n
-    if present.sum() > 0.3 * table.numel():
+    present = table < n if torch.is_grad_enabled() else None
+    if present is None or present.sum() > 0.3 * table.numel():
         padded = torch.cat([features, features.new_zeros((1, features.shape[1]))])
         columns = padded.index_select(0, table.reshape(-1)).reshape(m, -1)
         return columns @ weight.reshape(-1, weight.shape[2])
@@ -183,10 +231,11 @@ def _gather_matmul(features, weight, table):
 def _scatter_matmul(features, weight, out_of_in, offset_of_in, n_out):
     """A strided convolution input by input: out[o] += features[i] @ weight[offset of i].
 
-    Each fine voxel feeds exactly one coarse voxel, so this is one batched product and one
-    scatter-add; it suits a first layer with few channels and many kernel offsets.
+    Each fine voxel feeds exactly one coarse voxel, so this is one product per voxel (as an
+    elementwise multiply and sum: a batch of tiny matmuls costs more) and one scatter-add; it
+    suits a first layer with few channels and many kernel offsets.
     """
-    per_input = torch.bmm(features[:, None, :], weight.index_select(0, offset_of_in))[:, 0]
+    per_input = (features[:, :, None] * weight.index_select(0, offset_of_in)).sum(dim=1)
     return features.new_zeros((n_out, weight.shape[2])).index_add(0, out_of_in, per_input)
 
 
@@ -240,15 +289,15 @@ class SparseConv3d(_SparseConv):
         super().__init__(in_channels, out_channels, bias)
 
     def forward(self, x):
-        out_coords, out_of_in, offset_of_in, table = _downsample_rulebook(x, self.kernel)
+        book = _downsample_rulebook(x, self.kernel)
         if self.in_channels * self.out_channels <= 256:
-            out = _scatter_matmul(x.features, self._matrices(), out_of_in, offset_of_in,
-                                  len(out_coords))
+            out = _scatter_matmul(x.features, self._matrices(), book.out_of_in, book.offset_of_in,
+                                  len(book.out_coords))
         else:
-            out = _gather_matmul(x.features, self._matrices(), table)
+            out = _gather_matmul(x.features, self._matrices(), book.table)
         if self.bias is not None:
             out = out + self.bias
-        return SparseTensor(out, out_coords, x.batch_size)
+        return SparseTensor(out, book.out_coords, x.batch_size)
 
 
 class SparseMaxPool3d(nn.Module):
@@ -259,11 +308,11 @@ class SparseMaxPool3d(nn.Module):
         self.kernel = int(kernel_size)
 
     def forward(self, x):
-        out_coords, out_of_in, _, _ = _downsample_rulebook(x, self.kernel)
-        index = out_of_in[:, None].expand_as(x.features)
-        out = x.features.new_full((len(out_coords), x.features.shape[1]), -torch.inf)
+        book = _downsample_rulebook(x, self.kernel)
+        index = book.out_of_in[:, None].expand_as(x.features)
+        out = x.features.new_full((len(book.out_coords), x.features.shape[1]), -torch.inf)
         out = out.scatter_reduce(0, index, x.features, reduce="amax", include_self=True)
-        return SparseTensor(out, out_coords, x.batch_size)
+        return SparseTensor(out, book.out_coords, x.batch_size)
 
 
 class SparseReLU(nn.Module):

@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 from o3dtrack import __version__
-from o3dtrack.cnn.network import ArmNet, CloudCoder
+from o3dtrack.cnn.network import DEFAULT_CHANNELS, DEFAULT_PATCH, ArmNet, CloudCoder
 from o3dtrack.cnn.voxels import rotate_about_z
 from o3dtrack.errors import O3dTrackError
 
@@ -43,7 +43,8 @@ class TrainConfig:
     patience: int = 5
     max_minutes: float = 15.0
     seed: int = 0
-    channels: tuple = (16, 32, 64, 96, 32)
+    channels: tuple = DEFAULT_CHANNELS
+    patch: int = DEFAULT_PATCH
     rotate_deg: float = 10.0     # random turn about the base axis; B moves with it
     jitter_mm: float = 1.5       # random shift of the whole cloud (calibration error)
     drop: float = 0.2            # pepper: up to this fraction of points removed
@@ -94,6 +95,19 @@ def augment(points, angles, limits, rng, config):
     return out, np.array([b, angles[1], angles[2]])
 
 
+def one_cycle_lr(progress, peak, warm=0.3, start=1 / 25, end=1e-4):
+    """The one-cycle learning rate at ``progress`` (0 to 1) through training: cosine warm-up
+    from ``start * peak`` to ``peak`` over the first ``warm``, then cosine decay to
+    ``end * start * peak`` (torch's OneCycleLR, as a function of progress, so that the schedule
+    can be cut short when the time limit would stop it half-way)."""
+    progress = min(max(progress, 0.0), 1.0)
+    if progress < warm:
+        low, high, t = start * peak, peak, progress / warm
+    else:
+        low, high, t = peak, end * start * peak, (progress - warm) / (1 - warm)
+    return high + (low - high) * (1 + math.cos(math.pi * t)) / 2
+
+
 def predict_angles(net, coder, clouds, batch_size=32):
     """Angles (n, 3), radians, for a list of clouds (robot frame)."""
     net.eval()
@@ -114,7 +128,7 @@ def train_cnn(clouds, angles, arm, *, config=None, progress=None, log=None):
     angles : ndarray, shape (n, 3), radians
     arm : o3dtrack.robot.ArmModel
     config : TrainConfig
-    progress : callable(epoch, step, steps, loss) or None
+    progress : callable(epoch, step, steps, loss, planned_epochs) or None
     log : callable(str) or None
         Receives one line per epoch.
 
@@ -134,20 +148,23 @@ def train_cnn(clouds, angles, arm, *, config=None, progress=None, log=None):
     if len(train_idx) < config.batch_size or len(val_idx) == 0:
         raise TrainingError(f"only {len(clouds)} training frames with an arm and a robot state; "
                             f"need at least {2 * config.batch_size}")
-    net = ArmNet(coder.grid.size, config.channels)
+    net = ArmNet(coder.grid.size, config.channels, patch=config.patch)
     optimiser = torch.optim.AdamW(net.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     steps = len(train_idx) // config.batch_size
-    schedule = torch.optim.lr_scheduler.OneCycleLR(optimiser, config.lr, total_steps=config.epochs * steps)
+    planned = config.epochs  # the schedule's length, cut to what the time limit lets finish
     result = TrainResult(net, coder)
     best_state, best, waited = None, math.inf, 0
     started = time.monotonic()
     val_clouds = [clouds[i] for i in val_idx]
     try:
-        for epoch in range(config.epochs):
+        epoch = 0
+        while epoch < planned:
             net.train()
             order = rng.permutation(train_idx)
             losses = []
             for step in range(steps):
+                for group in optimiser.param_groups:
+                    group["lr"] = one_cycle_lr((epoch + step / steps) / planned, config.lr)
                 chosen = order[step * config.batch_size:(step + 1) * config.batch_size]
                 batch = [augment(clouds[i], angles[i], arm.limits, rng, config) for i in chosen]
                 x, headings = coder.inputs([b[0] for b in batch])
@@ -156,18 +173,24 @@ def train_cnn(clouds, angles, arm, *, config=None, progress=None, log=None):
                 optimiser.zero_grad()
                 loss.backward()
                 optimiser.step()
-                schedule.step()
                 losses.append(loss.item())
                 if progress is not None:
-                    progress(epoch, step + 1, steps, float(np.mean(losses[-20:])))
+                    progress(epoch, step + 1, steps, float(np.mean(losses[-20:])), planned)
             mae = np.degrees(np.abs(predict_angles(net, coder, val_clouds)
                                     - angles[val_idx]).mean(axis=0))
+            minutes = (time.monotonic() - started) / 60
             result.history.append({"epoch": epoch + 1, "train_loss": float(np.mean(losses)),
                                    "val_mae_deg": mae.round(3).tolist(),
-                                   "minutes": round((time.monotonic() - started) / 60, 2)})
+                                   "minutes": round(minutes, 2), "planned_epochs": planned})
             if log is not None:
                 log(f"epoch {epoch + 1}: loss {np.mean(losses):.4f}, validation MAE "
                     f"{' / '.join(f'{m:.2f}' for m in mae)} deg (mean {mae.mean():.2f})")
+            # the learning rate should reach its low end before the time limit stops training
+            fit = int(config.max_minutes / (minutes / (epoch + 1)))
+            if epoch + 1 < fit < planned:
+                planned = fit
+                if log is not None:
+                    log(f"the time limit allows {fit} epochs: the schedule is cut to them")
             if mae.mean() < best:
                 best, waited = mae.mean(), 0
                 best_state = {k: v.clone() for k, v in net.state_dict().items()}
@@ -180,8 +203,10 @@ def train_cnn(clouds, angles, arm, *, config=None, progress=None, log=None):
             if (time.monotonic() - started) / 60 > config.max_minutes:
                 result.stopped = f"time limit of {config.max_minutes:g} min"
                 break
+            epoch += 1
         else:
-            result.stopped = "all epochs"
+            result.stopped = ("all epochs" if planned == config.epochs else
+                              f"all {planned} epochs the time limit allowed")
     except KeyboardInterrupt:
         result.stopped = "interrupted (Ctrl-C)"
     if best_state is not None:
@@ -199,7 +224,7 @@ def save_cnn_model(path, result, config, training):
     save_file({k: v.contiguous() for k, v in result.net.state_dict().items()}, str(path / WEIGHTS))
     manifest = {"kind": "cnn", "o3dtrack_version": __version__, "input_frame": "robot",
                 "input": result.coder.to_dict(),
-                "network": {"channels": list(result.net.channels)},
+                "network": {"channels": list(result.net.channels), "patch": result.net.patch},
                 "output": "(B - heading) / b_scale, L and R scaled to [-1, 1] over their limits",
                 "config": config.to_dict(), "training": training,
                 "history": result.history, "best_epoch": result.best_epoch,
@@ -220,7 +245,8 @@ def load_cnn_model(path, manifest=None):
         raise CnnModelError(f"{path}: a {manifest.get('kind')!r} model, not a CNN model")
     try:
         coder = CloudCoder.from_dict(manifest["input"])
-        net = ArmNet(coder.grid.size, manifest["network"]["channels"])
+        network = manifest["network"]
+        net = ArmNet(coder.grid.size, network["channels"], patch=network.get("patch", 4))
         state = load_file(str(path / WEIGHTS))
         net.load_state_dict(state, strict=True)
     except FileNotFoundError:

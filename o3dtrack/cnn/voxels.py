@@ -60,12 +60,12 @@ class VoxelGrid:
         points = np.asarray(points, dtype=float)
         if points.ndim != 2 or points.shape[1] != 3:
             raise ValueError(f"Expected points of shape (n, 3), got {points.shape}")
-        ijk = np.floor((points - self.origin) / self.voxel).astype(np.int64)
+        ijk = np.floor((points - self.origin) * (1.0 / self.voxel)).astype(np.int64)
         ijk = ijk[((ijk >= 0) & (ijk < self.size)).all(axis=1)]
-        key = (ijk[:, 0] * self.size[1] + ijk[:, 1]) * self.size[2] + ijk[:, 2]
-        key = np.unique(key)
-        return np.stack([key // (self.size[1] * self.size[2]), key // self.size[2] % self.size[1],
-                         key % self.size[2]], axis=1)
+        key = np.sort((ijk[:, 0] * self.size[1] + ijk[:, 1]) * self.size[2] + ijk[:, 2])
+        key = key[np.concatenate([[True], key[1:] != key[:-1]])] if len(key) else key
+        yz = self.size[1] * self.size[2]
+        return np.stack([key // yz, key // self.size[2] % self.size[1], key % self.size[2]], axis=1)
 
     def centres(self, ijk):
         """Voxel centres (m, 3), metres, of integer coordinates (m, 3)."""

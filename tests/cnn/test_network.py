@@ -59,7 +59,7 @@ def test_a_small_network_learns_a_short_run(rig_runs, arm, tmp_path):
                 clouds.append(arm_cloud(frame, frame.mask == 255, rec.cam2robot))
                 truth.append(np.radians(angles[frame.index]))
     truth = np.array(truth)
-    config = TrainConfig(epochs=12, batch_size=8, lr=3e-3, channels=(8, 16, 16, 32, 16), block=10,
+    config = TrainConfig(epochs=12, batch_size=8, lr=3e-3, channels=(8, 16, 16, 16), block=10,
                          patience=12)
     torch.set_num_threads(2)
     result = train_cnn(clouds, truth, arm, config=config)
@@ -75,10 +75,34 @@ def test_a_small_network_learns_a_short_run(rig_runs, arm, tmp_path):
     assert manifest["kind"] == "cnn" and manifest["history"]
     np.testing.assert_allclose(predict_angles(net, coder, clouds[:5]), predicted[:5], atol=1e-4)  # float32
     # weights of another network shape are refused, with the model named
-    manifest["network"]["channels"] = [8, 16, 16, 32, 24]
+    manifest["network"]["channels"] = [8, 16, 16, 24]
     (tmp_path / "cnn" / "manifest.json").write_text(json.dumps(manifest))
     with pytest.raises(CnnModelError, match="do not match"):
         load_cnn_model(tmp_path / "cnn")
+
+
+@pytest.mark.parametrize("patch, channels", [(4, (4, 6, 8, 10, 5)), (8, (4, 8, 10, 5))])
+def test_the_head_reads_only_active_cells_as_the_dense_head_would(patch, channels, rng):
+    """ArmNet's first head layer sums the active 64 mm cells' weight columns; the flattened dense
+    grid through the same Linear must give the same outputs and gradients."""
+    torch = pytest.importorskip("torch")
+    from o3dtrack.cnn.network import ArmNet, input_from_voxels
+
+    grid_size = (200, 130, 150)
+    net = ArmNet(grid_size, channels, patch=patch).double()
+    voxels = [np.unique(rng.integers(0, 120, size=(300, 3)), axis=0) for _ in range(3)]
+    x = input_from_voxels(voxels, grid_size, dtype=torch.float64)
+    x.features.requires_grad_()
+    fast = net(x)
+    dense = net.head(net.stages(x).dense(net.dense_shape))
+    torch.testing.assert_close(fast, dense, atol=1e-12, rtol=0)
+    weight = net.head[1].weight
+    g_fast = torch.autograd.grad(fast.sum(), (x.features, weight), retain_graph=True)
+    g_dense = torch.autograd.grad(dense.sum(), (x.features, weight))
+    for a, b in zip(g_fast, g_dense):
+        torch.testing.assert_close(a, b, atol=1e-12, rtol=0)
+    with pytest.raises(ValueError, match="stage widths"):
+        ArmNet(grid_size, channels[:-1], patch=patch)
 
 
 def test_the_box_holds_the_arm_pointing_along_x(arm, rng):
@@ -107,7 +131,7 @@ def test_train_cnn_and_track_with_it(rig_runs, left_model, tmp_path):
     rows = (tmp_path / "out.csv").read_text().splitlines()[1:]
     assert len(rows) == 12 and sum(r.split(",")[8] == "ok" for r in rows) >= 10
     # a model directory with weights of another shape is refused in one line
-    manifest["network"]["channels"] = [8, 8, 8, 8, 8]
+    manifest["network"]["channels"] = [8, 8, 8, 8]
     (model / "manifest.json").write_text(json.dumps(manifest))
     code, _, err = run_cli("track", rig_runs / "test" / "left", "--calib", calib, "--model", model,
                            "-o", tmp_path / "bad.csv", check=False)

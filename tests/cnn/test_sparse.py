@@ -92,13 +92,15 @@ def test_max_pool_matches_dense_max_pool_over_active_voxels():
 
 
 def test_hashed_and_windowed_neighbour_tables_agree():
+    """The window is a buffer kept between calls: what earlier tensors left in it must not count."""
     from o3dtrack.cnn import sparse
 
-    x = _random_sparse(np.random.default_rng(4), batch=3, n=200)
-    windowed = sparse._submanifold_rulebook(x)
-    assert torch.equal(windowed, sparse._hashed_neighbours(x))
-    # the centre offset of every voxel is the voxel itself
-    assert torch.equal(windowed[:, 13], torch.arange(len(x.coords)))
+    for seed, batch, n in [(4, 3, 200), (7, 1, 900), (8, 2, 40)]:
+        x = _random_sparse(np.random.default_rng(seed), batch=batch, n=n)
+        windowed = sparse._submanifold_rulebook(x)
+        assert torch.equal(windowed, sparse._hashed_neighbours(x))
+        # the centre offset of every voxel is the voxel itself
+        assert torch.equal(windowed[:, 13], torch.arange(len(x.coords)))
 
 
 def test_a_sample_gives_the_same_output_in_any_batch():
@@ -124,8 +126,9 @@ def test_spconv_backend_gives_the_same_outputs():
     from o3dtrack.cnn.spconv_backend import SpconvArmNet
 
     rng = np.random.default_rng(6)
+    torch.manual_seed(6)
     grid_size = (200, 130, 150)
-    net = ArmNet(grid_size, (8, 16, 16, 32, 8)).eval()
+    net = ArmNet(grid_size, (8, 16, 16, 32, 8), patch=4).eval()
     coords = []
     for b in range(3):
         centre = rng.uniform(20, 110, 3)
@@ -134,4 +137,9 @@ def test_spconv_backend_gives_the_same_outputs():
     coords = torch.from_numpy(np.concatenate(coords)).long()
     x = SparseTensor(torch.randn(len(coords), 4), coords, 3)
     with torch.no_grad():
-        np.testing.assert_allclose(SpconvArmNet(net)(x).numpy(), net(x).numpy(), atol=1e-4)
+        native, twin = net(x), SpconvArmNet(net)(x)
+        exact = net.double()(SparseTensor(x.features.double(), x.coords, 3)).float()
+    # the native layers are float32-exact; spconv's CPU kernels were measured 2e-5 to 1.2e-4 off
+    # on outputs of about 0.05 (over torch seeds), so they are held to 5e-4
+    np.testing.assert_allclose(native.numpy(), exact.numpy(), atol=1e-6)
+    np.testing.assert_allclose(twin.numpy(), exact.numpy(), atol=5e-4)
