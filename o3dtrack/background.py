@@ -327,9 +327,11 @@ class KMeansBackground:
             in_front = valid & (z < near)
             # colour decides where depth cannot: at a background of unknown depth, and where the
             # depth is missing -- but there only next to arm that depth confirms (a pixel without
-            # depth far from the arm is a stereo shadow or out of range, not the arm)
+            # depth far from the arm is a stereo shadow or out of range, not the arm). A depth at
+            # or behind a known background is background whatever the colour: the arm can only
+            # come in front of it.
             near_arm = cv2.dilate(in_front.view(np.uint8), _NEAR_ARM).view(bool)
-            mask = in_front | (mask & np.where(valid, ~((z >= near) & (z <= far)), near_arm))
+            mask = in_front | (mask & np.where(valid, near == 0, near_arm))
         if self.clean_size > 1:  # drop specks: noise beyond the thresholds, flying pixels
             mask = cv2.medianBlur(mask.view(np.uint8) * np.uint8(255), self.clean_size) > 0
         return mask
