@@ -181,9 +181,8 @@ class KMeansBackground:
         Training frames used, spread evenly over the recording.
     n_iter : int
         k-means iterations.
-    clean_size : int, pixels
-        Median filter of the final mask (1 turns it off): drops specks of depth noise and flying
-        pixels but, unlike an opening, keeps arm parts two pixels wide.
+    open_size : int, pixels
+        Morphological opening of the final mask (1 turns it off).
 
     Attributes
     ----------
@@ -201,11 +200,11 @@ class KMeansBackground:
     """
 
     _PARAMS = ("scale", "n_sigma", "min_contrast", "use_depth", "depth_sigma", "depth_margin",
-               "compensate_gain", "max_frames", "n_iter", "clean_size")
+               "compensate_gain", "max_frames", "n_iter", "open_size")
 
     def __init__(self, *, scale=0.5, n_sigma=4.0, min_contrast=12.0, use_depth=True,
                  depth_sigma=4.0, depth_margin=0.012, compensate_gain=True, max_frames=600,
-                 n_iter=12, clean_size=3):
+                 n_iter=12, open_size=3):
         self.scale = scale
         self.n_sigma = n_sigma
         self.min_contrast = min_contrast
@@ -215,7 +214,7 @@ class KMeansBackground:
         self.compensate_gain = compensate_gain
         self.max_frames = max_frames
         self.n_iter = n_iter
-        self.clean_size = clean_size
+        self.open_size = open_size
 
     def get_params(self):
         return {k: getattr(self, k) for k in self._PARAMS}
@@ -271,7 +270,7 @@ class KMeansBackground:
             self.always_moving_ = covered.reshape(h, w)
             self.depth_centre_ = np.where(known, centre, np.nan).reshape(h, w).astype(np.float32)
             self.depth_std_ = np.where(known, std, np.nan).reshape(h, w).astype(np.float32)
-        self._native = None
+        self._native = self._threshold = None
         return self
 
     # ------------------------------------------------------------------ predict
@@ -284,9 +283,17 @@ class KMeansBackground:
             raise BackgroundModelError(f"frame is {frame.depth.shape[1]}x{frame.depth.shape[0]} but the "
                                        f"background model is {self.shape_[1]}x{self.shape_[0]}")
 
-    def _native_depth_limits(self):
-        """Per-pixel depth thresholds at native size, made once (metres; NaN = unknown)."""
-        if self._native is None:
+    def _grey_threshold(self):
+        if self._threshold is None:
+            self._threshold = np.maximum(self.n_sigma * self.grey_std_, self.min_contrast)
+        return self._threshold
+
+    def _native_depth_limits(self, depth_scale):
+        """Per-pixel thresholds at native size for depth images in ``depth_scale`` units per
+        metre, made once: a pixel is in front of its background where its depth is below
+        ``near`` (uint16; 0 where the background is unknown, the top where the arm covered the
+        pixel throughout training), and ``unknown`` (bool) where no background depth was learnt."""
+        if self._native is None or self._native[0] != depth_scale:
             h, w = self.shape_
             centre = cv2.resize(self.depth_centre_, (w, h), interpolation=cv2.INTER_NEAREST)
             std = cv2.resize(self.depth_std_, (w, h), interpolation=cv2.INTER_NEAREST)
@@ -294,10 +301,12 @@ class KMeansBackground:
             # pixels always covered by the arm are in front of any background: near = infinity
             covered = cv2.resize(self.always_moving_.astype(np.uint8), (w, h),
                                  interpolation=cv2.INTER_NEAREST).astype(bool)
-            near = np.where(np.isfinite(centre), centre - gap, np.where(covered, np.inf, 0))
-            far = np.where(np.isfinite(centre), centre + gap, 0)
-            self._native = (near.astype(np.float32), far.astype(np.float32))
-        return self._native
+            known = np.isfinite(centre)
+            near = np.where(known, centre - gap, np.where(covered, np.inf, 0.0))
+            # an integer depth d is below x exactly where it is below ceil(x)
+            near = np.clip(np.ceil(near * depth_scale), 0, np.iinfo(np.uint16).max)
+            self._native = (depth_scale, near.astype(np.uint16), ~known & ~covered)
+        return self._native[1:]
 
     def predict(self, frame):
         """The moving-arm mask of a frame.
@@ -317,23 +326,23 @@ class KMeansBackground:
         if self.compensate_gain:
             ratio = grey[::4, ::4] / np.maximum(self.grey_centre_[::4, ::4], 1.0)
             grey /= max(float(np.median(ratio)), 1e-3)
-        threshold = np.maximum(self.n_sigma * self.grey_std_, self.min_contrast)
-        moving = (np.abs(grey - self.grey_centre_) > threshold).astype(np.uint8)
+        moving = (np.abs(grey - self.grey_centre_) > self._grey_threshold()).astype(np.uint8)
         mask = cv2.resize(moving, (w, h), interpolation=cv2.INTER_NEAREST).view(bool)
         if self.use_depth:
-            near, far = self._native_depth_limits()
-            z = frame.depth.astype(np.float32) * np.float32(1 / frame.depth_scale)
-            valid = z > 0
-            in_front = valid & (z < near)
+            near, unknown = self._native_depth_limits(frame.depth_scale)
+            valid = frame.depth > 0
+            in_front = valid & (frame.depth < near)
             # colour decides where depth cannot: at a background of unknown depth, and where the
             # depth is missing -- but there only next to arm that depth confirms (a pixel without
             # depth far from the arm is a stereo shadow or out of range, not the arm). A depth at
             # or behind a known background is background whatever the colour: the arm can only
             # come in front of it.
             near_arm = cv2.dilate(in_front.view(np.uint8), _NEAR_ARM).view(bool)
-            mask = in_front | (mask & np.where(valid, near == 0, near_arm))
-        if self.clean_size > 1:  # drop specks: noise beyond the thresholds, flying pixels
-            mask = cv2.medianBlur(mask.view(np.uint8) * np.uint8(255), self.clean_size) > 0
+            mask &= np.where(valid, unknown, near_arm)
+            mask |= in_front
+        if self.open_size > 1:  # drop specks: noise beyond the thresholds, flying pixels
+            kernel = np.ones((self.open_size, self.open_size), np.uint8)
+            mask = cv2.morphologyEx(mask.view(np.uint8), cv2.MORPH_OPEN, kernel).view(bool)
         return mask
 
     def apply(self, frame):
@@ -359,9 +368,7 @@ class KMeansBackground:
                 meta = json.loads(str(data["meta"]))
                 if meta.get("kind") != "kmeans_background":
                     raise BackgroundModelError(f"{path}: not a k-means background model")
-                params = meta["params"]
-                params.pop("open_size", None)  # models of 0.2: an opening, now a median filter
-                model = cls(**params)
+                model = cls(**meta["params"])
                 for key in data.files:
                     if key != "meta":
                         setattr(model, key, data[key])
@@ -369,7 +376,7 @@ class KMeansBackground:
             raise BackgroundModelError(f"{path}: cannot read background model ({exc})") from None
         model.shape_ = tuple(meta["shape"])
         model._small = tuple(meta["small"])
-        model._native = None
+        model._native = model._threshold = None
         return model
 
 

@@ -1,10 +1,12 @@
 """Sparse 3D convolution written with plain PyTorch ops (trains and runs on a CPU-only wheel).
 
 A sparse tensor is a set of active voxels: integer coordinates ``(n, 4)`` = (batch, x, y, z) and
-features ``(n, C)``. A convolution builds a *rulebook* -- for every output voxel and kernel offset, the input voxel it reads -- from the
-coordinates (int64 hash keys; neighbours through a dense window around the voxels, or sorted keys
-and ``searchsorted``); it then gathers the inputs and applies all offsets' weights in one matmul. Autograd differentiates gather, matmul and ``index_add`` as they
-are, so no custom backward is needed.
+features ``(n, C)``. A convolution builds a *rulebook* -- for every output voxel and kernel
+offset, the input voxel it reads -- from the coordinates, in NumPy (integer work that needs no
+gradient; a NumPy call costs a fraction of a torch call on a few thousand voxels): neighbours
+through a dense window over the voxels, or sorted int64 keys and ``searchsorted``. It then gathers
+the inputs and applies the offsets' weights by matmul. Autograd differentiates gather, matmul and
+``index_add`` as they are, so no custom backward is needed.
 
 Weights have spconv's layout, ``(C_out, kx, ky, kz, C_in)``, so the same tensors load into
 spconv's layers (``o3dtrack.cnn.network`` does it for the optional spconv backend).
@@ -87,7 +89,7 @@ def keys_from_coords(coords):
 _OFFSETS3 = np.array(list(itertools.product((-1, 0, 1), repeat=3)))  # x slowest, z fastest
 _OFFSET_KEYS3 = (_OFFSETS3[:, 0] << 2 * _BITS) + (_OFFSETS3[:, 1] << _BITS) + _OFFSETS3[:, 2]
 
-_WINDOW_CELLS = 1 << 25  # largest dense lookup window (int64 cells) before falling back to sorting
+_WINDOW_CELLS = 1 << 24  # largest lookup window (int64 cells: 128 MB) before sorting instead
 _scratch = threading.local()
 
 
