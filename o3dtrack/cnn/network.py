@@ -39,7 +39,7 @@ def check_widths(channels, patch):
         raise ValueError(f"Expected a patch of 2, 4, 8 or 16 voxels, got {patch}")
     expected = int(np.log2(16 // int(patch))) + 3
     if len(channels) != expected or min(channels) < 1:
-        raise ValueError(f"Expected {expected} positive stage widths for a {patch}-voxel patch, "
+        raise ValueError(f"Expected {expected} positive stage widths for a patch of {patch} voxels, "
                          f"got {list(channels)}")
 
 
@@ -92,14 +92,26 @@ class ArmNet(nn.Module):
         # active cells are non-zero, so their columns of its weight do all the work.
         _, first, *rest = self.head  # Flatten, Linear, ReLU, Linear
         b, i, j, k = y.coords.unbind(1)
-        X, Y, Z = self.dense_shape
-        weight = first.weight.view(first.out_features, -1, X * Y * Z)
-        columns = weight.index_select(2, (i * Y + j) * Z + k)  # (hidden, C, active cells)
-        per_cell = torch.einsum("hcm,mc->mh", columns, y.features)
+        _, Y, Z = self.dense_shape
+        columns = self._head_columns().index_select(0, (i * Y + j) * Z + k)  # (m, C, hidden)
+        per_cell = torch.bmm(y.features[:, None, :], columns)[:, 0]
         out = first.bias.expand(x.batch_size, -1).index_add(0, b, per_cell)
         for layer in rest:
             out = layer(out)
         return out
+
+    def _head_columns(self):
+        """The head's first weight as (cell, channel, hidden); in inference a contiguous copy,
+        kept until the weights change (gathering cells from the Linear's own layout is strided
+        and costs ten times as much)."""
+        weight = self.head[1].weight
+        cells = weight.view(weight.shape[0], -1, int(np.prod(self.dense_shape))).permute(2, 1, 0)
+        if torch.is_grad_enabled():
+            return cells
+        key = (weight._version, weight.data_ptr())
+        if getattr(self, "_columns_key", None) != key:
+            self._columns, self._columns_key = cells.detach().contiguous(), key
+        return self._columns
 
 
 def input_from_voxels(voxel_sets, grid_size, dtype=torch.float32):

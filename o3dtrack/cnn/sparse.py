@@ -94,11 +94,29 @@ _scratch = threading.local()
 
 
 def _window(cells):
-    """A reusable int64 buffer of at least ``cells`` entries, one per thread; never cleared."""
+    """A reusable int64 buffer of at least ``cells`` zeros, one per thread.
+
+    Whoever writes into it sets back to zero what it wrote before it returns.
+    """
     buffer = getattr(_scratch, "window", None)
     if buffer is None or len(buffer) < cells:
-        buffer = _scratch.window = np.empty(max(cells, 1 << 20), dtype=np.int64)
+        buffer = _scratch.window = np.zeros(max(cells, 1 << 20), dtype=np.int64)
     return buffer
+
+
+def _columns(coords):
+    """(4, n) int64 rows batch, x, y, z of (n, 4) coordinates: NumPy works row by row many times
+    faster than across the four columns of an (n, 4) array."""
+    return np.ascontiguousarray(np.asarray(coords, dtype=np.int64).T)
+
+
+def _flat_index(rows, low, dims):
+    """Each voxel's cell in a dense box of ``dims`` cells from ``low`` (batch slowest)."""
+    flat = rows[0] - low[0]
+    for axis in (1, 2, 3):
+        flat *= dims[axis]
+        flat += rows[axis] - low[axis]
+    return flat
 
 
 def _submanifold_rulebook(x):
@@ -106,33 +124,32 @@ def _submanifold_rulebook(x):
 
     Every voxel's index is written into a dense window over the voxels' bounding box (padded by
     one cell, batch as the slowest axis), and each neighbour is read at a constant offset in that
-    window: n x 27 reads, no search. The window is a buffer kept between calls and never cleared;
-    a read counts only where the voxel it names sits at the cell read, so stale entries are
-    harmless. A huge box (scattered clutter) falls back to hashing: sorted keys and
-    ``searchsorted``. Rulebooks are integer work done in NumPy (no autograd needed), where each
-    operation costs a fraction of a torch call.
+    window: n x 27 reads, no search. The window is a zeroed buffer kept between calls (and zeroed
+    again where it was written), so it costs no allocation. A huge box (scattered clutter) falls
+    back to hashing: sorted keys and ``searchsorted``.
     """
     if "subm3" not in x.cache:
-        coords = x.coords.numpy()
-        n = len(coords)
+        rows = _columns(x.coords.numpy())
+        n = rows.shape[1]
         if n == 0:
             x.cache["subm3"] = torch.zeros((0, 27), dtype=torch.long)
             return x.cache["subm3"]
-        low, high = coords.min(axis=0), coords.max(axis=0)
-        dims = high - low + 3
-        dims[0] = high[0] - low[0] + 1  # no padding along the batch: offsets never cross it
+        low = rows.min(axis=1) - [0, 1, 1, 1]  # one cell of padding (not along the batch)
+        dims = rows.max(axis=1) + [1, 2, 2, 2] - low
         if int(np.prod(dims)) > _WINDOW_CELLS:
             x.cache["subm3"] = _hashed_neighbours(x)
             return x.cache["subm3"]
-        step = np.array([dims[1] * dims[2] * dims[3], dims[2] * dims[3], dims[3], 1])
-        flat = (coords - low + [0, 1, 1, 1]) @ step
+        flat = _flat_index(rows, low, dims)
+        shift = (_OFFSETS3[:, 0] * dims[2] + _OFFSETS3[:, 1]) * dims[3] + _OFFSETS3[:, 2]
         window = _window(int(np.prod(dims)))
-        window[flat] = np.arange(n)
-        where = flat[:, None] + _OFFSETS3 @ step[1:]
-        candidate = window[where]
-        np.clip(candidate, 0, n - 1, out=candidate)
-        candidate[flat[candidate] != where] = n
-        x.cache["subm3"] = torch.from_numpy(candidate)
+        # voxel i is stored as i - n, so an empty cell (0) reads as n, "none", with no test
+        window[flat] = np.arange(-n, 0)
+        try:
+            table = window[flat[:, None] + shift]
+        finally:
+            window[flat] = 0
+        table += n
+        x.cache["subm3"] = torch.from_numpy(table)
     return x.cache["subm3"]
 
 
@@ -160,13 +177,36 @@ def _unique_rows(keys):
     return order[new], inverse
 
 
+def _unique_voxels(rows):
+    """(first, inverse) of voxels given as (4, n) rows: one voxel of each distinct coordinate, in
+    the order they come, and each voxel's place among them.
+
+    Through the zeroed window of :func:`_window` (each voxel's cell ends up holding the last
+    voxel written to it): no sort. A huge box falls back to sorting the keys.
+    """
+    n = rows.shape[1]
+    low = rows.min(axis=1)
+    dims = rows.max(axis=1) + 1 - low
+    if int(np.prod(dims)) > _WINDOW_CELLS:
+        return _unique_rows(keys_from_coords(rows.T))
+    flat = _flat_index(rows, low, dims)
+    window = _window(int(np.prod(dims)))
+    window[flat] = np.arange(1, n + 1)
+    try:
+        kept = window[flat] - 1  # the voxel each voxel's cell kept
+    finally:
+        window[flat] = 0
+    is_kept = kept == np.arange(n)
+    return np.flatnonzero(is_kept), (np.cumsum(is_kept) - 1)[kept]
+
+
 class _Downsampled:
     """The rulebook of a k x k x k footprint with stride k.
 
     Attributes
     ----------
     out_coords : Tensor (m, 4)
-        The coarse voxels, in key order.
+        The coarse voxels, in the order of the fine voxels that hold them.
     out_of_in : Tensor (n,)
         Each fine voxel's coarse voxel.
     offset_of_in : Tensor (n,)
@@ -177,15 +217,19 @@ class _Downsampled:
     """
 
     def __init__(self, coords, k):
-        fine = coords.numpy()
+        fine = _columns(coords.numpy())
         coarse = fine.copy()
-        coarse[:, 1:] //= k
-        first, inverse = _unique_rows(keys_from_coords(coarse))
-        corner = fine[:, 1:] - k * coarse[:, 1:]
-        self.k, self.n = k, len(fine)
-        self.out_coords = torch.from_numpy(coarse[first])
-        self.out_of_in = torch.from_numpy(inverse.reshape(-1))
-        self.offset_of_in = torch.from_numpy((corner[:, 0] * k + corner[:, 1]) * k + corner[:, 2])
+        if k & (k - 1) == 0:  # a power of two: shifts and masks (coordinates are not negative)
+            coarse[1:] >>= k.bit_length() - 1
+            corner = fine[1:] & (k - 1)
+        else:
+            coarse[1:] //= k
+            corner = fine[1:] - k * coarse[1:]
+        first, inverse = _unique_voxels(coarse)
+        self.k, self.n = k, fine.shape[1]
+        self.out_coords = torch.from_numpy(np.ascontiguousarray(coarse[:, first].T))
+        self.out_of_in = torch.from_numpy(inverse)
+        self.offset_of_in = torch.from_numpy((corner[0] * k + corner[1]) * k + corner[2])
         self._table = None
 
     @property

@@ -120,6 +120,10 @@ def test_train_cnn_and_track_with_it(rig_runs, left_model, tmp_path):
 
     calib, _ = left_model
     model = tmp_path / "cnn"
+    # a network shape that cannot be built is refused before any cloud is made
+    code, _, err = run_cli("train", "cnn", "--train", rig_runs / "train" / "left", "--calib", calib,
+                           "-o", model, "--patch", "8", "--channels", "8,8", check=False)
+    assert code == 2 and "Expected 4 positive stage widths" in err and not model.exists()
     _, out, _ = run_cli("train", "cnn", "--train", rig_runs / "train" / "left", "--calib", calib,
                         "-o", model, "--epochs", 2, "--batch-size", 8, "--max-minutes", 2)
     assert "best epoch" in out

@@ -71,9 +71,9 @@ def test_strided_conv_matches_dense_conv3d(k, channels):
         dense.weight.copy_(conv.weight.permute(0, 4, 1, 2, 3))
         dense.bias.copy_(conv.bias)
     y = conv(x)
-    # the active outputs are exactly the coarse voxels that hold an active input
+    # the active outputs are exactly the coarse voxels that hold an active input, each once
     coarse = torch.unique(torch.cat([x.coords[:, :1], x.coords[:, 1:] // k], 1), dim=0)
-    assert torch.equal(y.coords, coarse)
+    assert torch.equal(torch.unique(y.coords, dim=0), coarse) and len(y.coords) == len(coarse)
     _compare(y, dense(_dense_input(x)), x)
     (gw_sparse,) = torch.autograd.grad(conv(x).features.sum(), conv.weight)
     (gw_dense,) = torch.autograd.grad(_at(dense(_dense_input(x)), y.coords).sum(), dense.weight)
