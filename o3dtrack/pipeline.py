@@ -145,7 +145,7 @@ class CnnTracker(_Tracker):
         if len(points) < self.min_points:
             return TrackResult("no_arm")
         x, headings = self.coder.inputs([points])
-        with torch.no_grad():
+        with torch.inference_mode():
             out = self.net(x).numpy()
         angles = np.clip(self.coder.angles(out, headings)[0], self.arm.limits[:, 0],
                          self.arm.limits[:, 1])

@@ -89,18 +89,19 @@ def keys_from_coords(coords):
 _OFFSETS3 = np.array(list(itertools.product((-1, 0, 1), repeat=3)))  # x slowest, z fastest
 _OFFSET_KEYS3 = (_OFFSETS3[:, 0] << 2 * _BITS) + (_OFFSETS3[:, 1] << _BITS) + _OFFSETS3[:, 2]
 
-_WINDOW_CELLS = 1 << 24  # largest lookup window (int64 cells: 128 MB) before sorting instead
+_WINDOW_CELLS = 1 << 25  # largest lookup window (int32 cells: 128 MB) before sorting instead
 _scratch = threading.local()
 
 
 def _window(cells):
-    """A reusable int64 buffer of at least ``cells`` zeros, one per thread.
+    """A reusable int32 buffer of at least ``cells`` zeros, one per thread (int32 halves the
+    memory its scattered reads touch).
 
     Whoever writes into it sets back to zero what it wrote before it returns.
     """
     buffer = getattr(_scratch, "window", None)
     if buffer is None or len(buffer) < cells:
-        buffer = _scratch.window = np.zeros(max(cells, 1 << 20), dtype=np.int64)
+        buffer = _scratch.window = np.zeros(max(cells, 1 << 20), dtype=np.int32)
     return buffer
 
 
@@ -148,8 +149,7 @@ def _submanifold_rulebook(x):
             table = window[flat[:, None] + shift]
         finally:
             window[flat] = 0
-        table += n
-        x.cache["subm3"] = torch.from_numpy(table)
+        x.cache["subm3"] = torch.from_numpy(table + np.int64(n))
     return x.cache["subm3"]
 
 

@@ -112,7 +112,7 @@ def predict_angles(net, coder, clouds, batch_size=32):
     """Angles (n, 3), radians, for a list of clouds (robot frame)."""
     net.eval()
     out = []
-    with torch.no_grad():
+    with torch.inference_mode():
         for i in range(0, len(clouds), batch_size):
             x, headings = coder.inputs(clouds[i:i + batch_size])
             out.append(coder.angles(net(x).numpy(), headings))
