@@ -277,11 +277,15 @@ def _gather_matmul(features, weight, table):
 def _scatter_matmul(features, weight, out_of_in, offset_of_in, n_out):
     """A strided convolution input by input: out[o] += features[i] @ weight[offset of i].
 
-    Each fine voxel feeds exactly one coarse voxel, so this is one product per voxel (as an
-    elementwise multiply and sum: a batch of tiny matmuls costs more) and one scatter-add; it
-    suits a first layer with few channels and many kernel offsets.
+    Each fine voxel feeds exactly one coarse voxel, so this is one product per voxel and one
+    scatter-add; it suits a first layer with few channels and many kernel offsets. The products
+    are summed input channel by input channel (a batch of tiny matmuls, or a reduction over the
+    channel axis, costs two to four times as much).
     """
-    per_input = (features[:, :, None] * weight.index_select(0, offset_of_in)).sum(dim=1)
+    chosen = weight.index_select(0, offset_of_in)  # (n, C_in, C_out)
+    per_input = chosen[:, 0] * features[:, :1]
+    for c in range(1, features.shape[1]):
+        per_input = torch.addcmul(per_input, chosen[:, c], features[:, c:c + 1])
     return features.new_zeros((n_out, weight.shape[2])).index_add(0, out_of_in, per_input)
 
 
