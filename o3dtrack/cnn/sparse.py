@@ -76,13 +76,13 @@ class SparseTensor:
 
 
 def keys_from_coords(coords):
-    """int64 hash keys of (n, 4) voxel coordinates (batch, x, y, z): unique per voxel, in the
-    coordinates' lexicographic order.
+    """int64 hash keys of (n, 4) voxel coordinates (batch, x, y, z), an array: unique per voxel,
+    in the coordinates' lexicographic order.
 
     Each spatial axis is stored plus one, so a neighbour's key is the key plus a constant (no
-    borrow between the fields for offsets of -1). Takes and returns a Tensor or an ndarray.
+    borrow between the fields for offsets of -1).
     """
-    c = coords.long() if isinstance(coords, torch.Tensor) else np.asarray(coords, np.int64)
+    c = np.asarray(coords, np.int64)
     return ((c[:, 0] << _BITS | (c[:, 1] + 1)) << _BITS | (c[:, 2] + 1)) << _BITS | (c[:, 3] + 1)
 
 

@@ -103,6 +103,20 @@ def test_hashed_and_windowed_neighbour_tables_agree():
         assert torch.equal(windowed[:, 13], torch.arange(len(x.coords)))
 
 
+def test_downsampling_through_the_window_and_by_sorting_agree(monkeypatch):
+    """A huge box falls back to sorted keys: the same coarse voxels, inputs and footprint cells."""
+    from o3dtrack.cnn import sparse
+
+    x = _random_sparse(np.random.default_rng(9), batch=3, n=300)
+    windowed = sparse._Downsampled(x.coords, 2)
+    monkeypatch.setattr(sparse, "_WINDOW_CELLS", 0)
+    ordered = sparse._Downsampled(x.coords, 2)
+    assert torch.equal(ordered.offset_of_in, windowed.offset_of_in)
+    # the same coarse voxel for every input, whatever order each lists them in
+    assert torch.equal(ordered.out_coords[ordered.out_of_in], windowed.out_coords[windowed.out_of_in])
+    assert len(ordered.out_coords) == len(windowed.out_coords)
+
+
 def test_a_sample_gives_the_same_output_in_any_batch():
     """Each sample's voxels are keyed with its batch index: large batches must not mix them."""
     rng = np.random.default_rng(5)
