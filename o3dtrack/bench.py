@@ -230,12 +230,7 @@ def _dense_twin(net, grid_shape):
     import torch
     from torch import nn
 
-    from o3dtrack.cnn.sparse import (
-        SparseConv3d,
-        SparseMaxPool3d,
-        SparseReLU,
-        SubMConv3d,
-    )
+    from o3dtrack.cnn.sparse import SparseConv3d, SparseMaxPool3d, SparseReLU, SubMConv3d
 
     layers = [nn.Conv3d(4, net.channels[0], 3, padding=1)]
     for layer in list(net.stages)[1:]:

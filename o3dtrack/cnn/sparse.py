@@ -137,12 +137,13 @@ def _submanifold_rulebook(x):
             return x.cache["subm3"]
         low = rows.min(axis=1) - [0, 1, 1, 1]  # one cell of padding (not along the batch)
         dims = rows.max(axis=1) + [1, 2, 2, 2] - low
-        if int(np.prod(dims)) > _WINDOW_CELLS:
+        cells = int(np.prod(dims))
+        if cells > _WINDOW_CELLS:
             x.cache["subm3"] = _hashed_neighbours(x)
             return x.cache["subm3"]
         flat = _flat_index(rows, low, dims)
         shift = (_OFFSETS3[:, 0] * dims[2] + _OFFSETS3[:, 1]) * dims[3] + _OFFSETS3[:, 2]
-        window = _window(int(np.prod(dims)))
+        window = _window(cells)
         # voxel i is stored as i - n, so an empty cell (0) reads as n, "none", with no test
         window[flat] = np.arange(-n, 0)
         try:
@@ -178,8 +179,8 @@ def _unique_rows(keys):
 
 
 def _unique_voxels(rows):
-    """(first, inverse) of voxels given as (4, n) rows: one voxel of each distinct coordinate, in
-    the order they come, and each voxel's place among them.
+    """(first, inverse) of voxels given as (4, n) rows: one voxel of each distinct coordinate
+    (the last one listed), in the order those come, and each voxel's place among them.
 
     Through the zeroed window of :func:`_window` (each voxel's cell ends up holding the last
     voxel written to it): no sort. A huge box falls back to sorting the keys.
@@ -187,10 +188,11 @@ def _unique_voxels(rows):
     n = rows.shape[1]
     low = rows.min(axis=1)
     dims = rows.max(axis=1) + 1 - low
-    if int(np.prod(dims)) > _WINDOW_CELLS:
+    cells = int(np.prod(dims))
+    if cells > _WINDOW_CELLS:
         return _unique_rows(keys_from_coords(rows.T))
     flat = _flat_index(rows, low, dims)
-    window = _window(int(np.prod(dims)))
+    window = _window(cells)
     window[flat] = np.arange(1, n + 1)
     try:
         kept = window[flat] - 1  # the voxel each voxel's cell kept
@@ -206,7 +208,7 @@ class _Downsampled:
     Attributes
     ----------
     out_coords : Tensor (m, 4)
-        The coarse voxels, in the order of the fine voxels that hold them.
+        The coarse voxels, in the order of the last fine voxel each one holds.
     out_of_in : Tensor (n,)
         Each fine voxel's coarse voxel.
     offset_of_in : Tensor (n,)

@@ -186,7 +186,7 @@ def train_cnn(clouds, angles, arm, *, config=None, progress=None, log=None):
                 log(f"epoch {epoch + 1}: loss {np.mean(losses):.4f}, validation MAE "
                     f"{' / '.join(f'{m:.2f}' for m in mae)} deg (mean {mae.mean():.2f})")
             # the learning rate should reach its low end before the time limit stops training
-            fit = int(config.max_minutes / (minutes / (epoch + 1)))
+            fit = int(config.max_minutes * (epoch + 1) / max(minutes, 1e-9))
             if epoch + 1 < fit < planned:
                 planned = fit
                 if log is not None:
