@@ -324,8 +324,9 @@ class KMeansBackground:
         h, w = self.shape_
         grey = _grey(frame.color, self._small).astype(np.float32)
         if self.compensate_gain:
-            ratio = grey[::4, ::4] / np.maximum(self.grey_centre_[::4, ::4], 1.0)
-            grey /= max(float(np.median(ratio)), 1e-3)
+            ratio = (grey[::4, ::4] / np.maximum(self.grey_centre_[::4, ::4], 1.0)).ravel()
+            half = ratio.size // 2  # the (upper) median, a quarter of np.median's time
+            grey /= max(float(np.partition(ratio, half)[half]), 1e-3)
         moving = (np.abs(grey - self.grey_centre_) > self._grey_threshold()).astype(np.uint8)
         mask = cv2.resize(moving, (w, h), interpolation=cv2.INTER_NEAREST).view(bool)
         if self.use_depth:
@@ -337,8 +338,10 @@ class KMeansBackground:
             # depth far from the arm is a stereo shadow or out of range, not the arm). A depth at
             # or behind a known background is background whatever the colour: the arm can only
             # come in front of it.
-            near_arm = cv2.dilate(in_front.view(np.uint8), _NEAR_ARM).view(bool)
-            mask &= np.where(valid, unknown, near_arm)
+            allowed = cv2.dilate(in_front.view(np.uint8), _NEAR_ARM).view(bool)  # near the arm
+            allowed &= ~valid
+            allowed |= valid & unknown  # np.where(valid, unknown, near arm) in a fifth of the time
+            mask &= allowed
             mask |= in_front
         if self.open_size > 1:  # drop specks: noise beyond the thresholds, flying pixels
             kernel = np.ones((self.open_size, self.open_size), np.uint8)
@@ -416,6 +419,134 @@ class MOG2Background:
         return cv2.resize(moving, (w, h), interpolation=cv2.INTER_NEAREST) > 0
 
     def apply(self, frame):
+        return np.where(self.predict(frame), frame.depth, 0).astype(np.uint16)
+
+
+class ArmZone:
+    """The space only the arm can be in: above its static base, within the base's radius, up to
+    the shoulder block.
+
+    The block that turns with B on top of the base looks the same at every B where its top face
+    covers the base axis, so a per-pixel model learns it as background. Once the camera is
+    calibrated, any depth inside this zone is arm: nothing else can stand on the base.
+
+    Parameters
+    ----------
+    cam2robot : ndarray, shape (4, 4)
+    radius : float, metres
+        Of the zone, about the base axis (the robot frame's z axis).
+    bottom, top : float, metres
+        Heights above the table between which the zone lies.
+    """
+
+    def __init__(self, cam2robot, *, radius, bottom, top):
+        self.cam2robot = np.asarray(cam2robot, dtype=float)
+        if self.cam2robot.shape != (4, 4):
+            raise ValueError(f"Expected (4, 4) transform, got {self.cam2robot.shape}")
+        self.radius, self.bottom, self.top = float(radius), float(bottom), float(top)
+        self._limits = None
+
+    @classmethod
+    def from_arm(cls, arm, cam2robot, margin=0.005):
+        """The zone of an ArmModel: its base's radius, from ``margin`` above the base's top (depth
+        noise and calibration error must not put the base's own top face in) to the shoulder
+        plus the base-shoulder tube's radius. None when the arm description gives no base."""
+        if arm.base_radius is None or arm.base_height is None:
+            return None
+        return cls(cam2robot, radius=arm.base_radius, bottom=arm.base_height + margin,
+                   top=arm.shoulder_height + arm.link_radii[0])
+
+    def _depth_limits(self, frame):
+        """Per pixel, the depths (uint16 units) at which its ray is inside the zone, made once for
+        a camera: (rows, cols) of the window holding every such pixel, and low / high there
+        (low > high where the ray misses)."""
+        K = np.asarray(frame.intrinsic, dtype=float)
+        key = (K.tobytes(), frame.depth_scale, frame.depth.shape)
+        if self._limits is not None and self._limits[0] == key:
+            return self._limits[1:]
+        h, w = frame.depth.shape
+        v, u = np.mgrid[0:h, 0:w]
+        ray = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones((h, w))], -1)
+        d = ray @ self.cam2robot[:3, :3].T  # robot-frame step per metre of depth
+        o = self.cam2robot[:3, 3]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            # heights: bottom < o_z + t d_z < top
+            t1, t2 = (self.bottom - o[2]) / d[..., 2], (self.top - o[2]) / d[..., 2]
+            lo, hi = np.minimum(t1, t2), np.maximum(t1, t2)
+            flat = d[..., 2] == 0
+            inside = (self.bottom < o[2]) & (o[2] < self.top)
+            lo = np.where(flat, np.where(inside, 0.0, np.inf), lo)
+            hi = np.where(flat, np.where(inside, np.inf, -np.inf), hi)
+            # radius: |o_xy + t d_xy|^2 < r^2, a quadratic a t^2 + b t + c < 0
+            a = d[..., 0] ** 2 + d[..., 1] ** 2
+            b = 2 * (o[0] * d[..., 0] + o[1] * d[..., 1])
+            c = o[0] ** 2 + o[1] ** 2 - self.radius ** 2
+            root = np.sqrt(np.maximum(b * b - 4 * a * c, 0.0))
+            hit = (b * b - 4 * a * c > 0) & (a > 0)
+            lo = np.where(hit, np.maximum(lo, (-b - root) / (2 * a)), np.inf)
+            hi = np.where(hit, np.minimum(hi, (-b + root) / (2 * a)), -np.inf)
+        scale = float(frame.depth_scale)
+        top = np.iinfo(np.uint16).max
+        low = np.clip(np.ceil(np.maximum(lo, 0.0) * scale), 1, top)
+        high = np.clip(np.floor(hi * scale), 0, top)
+        rows, cols = np.nonzero(low <= high)
+        if rows.size == 0:
+            window = (slice(0, 0), slice(0, 0))
+        else:
+            window = (slice(rows.min(), rows.max() + 1), slice(cols.min(), cols.max() + 1))
+        self._limits = (key, window, low[window].astype(np.uint16), high[window].astype(np.uint16))
+        return self._limits[1:]
+
+    def add_to(self, mask, frame):
+        """Set ``mask`` (h, w, bool) where the frame's depth lies inside the zone; returns it."""
+        window, low, high = self._depth_limits(frame)
+        depth = frame.depth[window]
+        mask[window] |= (depth >= low) & (depth <= high)
+        return mask
+
+
+class ArmMask:
+    """The arm's mask as the trackers use it: a fitted subtractor's mask, plus the depth inside
+    the arm's zone, with the holes in the arm's depth filled.
+
+    Parameters
+    ----------
+    subtractor : fitted KMeansBackground or MOG2Background
+    zone : ArmZone, optional
+    fill_size : int, pixels
+        A pixel without depth that a closing of this size puts inside the mask is arm: the
+        camera lost its depth (an edge, a grazing face), not the arm (1 turns it off).
+    """
+
+    def __init__(self, subtractor, zone=None, fill_size=5):
+        self.subtractor, self.zone, self.fill_size = subtractor, zone, fill_size
+        self._kernel = np.ones((fill_size, fill_size), np.uint8)
+
+    @classmethod
+    def for_arm(cls, subtractor, arm, cam2robot):
+        """The mask of a calibrated camera: ``subtractor``'s, with the zone of ``arm`` (an
+        o3dtrack.robot.ArmModel; none where its description gives no base)."""
+        return cls(subtractor, ArmZone.from_arm(arm, cam2robot))
+
+    def predict(self, frame):
+        """The arm mask of a frame: ndarray, shape (h, w), bool."""
+        mask = self.subtractor.predict(frame)
+        if self.zone is not None:
+            self.zone.add_to(mask, frame)
+        if self.fill_size > 1:
+            u, v, w, h = cv2.boundingRect(mask.view(np.uint8))
+            if w and h:
+                pad = self.fill_size
+                rows = slice(max(v - pad, 0), v + h + pad)
+                cols = slice(max(u - pad, 0), u + w + pad)
+                part = mask[rows, cols]
+                closed = cv2.morphologyEx(part.view(np.uint8), cv2.MORPH_CLOSE,
+                                          self._kernel).view(bool)
+                part |= closed & (frame.depth[rows, cols] == 0)
+        return mask
+
+    def apply(self, frame):
+        """The frame's depth with everything but the arm zeroed: uint16, shape (h, w)."""
         return np.where(self.predict(frame), frame.depth, 0).astype(np.uint16)
 
 

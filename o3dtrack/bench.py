@@ -67,27 +67,39 @@ def mask_scores(model, frames, learnable):
                    "ms": float(np.median(ms))}
 
 
-def background_table(models, train, test, *, every=3):
+def background_table(models, train, test, *, every=3, zone=None):
     """Fit each subtractor on ``train``, score it on ``test``'s ground-truth masks.
+
+    With ``zone`` (an o3dtrack.background.ArmZone of the test camera), each subtractor is also
+    scored as the trackers use it: completed with the zone, holes filled (ArmMask).
 
     Returns
     -------
     str
         One row per model: fit seconds, mean and worst arm-mask IoU, median ms per frame; then
-        the point cloud made from the first model's mask (ms per frame, points per frame).
+        the point cloud made from the first model's mask (completed, with ``zone``): ms per
+        frame, points per frame.
     """
+    from o3dtrack.background import ArmMask
+
     rows, first = [], None
     frames = [test.frame(i) for i in range(0, len(test), every)]
     learnable = learnable_pixels(train)
+
+    def row(name, model, fit_s):
+        masks, score = mask_scores(model, frames, learnable)
+        rows.append([name, fit_s, f"{score['iou']:.3f}", f"{score['iou_min']:.3f}",
+                     "-" if learnable is None else f"{score['iou_learnable']:.3f}",
+                     f"{score['ms']:.2f}"])
+        return masks
+
     for name, model in models.items():
         t0 = time.perf_counter()
         model.fit(train)
-        fit_s = time.perf_counter() - t0
-        masks, score = mask_scores(model, frames, learnable)
+        masks = row(name, model, f"{time.perf_counter() - t0:.1f}")
+        if zone is not None:
+            masks = row(f"{name} + arm zone, holes filled", ArmMask(model, zone), "-")
         first = masks if first is None else first
-        rows.append([name, f"{fit_s:.1f}", f"{score['iou']:.3f}", f"{score['iou_min']:.3f}",
-                     "-" if learnable is None else f"{score['iou_learnable']:.3f}",
-                     f"{score['ms']:.2f}"])
     table = _table(["subtractor", "fit s", "IoU mean", "IoU min", "IoU learnable", "ms/frame"], rows)
     ms, counts = [], []
     for frame, mask in zip(frames, first):

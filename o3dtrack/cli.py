@@ -176,12 +176,15 @@ def info(recording):
                f"masks: {'yes' if rec.mask_files is not None else 'no'}")
 
 
-def _background_for(calib):
-    """The background subtractor stored beside a calibration file, or None."""
-    from o3dtrack.background import KMeansBackground
+def _background_for(calib, arm):
+    """The arm mask of a calibrated camera (its background subtractor, stored beside the
+    calibration file, completed with the arm's zone), or None without a subtractor."""
+    from o3dtrack.background import ArmMask, KMeansBackground
 
     path = calib.background_path()
-    return KMeansBackground.load(path) if path is not None and path.exists() else None
+    if path is None or not path.exists():
+        return None
+    return ArmMask.for_arm(KMeansBackground.load(path), arm, calib.cam2robot)
 
 
 @cli.command()
@@ -258,7 +261,8 @@ def calibrate(recordings, poses, background, output, frames, max_residual, arm_p
               help="Write the cloud(s), in the robot frame, to this .ply / .pcd file.")
 @click.option("--all-points", is_flag=True,
               help="Keep every pixel, not only the arm (no background subtraction).")
-def cloud(recordings, calibs, index, output, all_points):
+@click.option("--arm", "arm_path", type=click.Path(dir_okay=False, exists=True, path_type=Path))
+def cloud(recordings, calibs, index, output, all_points, arm_path):
     """Bring a frame's cloud from each camera into the robot frame (the unified frame).
 
     With two or more cameras it prints how far each cloud lies from the others.
@@ -269,7 +273,9 @@ def cloud(recordings, calibs, index, output, all_points):
     from o3dtrack.calibrate import Calibration
     from o3dtrack.cloud import arm_cloud, mean_distance, to_open3d
     from o3dtrack.io.recording import Recording
+    from o3dtrack.robot import ArmModel
 
+    arm = ArmModel.load(arm_path)
     if len(calibs) != len(recordings):
         raise click.BadParameter(f"give one --calib per recording ({len(recordings)})",
                                  param_hint="--calib")
@@ -279,7 +285,7 @@ def cloud(recordings, calibs, index, output, all_points):
         if index >= len(rec):
             raise click.BadParameter(f"{rec_path} has {len(rec)} frames", param_hint="--frame")
         frame = rec.frame(index)
-        model = None if all_points else _background_for(calib)
+        model = None if all_points else _background_for(calib, arm)
         mask = model.predict(frame) if model is not None else frame.depth > 0
         clouds.append(arm_cloud(frame, mask, calib.cam2robot, flying=model is not None))
         click.echo(f"{rec_path} frame {index}: {len(clouds[-1])} points"
@@ -325,7 +331,7 @@ def bench(ctx, test_path, calib_path, model_paths, frames, arm_path):
 
     one_thread()
     arm = ArmModel.load(arm_path)
-    calib, background = _calibration_and_background(calib_path)
+    calib, background = _calibration_and_background(calib_path, arm)
     trackers = {}
     for path in model_paths:
         name = f"{read_manifest(path)['kind']}: {Path(path).name}"
@@ -338,23 +344,34 @@ def bench(ctx, test_path, calib_path, model_paths, frames, arm_path):
 @click.argument("test", type=click.Path(path_type=Path))
 @click.option("--every", type=click.IntRange(min=1), default=3, show_default=True,
               help="Score every N-th test frame.")
-def bench_background(train, test, every):
+@click.option("--calib", "calib_path", type=click.Path(dir_okay=False, path_type=Path),
+              help="The camera's calibration: also score each subtractor completed with the "
+                   "arm's zone above its base, holes filled (the mask the trackers use).")
+@click.option("--arm", "arm_path", type=click.Path(dir_okay=False, exists=True, path_type=Path))
+def bench_background(train, test, every, calib_path, arm_path):
     """Background subtractors on a recording with ground-truth masks: arm-mask IoU, ms per frame.
 
     TRAIN fits each subtractor; TEST (a simulated recording, with masks/) scores it. Also times the
     point cloud made from the k-means mask.
     """
-    from o3dtrack.background import KMeansBackground, MOG2Background
+    from o3dtrack.background import ArmZone, KMeansBackground, MOG2Background
     from o3dtrack.bench import background_table
+    from o3dtrack.calibrate import Calibration
     from o3dtrack.io.recording import Recording
+    from o3dtrack.robot import ArmModel
 
     test_rec = Recording(test)
     if test_rec.mask_files is None:
         raise click.BadParameter(f"{test} has no masks/ to score against", param_hint="TEST")
+    zone = None
+    if calib_path is not None:
+        zone = ArmZone.from_arm(ArmModel.load(arm_path), Calibration.load(calib_path).cam2robot)
+        if zone is None:
+            raise click.BadParameter("the arm description gives no base_mm", param_hint="--arm")
     models = {"k-means, grey + depth": KMeansBackground(),
               "k-means, grey only (the paper)": KMeansBackground(use_depth=False),
               "OpenCV MOG2, grey": MOG2Background()}
-    click.echo(background_table(models, Recording(train), test_rec, every=every))
+    click.echo(background_table(models, Recording(train), test_rec, every=every, zone=zone))
 
 
 @bench.command("graph")
@@ -446,18 +463,21 @@ class _Bars:
 @click.option("--model", "model_path", required=True, type=click.Path(file_okay=False, path_type=Path),
               help="A CNN model directory.")
 @click.option("--frames", type=click.IntRange(min=3), default=100, show_default=True)
-def bench_cnn(test_path, calib_path, model_path, frames):
+@click.option("--arm", "arm_path", type=click.Path(dir_okay=False, exists=True, path_type=Path))
+def bench_cnn(test_path, calib_path, model_path, frames, arm_path):
     """The CNN's layers, one thread: native sparse layers, spconv with the same weights (if
     installed), and dense Conv3d at the network's patch size."""
     from o3dtrack.bench import cnn_table, one_thread
     from o3dtrack.cloud import arm_cloud
     from o3dtrack.io.recording import Recording
+    from o3dtrack.robot import ArmModel
 
     _require_torch()
     from o3dtrack.cnn.train import load_cnn_model
 
     one_thread()
-    calib, background = _calibration_and_background(calib_path)
+    arm = ArmModel.load(arm_path)
+    calib, background = _calibration_and_background(calib_path, arm)
     net, coder, _ = load_cnn_model(model_path)
     rec = Recording(test_path)
     clouds = [arm_cloud(f, background.predict(f), calib.cam2robot)
@@ -465,11 +485,11 @@ def bench_cnn(test_path, calib_path, model_path, frames):
     click.echo(cnn_table(net, coder, [c for c in clouds if len(c) >= 80]))
 
 
-def _calibration_and_background(calib_path):
+def _calibration_and_background(calib_path, arm):
     from o3dtrack.calibrate import Calibration, CalibrationError
 
     calib = Calibration.load(calib_path)
-    model = _background_for(calib)
+    model = _background_for(calib, arm)
     if model is None:
         raise CalibrationError(f"{calib_path}: no background subtractor beside it; calibrate with "
                                "--background TRAINING_RECORDING first")
@@ -481,7 +501,7 @@ def train():
     """Train a model on a training recording (with its robot log)."""
 
 
-def _training_clouds(train_paths, calib_paths, label):
+def _training_clouds(train_paths, calib_paths, label, arm):
     """Clouds (robot frame), true angles and frame times of recordings, one calibration each."""
     from tqdm import tqdm
 
@@ -493,7 +513,7 @@ def _training_clouds(train_paths, calib_paths, label):
                                  f"{len(calib_paths)} calibrations)", param_hint="--calib")
     clouds, truth, stamps = [], [], []
     for train_path, calib_path in zip(train_paths, calib_paths):
-        calib, background = _calibration_and_background(calib_path)
+        calib, background = _calibration_and_background(calib_path, arm)
         rec = Recording(train_path)
         with tqdm(total=len(rec), desc=f"{label}: clouds of {rec.path.name}", unit="frame",
                   file=sys.stderr) as bar:
@@ -525,7 +545,7 @@ def train_graph_command(train_path, calib_path, output, n_kmeans, n_graph, corre
     from o3dtrack.robot import ArmModel
 
     arm = ArmModel.load(arm_path)
-    (clouds,), (truth,), (stamps,) = _training_clouds([train_path], [calib_path], "train graph")
+    (clouds,), (truth,), (stamps,) = _training_clouds([train_path], [calib_path], "train graph", arm)
     with tqdm(total=len(clouds), desc="train graph: fit", unit="frame", file=sys.stderr) as bar:
         tracker, metrics = train_graph(clouds, truth, arm, correction=correction, timestamps=stamps,
                                        config={"n_kmeans": n_kmeans, "n_graph": n_graph},
@@ -592,7 +612,7 @@ def train_cnn_command(train_paths, calib_paths, output, epochs, every, max_minut
     except ValueError as exc:
         raise click.BadParameter(str(exc), param_hint="--channels") from None
     arm = ArmModel.load(arm_path)
-    clouds, truth, stamps = _training_clouds(train_paths, calib_paths, "train cnn")
+    clouds, truth, stamps = _training_clouds(train_paths, calib_paths, "train cnn", arm)
     use = [np.flatnonzero(np.isfinite(t).all(axis=1) & np.array([len(c) > 0 for c in cs]))[::every]
            for cs, t in zip(clouds, truth)]
     all_clouds = [cs[i] for cs, idx in zip(clouds, use) for i in idx]
@@ -678,7 +698,7 @@ def track(source, calib_path, model_path, output, smooth, json_lines, snapshots,
     from o3dtrack.robot import ArmModel
 
     arm = ArmModel.load(arm_path)
-    calib, background = _calibration_and_background(calib_path)
+    calib, background = _calibration_and_background(calib_path, arm)
     tracker = load_tracker(model_path, arm, calib.cam2robot, background, cnn_backend=cnn_backend)
     smoother = load_smoother(model_path) if smooth != "none" else None
     if smooth in ("offline", "online") and smoother is None:
@@ -781,7 +801,7 @@ def snapshot(recording, calib_path, model_path, logged, index, output, size, arm
     from o3dtrack.robot import ArmModel
 
     arm = ArmModel.load(arm_path)
-    calib, background = _calibration_and_background(calib_path)
+    calib, background = _calibration_and_background(calib_path, arm)
     rec = Recording(recording)
     if index >= len(rec):
         raise click.BadParameter(f"{recording} has {len(rec)} frames", param_hint="--frame")

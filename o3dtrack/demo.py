@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from o3dtrack.background import KMeansBackground
+from o3dtrack.background import ArmMask, KMeansBackground
 from o3dtrack.bench import _table, learnable_pixels, mask_scores, one_thread, stage_table
 from o3dtrack.calibrate import calibrate_recordings, pose_error
 from o3dtrack.io.output import TrackWriter
@@ -27,7 +27,8 @@ from o3dtrack.pipeline import (GraphTracker, clouds_from_recording, filtered, sa
 from o3dtrack.robot import ArmModel
 from o3dtrack.sim.simulate import azimuth_deg, default_rig, make_trajectory, simulate
 
-BACKGROUND_HEADER = ["camera", "IoU mean", "IoU min", "IoU learnable", "ms/frame"]
+BACKGROUND_HEADER = ["camera", "IoU k-means alone", "IoU mean", "IoU min", "IoU learnable",
+                     "ms/frame"]
 CAMERAS = ("left", "right")
 
 
@@ -100,11 +101,6 @@ class Demo:
         for cam in CAMERAS:
             train = Recording(self.out / "data" / "train" / cam)
             background = KMeansBackground().fit(train)
-            test = Recording(self.out / "data" / "test" / cam)
-            _, score = mask_scores(background, (test.frame(i) for i in range(0, len(test), 5)),
-                                   learnable_pixels(train))
-            self.background_rows.append([cam, f"{score['iou']:.3f}", f"{score['iou_min']:.3f}",
-                                         f"{score['iou_learnable']:.3f}", f"{score['ms']:.2f}"])
             rec = Recording(self.out / "data" / "calib" / cam)
             calib = calibrate_recordings([rec], self.arm, background=background)
             calib.background = f"{cam}.background.npz"
@@ -113,7 +109,16 @@ class Demo:
             background.save(folder / calib.background)
             calib.save(folder / f"{cam}.json")
             rot, origin, workspace = pose_error(calib.cam2robot, rec.cam2robot)
-            self.calib[cam], self.background[cam] = calib, background
+            mask = ArmMask.for_arm(background, self.arm, calib.cam2robot)
+            self.calib[cam], self.background[cam] = calib, mask
+            test = Recording(self.out / "data" / "test" / cam)
+            frames = [test.frame(i) for i in range(0, len(test), 5)]
+            learnable = learnable_pixels(train)
+            _, alone = mask_scores(background, frames, learnable)
+            _, score = mask_scores(mask, frames, learnable)
+            self.background_rows.append([cam, f"{alone['iou']:.3f}", f"{score['iou']:.3f}",
+                                         f"{score['iou_min']:.3f}", f"{score['iou_learnable']:.3f}",
+                                         f"{score['ms']:.2f}"])
             self.calib_rows.append([cam, f"{calib.residual_mm:.2f}", f"{rot:.2f}",
                                     f"{origin * 1000:.1f}", f"{workspace * 1000:.1f}"])
         self.log(_table(BACKGROUND_HEADER, self.background_rows))
@@ -277,11 +282,13 @@ class Demo:
         targets = self._targets()
         text = "\n\n".join([
             f"o3dtrack demo ({'quick' if self.quick else 'full'}), simulated D435 data",
-            "Background subtractor (k-means, grey + depth; every 5th test frame against the "
-            "simulator's masks)\n" + _table(BACKGROUND_HEADER, self.background_rows)
-            + "\nlearnable: pixels the training run showed free of the arm at least a fifth of the "
-            "time; no per-pixel model can know the others (the turret on the base, which looks "
-            "the same at every B)",
+            "Arm mask (every 5th test frame against the simulator's masks): the k-means "
+            "subtractor (grey + depth), then, with the calibration, depth inside the arm's zone "
+            "above its base and the holes in the arm's depth filled\n"
+            + _table(BACKGROUND_HEADER, self.background_rows)
+            + "\nk-means alone: the per-pixel subtractor's mask. learnable: pixels the training "
+            "run showed free of the arm at least a fifth of the time; no per-pixel model can know "
+            "the others (the turret on the base, which looks the same at every B)",
             "Calibration (3 poses, against the simulator's camera_pose.json)\n"
             + _table(["camera", "residual mm", "rotation err deg", "origin err mm",
                       "worst in working space mm"], self.calib_rows),
@@ -312,8 +319,8 @@ class Demo:
                 check(f"{model} {cam} err_alpha", m["err_alpha_deg"], alpha, "deg")
                 check(f"{model} {cam} err_pos", m["err_pos_mm"], pos, "mm")
         for row in self.background_rows:
-            check(f"background {row[0]} IoU", float(row[1]), 0.9, "", at_least=True)
-            check(f"background {row[0]} ms per frame", float(row[4]), 2.0, "ms")
+            check(f"arm mask {row[0]} IoU", float(row[2]), 0.9, "", at_least=True)
+            check(f"arm mask {row[0]} ms per frame", float(row[5]), 2.0, "ms")
         for row in self.calib_rows:
             check(f"calibration {row[0]} rotation", float(row[2]), 0.5, "deg")
             check(f"calibration {row[0]} origin", float(row[3]), 3.0, "mm")

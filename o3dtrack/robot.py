@@ -62,6 +62,8 @@ class ArmModel:
         camera sees.
     reference_poses : ndarray, shape (k, 3), radians
         Poses to hold for calibration.
+    base_radius, base_height : float or None, metres
+        The static base, below the part that turns with B (None where the description has none).
     surface : dict of str to float, metres
         Shape of the arm's surface, used by the simulator only.
     name : str
@@ -77,6 +79,8 @@ class ArmModel:
     elbow_limits: np.ndarray
     link_radii: np.ndarray
     reference_poses: np.ndarray
+    base_radius: float | None = None
+    base_height: float | None = None
     surface: dict = field(default_factory=dict)
     name: str = "arm"
 
@@ -96,6 +100,8 @@ class ArmModel:
             elbow = np.radians(data["limits_deg"]["elbow"]).astype(float)
             radii = np.asarray(data["links_mm"]["radius"], dtype=float) / 1000.0
             poses = np.radians(np.asarray(data["calibration"]["reference_poses_deg"], dtype=float))
+            base = {f"base_{k}": float(data["base_mm"][k]) / 1000.0 for k in ("radius", "height")} \
+                if "base_mm" in data else {}
             surface = {k: float(v) / 1000.0 for k, v in data.get("surface_mm", {}).items()}
         except (KeyError, TypeError, ValueError) as exc:
             raise ConfigError(f"{path}: missing or malformed entry {exc}") from None
@@ -106,7 +112,7 @@ class ArmModel:
         if poses.ndim != 2 or poses.shape[1] != 3:
             raise ConfigError(f"{path}: calibration.reference_poses_deg must be [B, L, R] triples")
         return cls(**dims, limits=limits, elbow_limits=elbow, link_radii=radii,
-                   reference_poses=poses, surface=surface,
+                   reference_poses=poses, **base, surface=surface,
                    name=str(data.get("name", path.stem)))
 
     # ------------------------------------------------------------------ kinematics

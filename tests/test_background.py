@@ -2,9 +2,10 @@ import numpy as np
 import pytest
 
 from o3dtrack.background import (
-    BackgroundModelError, KMeansBackground, MOG2Background, NotFittedError, background_depth,
-    mask_iou, two_means,
+    ArmMask, ArmZone, BackgroundModelError, KMeansBackground, MOG2Background, NotFittedError,
+    background_depth, mask_iou, two_means,
 )
+from o3dtrack.cloud import points_from_depth, robot_from_camera
 from o3dtrack.io import Recording
 
 
@@ -89,3 +90,47 @@ def test_errors(fitted, rig_runs, tmp_path):
     (tmp_path / "bad.npz").write_bytes(b"nope")
     with pytest.raises(BackgroundModelError, match="cannot read background model"):
         KMeansBackground.load(tmp_path / "bad.npz")
+
+
+def test_arm_zone_is_the_space_above_the_base(arm, rig_runs):
+    """The zone's per-pixel depth limits pick exactly the pixels whose point lies inside the
+    cylinder above the base, and those see the arm's moving parts."""
+    test = Recording(rig_runs / "test" / "left")
+    zone = ArmZone.from_arm(arm, test.cam2robot)
+    assert zone.radius == arm.base_radius and zone.bottom > arm.base_height
+    seen = 0
+    for frame in test:
+        inside = zone.add_to(np.zeros(frame.depth.shape, bool), frame)
+        points = robot_from_camera(points_from_depth(frame.depth, frame.intrinsic,
+                                                     frame.depth_scale, depth_max=10.0),
+                                   test.cam2robot)
+        r, z = np.hypot(points[:, 0], points[:, 1]), points[:, 2]
+        expected = (r < zone.radius) & (z > zone.bottom) & (z < zone.top)
+        got = inside[frame.depth > 0]
+        # only a point within a depth step (1 mm) of the zone's surface may fall either way
+        edge = (np.abs(r - zone.radius) < 1e-3) | (np.abs(z - zone.bottom) < 1e-3) \
+            | (np.abs(z - zone.top) < 1e-3)
+        np.testing.assert_array_equal(got[~edge], expected[~edge])
+        assert (frame.mask[inside] == 255).mean() > 0.95  # the turret and the lower arm's root
+        seen += inside.sum()
+    assert seen > 200 * len(test)
+
+
+def test_arm_mask_completes_what_no_pixel_can_learn(arm, fitted, rig_runs):
+    """With the calibration's zone, the mask reaches the turret the per-pixel model misses."""
+    from o3dtrack.bench import mask_scores
+
+    test = Recording(rig_runs / "test" / "left")
+    alone = mask_scores(fitted["depth"], test, None)[1]["iou"]
+    mask = ArmMask.for_arm(fitted["depth"], arm, test.cam2robot)
+    completed = mask_scores(mask, test, None)[1]["iou"]
+    assert completed > 0.85 and completed > alone + 0.1
+    # a calibration 10 mm off puts the base's top face or the table into the mask
+    shifted = test.cam2robot.copy()
+    shifted[2, 3] += 0.01
+    off = mask_scores(ArmMask.for_arm(fitted["depth"], arm, shifted), test, None)[1]["iou"]
+    assert off < completed - 0.02
+    # without depth holes filled and without a zone it is the subtractor's mask
+    frame = test.frame(2)
+    np.testing.assert_array_equal(ArmMask(fitted["depth"], fill_size=1).predict(frame),
+                                  fitted["depth"].predict(frame))

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from o3dtrack.errors import ConfigError, JointLimitError
-from o3dtrack.robot import EDGES, ArmModel
+from o3dtrack.robot import EDGES, ArmModel, default_arm_path
 
 
 def random_states(arm, rng, n):
@@ -92,3 +92,15 @@ def test_bad_arm_file(tmp_path):
     bad.write_text("[dimensions_mm]\nlower_arm = 1\n")
     with pytest.raises(ConfigError, match="forearm"):
         ArmModel.load(bad)
+
+
+def test_base_is_optional(arm, tmp_path):
+    from o3dtrack.background import ArmZone
+
+    assert arm.base_radius == pytest.approx(0.070) and arm.base_height == pytest.approx(0.075)
+    text = default_arm_path().read_text()
+    start = text.index("[base_mm]")
+    plain = tmp_path / "no_base.toml"
+    plain.write_text(text[:start] + text[text.index("[surface_mm]"):])
+    other = ArmModel.load(plain)
+    assert other.base_radius is None and ArmZone.from_arm(other, np.eye(4)) is None

@@ -340,8 +340,8 @@ def write_db3(path, frames, fps=30):
                 out.depth_units = units
             sensor.on_video_frame(out)
             keep.append(image)
-        time.sleep(0.002)
-    time.sleep(0.1)
+        time.sleep(0.005)  # the recorder writes on its own thread; a busy machine lost a frame at 2 ms
+    time.sleep(0.5)
     for sensor in sensors:
         sensor.stop()
         sensor.close()

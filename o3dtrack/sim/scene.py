@@ -92,7 +92,8 @@ class ArmSurface:
     Parameters
     ----------
     arm : o3dtrack.robot.ArmModel
-        Its ``surface`` dictionary gives the link widths and radii (metres).
+        Its ``surface`` dictionary gives the link widths and radii, its base_radius and
+        base_height the static base (metres).
     """
 
     def __init__(self, arm):
@@ -102,12 +103,15 @@ class ArmSurface:
             self._build(s)
         except KeyError as exc:
             from o3dtrack.errors import ConfigError
-            raise ConfigError(f"arm description has no surface_mm entry {exc}") from None
+            raise ConfigError(f"arm description has no {exc} entry: the simulator needs its base_mm "
+                              "and surface_mm") from None
 
     def _build(self, s):
         arm = self.arm
-        base_top = s["base_height"]
-        self.base = cylinder(s["base_radius"], base_top, center=(0, 0, base_top / 2),
+        if arm.base_radius is None or arm.base_height is None:
+            raise KeyError("base_mm")
+        base_top = arm.base_height
+        self.base = cylinder(arm.base_radius, base_top, center=(0, 0, base_top / 2),
                              albedo=ARM_ALBEDO, resolution=32)
         # turret: the shoulder block on top of the static base, carrying the lower arm
         self.turret = Mesh.concatenate([
