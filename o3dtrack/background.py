@@ -447,14 +447,14 @@ class ArmZone:
         self._limits = None
 
     @classmethod
-    def from_arm(cls, arm, cam2robot, margin=0.005):
-        """The zone of an ArmModel: its base's radius, from ``margin`` above the base's top (depth
-        noise and calibration error must not put the base's own top face in) to the shoulder
-        plus the base-shoulder tube's radius. None when the arm description gives no base."""
-        if arm.base_radius is None or arm.base_height is None:
+    def from_arm(cls, arm, cam2robot):
+        """The zone of an o3dtrack.robot.ArmModel (its ``base_zone``), or None where the arm
+        description gives no base."""
+        zone = arm.base_zone()
+        if zone is None:
             return None
-        return cls(cam2robot, radius=arm.base_radius, bottom=arm.base_height + margin,
-                   top=arm.shoulder_height + arm.link_radii[0])
+        radius, bottom, top = zone
+        return cls(cam2robot, radius=radius, bottom=bottom, top=top)
 
     def _depth_limits(self, frame):
         """Per pixel, the depths (uint16 units) at which its ray is inside the zone, made once for

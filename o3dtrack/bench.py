@@ -182,6 +182,12 @@ def correction_table(arm, train, test, *, config=None, kinds=("huber", "sgd", "m
                                            f"{use_test.sum()} frames")
 
 
+def _centres(fitter, points):
+    """A cloud's k-means centres as the graph tracker makes them, or None with too few points."""
+    points = fitter.link_points(points)
+    return fitter.reduce(points) if len(points) >= 2 * fitter.n_kmeans else None
+
+
 def stage_table(recording, trackers, *, frames=200):
     """The paper's Table 4: mean ms per frame of each stage, one thread, for each model.
 
@@ -216,10 +222,11 @@ def stage_table(recording, trackers, *, frames=200):
             mask = timed("background", tracker.background.predict, frame)
             points = timed("point cloud", arm_cloud, frame, mask, tracker.cam2robot)
             result = None
-            if isinstance(tracker, GraphTracker) and len(points) >= 2 * tracker.fitter.n_kmeans:
-                centres = timed("k-means", tracker.fitter.reduce, points)
-                fit = timed("graph fit", tracker.fitter.fit_centres, centres)
-                result = timed("correction", tracker.correct, fit)
+            if isinstance(tracker, GraphTracker):
+                centres = timed("k-means", _centres, tracker.fitter, points)
+                if centres is not None:
+                    fit = timed("graph fit", tracker.fitter.fit_centres, centres)
+                    result = timed("correction", tracker.correct, fit)
             elif isinstance(tracker, CnnTracker):
                 result = timed("CNN", tracker.estimate, points)
             if online is not None and result is not None and result.status == "ok":

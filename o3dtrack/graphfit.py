@@ -20,8 +20,9 @@ from o3dtrack.robot import distance_to_segments
 
 #: The moving links as segments: lower arm P1-P2, forearm P2-P3, and the end effector as it is
 #: built, forward from the wrist P3 then down to the tool P4 (SPEC: P4 = P3 + forward u - down z),
-#: not the straight P3-P4 edge, which runs through air. The base (P0-P1) does not move, and
-#: background subtraction removes it. Each segment takes the tube radius of its SPEC edge.
+#: not the straight P3-P4 edge, which runs through air. The base (P0-P1) does not move:
+#: background subtraction removes it, and the block turning on it is left out of the cloud
+#: (``GraphFitter.link_points``). Each segment takes the tube radius of its SPEC edge.
 SEGMENT_EDGE = np.array([1, 2, 3, 3])
 
 
@@ -118,8 +119,8 @@ class GraphFitter:
         n_seg = len(SEGMENT_EDGE)
         self._along = np.linspace(0, 1, n_graph + 2)
         self._segment_radius = arm.link_radii[SEGMENT_EDGE]
-        # the shoulder end of the lower arm sits in the turret, which background subtraction
-        # often loses (it hardly changes as it turns): that graph point is left out
+        # the shoulder end of the lower arm sits in the turret, whose points are left out: so
+        # is that graph point
         self._use = np.ones(n_seg * (n_graph + 2), bool)
         self._use[0] = False
         self._radius = np.repeat(self._segment_radius, n_graph + 2)[self._use]
@@ -233,6 +234,13 @@ class GraphFitter:
         return self._grid[np.argsort(cost)[:3]]
 
     # ------------------------------------------------------------------ fit
+    def link_points(self, points):
+        """The points the graph is fitted to: the cloud (n, 3), robot frame, less what lies in
+        the arm's base zone (the turning block and the lower arm's root). The skeleton has no
+        model of that block's shape, and its points drew the fit: on the demo's right camera they
+        doubled the error (0.88 against 0.41 deg)."""
+        return points[~self.arm.in_base_zone(points)]
+
     def reduce(self, points):
         """k-means centres of the cloud, warm-started from the previous frame's."""
         if len(points) < self.n_kmeans:
@@ -260,6 +268,7 @@ class GraphFitter:
         Parameters
         ----------
         points : ndarray, shape (n, 3), metres, robot frame
+            From :meth:`link_points`.
 
         Returns
         -------

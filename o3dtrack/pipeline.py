@@ -72,6 +72,7 @@ class GraphTracker(_Tracker):
 
     def raw(self, points):
         """The uncorrected fit of a cloud (robot frame), or None when too few points."""
+        points = self.fitter.link_points(points)
         if len(points) < 2 * self.fitter.n_kmeans:
             self.fitter.reset()
             return None
@@ -165,6 +166,7 @@ def fit_run(fitter, clouds, *, progress=None):
     seconds = np.zeros(len(clouds))
     fitter.reset()
     for i, points in enumerate(clouds):
+        points = fitter.link_points(points)
         if len(points) >= 2 * fitter.n_kmeans:
             start = time.perf_counter()
             angles[i] = fitter.fit(points).angles

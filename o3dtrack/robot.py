@@ -140,6 +140,26 @@ class ArmModel:
         p4 = p3 + self.effector_forward * u - self.effector_down * z
         return np.stack([p0, p1, p2, p3, p4], axis=-2)
 
+    def base_zone(self, margin=0.005):
+        """The space above the static base only the arm can be in: (radius, bottom, top), metres,
+        a cylinder about the base axis from ``margin`` above the base's top (depth noise and
+        calibration error must not bring the base's own top face in) to the shoulder plus the
+        base-shoulder link's radius; None where the description gives no base. It holds the
+        block that turns with B and the lower arm's root."""
+        if self.base_radius is None or self.base_height is None:
+            return None
+        return self.base_radius, self.base_height + margin, self.shoulder_height + self.link_radii[0]
+
+    def in_base_zone(self, points, margin=0.005):
+        """Which points (n, 3), robot frame, lie in :meth:`base_zone` (all False without one)."""
+        points = np.asarray(points)
+        zone = self.base_zone(margin)
+        if zone is None:
+            return np.zeros(len(points), bool)
+        radius, bottom, top = zone
+        z = points[:, 2]
+        return (points[:, 0] ** 2 + points[:, 1] ** 2 < radius ** 2) & (z > bottom) & (z < top)
+
     def tool_from_angles(self, angles):
         """Tool position P4, shape (..., 3) metres, of angles shape (..., 3) radians."""
         return self.nodes_from_angles(angles)[..., 4, :]

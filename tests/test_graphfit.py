@@ -32,7 +32,7 @@ def test_graph_fit_recovers_the_angles(rig_runs, arm, camera):
     errors = []
     for frame in rec:
         fitter.reset()
-        fit = fitter.fit(arm_cloud(frame, frame.mask == 255, rec.cam2robot))
+        fit = fitter.fit(fitter.link_points(arm_cloud(frame, frame.mask == 255, rec.cam2robot)))
         errors.append(np.degrees(fit.angles) - truth[frame.index])
     errors = np.abs(np.array(errors))
     # before any learnt correction: the links' visible side and the effector's shape bias it a

@@ -104,3 +104,17 @@ def test_base_is_optional(arm, tmp_path):
     plain.write_text(text[:start] + text[text.index("[surface_mm]"):])
     other = ArmModel.load(plain)
     assert other.base_radius is None and ArmZone.from_arm(other, np.eye(4)) is None
+    assert not other.in_base_zone(np.zeros((3, 3))).any()
+
+
+def test_base_zone_is_above_the_base_below_the_shoulder_block(arm):
+    radius, bottom, top = arm.base_zone()
+    assert radius == arm.base_radius and bottom > arm.base_height and top > arm.shoulder_height
+    p1 = arm.nodes_from_angles(np.radians([70.0, 60.0, 30.0]))[1]
+    points = np.array([p1,                                         # the shoulder: inside
+                       [0.0, 0.0, arm.base_height],                # the base's top face: out
+                       [0.0, 0.0, arm.base_height - 0.02],         # inside the base: out
+                       [0.9 * radius, 0.0, p1[2]],                 # the block's far corner: in
+                       [1.1 * radius, 0.0, p1[2]],                 # beside it: out
+                       [0.0, 0.0, top + 0.01]])                    # above the block: out
+    np.testing.assert_array_equal(arm.in_base_zone(points), [True, False, False, True, False, False])
