@@ -447,7 +447,7 @@ class ArmZone:
         self._limits = None
 
     @classmethod
-    def from_arm(cls, arm, cam2robot):
+    def for_arm(cls, arm, cam2robot):
         """The zone of an o3dtrack.robot.ArmModel (its ``base_zone``), or None where the arm
         description gives no base."""
         zone = arm.base_zone()
@@ -483,8 +483,9 @@ class ArmZone:
             c = o[0] ** 2 + o[1] ** 2 - self.radius ** 2
             root = np.sqrt(np.maximum(b * b - 4 * a * c, 0.0))
             hit = (b * b - 4 * a * c > 0) & (a > 0)
-            lo = np.where(hit, np.maximum(lo, (-b - root) / (2 * a)), np.inf)
-            hi = np.where(hit, np.minimum(hi, (-b + root) / (2 * a)), -np.inf)
+            upright = (a == 0) & (c < 0)  # a vertical ray inside the cylinder: the heights decide
+            lo = np.where(hit, np.maximum(lo, (-b - root) / (2 * a)), np.where(upright, lo, np.inf))
+            hi = np.where(hit, np.minimum(hi, (-b + root) / (2 * a)), np.where(upright, hi, -np.inf))
         scale = float(frame.depth_scale)
         top = np.iinfo(np.uint16).max
         low = np.clip(np.ceil(np.maximum(lo, 0.0) * scale), 1, top)
@@ -526,7 +527,7 @@ class ArmMask:
     def for_arm(cls, subtractor, arm, cam2robot):
         """The mask of a calibrated camera: ``subtractor``'s, with the zone of ``arm`` (an
         o3dtrack.robot.ArmModel; none where its description gives no base)."""
-        return cls(subtractor, ArmZone.from_arm(arm, cam2robot))
+        return cls(subtractor, ArmZone.for_arm(arm, cam2robot))
 
     def predict(self, frame):
         """The arm mask of a frame: ndarray, shape (h, w), bool."""

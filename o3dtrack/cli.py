@@ -365,7 +365,7 @@ def bench_background(train, test, every, calib_path, arm_path):
         raise click.BadParameter(f"{test} has no masks/ to score against", param_hint="TEST")
     zone = None
     if calib_path is not None:
-        zone = ArmZone.from_arm(ArmModel.load(arm_path), Calibration.load(calib_path).cam2robot)
+        zone = ArmZone.for_arm(ArmModel.load(arm_path), Calibration.load(calib_path).cam2robot)
         if zone is None:
             raise click.BadParameter("the arm description gives no base_mm", param_hint="--arm")
     models = {"k-means, grey + depth": KMeansBackground(),

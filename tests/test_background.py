@@ -96,7 +96,7 @@ def test_arm_zone_is_the_space_above_the_base(arm, rig_runs):
     """The zone's per-pixel depth limits pick exactly the pixels whose point lies inside the
     cylinder above the base, and those see the arm's moving parts."""
     test = Recording(rig_runs / "test" / "left")
-    zone = ArmZone.from_arm(arm, test.cam2robot)
+    zone = ArmZone.for_arm(arm, test.cam2robot)
     assert zone.radius == arm.base_radius and zone.bottom > arm.base_height
     seen = 0
     for frame in test:

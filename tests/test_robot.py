@@ -103,7 +103,7 @@ def test_base_is_optional(arm, tmp_path):
     plain = tmp_path / "no_base.toml"
     plain.write_text(text[:start] + text[text.index("[surface_mm]"):])
     other = ArmModel.load(plain)
-    assert other.base_radius is None and ArmZone.from_arm(other, np.eye(4)) is None
+    assert other.base_radius is None and ArmZone.for_arm(other, np.eye(4)) is None
     assert not other.in_base_zone(np.zeros((3, 3))).any()
 
 

@@ -95,6 +95,13 @@ def augment(points, angles, limits, rng, config):
     return out, np.array([b, angles[1], angles[2]])
 
 
+def _annealed(progress, warm=0.3):
+    """Whether the one-cycle schedule has come down to half its peak: before that the validation
+    error swings from epoch to epoch (a demo run stopped at epoch 15 of 30, best at 10, while
+    the rate was still high), so early stopping counts only the epochs after."""
+    return progress > warm and one_cycle_lr(progress, 1.0, warm) < 0.5
+
+
 def one_cycle_lr(progress, peak, warm=0.3, start=1 / 25, end=1e-4):
     """The one-cycle learning rate at ``progress`` (0 to 1) through training: cosine warm-up
     from ``start * peak`` to ``peak`` over the first ``warm``, then cosine decay to
@@ -195,7 +202,7 @@ def train_cnn(clouds, angles, arm, *, config=None, progress=None, log=None):
                 best, waited = mae.mean(), 0
                 best_state = {k: v.clone() for k, v in net.state_dict().items()}
                 result.best_epoch, result.best_val_mae_deg = epoch + 1, mae.round(3).tolist()
-            else:
+            elif _annealed((epoch + 1) / planned):
                 waited += 1
             if waited >= config.patience:
                 result.stopped = f"early stop: no better validation for {config.patience} epochs"
