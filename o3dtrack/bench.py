@@ -182,12 +182,6 @@ def correction_table(arm, train, test, *, config=None, kinds=("huber", "sgd", "m
                                            f"{use_test.sum()} frames")
 
 
-def _centres(fitter, points):
-    """A cloud's k-means centres as the graph tracker makes them, or None with too few points."""
-    points = fitter.link_points(points)
-    return fitter.reduce(points) if len(points) >= 2 * fitter.n_kmeans else None
-
-
 def stage_table(recording, trackers, *, frames=200):
     """The paper's Table 4: mean ms per frame of each stage, one thread, for each model.
 
@@ -223,7 +217,7 @@ def stage_table(recording, trackers, *, frames=200):
             points = timed("point cloud", arm_cloud, frame, mask, tracker.cam2robot)
             result = None
             if isinstance(tracker, GraphTracker):
-                centres = timed("k-means", _centres, tracker.fitter, points)
+                centres = timed("k-means", tracker.fitter.centres, points)
                 if centres is not None:
                     fit = timed("graph fit", tracker.fitter.fit_centres, centres)
                     result = timed("correction", tracker.correct, fit)

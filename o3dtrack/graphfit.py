@@ -241,6 +241,12 @@ class GraphFitter:
         doubled the error (0.88 against 0.41 deg)."""
         return points[~self.arm.in_base_zone(points)]
 
+    def centres(self, points):
+        """The k-means centres of a frame's cloud as the tracker fits it (:meth:`link_points`,
+        then :meth:`reduce`), or None when fewer than 2 ``n_kmeans`` points are left."""
+        points = self.link_points(points)
+        return self.reduce(points) if len(points) >= 2 * self.n_kmeans else None
+
     def reduce(self, points):
         """k-means centres of the cloud, warm-started from the previous frame's."""
         if len(points) < self.n_kmeans:

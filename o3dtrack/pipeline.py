@@ -72,11 +72,11 @@ class GraphTracker(_Tracker):
 
     def raw(self, points):
         """The uncorrected fit of a cloud (robot frame), or None when too few points."""
-        points = self.fitter.link_points(points)
-        if len(points) < 2 * self.fitter.n_kmeans:
+        centres = self.fitter.centres(points)
+        if centres is None:
             self.fitter.reset()
             return None
-        return self.fitter.fit(points)
+        return self.fitter.fit_centres(centres)
 
     def correct(self, fit):
         """A TrackResult from a GraphFit: corrected, clipped to the limits, with the tool point."""
@@ -166,10 +166,10 @@ def fit_run(fitter, clouds, *, progress=None):
     seconds = np.zeros(len(clouds))
     fitter.reset()
     for i, points in enumerate(clouds):
-        points = fitter.link_points(points)
-        if len(points) >= 2 * fitter.n_kmeans:
-            start = time.perf_counter()
-            angles[i] = fitter.fit(points).angles
+        start = time.perf_counter()
+        centres = fitter.centres(points)
+        if centres is not None:
+            angles[i] = fitter.fit_centres(centres).angles
             seconds[i] = time.perf_counter() - start
         else:
             fitter.reset()

@@ -97,19 +97,19 @@ class ArmSurface:
     """
 
     def __init__(self, arm):
+        from o3dtrack.errors import ConfigError
+
         self.arm = arm
+        if arm.base_radius is None or arm.base_height is None:
+            raise ConfigError("arm description has no base_mm: the simulator needs the base's size")
         s = arm.surface
         try:
             self._build(s)
         except KeyError as exc:
-            from o3dtrack.errors import ConfigError
-            raise ConfigError(f"arm description has no {exc} entry: the simulator needs its base_mm "
-                              "and surface_mm") from None
+            raise ConfigError(f"arm description has no surface_mm entry {exc}") from None
 
     def _build(self, s):
         arm = self.arm
-        if arm.base_radius is None or arm.base_height is None:
-            raise KeyError("base_mm")
         base_top = arm.base_height
         self.base = cylinder(arm.base_radius, base_top, center=(0, 0, base_top / 2),
                              albedo=ARM_ALBEDO, resolution=32)
