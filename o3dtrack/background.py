@@ -17,12 +17,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from o3dtrack.errors import O3dTrackError
+from o3dtrack.errors import O3dTrackError, check_fitted
 from o3dtrack.io.recording import evenly_spaced
-
-
-class NotFittedError(O3dTrackError, RuntimeError):
-    """An estimator was used before ``fit``."""
 
 
 class BackgroundModelError(O3dTrackError, ValueError):
@@ -275,8 +271,7 @@ class KMeansBackground:
 
     # ------------------------------------------------------------------ predict
     def _fitted(self):
-        if not hasattr(self, "grey_centre_"):
-            raise NotFittedError("this KMeansBackground is not fitted yet: call fit() or load()")
+        check_fitted(self, "grey_centre_")
 
     def _check_frame(self, frame):
         if frame.depth.shape != tuple(self.shape_):
@@ -412,8 +407,7 @@ class MOG2Background:
         return self
 
     def predict(self, frame):
-        if not hasattr(self, "model_"):
-            raise NotFittedError("this MOG2Background is not fitted yet: call fit()")
+        check_fitted(self, "model_", how="fit()")
         h, w = self.shape_
         moving = self.model_.apply(_grey(frame.color, self._small), learningRate=0)
         return cv2.resize(moving, (w, h), interpolation=cv2.INTER_NEAREST) > 0
@@ -460,7 +454,7 @@ class ArmZone:
         """Per pixel, the depths (uint16 units) at which its ray is inside the zone, made once for
         a camera: (rows, cols) of the window holding every such pixel, and low / high there
         (low > high where the ray misses)."""
-        K = np.asarray(frame.intrinsic, dtype=float)
+        K = np.asarray(frame.K, dtype=float)
         key = (K.tobytes(), frame.depth_scale, frame.depth.shape)
         if self._limits is not None and self._limits[0] == key:
             return self._limits[1:]

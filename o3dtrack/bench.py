@@ -128,8 +128,7 @@ def graph_sweep_table(arm, clouds, truth, *, n_kmeans=(20, 40, 60), n_graph=(3, 
     clouds : list of ndarray (n_i, 3), robot frame, consecutive frames of a test run
     truth : ndarray, shape (n, 3), radians
     """
-    from o3dtrack.graphfit import GraphFitter
-    from o3dtrack.pipeline import fit_run
+    from o3dtrack.graphfit import GraphFitter, fit_run
 
     rows = []
     for k in n_kmeans:
@@ -150,8 +149,7 @@ def correction_table(arm, train, test, *, config=None, kinds=("huber", "sgd", "m
     regressor learns on the training fits and corrects the test fits.
     """
     from o3dtrack.correction import CORRECTIONS
-    from o3dtrack.graphfit import GraphFitter
-    from o3dtrack.pipeline import fit_run
+    from o3dtrack.graphfit import GraphFitter, fit_run
 
     fits = {}
     for name, (clouds, truth) in (("train", train), ("test", test)):
@@ -188,24 +186,26 @@ def stage_table(recording, trackers, *, frames=200):
     Parameters
     ----------
     recording : o3dtrack.io.Recording
-    trackers : dict of str to (tracker, smoother or None)
-        GraphTracker or CnnTracker objects of one camera, with their Kalman smoothers.
+    trackers : dict of str to tracker
+        GraphTracker or CnnTracker objects of one camera; each model's Kalman smoother, if it
+        has one, times the online filter.
     frames : int
         Consecutive frames timed (from the start of the recording).
     """
-    from o3dtrack.pipeline import CnnTracker, GraphTracker
+    from o3dtrack.pipeline import GraphTracker
 
     n = min(frames, len(recording))
     stages = ["frame read", "background", "point cloud", "k-means", "graph fit", "correction",
               "CNN", "Kalman (online)"]
     columns = {}
-    for name, (tracker, smoother) in trackers.items():
+    for name, tracker in trackers.items():
         times = {s: [] for s in stages}
+        smoother = tracker.model.smoother_
         online = smoother.online() if smoother is not None else None
-        if isinstance(tracker, GraphTracker):
-            tracker.fitter.reset()
+        camera = tracker.camera
+        tracker.reset()
 
-        def timed(stage, fn, *args):
+        def timed(stage, fn, *args, times=times):
             t0 = time.perf_counter()
             out = fn(*args)
             times[stage].append(1000 * (time.perf_counter() - t0))
@@ -213,15 +213,15 @@ def stage_table(recording, trackers, *, frames=200):
 
         for i in range(n):
             frame = timed("frame read", recording.frame, i)
-            mask = timed("background", tracker.background.predict, frame)
-            points = timed("point cloud", arm_cloud, frame, mask, tracker.cam2robot)
+            mask = timed("background", camera.mask.predict, frame)
+            points = timed("point cloud", arm_cloud, frame, mask, camera.cam2robot)
             result = None
             if isinstance(tracker, GraphTracker):
                 centres = timed("k-means", tracker.fitter.centres, points)
                 if centres is not None:
                     fit = timed("graph fit", tracker.fitter.fit_centres, centres)
                     result = timed("correction", tracker.correct, fit)
-            elif isinstance(tracker, CnnTracker):
+            else:
                 result = timed("CNN", tracker.estimate, points)
             if online is not None and result is not None and result.status == "ok":
                 timed("Kalman (online)", online.update, result.angles, frame.timestamp)

@@ -55,6 +55,8 @@ class Calibration:
         File name of the camera's background subtractor, beside the calibration file.
     details : dict
         Points, frames, link radii, segmentation method.
+    path : Path or None
+        The file it was loaded from or saved to (not stored in it).
     """
 
     camera: str
@@ -64,13 +66,20 @@ class Calibration:
     intrinsic: dict
     background: str | None = None
     details: dict = field(default_factory=dict)
+    path: Path | None = field(default=None, compare=False, repr=False)
 
-    def save(self, path):
+    def save(self, path, background=None):
+        """Write the calibration file, and ``background`` (a fitted subtractor with ``save``), if
+        given, beside it as ``<stem>.background.npz``, where :meth:`background_path` finds it."""
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        data = asdict(self)
+        if background is not None:
+            self.background = f"{path.stem}.background.npz"
+            background.save(path.parent / self.background)
+        data = {k: v for k, v in asdict(self).items() if k != "path"}
         data["cam2robot"] = np.asarray(self.cam2robot).tolist()
         path.write_text(json.dumps(data, indent=2) + "\n")
+        self.path = path
         return path
 
     @classmethod
@@ -79,20 +88,19 @@ class Calibration:
         try:
             data = json.loads(path.read_text())
             T = check_transform(data["cam2robot"])
-            calib = cls(camera=data["camera"], cam2robot=T,
-                        reference_pose_deg=data["reference_pose_deg"],
-                        residual_mm=float(data["residual_mm"]), intrinsic=data["intrinsic"],
-                        background=data.get("background"), details=data.get("details", {}))
+            return cls(camera=data["camera"], cam2robot=T,
+                       reference_pose_deg=data["reference_pose_deg"],
+                       residual_mm=float(data["residual_mm"]), intrinsic=data["intrinsic"],
+                       background=data.get("background"), details=data.get("details", {}),
+                       path=path)
         except FileNotFoundError:
             raise CalibrationError(f"{path}: calibration file not found") from None
         except (OSError, ValueError, KeyError, TypeError) as exc:
             raise CalibrationError(f"{path}: invalid calibration file ({exc})") from None
-        calib.path = path
-        return calib
 
     def background_path(self):
         """Path of the stored background subtractor, or None."""
-        if self.background is None or not hasattr(self, "path"):
+        if self.background is None or self.path is None:
             return None
         return self.path.parent / self.background
 
@@ -104,7 +112,7 @@ class View:
     depth: np.ndarray
     mask: np.ndarray | None
     angles: np.ndarray
-    intrinsic: np.ndarray
+    K: np.ndarray
     depth_scale: float
     frames: int
 
@@ -168,7 +176,7 @@ def still_view(recording, angles, *, frames=30, background=None, indices=None):
     median[enough] = np.nanmedian(stack[:, enough], axis=0)
     depth = np.where(enough & np.isfinite(median), np.rint(median), 0).astype(np.uint16)
     mask = None if votes is None else votes * 2 >= len(index)
-    return View(depth, mask, np.asarray(angles, float), recording.intrinsic_matrix,
+    return View(depth, mask, np.asarray(angles, float), recording.K,
                 recording.depth_scale, len(index))
 
 
@@ -408,7 +416,7 @@ def calibrate(views, arm, *, camera="camera", max_residual=0.008, min_inliers=0.
     ------
     CalibrationError
     """
-    full = [points_from_depth(v.depth, v.intrinsic, v.depth_scale, 3.0) for v in views]
+    full = [points_from_depth(v.depth, v.K, v.depth_scale, 3.0) for v in views]
     sample = np.concatenate(full)[::3]
     normal, offset, inliers = table_plane(sample)
     table_points = sample[inliers]
@@ -423,7 +431,7 @@ def calibrate(views, arm, *, camera="camera", max_residual=0.008, min_inliers=0.
     if masks is not None:
         arm_sets = []
         for v, m in zip(views, masks):
-            points = points_from_depth(v.depth, v.intrinsic, v.depth_scale, 3.0,
+            points = points_from_depth(v.depth, v.K, v.depth_scale, 3.0,
                                        drop_flying_pixels(v.depth, m))
             arm_sets.append(geometric_candidates(points, normal, offset)[:1] if method != "background"
                             else [points])
@@ -496,7 +504,7 @@ def calibrate_recordings(recordings, arm, *, poses_deg=None, background=None, fr
                                     background=background, indices=indices))
     camera = camera or recordings[0].path.resolve().name
     calib = calibrate(views, arm, camera=camera, max_residual=max_residual)
-    calib.intrinsic = dict(recordings[0].metadata)
+    calib.intrinsic = dict(recordings[0].intrinsic)
     return calib
 
 

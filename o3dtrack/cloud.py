@@ -6,6 +6,11 @@ import cv2
 import numpy as np
 import open3d as o3d
 
+#: An arm cloud with fewer points than this is a frame without the arm ('no_arm'): at a metre a
+#: D435 pixel spans about 2.6 mm, so 80 points cover some 5 cm2, less than one side of one link,
+#: too little to tell three angles. Training keeps only the frames the trackers would accept.
+MIN_ARM_POINTS = 80
+
 
 def check_transform(T):
     """Return ``T`` as a float (4, 4) rigid transform, or raise ValueError saying what is wrong."""
@@ -42,13 +47,14 @@ def drop_flying_pixels(depth, mask, relative_jump=0.02):
     return keep & (depth.astype(np.float32) - nearest <= relative_jump * depth.astype(np.float32))
 
 
-def points_from_depth(depth, intrinsic, depth_scale=1000.0, depth_max=3.0, mask=None):
+def points_from_depth(depth, K, depth_scale=1000.0, depth_max=3.0, mask=None):
     """Back-project depth pixels to camera-frame points.
 
     Parameters
     ----------
     depth : ndarray, shape (h, w), uint16, ``depth_scale`` units per metre
-    intrinsic : ndarray, shape (3, 3), pixels
+    K : ndarray, shape (3, 3), pixels
+        The intrinsic matrix.
     depth_max : float, metres
         Pixels at or beyond this are dropped (as Open3D does).
     mask : ndarray, shape (h, w), bool, optional
@@ -65,7 +71,7 @@ def points_from_depth(depth, intrinsic, depth_scale=1000.0, depth_max=3.0, mask=
     z = depth[v, u] / float(depth_scale)
     keep = z < depth_max  # as Open3D truncates
     v, u, z = v[keep], u[keep], z[keep]
-    K = np.asarray(intrinsic, dtype=float)
+    K = np.asarray(K, dtype=float)
     return np.stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z], axis=1)
 
 
@@ -102,7 +108,7 @@ def arm_cloud(frame, mask, cam2robot=None, depth_max=3.0, flying=True):
     depth, mask = frame.depth[rows, cols], mask[rows, cols]
     if flying:
         mask = drop_flying_pixels(depth, mask)
-    K = np.array(frame.intrinsic, dtype=float)
+    K = np.array(frame.K, dtype=float)
     K[0, 2] -= u0
     K[1, 2] -= v0
     points = points_from_depth(depth, K, frame.depth_scale, depth_max, mask)
@@ -116,3 +122,13 @@ def mean_distance(points_a, points_b):
     if len(points_a) == 0 or len(points_b) == 0:
         return float("nan")
     return float(cKDTree(points_b).query(points_a)[0].mean())
+
+
+def write_cloud(path, points):
+    """Write points (n, 3) to a .ply or .pcd file (Open3D picks the format from the suffix)."""
+    from o3dtrack.errors import O3dTrackError
+
+    if not o3d.t.io.write_point_cloud(str(path), to_open3d(points)):
+        raise O3dTrackError(f"{path}: cannot write the point cloud (a .ply or .pcd path in an "
+                            "existing folder?)")
+    return path

@@ -24,7 +24,7 @@ from sklearn.kernel_approximation import Nystroem
 from sklearn.linear_model import HuberRegressor, SGDRegressor
 from sklearn.neural_network import MLPRegressor
 
-from o3dtrack.errors import O3dTrackError
+from o3dtrack.errors import O3dTrackError, check_fitted
 
 
 class CorrectionError(O3dTrackError, ValueError):
@@ -54,8 +54,7 @@ class _Correction:
 
     def predict(self, X):
         """Corrected angles (n, 3), radians, for fit angles ``X`` (n, 3)."""
-        if not hasattr(self, "mean_"):
-            raise CorrectionError("this correction is not fitted yet: call fit() or load()")
+        check_fitted(self, "mean_")
         X = _check(X)
         return X + self._delta((X - self.mean_) / self.scale_)
 

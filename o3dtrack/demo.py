@@ -1,10 +1,11 @@
 """``o3dtrack demo``: the paper's whole experiment on simulated data, into one output folder.
 
-Simulate the training (grid), test (squares) and calibration (hold) runs from both cameras; fit
-each camera's background subtractor and calibrate it; train a graph model per camera and one CNN
-on both cameras' clouds (they share the robot frame); track the training and test runs with both
-models, smooth them with the models' Kalman filters; print Table 3 (camera x model x run) and
-Table 4 (ms per stage), and write the CSVs, plots, snapshots and a report.
+The same library calls a user makes, in the paper's order: simulate the training (grid), test
+(squares) and calibration (hold) runs from both cameras; fit each camera's background subtractor
+and calibrate it; train a graph model per camera and one CNN on both cameras' clouds (they share
+the robot frame); track the training and test runs with both models, smoothed by the models'
+Kalman filters; print Table 3 (camera x model x run) and Table 4 (ms per stage), and write the
+CSVs, plots, snapshots and a report.
 """
 
 from __future__ import annotations
@@ -16,20 +17,39 @@ from pathlib import Path
 
 import numpy as np
 
-from o3dtrack.background import ArmMask, KMeansBackground
 from o3dtrack.bench import _table, learnable_pixels, mask_scores, one_thread, stage_table
-from o3dtrack.calibrate import calibrate_recordings, pose_error
-from o3dtrack.io.output import TrackWriter
+from o3dtrack.calibrate import pose_error
 from o3dtrack.io.recording import Recording
-from o3dtrack.metrics import tool_mm_from_deg, tracking_errors
-from o3dtrack.pipeline import (GraphTracker, clouds_from_recording, filtered, save_graph_model,
-                               smoothed, train_graph)
+from o3dtrack.io.sources import FolderSource
+from o3dtrack.metrics import result_errors
+from o3dtrack.models import CnnModel, GraphModel
+from o3dtrack.pipeline import Camera, calibrate_camera, clouds_from_recording, make_tracker, training_frames
 from o3dtrack.robot import ArmModel
-from o3dtrack.sim.simulate import azimuth_deg, default_rig, make_trajectory, simulate
+from o3dtrack.sim.simulate import azimuth_deg, default_rig, simulate_run
+from o3dtrack.tracking import track_source
 
+CAMERAS = ("left", "right")
+MODELS = ("graph", "cnn")
 BACKGROUND_HEADER = ["camera", "IoU k-means alone", "IoU mean", "IoU min", "IoU learnable",
                      "ms/frame"]
-CAMERAS = ("left", "right")
+CALIBRATION_HEADER = ["camera", "residual mm", "rotation err deg", "origin err mm",
+                      "worst in working space mm"]
+
+#: The targets the full demo is held to, on the test run after offline smoothing: the paper's
+#: own errors on real data were 1.78-2.64 deg / 11.7-18.3 mm (graph) and 2.18-3.23 deg /
+#: 14.6-21.8 mm (CNN); simulated data should do better than real data.
+TRACKING_TARGETS = {"graph": {"err_alpha_deg": 1.0, "err_pos_mm": 5.0},
+                    "cnn": {"err_alpha_deg": 1.5, "err_pos_mm": 8.0}}
+#: The arm mask against the simulator's masks, and its time per frame on one thread.
+MASK_IOU_TARGET = 0.9
+MASK_MS_TARGET = 2.0
+#: Calibration against the simulator's true camera pose.
+CALIBRATION_ROTATION_TARGET_DEG = 0.5
+CALIBRATION_ORIGIN_TARGET_MM = 3.0
+#: Test frames the arm mask is scored on: every this many.
+MASK_EVERY = 5
+#: B within this many degrees of a camera's azimuth: the arm points at it.
+POINTING_DEG = 5.0
 
 
 @dataclass
@@ -50,21 +70,21 @@ PLANS = {"quick": DemoPlan(10.0, 4.0, 6.0, 8, 1.5, 1, "3-5"),
 
 
 class Demo:
-    """The demo's steps, writing into ``out``; ``log`` receives one line per step."""
+    """The demo's steps, writing into ``out``, with the quick or the full plan (or ``plan``).
 
-    def __init__(self, out, *, quick=False, seed=0, log=print, progress=None):
+    ``log`` receives one line per step; ``progress(description, total)``, if given, returns a
+    callable that takes the count done.
+    """
+
+    def __init__(self, out, *, quick=False, plan=None, seed=0, log=print, progress=None):
         self.out = Path(out)
-        self.plan = PLANS["quick" if quick else "full"]
-        self.quick = quick
-        self.seed = seed
-        self.log = log
-        self.progress = progress  # progress(description, total) -> callable(done), or None
+        self.plan = plan or PLANS["quick" if quick else "full"]
+        self.quick, self.seed, self.log, self.progress = quick, seed, log, progress
         self.arm = ArmModel.load()
-        self.rig = {c.name: c for c in default_rig()}
         self.times = {}
 
     def _bar(self, desc, total):
-        return self.progress(desc, total) if self.progress else (lambda done: None)
+        return self.progress(desc, total) if self.progress else (lambda done, *_: None)
 
     def _step(self, name):
         self.log(f"== {name}")
@@ -73,10 +93,12 @@ class Demo:
     def _done(self, name):
         self.times[name] = time.monotonic() - self._t0
 
+    def _recording(self, split, cam):
+        return self.out / "data" / split / cam
+
     # ------------------------------------------------------------------ steps
     def simulate(self):
         self._step("simulate the training, test and calibration runs (both cameras)")
-        toward = azimuth_deg(self.rig["left"])
         runs = {"train": ("grid", self.plan.grid_speed, 6.0, 1),
                 "test": ("squares", self.plan.squares_speed, 6.0, 2),
                 "calib": ("hold", 1.0, self.plan.hold_fps, 3)}
@@ -85,181 +107,146 @@ class Demo:
             if all((folder / c / "frames.csv").is_file() for c in CAMERAS):
                 self.log(f"   {folder}: already there, kept")
                 continue
-            natural = make_trajectory(kind, self.arm, fps=fps, toward_deg=toward)
-            motion = make_trajectory(kind, self.arm, fps=fps, toward_deg=toward,
-                                     duration=natural.duration / speed)
-            total = int(round(motion.duration * fps)) + 1
-            report = simulate(folder, motion, fps=fps, seed=self.seed + seed,
-                              progress=self._bar(f"simulate {split}", total))
+            bar = None
+
+            def progress(done, total, split=split):
+                nonlocal bar
+                bar = bar or self._bar(f"simulate {split}", total)
+                bar(done)
+
+            report = simulate_run(folder, kind, self.arm, speed=speed, fps=fps,
+                                  seed=self.seed + seed, cameras=CAMERAS, progress=progress)
             self.log(f"   {folder}: {report.frames} frames x 2 cameras, "
                      f"{report.frames_per_second:.0f} frames/s per camera")
         self._done("simulate")
 
     def calibrate(self):
         self._step("fit the background subtractors and calibrate each camera")
-        self.calib, self.background, self.calib_rows, self.background_rows = {}, {}, [], []
+        self.cameras, self.calib_rows, self.background_rows = {}, [], []
         for cam in CAMERAS:
-            train = Recording(self.out / "data" / "train" / cam)
-            background = KMeansBackground().fit(train)
-            rec = Recording(self.out / "data" / "calib" / cam)
-            calib = calibrate_recordings([rec], self.arm, background=background)
-            calib.background = f"{cam}.background.npz"
-            folder = self.out / "calib"
-            folder.mkdir(parents=True, exist_ok=True)
-            background.save(folder / calib.background)
-            calib.save(folder / f"{cam}.json")
+            rec = Recording(self._recording("calib", cam))
+            calib = calibrate_camera([rec], self.arm, self.out / "calib" / f"{cam}.json",
+                                     background=self._recording("train", cam))
+            camera = self.cameras[cam] = Camera.load(calib.path, self.arm)
             rot, origin, workspace = pose_error(calib.cam2robot, rec.cam2robot)
-            mask = ArmMask.for_arm(background, self.arm, calib.cam2robot)
-            self.calib[cam], self.background[cam] = calib, mask
-            test = Recording(self.out / "data" / "test" / cam)
-            frames = [test.frame(i) for i in range(0, len(test), 5)]
-            learnable = learnable_pixels(train)
-            _, alone = mask_scores(background, frames, learnable)
-            _, score = mask_scores(mask, frames, learnable)
+            self.calib_rows.append([cam, f"{calib.residual_mm:.2f}", f"{rot:.2f}",
+                                    f"{origin * 1000:.1f}", f"{workspace * 1000:.1f}"])
+            test = Recording(self._recording("test", cam))
+            frames = [test.frame(i) for i in range(0, len(test), MASK_EVERY)]
+            learnable = learnable_pixels(Recording(self._recording("train", cam)))
+            _, alone = mask_scores(camera.mask.subtractor, frames, learnable)
+            _, score = mask_scores(camera.mask, frames, learnable)
             self.background_rows.append([cam, f"{alone['iou']:.3f}", f"{score['iou']:.3f}",
                                          f"{score['iou_min']:.3f}", f"{score['iou_learnable']:.3f}",
                                          f"{score['ms']:.2f}"])
-            self.calib_rows.append([cam, f"{calib.residual_mm:.2f}", f"{rot:.2f}",
-                                    f"{origin * 1000:.1f}", f"{workspace * 1000:.1f}"])
         self.log(_table(BACKGROUND_HEADER, self.background_rows))
-        table = _table(["camera", "residual mm", "rotation err deg", "origin err mm",
-                        "worst in working space mm"], self.calib_rows)
-        self.log(table)
+        self.log(_table(CALIBRATION_HEADER, self.calib_rows))
         self._done("calibrate")
 
     def clouds(self):
-        self._step("arm clouds in the robot frame (background, point cloud)")
-        self.data = {}
-        for split in ("train", "test"):
-            for cam in CAMERAS:
-                rec = Recording(self.out / "data" / split / cam)
-                clouds, truth, _ = clouds_from_recording(
-                    rec, self.calib[cam].cam2robot, self.background[cam],
-                    progress=self._bar(f"clouds {split}/{cam}", len(rec)))
-                self.data[split, cam] = (rec, clouds, truth)
+        self._step("training clouds in the robot frame (background, point cloud)")
+        self.train = {}
+        for cam in CAMERAS:
+            rec = Recording(self._recording("train", cam))
+            clouds, truth = clouds_from_recording(rec, self.cameras[cam],
+                                                  progress=self._bar(f"clouds train/{cam}", len(rec)))
+            self.train[cam] = (rec, clouds, truth)
         self._done("clouds")
 
     def train_graph(self):
         self._step("train the graph models (one per camera)")
-        self.graph = {}
+        self.models = {}
         for cam in CAMERAS:
-            rec, clouds, truth = self.data["train", cam]
-            tracker, metrics = train_graph(clouds, truth, self.arm, timestamps=rec.timestamps,
-                                           progress=self._bar(f"train graph {cam}", len(clouds)))
-            tracker.cam2robot, tracker.background = self.calib[cam].cam2robot, self.background[cam]
-            save_graph_model(self.out / "models" / f"graph-{cam}", tracker,
-                             training={"recording": str(rec.path), **metrics})
-            self.graph[cam] = tracker
-            self.log(f"   {cam}: training MAE per angle {metrics['train_mae_deg_raw']} deg raw, "
-                     f"{metrics['train_mae_deg_corrected']} deg corrected")
+            rec, clouds, truth = self.train[cam]
+            model = GraphModel(self.arm).fit(clouds, truth, timestamps=rec.timestamps,
+                                             progress=self._bar(f"train graph {cam}", len(clouds)))
+            model.save(self.out / "models" / f"graph-{cam}", training={"recording": str(rec.path)})
+            self.models["graph", cam] = model
+            self.log(f"   {cam}: training MAE per angle {model.metrics_['train_mae_deg_raw']} deg "
+                     f"raw, {model.metrics_['train_mae_deg_corrected']} deg corrected")
         self._done("train graph")
 
     def train_cnn(self):
-        from o3dtrack.cnn.train import TrainConfig, save_cnn_model, train_cnn
-        from o3dtrack.pipeline import SMOOTHER, CnnTracker, fit_cnn_smoother
+        from o3dtrack.cnn.train import TrainConfig
 
         self._step(f"train the CNN on both cameras' clouds (up to {self.plan.cnn_epochs} epochs, "
                    f"{self.plan.cnn_minutes:g} min)")
         clouds, truth = [], []
         for cam in CAMERAS:
-            _, c, t = self.data["train", cam]
-            use = np.flatnonzero(np.isfinite(t).all(axis=1)
-                                 & np.array([len(p) >= 80 for p in c]))[::self.plan.cnn_every]
+            _, c, t = self.train[cam]
+            use = training_frames(c, t, every=self.plan.cnn_every)
             clouds += [c[i] for i in use]
             truth.append(t[use])
         config = TrainConfig(epochs=self.plan.cnn_epochs, max_minutes=self.plan.cnn_minutes,
                              seed=self.seed)
         bar = self._bar("train cnn (epochs)", config.epochs)
-        result = train_cnn(clouds, np.concatenate(truth), self.arm, config=config,
-                           progress=lambda epoch, step, steps, *_: bar(epoch + step / steps),
-                           log=lambda line: self.log(f"   {line}"))
-        path = save_cnn_model(self.out / "models" / "cnn", result, config,
-                              {"recordings": [str(self.data["train", c][0].path) for c in CAMERAS],
-                               "frames": len(clouds)})
-        rec, c, _ = self.data["train", "left"]
-        smoother = fit_cnn_smoother(result.net, result.coder, c, rec.timestamps)
-        smoother.save(path / SMOOTHER)
-        self.cnn = {cam: CnnTracker(self.arm, self.calib[cam].cam2robot, self.background[cam],
-                                    result.net, result.coder) for cam in CAMERAS}
-        self.cnn_smoother = smoother
-        self.cnn_result = result
-        self.log(f"   {result.stopped}; best epoch {result.best_epoch}, validation MAE "
-                 f"{result.best_val_mae_deg} deg")
+        rec, run_clouds, _ = self.train["left"]
+        model = CnnModel(self.arm, config=config).fit(
+            clouds, np.concatenate(truth), run=(run_clouds, rec.timestamps),
+            progress=lambda epoch, step, steps, *_: bar(epoch + 1 if step == steps else epoch),
+            log=lambda line: self.log(f"   {line}"))
+        model.save(self.out / "models" / "cnn",
+                   training={"recordings": [str(self.train[c][0].path) for c in CAMERAS],
+                             "frames": len(clouds)})
+        for cam in CAMERAS:
+            self.models["cnn", cam] = model
+        t = model.training_
+        self.log(f"   {t['stopped']}; best epoch {t['best_epoch']}, validation MAE "
+                 f"{t['best_val_mae_deg']} deg")
         self._done("train cnn")
 
     def track(self):
+        from o3dtrack.render import SnapshotWriter
+
         self._step("track the runs with both models and smooth them")
         self.metrics, self.kalman_rows = {}, []
-        toward = azimuth_deg(self.rig["left"])
-        for model in ("graph", "cnn"):
+        toward = azimuth_deg({c.name: c for c in default_rig()}["left"])
+        for model_kind in MODELS:
             for cam in CAMERAS:
-                tracker = self.graph[cam] if model == "graph" else self.cnn[cam]
-                smoother = tracker.smoother if model == "graph" else self.cnn_smoother
+                model = self.models[model_kind, cam]
+                tracker = make_tracker(model, self.cameras[cam])
                 for split in ("train", "test"):
-                    rec, clouds, truth = self.data[split, cam]
-                    if isinstance(tracker, GraphTracker):
-                        tracker.fitter.reset()
-                    bar = self._bar(f"track {model} {split}/{cam}", len(clouds))
-                    raw = []
-                    for i, points in enumerate(clouds):
-                        raw.append(tracker.estimate(points))
-                        bar(i + 1)
-                    online = smoother.online()
-                    stamps = rec.timestamps
-                    variants = {"raw": raw,
-                                "online": [filtered(r, online, self.arm, t) for r, t in zip(raw, stamps)],
-                                "offline": smoothed(raw, smoother, self.arm, stamps)}
-                    path = self.out / "tracks" / f"{model}-{cam}-{split}.csv"
+                    source = FolderSource(self._recording(split, cam))
+                    snapshots = None
+                    if (model_kind, cam, split) == ("graph", "left", "test"):
+                        snapshots = SnapshotWriter(self.out / "snapshots", self.arm,
+                                                   every=max(source.length // 8, 1))
+                    path = self.out / "tracks" / f"{model_kind}-{cam}-{split}.csv"
                     path.parent.mkdir(parents=True, exist_ok=True)
-                    with TrackWriter(path) as writer:
-                        for i, r in enumerate(variants["offline"]):
-                            writer.write(i, float(rec.timestamps[i]), r)
-                    scores = {k: self._score(v, truth) for k, v in variants.items()}
-                    pointing = np.abs(np.degrees(truth[:, 0]) - toward) < 5
-                    scores["pointing"] = self._score(variants["offline"], truth, pointing)
-                    self.metrics[model, cam, split] = scores
+                    with source:
+                        run = track_source(source, tracker, path, smoother=model.smoother_,
+                                           smooth="offline", on_frame=snapshots,
+                                           progress=self._bar(f"track {model_kind} {split}/{cam}",
+                                                              source.length))
+                    if snapshots is not None:
+                        snapshots.close()
+                    truth = np.radians(source.recording.state_at()[0])
+                    scores = {"raw": result_errors(run.raw, truth, self.arm),
+                              "online": result_errors(run.online, truth, self.arm),
+                              "offline": result_errors(run.final, truth, self.arm)}
+                    pointing = np.abs(np.degrees(truth[:, 0]) - toward) < POINTING_DEG
+                    scores["pointing"] = result_errors(run.final, truth, self.arm, pointing)
+                    self.metrics[model_kind, cam, split] = scores
                     if split == "test":
-                        self.kalman_rows.append([model, cam] + [f"{scores[k]['err_alpha_deg']:.2f}"
-                                                                for k in ("raw", "online", "offline")])
+                        self.kalman_rows.append([model_kind, cam] + [
+                            f"{scores[k]['err_alpha_deg']:.2f}" for k in ("raw", "online",
+                                                                          "offline")])
         self._done("track")
 
-    def _score(self, results, truth, select=None):
-        ok = np.array([r.status == "ok" for r in results])
-        angles = np.array([np.degrees(r.angles) if r.status == "ok" else np.full(3, np.nan)
-                           for r in results])
-        tool = np.array([r.tool * 1000 if r.status == "ok" else np.full(3, np.nan)
-                         for r in results])
-        inside = np.isfinite(truth).all(axis=1)
-        truth_tool = tool_mm_from_deg(self.arm, np.degrees(truth))
-        if select is not None:
-            keep = select & inside
-            angles, tool, ok, truth, truth_tool = (a[keep] for a in (angles, tool, ok, truth,
-                                                                     truth_tool))
-        return tracking_errors(angles, np.degrees(truth), tool, truth_tool, ok)
-
     def outputs(self):
-        self._step("plots, snapshots and Table 4")
-        from o3dtrack.io.output import read_track
-        from o3dtrack.plots import plot_run
-        from o3dtrack.render import SnapshotRenderer, skeleton_points
+        from o3dtrack.plots import plot_track
 
-        for model in ("graph", "cnn"):
+        self._step("plots and Table 4")
+        for model_kind in MODELS:
             for cam in CAMERAS:
-                rec = self.data["test", cam][0]
-                _, stamps, angles, tool, _ = read_track(self.out / "tracks" / f"{model}-{cam}-test.csv")
-                truth_deg, _ = rec.state_at(stamps)
-                truth_tool = tool_mm_from_deg(self.arm, truth_deg)
-                plot_run(self.out / "plots", stamps, angles, tool, truth_deg, truth_tool,
-                         title=f"{model}, {cam} camera, test run:", prefix=f"{model}-{cam}-")
-        rec, clouds, _ = self.data["test", "left"]
-        _, _, angles, _, ok = read_track(self.out / "tracks" / "graph-left-test.csv")
-        with SnapshotRenderer() as renderer:
-            for i in range(0, len(clouds), max(len(clouds) // 8, 1)):
-                skeleton = skeleton_points(self.arm, np.radians(angles[i])) if ok[i] else None
-                renderer.render(clouds[i], skeleton, self.out / "snapshots" / f"graph-left-{i:05d}.png")
+                plot_track(self.out / "tracks" / f"{model_kind}-{cam}-test.csv",
+                           self.out / "plots", self.arm, truth=self._recording("test", cam),
+                           title=f"{model_kind}, {cam} camera, test run:",
+                           prefix=f"{model_kind}-{cam}-")
         one_thread()  # the paper's Table 4 is one thread; everything after this step is light
-        self.table4 = stage_table(rec, {"graph": (self.graph["left"], self.graph["left"].smoother),
-                                        "cnn": (self.cnn["left"], self.cnn_smoother)},
+        trackers = {kind: make_tracker(self.models[kind, "left"], self.cameras["left"])
+                    for kind in MODELS}
+        self.table4 = stage_table(Recording(self._recording("test", "left")), trackers,
                                   frames=100 if self.quick else 300)
         self._done("outputs")
 
@@ -279,28 +266,26 @@ class Demo:
                            for (model, cam, split), s in self.metrics.items() if split == "test"])
         kalman = _table(["model", "camera", "raw", "online filter", "offline smoother"],
                         self.kalman_rows)
-        targets = self._targets()
         text = "\n\n".join([
             f"o3dtrack demo ({'quick' if self.quick else 'full'}), simulated D435 data",
-            "Arm mask (every 5th test frame against the simulator's masks): the k-means "
-            "subtractor (grey + depth), then, with the calibration, depth inside the arm's zone "
-            "above its base and the holes in the arm's depth filled\n"
+            f"Arm mask (every {MASK_EVERY}th test frame against the simulator's masks): the "
+            "k-means subtractor (grey + depth), then, with the calibration, depth inside the "
+            "arm's zone above its base and the holes in the arm's depth filled\n"
             + _table(BACKGROUND_HEADER, self.background_rows)
             + "\nk-means alone: the per-pixel subtractor's mask. learnable: pixels the training "
             "run showed free of the arm at least a fifth of the time; no per-pixel model can know "
             "the others (the turret on the base, which looks the same at every B)",
             "Calibration (3 poses, against the simulator's camera_pose.json)\n"
-            + _table(["camera", "residual mm", "rotation err deg", "origin err mm",
-                      "worst in working space mm"], self.calib_rows),
+            + _table(CALIBRATION_HEADER, self.calib_rows),
             "Table 3: errors (deg, mm) after Kalman smoothing (offline)\n" + table3,
-            "Test run, arm pointing at the left camera (B within 5 deg of its azimuth)\n" + pointing,
+            f"Test run, arm pointing at the left camera (B within {POINTING_DEG:g} deg of its "
+            "azimuth)\n" + pointing,
             "Kalman smoothing, test err_alpha (deg)\n" + kalman,
             "Table 4: ms per frame, one thread (left camera, test run)\n" + self.table4,
-            "Targets\n" + targets,
+            "Targets\n" + self._targets(),
             "Step times (s): " + ", ".join(f"{k} {v:.0f}" for k, v in self.times.items())])
         (self.out / "report.txt").write_text(text + "\n")
-        summary = {f"{m}/{c}/{s}": {k: v for k, v in sc["offline"].items()}
-                   for (m, c, s), sc in self.metrics.items()}
+        summary = {f"{m}/{c}/{s}": dict(sc["offline"]) for (m, c, s), sc in self.metrics.items()}
         (self.out / "metrics.json").write_text(json.dumps(summary, indent=2) + "\n")
         return text
 
@@ -313,17 +298,19 @@ class Demo:
             lines.append(f"{name}: {value:.2f}{unit} (target {'>=' if at_least else '<='} "
                          f"{limit:g}{unit}): {'met' if met else 'NOT met'}")
 
-        for model, (alpha, pos) in {"graph": (1.0, 5.0), "cnn": (1.5, 8.0)}.items():
+        for model, target in TRACKING_TARGETS.items():
             for cam in CAMERAS:
                 m = self.metrics[model, cam, "test"]["offline"]
-                check(f"{model} {cam} err_alpha", m["err_alpha_deg"], alpha, "deg")
-                check(f"{model} {cam} err_pos", m["err_pos_mm"], pos, "mm")
+                check(f"{model} {cam} err_alpha", m["err_alpha_deg"], target["err_alpha_deg"],
+                      "deg")
+                check(f"{model} {cam} err_pos", m["err_pos_mm"], target["err_pos_mm"], "mm")
         for row in self.background_rows:
-            check(f"arm mask {row[0]} IoU", float(row[2]), 0.9, "", at_least=True)
-            check(f"arm mask {row[0]} ms per frame", float(row[5]), 2.0, "ms")
+            check(f"arm mask {row[0]} IoU", float(row[2]), MASK_IOU_TARGET, "", at_least=True)
+            check(f"arm mask {row[0]} ms per frame", float(row[5]), MASK_MS_TARGET, "ms")
         for row in self.calib_rows:
-            check(f"calibration {row[0]} rotation", float(row[2]), 0.5, "deg")
-            check(f"calibration {row[0]} origin", float(row[3]), 3.0, "mm")
+            check(f"calibration {row[0]} rotation", float(row[2]), CALIBRATION_ROTATION_TARGET_DEG,
+                  "deg")
+            check(f"calibration {row[0]} origin", float(row[3]), CALIBRATION_ORIGIN_TARGET_MM, "mm")
         if self.quick:
             lines.append("(quick runs play the motions 4-10x faster, with up to 10 deg between "
                          "frames, and train on 425 frames: a first look at the chain, not the "

@@ -18,3 +18,13 @@ class JointLimitError(O3dTrackError, ValueError):
 
 class RecordingError(O3dTrackError, ValueError):
     """A recording on disk is missing, malformed or inconsistent."""
+
+
+class NotFittedError(O3dTrackError, RuntimeError):
+    """An estimator (background subtractor, correction, smoother, model) was used before ``fit``."""
+
+
+def check_fitted(estimator, attribute, *, how="fit() or load()"):
+    """Raise :class:`NotFittedError` unless ``estimator`` has its learned ``attribute``."""
+    if not hasattr(estimator, attribute):
+        raise NotFittedError(f"this {type(estimator).__name__} is not fitted yet: call {how}")

@@ -11,33 +11,28 @@ frame, or after a poor fit, a coarse search over the whole joint space starts it
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import numpy as np
 from scipy.optimize import least_squares
 
-from o3dtrack.robot import distance_to_segments
+from o3dtrack.robot import KEY_POINTS, distance_to_segments
 
-#: The moving links as segments: lower arm P1-P2, forearm P2-P3, and the end effector as it is
-#: built, forward from the wrist P3 then down to the tool P4 (SPEC: P4 = P3 + forward u - down z),
-#: not the straight P3-P4 edge, which runs through air. The base (P0-P1) does not move:
-#: background subtraction removes it, and the block turning on it is left out of the cloud
-#: (``GraphFitter.link_points``). Each segment takes the tube radius of its SPEC edge.
+#: The links as segments between key points (``o3dtrack.robot.KEY_POINTS``): the moving ones first,
+#: lower arm P1-P2, forearm P2-P3, and the end effector as it is built, forward from the wrist P3
+#: to its corner then down to the tool P4 (not the straight P3-P4 edge, which runs through air);
+#: last the base P0-P1, which does not move (background subtraction removes it, and the block
+#: turning on it is left out of the cloud by ``GraphFitter.link_points``).
+SEGMENT_ENDS = np.array([[1, 2], [2, 3], [3, 4], [4, 5], [0, 1]])
+#: The SPEC edge whose tube radius each moving segment takes.
 SEGMENT_EDGE = np.array([1, 2, 3, 3])
+_MOVING = len(SEGMENT_EDGE)
 
 
-def moving_segments(arm, angles, nodes=None):
-    """Segment end points (..., 4, 2, 3), metres, of the moving links at ``angles`` (..., 3).
-
-    ``nodes`` (..., 5, 3) are the skeleton nodes at ``angles``, if already at hand.
-    """
-    nodes = arm.nodes_from_angles(angles) if nodes is None else nodes
-    theta = np.asarray(angles)[..., 0] - np.pi / 2
-    u = np.stack([np.cos(theta), np.sin(theta), np.zeros_like(theta)], axis=-1)
-    corner = nodes[..., 3, :] + arm.effector_forward * u
-    starts = np.stack([nodes[..., 1, :], nodes[..., 2, :], nodes[..., 3, :], corner], axis=-2)
-    ends = np.stack([nodes[..., 2, :], nodes[..., 3, :], corner, nodes[..., 4, :]], axis=-2)
-    return np.stack([starts, ends], axis=-2)
+def moving_segments(arm, angles):
+    """Segment end points (..., 4, 2, 3), metres, of the moving links at ``angles`` (..., 3)."""
+    return arm.key_points(angles)[..., SEGMENT_ENDS[:_MOVING], :]
 
 
 @dataclass
@@ -124,14 +119,11 @@ class GraphFitter:
         self._use = np.ones(n_seg * (n_graph + 2), bool)
         self._use[0] = False
         self._radius = np.repeat(self._segment_radius, n_graph + 2)[self._use]
-        # key points P0, P1, P2, P3, corner, P4: the moving segments run P1-P2, P2-P3, P3-corner,
-        # corner-P4, then the base P0-P1
-        self._segment_ends = np.array([[1, 2], [2, 3], [3, 4], [4, 5], [0, 1]])
-        weights = np.zeros((n_seg, n_graph + 2, 6))
-        for k, (i, j) in enumerate(self._segment_ends[:n_seg]):
+        weights = np.zeros((n_seg, n_graph + 2, len(KEY_POINTS)))
+        for k, (i, j) in enumerate(SEGMENT_ENDS[:n_seg]):
             weights[k, :, i] = 1 - self._along
             weights[k, :, j] += self._along
-        self._graph_weights = weights.reshape(-1, 6)[self._use]
+        self._graph_weights = weights.reshape(-1, len(KEY_POINTS))[self._use]
         # centres may also lie on the turret and base around P0-P1
         self._centre_radius = np.concatenate([self._segment_radius, arm.link_radii[:1]])
         lower, upper = arm.limits[:, 0], arm.limits[:, 1]
@@ -142,6 +134,7 @@ class GraphFitter:
         grid = grid.reshape(-1, 3)
         grid = np.clip(grid, lower, upper)
         self._grid = grid[arm.within_limits(grid)]
+        self._grid_segments = arm.key_points(self._grid)[:, SEGMENT_ENDS]
         self.reset()
 
     def reset(self):
@@ -150,29 +143,6 @@ class GraphFitter:
         self._centres = None
 
     # ------------------------------------------------------------------ geometry
-    def _key_points(self, angles):
-        """Key points (6, 3) -- P0, P1, P2, P3, the effector's corner, P4 -- and their derivatives
-        (6, 3, 3) with respect to (B, L, R), for one state."""
-        arm = self.arm
-        b, l, r = angles
-        theta = b - np.pi / 2
-        u = np.array([np.cos(theta), np.sin(theta), 0.0])
-        v = np.array([-np.sin(theta), np.cos(theta), 0.0])
-        z = np.array([0.0, 0.0, 1.0])
-        lower = arm.lower_arm * (np.cos(l) * u + np.sin(l) * z)
-        fore = arm.forearm * (np.cos(r) * u - np.sin(r) * z)
-        p1 = arm.shoulder_offset * u + arm.shoulder_height * z
-        p2 = p1 + lower
-        p3 = p2 + fore
-        corner = p3 + arm.effector_forward * u
-        p4 = corner - arm.effector_down * z
-        key = np.stack([np.zeros(3), p1, p2, p3, corner, p4])
-        jac = np.zeros((6, 3, 3))
-        jac[:, :, 0] = (key @ u)[:, None] * v  # turning about the base axis
-        jac[2:, :, 1] = arm.lower_arm * (-np.sin(l) * u + np.cos(l) * z)
-        jac[3:, :, 2] = arm.forearm * (-np.sin(r) * u - np.cos(r) * z)
-        return key, jac
-
     def _evaluate(self, angles, centres):
         """Closeness residuals (m,) and their Jacobian (m, 3) at ``angles``.
 
@@ -180,7 +150,7 @@ class GraphFitter:
         and the partner's choice (nearest centre, nearest link and where along it) does not
         change to first order.
         """
-        key, dkey = self._key_points(angles)
+        key, dkey = self.arm.key_points(angles, jacobian=True)
         graph = self._graph_weights @ key
         dgraph = np.einsum("gk,kjp->gjp", self._graph_weights, dkey)
         diff = graph[:, None, :] - centres[None]
@@ -192,8 +162,8 @@ class GraphFitter:
         unit = rel / np.maximum(dist, 1e-12)[:, None]
         j_cloud = np.einsum("gj,gjp->gp", unit, dgraph)
 
-        seg = key[self._segment_ends]  # (5, 2, 3)
-        dseg = dkey[self._segment_ends]  # (5, 2, 3, 3)
+        seg = key[SEGMENT_ENDS]  # (5, 2, 3)
+        dseg = dkey[SEGMENT_ENDS]  # (5, 2, 3, 3)
         dist, which, t = distance_to_segments(centres, seg)
         to_graph = dist - self._centre_radius[which]
         a, b = seg[which, 0], seg[which, 1]
@@ -220,16 +190,9 @@ class GraphFitter:
             return self._evaluate(angles, centres)[1]
         return self._last_jac
 
-    @staticmethod
-    def _with_base(seg, nodes):
-        """The moving segments and the base edge P0-P1 (where turret and base points lie)."""
-        return np.concatenate([seg, nodes[..., None, :2, :]], axis=-3)
-
     def _coarse_start(self, centres):
         """The grid states whose links lie closest to the centres (centres-to-links term)."""
-        nodes = self.arm.nodes_from_angles(self._grid)
-        seg = self._with_base(moving_segments(self.arm, self._grid, nodes), nodes)
-        dist, which, _ = distance_to_segments(centres, seg)
+        dist, which, _ = distance_to_segments(centres, self._grid_segments)
         cost = np.minimum(np.abs(dist - self._centre_radius[which]), 0.05).mean(axis=1)
         return self._grid[np.argsort(cost)[:3]]
 
@@ -237,8 +200,7 @@ class GraphFitter:
     def link_points(self, points):
         """The points the graph is fitted to: the cloud (n, 3), robot frame, less what lies in
         the arm's base zone (the turning block and the lower arm's root). The skeleton has no
-        model of that block's shape, and its points drew the fit: on the demo's right camera they
-        doubled the error (0.88 against 0.41 deg)."""
+        model of that block's shape, so its points would draw the links toward it."""
         return points[~self.arm.in_base_zone(points)]
 
     def centres(self, points):
@@ -295,6 +257,31 @@ class GraphFitter:
                     best = sol
         self._previous, self._centres = best.x, centres
         return GraphFit(best.x.copy(), _rms(best.fun), centres, restarted)
+
+
+def fit_run(fitter, clouds, *, progress=None):
+    """Raw graph fits of consecutive clouds (warm-started frame to frame).
+
+    Returns
+    -------
+    angles : ndarray, shape (n, 3), radians, NaN where a cloud had too few points
+    seconds : ndarray, shape (n,)
+        Time of each frame's k-means + fit.
+    """
+    angles = np.full((len(clouds), 3), np.nan)
+    seconds = np.zeros(len(clouds))
+    fitter.reset()
+    for i, points in enumerate(clouds):
+        start = time.perf_counter()
+        centres = fitter.centres(points)
+        if centres is not None:
+            angles[i] = fitter.fit_centres(centres).angles
+            seconds[i] = time.perf_counter() - start
+        else:
+            fitter.reset()
+        if progress is not None:
+            progress(i + 1)
+    return angles, seconds
 
 
 def _rms(residuals):

@@ -40,3 +40,46 @@ def tool_mm_from_deg(arm, angles_deg):
     known = np.isfinite(angles_deg).all(axis=1)
     tool[known] = arm.tool_from_angles(np.radians(angles_deg[known])) * 1000
     return tool
+
+
+def truth_at(recording, stamps, arm):
+    """The robot log of ``recording`` at ``stamps`` (n,) seconds: angles (n, 3) degrees and the
+    tool (n, 3) mm, NaN outside the log."""
+    from o3dtrack.io.recording import Recording
+
+    truth_deg, _ = Recording(recording).state_at(stamps)
+    return truth_deg, tool_mm_from_deg(arm, truth_deg)
+
+
+def evaluate_track(track_csv, recording, arm):
+    """Table 3 metrics (:func:`tracking_errors`) of a tracker CSV against a recording's log."""
+    from o3dtrack.io.output import read_track
+
+    _, stamps, angles, tool, ok = read_track(track_csv)
+    truth_deg, truth_tool = truth_at(recording, stamps, arm)
+    return tracking_errors(angles, truth_deg, tool, truth_tool,
+                           ok & np.isfinite(truth_deg).all(axis=1))
+
+
+def result_errors(results, truth, arm, select=None):
+    """Table 3 metrics of a run's tracker results against the true angles.
+
+    Parameters
+    ----------
+    results : list of TrackResult
+    truth : ndarray, shape (n, 3), radians, NaN outside the robot log
+    select : ndarray, shape (n,), bool, optional
+        Score only these frames (those outside the log are left out too).
+    """
+    ok = np.array([r.status == "ok" for r in results], bool)
+    angles = np.array([np.degrees(r.angles) if r.status == "ok" else np.full(3, np.nan)
+                       for r in results]).reshape(-1, 3)
+    tool = np.array([r.tool * 1000 if r.status == "ok" else np.full(3, np.nan)
+                     for r in results]).reshape(-1, 3)
+    truth_deg = np.degrees(truth)
+    truth_tool = tool_mm_from_deg(arm, truth_deg)
+    if select is not None:
+        keep = select & np.isfinite(truth).all(axis=1)
+        angles, tool, ok, truth_deg, truth_tool = (a[keep] for a in (angles, tool, ok, truth_deg,
+                                                                     truth_tool))
+    return tracking_errors(angles, truth_deg, tool, truth_tool, ok)

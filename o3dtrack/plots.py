@@ -80,3 +80,16 @@ def plot_run(out_dir, stamps, angles_deg, tool_mm, truth_deg=None, truth_tool_mm
     plt.close(fig)
     written.append(path)
     return written
+
+
+def plot_track(track_csv, out_dir, arm, *, truth=None, title="", prefix=""):
+    """:func:`plot_run` of a tracker CSV, against the robot log of the recording ``truth``."""
+    from o3dtrack.io.output import read_track
+    from o3dtrack.metrics import truth_at
+
+    _, stamps, angles, tool, _ = read_track(track_csv)
+    truth_deg = truth_tool = None
+    if truth is not None:
+        truth_deg, truth_tool = truth_at(truth, stamps, arm)
+    return plot_run(out_dir, stamps, angles, tool, truth_deg, truth_tool, title=title,
+                    prefix=prefix)

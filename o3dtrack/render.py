@@ -14,14 +14,6 @@ DEFAULT_VIEW = {"lookat": [0.12, 0.0, 0.12], "front": [0.75, -0.45, 0.48], "up":
 SKELETON_RGB = (0.86, 0.08, 0.08)
 
 
-def skeleton_points(arm, angles):
-    """The skeleton drawn: P0, P1, P2, P3, the effector's corner, P4 (6, 3), metres."""
-    nodes = arm.nodes_from_angles(angles)
-    theta = angles[0] - np.pi / 2
-    corner = nodes[3] + arm.effector_forward * np.array([np.cos(theta), np.sin(theta), 0.0])
-    return np.vstack([nodes[:4], corner, nodes[4]])
-
-
 class SnapshotRenderer:
     """Renders clouds and skeletons to PNG; one hidden window, reused frame after frame.
 
@@ -36,6 +28,8 @@ class SnapshotRenderer:
         import open3d as o3d
 
         self._o3d = o3d
+        # the window's GLFW/EGL notices go to stdout, where `track --json-lines` writes its rows
+        o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
         self.width, self.height = width, height
         self.view = {**DEFAULT_VIEW, **(view or {})}
         self._vis = o3d.visualization.Visualizer()
@@ -100,7 +94,7 @@ class SnapshotRenderer:
         ----------
         points : ndarray, shape (n, 3), metres, robot frame
         skeleton : ndarray, shape (k, 3), optional
-            Joint positions drawn as a chain of red tubes (see :func:`skeleton_points`).
+            Joint positions drawn as a chain of red tubes (``ArmModel.key_points``).
         path : str or Path, optional
             PNG to write.
 
@@ -129,6 +123,34 @@ class SnapshotRenderer:
 
     def close(self):
         self._vis.destroy_window()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+class SnapshotWriter:
+    """Snapshots of every ``every``-th frame of a tracking run, as ``folder/<frame>.png``: the
+    frame's cloud and, where the estimate is ok, the estimated skeleton.
+
+    Call it with each frame's ``(n, index, points, result)`` (``n`` counts frames from 0);
+    ``close`` (or a ``with`` block) frees the hidden window.
+    """
+
+    def __init__(self, folder, arm, *, every=30, width=800, height=600):
+        self.folder, self.arm, self.every = Path(folder), arm, every
+        self._renderer = SnapshotRenderer(width, height)
+
+    def __call__(self, n, index, points, result):
+        if n % self.every or points is None:
+            return
+        skeleton = self.arm.key_points(result.angles) if result.status == "ok" else None
+        self._renderer.render(points, skeleton, self.folder / f"{index:05d}.png")
+
+    def close(self):
+        self._renderer.close()
 
     def __enter__(self):
         return self

@@ -11,16 +11,22 @@ R the forearm's angle below horizontal (absolute, not relative to the lower arm)
 
 from __future__ import annotations
 
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import tomllib
 
 from o3dtrack.errors import ConfigError, JointLimitError
 
 #: Skeleton edges between nodes P0 base, P1 shoulder, P2 elbow, P3 wrist, P4 tool.
 EDGES = np.array([[0, 1], [1, 2], [2, 3], [3, 4]])
+#: The arm's key points, in the order :meth:`ArmModel.key_points` gives them: the skeleton's nodes
+#: and the end effector's corner, where it turns down from the wrist toward the tool (SPEC:
+#: P4 = P3 + forward u - down z).
+KEY_POINTS = ("base", "shoulder", "elbow", "wrist", "corner", "tool")
+#: Where the skeleton's nodes P0..P4 stand among the key points.
+NODES = np.array([0, 1, 2, 3, 5])
 ANGLE_NAMES = ("alpha0", "alpha1", "alpha2")
 
 _DIMENSIONS = (
@@ -116,6 +122,50 @@ class ArmModel:
                    name=str(data.get("name", path.stem)))
 
     # ------------------------------------------------------------------ kinematics
+    def heading(self, angles):
+        """The horizontal unit vector u the arm points along, shape (..., 3), of angles (..., 3)."""
+        theta = _check_angles_shape(angles)[..., 0] - np.pi / 2
+        return np.stack([np.cos(theta), np.sin(theta), np.zeros_like(theta)], axis=-1)
+
+    def key_points(self, angles, *, jacobian=False):
+        """The key points (:data:`KEY_POINTS`) in the robot frame, and optionally their Jacobian.
+
+        Parameters
+        ----------
+        angles : array_like, shape (..., 3), radians
+            (B, L, R) for one or many states.
+        jacobian : bool
+            Also return the derivatives with respect to (B, L, R).
+
+        Returns
+        -------
+        points : ndarray, shape (..., 6, 3), metres
+            P0 base, P1 shoulder, P2 elbow, P3 wrist, the effector's corner, P4 tool.
+        jac : ndarray, shape (..., 6, 3, 3), metres per radian
+            ``jac[..., k, :, j]`` is the derivative of point k by angle j (with ``jacobian``).
+        """
+        angles = _check_angles_shape(angles)
+        b, l, r = np.moveaxis(angles, -1, 0)
+        u = self.heading(angles)
+        z = np.array([0.0, 0.0, 1.0])
+        cos_l, sin_l = np.cos(l)[..., None], np.sin(l)[..., None]
+        cos_r, sin_r = np.cos(r)[..., None], np.sin(r)[..., None]
+        shoulder = self.shoulder_offset * u + self.shoulder_height * z
+        elbow = shoulder + self.lower_arm * (cos_l * u + sin_l * z)
+        wrist = elbow + self.forearm * (cos_r * u - sin_r * z)
+        corner = wrist + self.effector_forward * u
+        tool = corner - self.effector_down * z
+        points = np.stack([np.zeros_like(u), shoulder, elbow, wrist, corner, tool], axis=-2)
+        if not jacobian:
+            return points
+        v = np.stack([-u[..., 1], u[..., 0], u[..., 2]], axis=-1)  # u turned a right angle about z
+        jac = np.zeros(points.shape + (3,))
+        # turning B moves each point about the base axis by its distance along u
+        jac[..., 0] = (points @ u[..., :, None]) * v[..., None, :]
+        jac[..., 2:, :, 1] = (self.lower_arm * (-sin_l * u + cos_l * z))[..., None, :]
+        jac[..., 3:, :, 2] = (self.forearm * (-sin_r * u - cos_r * z))[..., None, :]
+        return points, jac
+
     def nodes_from_angles(self, angles):
         """Skeleton nodes P0..P4 in the robot frame.
 
@@ -128,17 +178,7 @@ class ArmModel:
         -------
         nodes : ndarray, shape (..., 5, 3), metres
         """
-        angles = _check_angles_shape(angles)
-        b, l, r = np.moveaxis(angles, -1, 0)
-        theta = b - np.pi / 2
-        u = np.stack([np.cos(theta), np.sin(theta), np.zeros_like(theta)], axis=-1)
-        z = np.array([0.0, 0.0, 1.0])
-        p0 = np.zeros_like(u)
-        p1 = self.shoulder_offset * u + self.shoulder_height * z
-        p2 = p1 + self.lower_arm * (np.cos(l)[..., None] * u + np.sin(l)[..., None] * z)
-        p3 = p2 + self.forearm * (np.cos(r)[..., None] * u - np.sin(r)[..., None] * z)
-        p4 = p3 + self.effector_forward * u - self.effector_down * z
-        return np.stack([p0, p1, p2, p3, p4], axis=-2)
+        return self.key_points(angles)[..., NODES, :]
 
     def base_zone(self, margin=0.005):
         """The space above the static base only the arm can be in: (radius, bottom, top), metres,

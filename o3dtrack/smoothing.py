@@ -14,7 +14,7 @@ import json
 
 import numpy as np
 
-from o3dtrack.errors import O3dTrackError
+from o3dtrack.errors import O3dTrackError, check_fitted
 
 
 class SmootherError(O3dTrackError, ValueError):
@@ -62,8 +62,7 @@ class KalmanSmoother:
     def _filter(self, first, timestamps=None):
         from pykalman import KalmanFilter
 
-        if not hasattr(self, "observation_covariance_"):
-            raise SmootherError("this smoother is not fitted yet: call fit() or from_dict()")
+        check_fitted(self, "observation_covariance_", how="fit() or from_dict()")
         F, H = self._matrices()
         Q = self.transition_covariance_
         if timestamps is not None and len(timestamps) > 1:
@@ -170,8 +169,7 @@ class OnlineFilter:
     """
 
     def __init__(self, smoother):
-        if not hasattr(smoother, "observation_covariance_"):
-            raise SmootherError("this smoother is not fitted yet: call fit() or from_dict()")
+        check_fitted(smoother, "observation_covariance_", how="fit() or from_dict()")
         self.smoother = smoother
         self._H = smoother._matrices()[1]
         self._R = smoother.observation_covariance_

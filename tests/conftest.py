@@ -30,16 +30,37 @@ def rig_runs(tmp_path_factory, arm):
 
 
 def run_cli(*args, check=True):
-    """Run ``python -m o3dtrack ARGS``; (returncode, stdout, stderr). Never a traceback."""
-    import subprocess
-    import sys
+    """Run ``o3dtrack ARGS`` in this process with click's CliRunner; (exit code, stdout,
+    stderr). Never a traceback: every failure must be one line and an exit status. The thread
+    pools a benchmark pins to one thread are given back afterwards."""
+    import traceback
 
-    result = subprocess.run([sys.executable, "-m", "o3dtrack", *map(str, args)],
-                            capture_output=True, text=True)
+    from click.testing import CliRunner
+    from threadpoolctl import threadpool_limits
+
+    from o3dtrack.cli import cli
+
+    torch_threads = _torch_threads()
+    with threadpool_limits(limits=None):
+        result = CliRunner().invoke(cli, [str(a) for a in args], prog_name="o3dtrack")
+    _torch_threads(torch_threads)
+    if result.exception is not None and not isinstance(result.exception, SystemExit):
+        raise AssertionError("".join(traceback.format_exception(*result.exc_info)))
     assert "Traceback" not in result.stderr, result.stderr
     if check:
-        assert result.returncode == 0, result.stderr
-    return result.returncode, result.stdout, result.stderr
+        assert result.exit_code == 0, result.stderr
+    return result.exit_code, result.stdout, result.stderr
+
+
+def _torch_threads(count=None):
+    import sys
+
+    torch = sys.modules.get("torch")
+    if torch is None:
+        return None
+    if count is not None:
+        torch.set_num_threads(count)
+    return torch.get_num_threads()
 
 
 @pytest.fixture(scope="session")

@@ -2,10 +2,17 @@ import numpy as np
 import pytest
 
 from o3dtrack.background import (
-    ArmMask, ArmZone, BackgroundModelError, KMeansBackground, MOG2Background, NotFittedError,
-    background_depth, mask_iou, two_means,
+    ArmMask,
+    ArmZone,
+    BackgroundModelError,
+    KMeansBackground,
+    MOG2Background,
+    background_depth,
+    mask_iou,
+    two_means,
 )
 from o3dtrack.cloud import points_from_depth, robot_from_camera
+from o3dtrack.errors import NotFittedError
 from o3dtrack.io import Recording
 
 
@@ -83,7 +90,7 @@ def test_errors(fitted, rig_runs, tmp_path):
     frame = Recording(rig_runs / "test" / "left").frame(0)
     with pytest.raises(NotFittedError, match="not fitted"):
         KMeansBackground().predict(frame)
-    small = type(frame)(0, 0.0, frame.color[:100, :100], frame.depth[:100, :100], frame.intrinsic,
+    small = type(frame)(0, 0.0, frame.color[:100, :100], frame.depth[:100, :100], frame.K,
                         1000.0)
     with pytest.raises(BackgroundModelError, match="frame is 100x100 but the background model is 640x480"):
         fitted["depth"].predict(small)
@@ -101,7 +108,7 @@ def test_arm_zone_is_the_space_above_the_base(arm, rig_runs):
     seen = 0
     for frame in test:
         inside = zone.add_to(np.zeros(frame.depth.shape, bool), frame)
-        points = robot_from_camera(points_from_depth(frame.depth, frame.intrinsic,
+        points = robot_from_camera(points_from_depth(frame.depth, frame.K,
                                                      frame.depth_scale, depth_max=10.0),
                                    test.cam2robot)
         r, z = np.hypot(points[:, 0], points[:, 1]), points[:, 2]

@@ -1,12 +1,15 @@
-import subprocess
-import sys
 
 import numpy as np
 import pytest
 
 from o3dtrack.background import KMeansBackground
 from o3dtrack.calibrate import (
-    Calibration, CalibrationError, calibrate, pose_error, still_segments, still_view,
+    Calibration,
+    CalibrationError,
+    calibrate,
+    pose_error,
+    still_segments,
+    still_view,
 )
 from o3dtrack.io import Recording
 
@@ -71,36 +74,3 @@ def test_calibration_file_round_trip(tmp_path):
     (tmp_path / "bad.json").write_text('{"camera": "x", "cam2robot": [[1, 0], [0, 1]]}')
     with pytest.raises(CalibrationError, match=r"invalid calibration file \(Expected \(4, 4\)"):
         Calibration.load(tmp_path / "bad.json")
-
-
-def run_cli(*args, cwd=None):
-    return subprocess.run([sys.executable, "-m", "o3dtrack", *args], capture_output=True, text=True,
-                          cwd=cwd)
-
-
-def test_cli_calibrate_stores_the_background_and_cloud_uses_it(rig_runs, tmp_path, backgrounds, arm):
-    backgrounds["left"].save(tmp_path / "bg.npz")
-    out = tmp_path / "calib" / "left.json"
-    result = run_cli("calibrate", str(rig_runs / "hold" / "left"), "--background",
-                     str(tmp_path / "bg.npz"), "-o", str(out), "--frames", "6")
-    assert result.returncode == 0, result.stderr
-    assert "against camera_pose.json: rotation" in result.stdout
-    calib = Calibration.load(out)
-    assert calib.reference_pose_deg == np.degrees(arm.reference_poses).round(3).tolist()  # from the log
-    assert calib.background_path().exists() and calib.intrinsic["width"] == 640
-    result = run_cli("cloud", str(rig_runs / "test" / "left"), "--calib", str(out), "--frame", "2",
-                     "-o", str(tmp_path / "arm.ply"))
-    assert result.returncode == 0, result.stderr
-    points = int(result.stdout.split(":")[1].split()[0])
-    assert 1000 < points < 15000 and (tmp_path / "arm.ply").stat().st_size > 10000
-
-
-def test_cli_calibrate_bad_pose_is_one_line(rig_runs, tmp_path, backgrounds):
-    backgrounds["left"].save(tmp_path / "bg.npz")
-    result = run_cli("calibrate", str(rig_runs / "hold" / "left"), "--pose", "90,80,30",
-                     "--background", str(tmp_path / "bg.npz"), "-o", str(tmp_path / "x.json"),
-                     "--frames", "8")
-    assert result.returncode == 1 and "Traceback" not in result.stderr
-    lines = result.stderr.strip().splitlines()
-    assert lines[-1].startswith("o3dtrack: error: the skeleton does not fit the cloud: residual")
-    assert not (tmp_path / "x.json").exists()

@@ -2,6 +2,7 @@ import numpy as np
 import pytest
 
 from o3dtrack.correction import CORRECTIONS, CorrectionError, HuberNystroem, load_correction
+from o3dtrack.errors import NotFittedError
 
 
 @pytest.mark.parametrize("kind", sorted(CORRECTIONS))
@@ -24,7 +25,7 @@ def test_learns_a_smooth_bias_and_ignores_outliers(kind, rng, tmp_path):
 
 
 def test_unfitted_and_bad_shapes(tmp_path):
-    with pytest.raises(CorrectionError, match="not fitted"):
+    with pytest.raises(NotFittedError, match="not fitted"):
         HuberNystroem().predict(np.zeros((2, 3)))
     with pytest.raises(ValueError, match=r"Expected angles of shape \(n, 3\), got \(4,\)"):
         HuberNystroem().fit(np.zeros(4), np.zeros(4))

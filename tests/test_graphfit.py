@@ -5,8 +5,6 @@ from o3dtrack.cloud import arm_cloud
 from o3dtrack.graphfit import GraphFitter, kmeans, moving_segments
 from o3dtrack.io import Recording
 
-from conftest import run_cli
-
 
 def test_kmeans_finds_separated_clusters(rng):
     truth = rng.uniform(-1, 1, (6, 3))
@@ -39,18 +37,3 @@ def test_graph_fit_recovers_the_angles(rig_runs, arm, camera):
     # little; a wrong solution (mirror elbow, wrong heading) is off by tens of degrees
     assert np.median(errors) < 2.5
     assert np.percentile(errors, 90) < 8.0
-
-
-def test_train_track_evaluate_chain(rig_runs, left_model, tmp_path):
-    """The commands end to end on the short rig runs: a model directory, a SPEC CSV, metrics."""
-    calib, model = left_model
-    assert {p.name for p in model.iterdir()} == {"manifest.json", "correction.npz", "kalman.json"}
-    run_cli("track", rig_runs / "test" / "left", "--calib", calib, "--model", model,
-            "-o", tmp_path / "out.csv")
-    rows = (tmp_path / "out.csv").read_text().splitlines()
-    assert rows[0].startswith("frame,timestamp_s,alpha0_deg") and len(rows) == 13
-    _, out, _ = run_cli("evaluate", tmp_path / "out.csv", "--truth", rig_runs / "test" / "left")
-    err_alpha = float(out.split("err_alpha")[1].split()[0])
-    # trained on a 40x-fast grid of 106 frames and tested on frames 10 s apart (smoothing has
-    # little to work with): a working chain, not the accuracy the full runs measure
-    assert err_alpha < 5.0

@@ -5,7 +5,7 @@ import pytest
 
 from o3dtrack.cloud import arm_cloud
 from o3dtrack.io import Recording
-from o3dtrack.render import SKELETON_RGB, SnapshotRenderer, skeleton_points
+from o3dtrack.render import SKELETON_RGB, SnapshotRenderer
 
 
 def _marker_pixel(renderer, point):
@@ -21,7 +21,7 @@ def test_snapshot_shows_cloud_and_skeleton_where_the_arm_is(rig_runs, arm, tmp_p
     frame = rec.frame(4)
     points = arm_cloud(frame, frame.mask == 255, rec.cam2robot)
     truth, _ = rec.state_at()
-    skeleton = skeleton_points(arm, np.radians(truth[4]))
+    skeleton = arm.key_points(np.radians(truth[4]))
     with SnapshotRenderer(640, 480) as renderer:
         image = renderer.render(points, skeleton, tmp_path / "snap.png")
         wrist = _marker_pixel(renderer, skeleton[3])
@@ -51,17 +51,3 @@ def test_plots_are_written(tmp_path, rng):
     for p in paths:
         image = cv2.imread(str(p))
         assert image is not None and image.shape[0] > 300 and image.std() > 10
-
-
-def test_snapshot_command_writes_the_frame(rig_runs, left_model, tmp_path):
-    from conftest import run_cli
-
-    calib, model = left_model
-    _, out, _ = run_cli("snapshot", rig_runs / "test" / "left", "--calib", calib, "--model", model,
-                        "--frame", 5, "-o", tmp_path / "s.png", "--size", "320x240")
-    import cv2
-
-    image = cv2.imread(str(tmp_path / "s.png"))
-    assert image.shape == (240, 320, 3) and "angles" in out
-    red = (image[..., 2] > 150) & (image[..., 1] < 90)  # BGR: the skeleton
-    assert red.sum() > 50

@@ -1,6 +1,7 @@
 import numpy as np
 import pytest
 
+from o3dtrack.errors import NotFittedError
 from o3dtrack.smoothing import KalmanSmoother, SmootherError
 
 
@@ -41,7 +42,7 @@ def test_round_trip_and_errors(rng, tmp_path):
     model.save(tmp_path / "k.json")
     loaded = KalmanSmoother.load(tmp_path / "k.json")
     np.testing.assert_allclose(loaded.smooth(measured), model.smooth(measured))
-    with pytest.raises(SmootherError, match="not fitted"):
+    with pytest.raises(NotFittedError, match="not fitted"):
         KalmanSmoother().smooth(measured)
     with pytest.raises(SmootherError, match="at least 10"):
         KalmanSmoother().fit(np.full((30, 3), np.nan))

@@ -6,9 +6,9 @@ A strided sparse conv with an 8 mm footprint (one weight per 1 mm cell of it, so
 averaged away) starts at 8 mm; stride-2 stages (sparse conv, max pool, sparse conv) take the grid
 to 64 mm, with submanifold convs between; the 64 mm grid becomes a dense tensor (a few hundred
 cells over the box the arm reaches) that two dense layers turn into the outputs. At 1 m a D435
-samples the arm every 2-3 mm, so finer levels find few neighbours: the first release's network
-started at 4 mm (``patch=4``), where 1 mm voxels fill 1.4 cells in 64 and the 4 mm level cost
-half the time for no gain in accuracy.
+samples the arm every 2-3 mm, so finer levels find few neighbours: a 4 mm start (``patch=4``,
+which older model directories hold) fills 1.4 cells in 64 with 1 mm voxels, and its 4 mm level
+costs time without adding accuracy (the README gives the figures).
 
 The cloud arrives turned so that the arm's heading points along +x; the outputs are B's
 remainder from that heading, and L and R normalised to [-1, 1] over their limits (see
@@ -22,11 +22,10 @@ import numpy as np
 import torch
 from torch import nn
 
+from o3dtrack.cnn.sparse import SparseConv3d, SparseMaxPool3d, SparseReLU, SparseTensor, SubMConv3d
 from o3dtrack.cnn.voxels import VoxelGrid, heading_of_cloud, rotate_about_z
-from o3dtrack.cnn.sparse import (SparseConv3d, SparseMaxPool3d, SparseReLU, SparseTensor,
-                                 SubMConv3d)
 
-#: Stage widths by patch size (the 4-voxel one is the first release's network).
+#: Stage widths by patch size (the 4-voxel network is the one older model directories hold).
 WIDTHS = {4: (16, 32, 64, 96, 32), 8: (16, 32, 48, 32)}
 DEFAULT_PATCH = 8
 DEFAULT_CHANNELS = WIDTHS[DEFAULT_PATCH]

@@ -1,4 +1,5 @@
-"""Training the sparse CNN: split, augmentation, early stopping, and the model directory.
+"""Training the sparse CNN: split, augmentation, early stopping (``o3dtrack.models.CnnModel``
+fits with it and owns the model directory).
 
 Clouds are in the robot frame, so clouds from several cameras of one rig train one network.
 The validation set is every fifth block of 50 consecutive frames (neighbouring frames are nearly
@@ -7,25 +8,16 @@ the same image, so a frame-by-frame random split would grade the network on its 
 
 from __future__ import annotations
 
-import json
 import math
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 import torch
 
-from o3dtrack import __version__
 from o3dtrack.cnn.network import DEFAULT_CHANNELS, DEFAULT_PATCH, ArmNet, CloudCoder
 from o3dtrack.cnn.voxels import rotate_about_z
 from o3dtrack.errors import O3dTrackError
-
-WEIGHTS = "weights.safetensors"
-
-
-class CnnModelError(O3dTrackError, ValueError):
-    """A CNN model directory is missing, of another kind, or does not match the network."""
 
 
 class TrainingError(O3dTrackError, ValueError):
@@ -97,8 +89,8 @@ def augment(points, angles, limits, rng, config):
 
 def _annealed(progress, warm=0.3):
     """Whether the one-cycle schedule has come down to half its peak: before that the validation
-    error swings from epoch to epoch (a demo run stopped at epoch 15 of 30, best at 10, while
-    the rate was still high), so early stopping counts only the epochs after."""
+    error swings from epoch to epoch with the high rate, so early stopping counts only the epochs
+    after."""
     return progress > warm and one_cycle_lr(progress, 1.0, warm) < 0.5
 
 
@@ -220,45 +212,3 @@ def train_cnn(clouds, angles, arm, *, config=None, progress=None, log=None):
         net.load_state_dict(best_state)
     net.eval()
     return result
-
-
-def save_cnn_model(path, result, config, training):
-    """Write a CNN model directory: weights.safetensors and manifest.json."""
-    from safetensors.torch import save_file
-
-    path = Path(path)
-    path.mkdir(parents=True, exist_ok=True)
-    save_file({k: v.contiguous() for k, v in result.net.state_dict().items()}, str(path / WEIGHTS))
-    manifest = {"kind": "cnn", "o3dtrack_version": __version__, "input_frame": "robot",
-                "input": result.coder.to_dict(),
-                "network": {"channels": list(result.net.channels), "patch": result.net.patch},
-                "output": "(B - heading) / b_scale, L and R scaled to [-1, 1] over their limits",
-                "config": config.to_dict(), "training": training,
-                "history": result.history, "best_epoch": result.best_epoch,
-                "best_val_mae_deg": result.best_val_mae_deg, "stopped": result.stopped}
-    (path / "manifest.json").write_text(json.dumps(manifest, indent=2) + "\n")
-    return path
-
-
-def load_cnn_model(path, manifest=None):
-    """(net, coder, manifest) of a CNN model directory; the weights must match exactly."""
-    from safetensors import SafetensorError
-    from safetensors.torch import load_file
-
-    path = Path(path)
-    if manifest is None:
-        manifest = json.loads((path / "manifest.json").read_text())
-    if manifest.get("kind") != "cnn":
-        raise CnnModelError(f"{path}: a {manifest.get('kind')!r} model, not a CNN model")
-    try:
-        coder = CloudCoder.from_dict(manifest["input"])
-        network = manifest["network"]
-        net = ArmNet(coder.grid.size, network["channels"], patch=network.get("patch", 4))
-        state = load_file(str(path / WEIGHTS))
-        net.load_state_dict(state, strict=True)
-    except FileNotFoundError:
-        raise CnnModelError(f"{path}: no {WEIGHTS}") from None
-    except (KeyError, RuntimeError, ValueError, SafetensorError) as exc:
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise CnnModelError(f"{path}: weights do not match the network ({first})") from None
-    return net.eval(), coder, manifest

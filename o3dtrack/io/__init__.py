@@ -1,10 +1,8 @@
 """Frame sources and sinks."""
 
-from o3dtrack.io.recording import (
-    Frame, Recording, RecordingWriter, intrinsic_matrix_from_metadata, metadata_from_intrinsic_matrix,
-)
+from o3dtrack.io.recording import Frame, K_from_intrinsic, Recording, RecordingWriter, intrinsic_from_K
 
 __all__ = [
-    "Frame", "Recording", "RecordingWriter", "intrinsic_matrix_from_metadata",
-    "metadata_from_intrinsic_matrix",
+    "Frame", "Recording", "RecordingWriter", "K_from_intrinsic",
+    "intrinsic_from_K",
 ]

@@ -31,8 +31,8 @@ def evenly_spaced(n, count):
     return np.unique(np.linspace(0, n - 1, min(n, count)).round().astype(int))
 
 
-def metadata_from_intrinsic_matrix(K, width, height, *, depth_scale=1000.0, fps=30.0,
-                                   device_name="", serial_number="", stream_length_usec=0):
+def intrinsic_from_K(K, width, height, *, depth_scale=1000.0, fps=30.0, device_name="",
+                     serial_number="", stream_length_usec=0):
     """The intrinsic.json dictionary, as Open3D's RGBDVideoMetadata writes it.
 
     Parameters
@@ -60,9 +60,9 @@ def metadata_from_intrinsic_matrix(K, width, height, *, depth_scale=1000.0, fps=
     }
 
 
-def intrinsic_matrix_from_metadata(meta):
-    """The (3, 3) intrinsic matrix of an intrinsic.json dictionary (stored column-major)."""
-    values = np.asarray(meta["intrinsic_matrix"], dtype=float)
+def K_from_intrinsic(intrinsic):
+    """The (3, 3) intrinsic matrix K of an intrinsic.json dictionary (stored column-major)."""
+    values = np.asarray(intrinsic["intrinsic_matrix"], dtype=float)
     if values.shape != (9,):
         raise ValueError(f"Expected 9 intrinsic_matrix numbers, got {values.size}")
     return values.reshape(3, 3, order="F")
@@ -78,7 +78,8 @@ class Frame:
     timestamp : float, seconds
     color : ndarray, shape (h, w, 3), uint8 RGB
     depth : ndarray, shape (h, w), uint16, ``depth_scale`` units per metre
-    intrinsic : ndarray, shape (3, 3), pixels
+    K : ndarray, shape (3, 3), pixels
+        The intrinsic matrix.
     depth_scale : float
     mask : ndarray, shape (h, w), uint8, or None
         Simulator ground truth: 255 moving arm, 128 static base, 0 elsewhere.
@@ -88,7 +89,7 @@ class Frame:
     timestamp: float
     color: np.ndarray
     depth: np.ndarray
-    intrinsic: np.ndarray
+    K: np.ndarray
     depth_scale: float
     mask: np.ndarray | None = None
 
@@ -117,12 +118,12 @@ class Recording:
         self.path = Path(path)
         if not self.path.is_dir():
             raise RecordingError(f"{self.path}: recording folder not found")
-        self.metadata = self._read_metadata()
-        self.width = int(self.metadata["width"])
-        self.height = int(self.metadata["height"])
-        self.intrinsic_matrix = intrinsic_matrix_from_metadata(self.metadata)
-        self.depth_scale = float(self.metadata.get("depth_scale", 1000.0))
-        self.fps = float(self.metadata.get("fps", 0.0))
+        self.intrinsic = self._read_intrinsic()
+        self.width = int(self.intrinsic["width"])
+        self.height = int(self.intrinsic["height"])
+        self.K = K_from_intrinsic(self.intrinsic)
+        self.depth_scale = float(self.intrinsic.get("depth_scale", 1000.0))
+        self.fps = float(self.intrinsic.get("fps", 0.0))
         self.color_files = self._image_files("color")
         self.depth_files = self._image_files("depth")
         if len(self.color_files) != len(self.depth_files):
@@ -146,16 +147,31 @@ class Recording:
     def __repr__(self):
         return f"Recording({str(self.path)!r}, frames={len(self)}, {self.width}x{self.height})"
 
-    @property
-    def intrinsic(self):
-        """The camera as an ``open3d.camera.PinholeCameraIntrinsic``."""
-        K = self.intrinsic_matrix
-        return o3d.camera.PinholeCameraIntrinsic(self.width, self.height, K[0, 0], K[1, 1],
-                                                 K[0, 2], K[1, 2])
+    def summary(self):
+        """Lines that describe the recording: frames, camera, timestamps, robot log."""
+        K = self.K
+        lines = [f"{self.path}: {len(self)} frames, {self.width}x{self.height}, "
+                 f"fx={K[0, 0]:.1f} fy={K[1, 1]:.1f} cx={K[0, 2]:.1f} cy={K[1, 2]:.1f}, "
+                 f"depth_scale={self.depth_scale:g}"]
+        t = self.timestamps
+        if len(t) > 1:
+            lines.append(f"  frames {t[0]:.3f}..{t[-1]:.3f} s "
+                         f"({len(t) / max(t[-1] - t[0], 1e-9):.2f} FPS)")
+        elif len(t):
+            lines.append(f"  one frame at {t[0]:.3f} s")
+        if self.robot_state is not None:
+            log_t = self.robot_state[0]
+            _, inside = self.state_at()
+            lines.append(f"  robot log: {len(log_t)} rows, {log_t[0]:.3f}..{log_t[-1]:.3f} s; "
+                         f"{int((~inside).sum())} frames outside its span")
+        lines.append(f"  camera pose: {'yes' if self.cam2robot is not None else 'no'}; "
+                     f"masks: {'yes' if self.mask_files is not None else 'no'}")
+        return lines
 
     # ------------------------------------------------------------------ frames
-    def frame(self, index):
-        """Read frame ``index`` as a :class:`Frame`.
+    def frame(self, index, *, mask=True):
+        """Read frame ``index`` as a :class:`Frame`, with its ground-truth mask where the
+        recording has one and ``mask`` is True (tracking never needs it).
 
         Raises
         ------
@@ -166,12 +182,12 @@ class Recording:
             raise IndexError(f"frame {index} out of range 0..{len(self) - 1}")
         color = self._read_image(self.color_files[index], cv2.IMREAD_COLOR, np.uint8, 3)
         depth = self._read_image(self.depth_files[index], cv2.IMREAD_UNCHANGED, np.uint16, None)
-        mask = None
-        if self.mask_files is not None:
-            mask = self._read_image(self.mask_files[index], cv2.IMREAD_UNCHANGED, np.uint8, None)
+        truth = None
+        if mask and self.mask_files is not None:
+            truth = self._read_image(self.mask_files[index], cv2.IMREAD_UNCHANGED, np.uint8, None)
         return Frame(index=index, timestamp=float(self.timestamps[index]),
                      color=cv2.cvtColor(color, cv2.COLOR_BGR2RGB), depth=depth,
-                     intrinsic=self.intrinsic_matrix, depth_scale=self.depth_scale, mask=mask)
+                     K=self.K, depth_scale=self.depth_scale, mask=truth)
 
     def _read_image(self, path, flags, dtype, channels):
         image = cv2.imread(str(path), flags)
@@ -217,22 +233,22 @@ class Recording:
         return angles, inside
 
     # ------------------------------------------------------------------ file parsing
-    def _read_metadata(self):
+    def _read_intrinsic(self):
         path = self.path / "intrinsic.json"
         try:
-            meta = json.loads(path.read_text())
+            intrinsic = json.loads(path.read_text())
         except FileNotFoundError:
             raise RecordingError(f"{path}: missing") from None
         except (OSError, ValueError) as exc:
             raise RecordingError(f"{path}: not valid JSON ({exc})") from None
-        missing = [k for k in ("width", "height", "intrinsic_matrix") if k not in meta]
+        missing = [k for k in ("width", "height", "intrinsic_matrix") if k not in intrinsic]
         if missing:
             raise RecordingError(f"{path}: missing keys {', '.join(missing)}")
         try:
-            intrinsic_matrix_from_metadata(meta)
+            K_from_intrinsic(intrinsic)
         except (TypeError, ValueError) as exc:
             raise RecordingError(f"{path}: {exc}") from None
-        return meta
+        return intrinsic
 
     def _image_files(self, folder):
         directory = self.path / folder
@@ -319,7 +335,8 @@ class RecordingWriter:
     ----------
     path : str or Path
         A folder that does not exist or is empty.
-    intrinsic_matrix : array_like, shape (3, 3), pixels
+    K : array_like, shape (3, 3), pixels
+        The intrinsic matrix.
     width, height : int
     depth_scale : float
         Depth units per metre.
@@ -334,7 +351,7 @@ class RecordingWriter:
 
     _MAX_PENDING = 8
 
-    def __init__(self, path, intrinsic_matrix, width, height, *, depth_scale=1000.0, fps=30.0,
+    def __init__(self, path, K, width, height, *, depth_scale=1000.0, fps=30.0,
                  device_name="", serial_number="", color_format=".jpg", background=False):
         self.path = Path(path)
         if self.path.exists() and any(self.path.iterdir()):
@@ -343,12 +360,11 @@ class RecordingWriter:
             raise ValueError(f"Expected color_format .jpg or .png, got {color_format!r}")
         self.width, self.height = int(width), int(height)
         self.color_format = color_format
-        self.metadata = metadata_from_intrinsic_matrix(
-            intrinsic_matrix, width, height, depth_scale=depth_scale, fps=fps,
-            device_name=device_name, serial_number=serial_number)
+        self.intrinsic = intrinsic_from_K(K, width, height, depth_scale=depth_scale, fps=fps,
+                                          device_name=device_name, serial_number=serial_number)
         for folder in ("color", "depth"):
             (self.path / folder).mkdir(parents=True, exist_ok=True)
-        self._write_metadata()
+        self._write_intrinsic()
         self._frames_file = open(self.path / "frames.csv", "w", newline="")
         self._frames_file.write(",".join(FRAMES_COLUMNS) + "\n")
         self._frames_file.flush()
@@ -359,8 +375,8 @@ class RecordingWriter:
         self._last_timestamp = -np.inf
         self._first_timestamp = None
 
-    def _write_metadata(self):
-        (self.path / "intrinsic.json").write_text(json.dumps(self.metadata, indent=4) + "\n")
+    def _write_intrinsic(self):
+        (self.path / "intrinsic.json").write_text(json.dumps(self.intrinsic, indent=4) + "\n")
 
     def write_frame(self, color, depth, timestamp, mask=None):
         """Append one frame.
@@ -436,8 +452,8 @@ class RecordingWriter:
     def _finish(self):
         if self._first_timestamp is not None:
             span = self._last_timestamp - self._first_timestamp
-            self.metadata["stream_length_usec"] = int(round(span * 1e6))
-            self._write_metadata()
+            self.intrinsic["stream_length_usec"] = int(round(span * 1e6))
+            self._write_intrinsic()
         self._frames_file.close()
         if self._state_file is not None:
             self._state_file.close()

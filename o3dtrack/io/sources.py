@@ -79,7 +79,7 @@ class FolderSource(Source):
         rec = self.recording
         for i in range(len(rec)):
             try:
-                yield rec.frame(i)
+                yield rec.frame(i, mask=False)
             except RecordingError as exc:
                 yield BadFrame(i, float(rec.timestamps[i]), str(exc))
 
@@ -97,7 +97,7 @@ class BagSource(Source):
         if not self._reader.open(str(path)):
             raise SourceError(f"{path}: not a readable RealSense .bag file")
         meta = self._reader.metadata
-        self._intrinsic = np.asarray(meta.intrinsics.intrinsic_matrix, dtype=float)
+        self._K = np.asarray(meta.intrinsics.intrinsic_matrix, dtype=float)
         self._depth_scale = float(meta.depth_scale)
         fps = float(meta.fps) or 30.0
         self.length = int(round(meta.stream_length_usec * 1e-6 * fps)) or None
@@ -120,7 +120,7 @@ class BagSource(Source):
                 yield BadFrame(i, float("nan"), "empty frame")
             else:
                 yield Frame(i, float(stamp), np.asarray(image.color)[..., :3].copy(),
-                            depth.reshape(depth.shape[:2]).astype(np.uint16), self._intrinsic,
+                            depth.reshape(depth.shape[:2]).astype(np.uint16), self._K,
                             self._depth_scale)
             i += 1
 
@@ -143,7 +143,7 @@ class _PipelineSource(Source):
         self._profile = profile
         depth = profile.get_stream(rs.stream.depth).as_video_stream_profile()
         k = depth.get_intrinsics()
-        self._intrinsic = np.array([[k.fx, 0, k.ppx], [0, k.fy, k.ppy], [0, 0, 1]], dtype=float)
+        self._K = np.array([[k.fx, 0, k.ppx], [0, k.fy, k.ppy], [0, 0, 1]], dtype=float)
         scale = 1.0 / profile.get_device().first_depth_sensor().get_depth_scale()
         # the SDK stores the depth unit as float32: 1 mm comes back as 999.99995 per metre
         self._depth_scale = float(round(scale)) if abs(scale - round(scale)) < 1e-4 * scale else scale
@@ -185,7 +185,7 @@ class _PipelineSource(Source):
             except RuntimeError as exc:
                 yield BadFrame(i, float("nan"), f"unreadable frame ({exc})")
             else:
-                yield Frame(i, float(stamp), color_image, depth_image, self._intrinsic,
+                yield Frame(i, float(stamp), color_image, depth_image, self._K,
                             self._depth_scale)
             i += 1
 
@@ -304,7 +304,7 @@ def write_db3(path, frames, fps=30):
     frames = iter(frames)
     first = next(frames)
     h, w = first.depth.shape
-    K = first.intrinsic
+    K = first.K
     intrinsics = rs.intrinsics()
     intrinsics.width, intrinsics.height = w, h
     intrinsics.fx, intrinsics.fy, intrinsics.ppx, intrinsics.ppy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]

@@ -22,7 +22,7 @@ D435_MAX_DISPARITY = 126.0  # pixels: sets the minimum range
 D435_MAX_RANGE = 10.0       # metres
 
 
-def d435_intrinsic(width=D435_WIDTH, height=D435_HEIGHT, fx=D435_FX):
+def d435_K(width=D435_WIDTH, height=D435_HEIGHT, fx=D435_FX):
     """A D435 depth intrinsic matrix, shape (3, 3), principal point at the image centre."""
     return np.array([[fx, 0.0, width / 2], [0.0, fx, height / 2], [0.0, 0.0, 1.0]])
 
@@ -89,21 +89,22 @@ class DepthCamera:
     ----------
     name : str
     cam2robot : ndarray, shape (4, 4), metres
-    intrinsic : ndarray, shape (3, 3), pixels
+    K : ndarray, shape (3, 3), pixels
+        The intrinsic matrix.
     width, height : int
     baseline : float, metres
         Stereo baseline; the second imager sits at +x in the camera frame.
     """
 
-    def __init__(self, name, cam2robot, intrinsic=None, width=D435_WIDTH, height=D435_HEIGHT,
+    def __init__(self, name, cam2robot, K=None, width=D435_WIDTH, height=D435_HEIGHT,
                  baseline=D435_BASELINE):
         self.name = name
         self.cam2robot = np.asarray(cam2robot, dtype=float)
         if self.cam2robot.shape != (4, 4):
             raise ValueError(f"Expected (4, 4) transform, got {self.cam2robot.shape}")
-        self.intrinsic = d435_intrinsic(width, height) if intrinsic is None else np.asarray(intrinsic)
+        self.K = d435_K(width, height) if K is None else np.asarray(K)
         self.width, self.height, self.baseline = int(width), int(height), float(baseline)
-        K = self.intrinsic
+        K = self.K
         u, v = np.meshgrid(np.arange(self.width), np.arange(self.height))
         # Camera-frame directions with unit z, through pixel indices as Open3D back-projects them:
         # a ray's hit distance t is then the pixel's depth Z.
@@ -116,14 +117,14 @@ class DepthCamera:
 
     @property
     def focal(self):
-        return float(self.intrinsic[0, 0])
+        return float(self.K[0, 0])
 
     def project(self, points):
         """Pixel coordinates (n, 2) and depth (n,) of robot-frame points (n, 3), metres."""
         robot2cam = np.linalg.inv(self.cam2robot)
         p = points @ robot2cam[:3, :3].T + robot2cam[:3, 3]
         z = p[:, 2]
-        uv = (p[:, :2] / z[:, None]) * np.diag(self.intrinsic)[:2] + self.intrinsic[:2, 2]
+        uv = (p[:, :2] / z[:, None]) * np.diag(self.K)[:2] + self.K[:2, 2]
         return uv, z
 
     def cast(self, scene, rows=slice(None), cols=slice(None)):

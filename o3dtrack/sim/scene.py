@@ -144,14 +144,14 @@ class ArmSurface:
 
     def moving(self, angles):
         """The moving parts (turret, links, end effector) posed at ``angles`` (3,) radians."""
-        nodes = self.arm.nodes_from_angles(angles)
-        theta = angles[0] - np.pi / 2
-        u = np.array([np.cos(theta), np.sin(theta), 0.0])
+        key = self.arm.key_points(angles)
+        u = self.arm.heading(angles)
         z = np.array([0.0, 0.0, 1.0])
+        shoulder, elbow, wrist = key[1], key[2], key[3]
         turret = frame_transform(np.zeros(3), u, z)
-        lower = frame_transform(nodes[1], nodes[2] - nodes[1], z)
-        fore = frame_transform(nodes[2], nodes[3] - nodes[2], z)
-        effector = frame_transform(nodes[3], u, z)
+        lower = frame_transform(shoulder, elbow - shoulder, z)
+        fore = frame_transform(elbow, wrist - elbow, z)
+        effector = frame_transform(wrist, u, z)
         return Mesh.concatenate([self.turret.transformed(turret), self.lower.transformed(lower),
                                  self.fore.transformed(fore), self.effector.transformed(effector)])
 

@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from o3dtrack.errors import RecordingError
 from o3dtrack.io.recording import RecordingWriter
 from o3dtrack.sim import trajectory as trajectories
 from o3dtrack.sim.camera import DepthCamera, NoiseModel, look_at
@@ -50,8 +52,10 @@ class SimulationReport:
         return self.frames * len(self.cameras) / self.seconds
 
 
-def make_trajectory(kind, arm, *, duration=None, pose_deg=None, fps=6.0, toward_deg=60.0):
-    """The named motion with its default length (the paper's runs) unless ``duration`` is given.
+def make_trajectory(kind, arm, *, duration=None, speed=1.0, pose_deg=None, fps=6.0,
+                    toward_deg=60.0):
+    """The named motion with its default length (the paper's runs at ``fps``), played ``speed``
+    times faster, unless ``duration`` (seconds) is given.
 
     ``pose_deg`` is one (B, L, R) pose or a list of them, for 'hold' (default: the arm's
     calibration poses).
@@ -61,7 +65,9 @@ def make_trajectory(kind, arm, *, duration=None, pose_deg=None, fps=6.0, toward_
               "hold": trajectories.HOLD_FRAMES * (len(poses) + (len(poses) - 1) / 2)}
     if kind not in frames:
         raise ValueError(f"unknown trajectory {kind!r}; expected grid, squares or hold")
-    duration = frames[kind] / fps if duration is None else duration
+    if not speed > 0:
+        raise ValueError(f"Expected a speed > 0, got {speed}")
+    duration = frames[kind] / fps / speed if duration is None else duration
     if kind == "grid":
         return trajectories.grid(arm, duration)
     if kind == "squares":
@@ -107,7 +113,7 @@ def simulate(out, trajectory, *, frames=None, fps=6.0, cameras=None, noise=None,
         rng = np.random.default_rng([seed, k])
         # each camera has its own clock offset and a little jitter per frame, as real devices do
         stamps = 0.05 + 0.01 * k + np.arange(frames) / fps + rng.uniform(-1e-3, 1e-3, frames)
-        writer = RecordingWriter(out / camera.name, camera.intrinsic, camera.width, camera.height,
+        writer = RecordingWriter(out / camera.name, camera.K, camera.width, camera.height,
                                  fps=fps, device_name="Intel RealSense D435 (o3dtrack simulator)",
                                  serial_number=f"sim-{camera.name}", background=True)
         writer.write_camera_pose(camera.cam2robot)
@@ -133,6 +139,55 @@ def simulate(out, trajectory, *, frames=None, fps=6.0, cameras=None, noise=None,
             writer.close()
     return SimulationReport(frames, [c.name for c in cameras], time.perf_counter() - start,
                             render_seconds)
+
+
+def simulate_run(out, kind, arm, *, pose_deg=None, frames=None, speed=1.0, fps=6.0,
+                 noise="d435", cameras=("left", "right"), clutter=6, seed=0, scene_seed=0,
+                 overwrite=False, progress=None):
+    """Simulate one named run of the default rig: ``simulate --trajectory KIND``.
+
+    Parameters
+    ----------
+    out : str or Path
+        Gets one recording per camera, ``out/<camera>``.
+    kind : {'grid', 'squares', 'hold'}
+    arm : o3dtrack.robot.ArmModel
+    pose_deg : list of (3,) or None
+        The poses of a 'hold' run, degrees (default: the arm's reference poses).
+    frames : int or None
+        The first ``frames`` frames of the motion (default: all of it).
+    speed : float
+        Play the motion this many times faster.
+    noise : {'d435', 'none'}
+    cameras : sequence of str
+        Names of the rig's cameras to render.
+    overwrite : bool
+        Replace recordings already there (folders with an intrinsic.json only).
+    progress : callable(done, total) or None
+
+    Returns
+    -------
+    SimulationReport
+    """
+    rig = {c.name: c for c in default_rig()}
+    unknown = [n for n in cameras if n not in rig]
+    if unknown or not cameras:
+        raise RecordingError(f"unknown camera {', '.join(unknown) or '(none)'}: the rig has "
+                             f"{', '.join(rig)}")
+    out = Path(out)
+    for name in cameras:
+        folder = out / name
+        if overwrite and folder.exists():
+            if not (folder / "intrinsic.json").is_file():
+                raise RecordingError(f"{folder} is not a recording; not replacing it")
+            shutil.rmtree(folder)
+    motion = make_trajectory(kind, arm, speed=speed, pose_deg=pose_deg, fps=fps,
+                             toward_deg=azimuth_deg(rig["left"]))
+    total = frames or int(round(motion.duration * fps)) + 1
+    return simulate(out, motion, frames=total, fps=fps, cameras=[rig[n] for n in cameras],
+                    noise=NoiseModel.from_name(noise), seed=seed, scene_seed=scene_seed,
+                    clutter=clutter,
+                    progress=None if progress is None else (lambda done: progress(done, total)))
 
 
 def _write_log(writer, trajectory, end, rng):

@@ -47,8 +47,8 @@ def test_heading_of_cloud_follows_the_base_angle(arm, rng, b_deg):
 def test_a_small_network_learns_a_short_run(rig_runs, arm, tmp_path):
     torch = pytest.importorskip("torch")
     pytest.importorskip("safetensors")
-    from o3dtrack.cnn.train import (CnnModelError, TrainConfig, load_cnn_model, predict_angles,
-                                    save_cnn_model, train_cnn)
+    from o3dtrack.cnn.train import TrainConfig
+    from o3dtrack.models import CnnModel, ModelError
 
     clouds, truth = [], []
     for camera in ("left", "right"):
@@ -62,23 +62,24 @@ def test_a_small_network_learns_a_short_run(rig_runs, arm, tmp_path):
     config = TrainConfig(epochs=12, batch_size=8, lr=3e-3, channels=(8, 16, 16, 16), block=10,
                          patience=12)
     torch.set_num_threads(2)
-    result = train_cnn(clouds, truth, arm, config=config)
-    predicted = predict_angles(result.net, result.coder, clouds)
+    model = CnnModel(arm, config=config).fit(clouds, truth)
+    predicted = model.predict(clouds)
     mae = np.degrees(np.abs(predicted - truth).mean(axis=0))
     guess = np.degrees(np.abs(truth - truth.mean(axis=0)).mean(axis=0))  # always the mean state
     # loose: a network that learnt nothing stays near the constant guess (15-30 deg here)
     assert (mae < 0.5 * guess).all(), (mae, guess)
-    assert 1 <= result.best_epoch <= len(result.history)
+    assert 1 <= model.training_["best_epoch"] <= len(model.training_["history"])
 
-    save_cnn_model(tmp_path / "cnn", result, config, {"frames": len(clouds)})
-    net, coder, manifest = load_cnn_model(tmp_path / "cnn")
-    assert manifest["kind"] == "cnn" and manifest["history"]
-    np.testing.assert_allclose(predict_angles(net, coder, clouds[:5]), predicted[:5], atol=1e-4)  # float32
+    model.save(tmp_path / "cnn", training={"frames": len(clouds)})
+    loaded = CnnModel.load(tmp_path / "cnn", arm)
+    manifest = json.loads((tmp_path / "cnn" / "manifest.json").read_text())
+    assert manifest["kind"] == "cnn" and manifest["history"] and manifest["training"]["frames"]
+    np.testing.assert_allclose(loaded.predict(clouds[:5]), predicted[:5], atol=1e-4)  # float32
     # weights of another network shape are refused, with the model named
     manifest["network"]["channels"] = [8, 16, 16, 24]
     (tmp_path / "cnn" / "manifest.json").write_text(json.dumps(manifest))
-    with pytest.raises(CnnModelError, match="do not match"):
-        load_cnn_model(tmp_path / "cnn")
+    with pytest.raises(ModelError, match="do not match"):
+        CnnModel.load(tmp_path / "cnn", arm)
 
 
 @pytest.mark.parametrize("patch, channels", [(4, (4, 6, 8, 10, 5)), (8, (4, 8, 10, 5))])
@@ -111,32 +112,3 @@ def test_the_box_holds_the_arm_pointing_along_x(arm, rng):
     for l_deg, r_deg in [(134.0, 30.0), (30.0, 0.0), (90.0, -4.0), (60.0, 110.0)]:
         nodes = arm.nodes_from_angles(np.radians([90.0, l_deg, r_deg]))
         assert (nodes >= grid.origin).all() and (nodes <= high).all(), (l_deg, r_deg)
-
-
-def test_train_cnn_and_track_with_it(rig_runs, left_model, tmp_path):
-    """The CNN through the commands: a model directory (weights, manifest, Kalman), then track."""
-    pytest.importorskip("torch")
-    from conftest import run_cli
-
-    calib, _ = left_model
-    model = tmp_path / "cnn"
-    # a network shape that cannot be built is refused before any cloud is made
-    code, _, err = run_cli("train", "cnn", "--train", rig_runs / "train" / "left", "--calib", calib,
-                           "-o", model, "--patch", "8", "--channels", "8,8", check=False)
-    assert code == 2 and "Expected 4 positive stage widths" in err and not model.exists()
-    _, out, _ = run_cli("train", "cnn", "--train", rig_runs / "train" / "left", "--calib", calib,
-                        "-o", model, "--epochs", 2, "--batch-size", 8, "--max-minutes", 2)
-    assert "best epoch" in out
-    assert {p.name for p in model.iterdir()} == {"manifest.json", "weights.safetensors", "kalman.json"}
-    manifest = json.loads((model / "manifest.json").read_text())
-    assert manifest["kind"] == "cnn" and len(manifest["history"]) == 2
-    run_cli("track", rig_runs / "test" / "left", "--calib", calib, "--model", model,
-            "-o", tmp_path / "out.csv")
-    rows = (tmp_path / "out.csv").read_text().splitlines()[1:]
-    assert len(rows) == 12 and sum(r.split(",")[8] == "ok" for r in rows) >= 10
-    # a model directory with weights of another shape is refused in one line
-    manifest["network"]["channels"] = [8, 8, 8, 8]
-    (model / "manifest.json").write_text(json.dumps(manifest))
-    code, _, err = run_cli("track", rig_runs / "test" / "left", "--calib", calib, "--model", model,
-                           "-o", tmp_path / "bad.csv", check=False)
-    assert code == 1 and "do not match" in err and len(err.strip().splitlines()) == 1

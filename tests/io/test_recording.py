@@ -7,13 +7,13 @@ import pytest
 
 from o3dtrack.errors import RecordingError
 from o3dtrack.io import Recording, RecordingWriter
-from o3dtrack.sim.camera import d435_intrinsic
+from o3dtrack.sim.camera import d435_K
 
 W, H = 64, 48
 
 
 def write_recording(path, rng, n=5, *, log=True, background=False):
-    K = d435_intrinsic(W, H, fx=40.0)
+    K = d435_K(W, H, fx=40.0)
     frames = []
     with RecordingWriter(path, K, W, H, fps=6.0, device_name="test", background=background) as w:
         for i in range(n):
@@ -36,7 +36,7 @@ def test_round_trip(tmp_path, rng, background):
     K, frames = write_recording(tmp_path / "rec", rng, background=background)
     rec = Recording(tmp_path / "rec")
     assert len(rec) == 5
-    np.testing.assert_allclose(rec.intrinsic_matrix, K)
+    np.testing.assert_allclose(rec.K, K)
     np.testing.assert_allclose(rec.timestamps, 0.5 + np.arange(5) / 6.0, atol=1e-6)
     for frame, (color, depth, mask) in zip(rec, frames):
         np.testing.assert_array_equal(frame.depth, depth)  # PNG is lossless
@@ -140,7 +140,7 @@ def test_writer_refuses_non_empty_folder_and_bad_frames(tmp_path, rng):
     write_recording(tmp_path / "rec", rng)
     with pytest.raises(RecordingError, match="not empty"):
         RecordingWriter(tmp_path / "rec", np.eye(3), W, H)
-    with RecordingWriter(tmp_path / "new", d435_intrinsic(W, H), W, H) as w:
+    with RecordingWriter(tmp_path / "new", d435_K(W, H), W, H) as w:
         with pytest.raises(ValueError, match="Expected depth of shape"):
             w.write_frame(np.zeros((H, W, 3), np.uint8), np.zeros((H, W), np.float32), 0.0)
         w.write_frame(np.zeros((H, W, 3), np.uint8), np.zeros((H, W), np.uint16), 1.0)

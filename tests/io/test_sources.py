@@ -5,9 +5,10 @@ import json
 import numpy as np
 import pytest
 
-from conftest import run_cli
 from o3dtrack.io import Recording
 from o3dtrack.io.sources import BadFrame, FolderSource, SourceError, open_source
+
+from conftest import run_cli
 
 pytest.importorskip("pyrealsense2")
 
@@ -31,7 +32,7 @@ def test_db3_plays_back_the_frames_recorded(rig_runs, db3):
         truth = rec.frame(frame.index)
         np.testing.assert_array_equal(frame.depth, truth.depth)
         np.testing.assert_array_equal(frame.color, truth.color)
-        np.testing.assert_allclose(frame.intrinsic, rec.intrinsic_matrix, atol=1e-4)
+        np.testing.assert_allclose(frame.K, rec.K, atol=1e-4)
         assert frame.depth_scale == rec.depth_scale
         assert abs(frame.timestamp - truth.timestamp) < 1e-6
 

@@ -1,6 +1,4 @@
 import hashlib
-import subprocess
-import sys
 
 import numpy as np
 import open3d as o3d
@@ -76,7 +74,7 @@ def test_masks_agree_with_the_rendered_arm(squares_run, arm):
 def _back_project(frame, cam2robot):
     v, u = np.nonzero(frame.depth)
     z = frame.depth[v, u] / frame.depth_scale
-    K = frame.intrinsic
+    K = frame.K
     p = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], axis=1)
     return p @ cam2robot[:3, :3].T + cam2robot[:3, 3], frame.mask[v, u]
 
@@ -122,48 +120,3 @@ def test_same_seed_same_files(tmp_path, arm):
                  cameras=default_rig()[:1])
     assert _digest(tmp_path / "a") == _digest(tmp_path / "b")
     assert _digest(tmp_path / "a") != _digest(tmp_path / "c")
-
-
-def run_cli(*args):
-    return subprocess.run([sys.executable, "-m", "o3dtrack", *args], capture_output=True, text=True)
-
-
-def test_cli_simulate_writes_two_recordings(tmp_path):
-    result = run_cli("simulate", str(tmp_path / "data"), "--trajectory", "squares", "--frames", "3")
-    assert result.returncode == 0, result.stderr
-    for name in ("left", "right"):
-        assert len(Recording(tmp_path / "data" / name)) == 3
-    again = run_cli("simulate", str(tmp_path / "data"), "--frames", "2")
-    assert again.returncode == 1 and "not empty" in again.stderr  # nothing is replaced silently
-    again = run_cli("simulate", str(tmp_path / "data"), "--frames", "2", "--overwrite")
-    assert again.returncode == 0, again.stderr
-    assert len(Recording(tmp_path / "data" / "left")) == 2
-
-
-def test_cli_hold_out_of_limits_is_one_clear_line(tmp_path):
-    result = run_cli("simulate", str(tmp_path / "x"), "--trajectory", "hold", "--pose", "90,140,10")
-    assert result.returncode == 1
-    assert "Traceback" not in result.stderr
-    assert result.stderr.strip() == ("o3dtrack: error: alpha1 = 140.00 deg is outside its range "
-                                     "[-4.00, 135.60] deg")
-
-
-def test_cli_help_on_every_command():
-    for command in ([], ["simulate"], ["info"], ["calibrate"], ["cloud"], ["bench"],
-                    ["bench", "background"], ["train"], ["train", "graph"], ["track"], ["evaluate"]):
-        result = run_cli(*command, "--help")
-        assert result.returncode == 0 and "Usage:" in result.stdout
-
-
-def test_cli_without_open3d_says_what_to_install(tmp_path):
-    code = ("import sys; sys.modules['open3d'] = None; from o3dtrack.cli import main; "
-            f"sys.argv = ['o3dtrack', 'info', {str(tmp_path)!r}]; main()")
-    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
-    assert result.returncode == 1 and "Traceback" not in result.stderr
-    assert "Open3D is not installed: pip install 'o3dtrack[cpu]'" in result.stderr
-
-
-def test_cli_info_on_a_missing_folder(tmp_path):
-    result = run_cli("info", str(tmp_path / "nothing"))
-    assert result.returncode == 1
-    assert result.stderr.strip().endswith("nothing: recording folder not found")

@@ -1,0 +1,134 @@
+"""``o3dtrack bench`` and its tables: Table 4 (alone), ``background``, ``graph``, ``cnn``."""
+
+from pathlib import Path
+
+import click
+
+from o3dtrack.cli.options import arm_option, calib_option, clouds_with_bar, model_option
+
+
+def _tracker(model_path, camera, arm):
+    from o3dtrack.models import load_model
+    from o3dtrack.pipeline import make_tracker
+
+    return make_tracker(load_model(model_path, arm), camera)
+
+
+@click.group("bench", invoke_without_command=True)
+@click.option("--test", "test_path", type=click.Path(path_type=Path),
+              help="Recording to time the stages on.")
+@calib_option(required=False)
+@model_option(multiple=True, required=False,
+              help="Model directories (graph and/or CNN); repeat for several.")
+@click.option("--frames", type=click.IntRange(min=1), default=200, show_default=True)
+@arm_option
+@click.pass_context
+def command(ctx, test_path, calib, model, frames, arm):
+    """Benchmarks that print tables, one thread.
+
+    Without a subcommand: the paper's Table 4, mean ms per frame of each stage (frame read,
+    background, point cloud, k-means, graph fit, correction, CNN, Kalman) for each model, and FPS.
+    """
+    if ctx.invoked_subcommand is not None:
+        return
+    if test_path is None or calib is None or not model:
+        click.echo(ctx.get_help())
+        if test_path or calib or model:
+            raise click.UsageError("Table 4 needs --test, --calib and at least one --model")
+        return
+    from o3dtrack.bench import one_thread, stage_table
+    from o3dtrack.io.recording import Recording
+    from o3dtrack.pipeline import Camera
+
+    one_thread()
+    camera = Camera.load(calib, arm)
+    trackers = {}
+    for path in model:
+        tracker = _tracker(path, camera, arm)
+        trackers[f"{tracker.model.kind}: {path.name}"] = tracker
+    click.echo(stage_table(Recording(test_path), trackers, frames=frames))
+
+
+@command.command("background")
+@click.argument("train", type=click.Path(path_type=Path))
+@click.argument("test", type=click.Path(path_type=Path))
+@click.option("--every", type=click.IntRange(min=1), default=3, show_default=True,
+              help="Score every N-th test frame.")
+@calib_option(required=False,
+              help="The camera's calibration: also score each subtractor completed with the "
+                   "arm's zone above its base, holes filled (the mask the trackers use).")
+@arm_option
+def background(train, test, every, calib, arm):
+    """Background subtractors on a recording with ground-truth masks: arm-mask IoU, ms per frame.
+
+    TRAIN fits each subtractor; TEST (a simulated recording, with masks/) scores it. Also times the
+    point cloud made from the k-means mask.
+    """
+    from o3dtrack.background import ArmZone, KMeansBackground, MOG2Background
+    from o3dtrack.bench import background_table
+    from o3dtrack.calibrate import Calibration
+    from o3dtrack.io.recording import Recording
+
+    test_rec = Recording(test)
+    if test_rec.mask_files is None:
+        raise click.BadParameter(f"{test} has no masks/ to score against", param_hint="TEST")
+    zone = None
+    if calib is not None:
+        zone = ArmZone.for_arm(arm, Calibration.load(calib).cam2robot)
+        if zone is None:
+            raise click.BadParameter("the arm description gives no base_mm", param_hint="--arm")
+    models = {"k-means, grey + depth": KMeansBackground(),
+              "k-means, grey only (the paper)": KMeansBackground(use_depth=False),
+              "OpenCV MOG2, grey": MOG2Background()}
+    click.echo(background_table(models, Recording(train), test_rec, every=every, zone=zone))
+
+
+@command.command("graph")
+@click.option("--train", "train_path", required=True, type=click.Path(path_type=Path),
+              help="Training recording (the grid run), with robot_state.csv.")
+@click.option("--test", "test_path", required=True, type=click.Path(path_type=Path),
+              help="Test recording (the squares run), with robot_state.csv.")
+@calib_option()
+@click.option("--sweep-frames", type=click.IntRange(min=10), default=300, show_default=True,
+              help="Table 2 uses the first N test frames.")
+@arm_option
+def graph(train_path, test_path, calib, sweep_frames, arm):
+    """The graph tracker's tables: Table 2 (N_kmeans x N_graph: ms per frame and raw MAE, one
+    thread) and the correction regressors (Fig. 7: Huber/Nyström, SGD, MLP) on the test run."""
+    from o3dtrack.bench import correction_table, graph_sweep_table, one_thread
+    from o3dtrack.io.recording import Recording
+    from o3dtrack.pipeline import Camera
+
+    one_thread()
+    camera = Camera.load(calib, arm)
+    train = clouds_with_bar(Recording(train_path), camera, "bench graph")
+    test_clouds, test_truth = test = clouds_with_bar(Recording(test_path), camera, "bench graph")
+    n = min(sweep_frames, len(test_clouds))
+    click.echo(f"Table 2: raw graph fit (no correction) on the first {n} frames of {test_path}\n")
+    click.echo(graph_sweep_table(arm, test_clouds[:n], test_truth[:n]))
+    click.echo(f"\nCorrection regressors (Fig. 7): fit on {train_path}, scored on {test_path}\n")
+    click.echo(correction_table(arm, train, test))
+
+
+@command.command("cnn")
+@click.option("--test", "test_path", required=True, type=click.Path(path_type=Path),
+              help="Recording whose clouds are fed to the network.")
+@calib_option()
+@model_option(help="A CNN model directory.")
+@click.option("--frames", type=click.IntRange(min=3), default=100, show_default=True)
+@arm_option
+def cnn(test_path, calib, model, frames, arm):
+    """The CNN's layers, one thread: native sparse layers, spconv with the same weights (if
+    installed), and dense Conv3d at the network's patch size."""
+    from o3dtrack.bench import cnn_table, one_thread
+    from o3dtrack.cloud import MIN_ARM_POINTS
+    from o3dtrack.io.recording import Recording
+    from o3dtrack.models import CnnModel
+    from o3dtrack.pipeline import Camera
+
+    one_thread()
+    fitted = CnnModel.load(model, arm)
+    camera = Camera.load(calib, arm)
+    rec = Recording(test_path)
+    clouds = [camera.cloud(rec.frame(i)) for i in range(min(frames, len(rec)))]
+    click.echo(cnn_table(fitted.net_, fitted.coder_, [c for c in clouds if len(c) >= MIN_ARM_POINTS]))

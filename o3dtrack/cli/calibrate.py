@@ -1,0 +1,56 @@
+"""``o3dtrack calibrate``."""
+
+from pathlib import Path
+
+import click
+
+from o3dtrack.cli.options import arm_option, output_option, pose_option
+
+
+@click.command("calibrate")
+@click.argument("recordings", nargs=-1, required=True, type=click.Path(path_type=Path))
+@pose_option("B,L,R in degrees held throughout each RECORDING, in order [default: read from its "
+             "robot_state.csv, every still stretch a pose].")
+@click.option("--background", type=click.Path(path_type=Path),
+              help="A training recording to fit the background subtractor on, or a fitted one "
+                   "(.npz). Without it the arm is segmented by geometry (above the table).")
+@output_option(required=False,
+               help="Calibration file [default: calib/<camera>.json, camera = recording folder "
+                    "name].")
+@click.option("--frames", type=click.IntRange(min=1), default=30, show_default=True,
+              help="Frames averaged per pose.")
+@click.option("--max-residual", type=click.FloatRange(min=0, min_open=True), default=8.0,
+              show_default=True, help="Largest acceptable fit residual, mm.")
+@arm_option
+def command(recordings, poses, background, output, frames, max_residual, arm):
+    """Solve a camera's cam2robot from recordings of the arm held still in known poses.
+
+    Hold the arm still in several poses (the arm file's reference poses, 45,60,30 90,60,30
+    135,60,30, are the default of `simulate --trajectory hold`) and log its state; each still
+    stretch of robot_state.csv becomes one pose of a joint fit. Three headings give about 0.4 deg
+    and 1 mm on the simulator, one pose about 1-2 deg.
+
+    Writes the SPEC calibration JSON; with --background, also the fitted background subtractor
+    beside it (<camera>.background.npz), where `track` and `cloud` find it.
+    """
+    from o3dtrack.calibrate import pose_error
+    from o3dtrack.io.recording import Recording
+    from o3dtrack.pipeline import calibrate_camera
+
+    if poses and len(poses) != len(recordings):
+        raise click.BadParameter(f"give one --pose per recording ({len(recordings)}), or none",
+                                 param_hint="--pose")
+    recs = [Recording(r) for r in recordings]
+    output = output or Path("calib") / f"{recs[0].path.resolve().name}.json"
+    calib = calibrate_camera(recs, arm, output, background=background,
+                             poses_deg=list(poses) or None, frames=frames,
+                             max_residual=max_residual / 1000,
+                             log=lambda line: click.echo(line, err=True))
+    d = calib.details
+    click.echo(f"{output}: residual {calib.residual_mm:.2f} mm, links {d['coverage_mm']:.2f} mm from "
+               f"the points, {d['arm_points']} arm points ({d['method']}), poses "
+               f"{calib.reference_pose_deg}")
+    if recs[0].cam2robot is not None:
+        rot, origin, workspace = pose_error(calib.cam2robot, recs[0].cam2robot)
+        click.echo(f"  against camera_pose.json: rotation {rot:.2f} deg, robot origin "
+                   f"{origin * 1000:.1f} mm, working space up to {workspace * 1000:.1f} mm")

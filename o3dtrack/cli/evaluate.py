@@ -1,0 +1,26 @@
+"""``o3dtrack evaluate``."""
+
+from pathlib import Path
+
+import click
+
+from o3dtrack.cli.options import arm_option
+
+
+@click.command("evaluate")
+@click.argument("track_csv", type=click.Path(dir_okay=False, path_type=Path))
+@click.option("--truth", required=True, type=click.Path(path_type=Path),
+              help="The recording tracked, with robot_state.csv.")
+@arm_option
+def command(track_csv, truth, arm):
+    """Compare a tracker CSV with the robot log: the paper's Table 3 metrics."""
+    from o3dtrack.metrics import evaluate_track
+
+    m = evaluate_track(track_csv, truth, arm)
+    click.echo(f"{'frames':<16}{m['frames']:>10}   misses (status not ok) {m['misses']}")
+    for j in range(3):
+        click.echo(f"{f'MAE alpha{j}':<16}{m[f'mae_alpha{j}_deg']:>10.2f} deg")
+    for axis in "xyz":
+        click.echo(f"{f'MAE {axis}':<16}{m[f'mae_{axis}_mm']:>10.2f} mm")
+    click.echo(f"{'err_alpha':<16}{m['err_alpha_deg']:>10.2f} deg")
+    click.echo(f"{'err_pos':<16}{m['err_pos_mm']:>10.2f} mm")

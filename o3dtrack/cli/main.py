@@ -1,0 +1,87 @@
+"""The command group, and the one place where errors become a line on stderr and an exit status:
+an ``O3dTrackError`` (bad input) one line and status 1, a missing dependency one line naming what
+to install and status 1, Ctrl-C status 130, anything else (a bug) one line and status 2
+(``O3DTRACK_DEBUG=1`` shows its traceback). What a command had written stays on disk."""
+
+from __future__ import annotations
+
+import os
+
+import click
+
+from o3dtrack import __version__
+from o3dtrack.errors import O3dTrackError
+
+_SYSTEM_LIBRARIES = {"libusb-1.0": "libusb-1.0-0", "libEGL": "libegl1 libegl-mesa0",
+                     "libGL": "libgl1 libgl1-mesa-dri"}
+
+
+def missing_dependency(exc):
+    """One line that says what to install for an ImportError."""
+    if exc.name == "open3d":
+        return ("Open3D is not installed: pip install 'o3dtrack[cpu]' (open3d-cpu, Linux x86-64) "
+                "or 'o3dtrack[open3d]'")
+    if exc.name == "torch":
+        return ("the CNN needs torch: pip install 'o3dtrack[cnn]' (install the torch wheel you "
+                "want first, e.g. the CPU one)")
+    for library, package in _SYSTEM_LIBRARIES.items():
+        if library in str(exc):
+            return f"{exc} (on Debian/Ubuntu: sudo apt-get install {package})"
+    return f"{exc} (a dependency is missing; see the README's set-up command)"
+
+
+class O3dTrackGroup(click.Group):
+    """A click group that maps the library's errors to one line and an exit status."""
+
+    def invoke(self, ctx):
+        try:
+            return super().invoke(ctx)
+        except (click.exceptions.Exit, click.ClickException, click.exceptions.Abort):
+            raise
+        except O3dTrackError as exc:
+            message, status = f"o3dtrack: error: {exc}", 1
+        except KeyboardInterrupt:
+            message, status = "o3dtrack: interrupted", 130
+        except ImportError as exc:
+            message, status = f"o3dtrack: error: {missing_dependency(exc)}", 1
+        except Exception as exc:
+            if os.environ.get("O3DTRACK_DEBUG"):
+                raise
+            message, status = (f"o3dtrack: internal error: {type(exc).__name__}: {exc} (rerun "
+                               "with O3DTRACK_DEBUG=1 for the traceback, and please report it)", 2)
+        click.echo(message, err=True)
+        ctx.exit(status)
+
+
+@click.group(cls=O3dTrackGroup, context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(__version__, prog_name="o3dtrack")
+def cli():
+    """Track a 3-DOF robot arm's joint angles from RGB-D cameras (Open3D)."""
+
+
+def _register():
+    from o3dtrack.cli import (
+        bench,
+        calibrate,
+        cloud,
+        demo,
+        evaluate,
+        info,
+        plot,
+        simulate,
+        snapshot,
+        track,
+        train,
+    )
+
+    for module in (simulate, info, calibrate, cloud, train, track, snapshot, plot, evaluate,
+                   bench, demo):
+        cli.add_command(module.command)
+
+
+_register()
+
+
+def main():
+    """Entry point of the ``o3dtrack`` script."""
+    cli(prog_name="o3dtrack")

@@ -1,0 +1,67 @@
+"""``o3dtrack simulate``."""
+
+from pathlib import Path
+
+import click
+
+from o3dtrack.cli.options import arm_option, bar, pose_option, updater
+
+
+@click.command("simulate")
+@click.argument("out", type=click.Path(file_okay=False, path_type=Path))
+@click.option("--trajectory", "kind", type=click.Choice(["grid", "squares", "hold"]),
+              default="squares", show_default=True,
+              help="grid: sweep the working area (training run); squares: the tool draws squares "
+                   "(test run); hold: stay still at each --pose in turn (calibration).")
+@pose_option("B,L,R in degrees for --trajectory hold; repeat for several poses "
+             "[default: the arm's calibration poses 45,60,30 90,60,30 135,60,30].")
+@click.option("--frames", type=click.IntRange(min=1),
+              help="Number of frames [default: the whole trajectory: grid 4240, squares 980, "
+                   "hold 30 per pose]. Fewer frames give the start of the same motion.")
+@click.option("--speed", type=click.FloatRange(min=0, min_open=True), default=1.0,
+              show_default=True, help="Play the motion this many times faster.")
+@click.option("--fps", type=click.FloatRange(min=1, max=90), default=6.0, show_default=True,
+              help="Camera frame rate.")
+@click.option("--noise", type=click.Choice(["d435", "none"]), default="d435", show_default=True,
+              help="Depth noise model; 'none' keeps only the 1 mm quantisation.")
+@click.option("--cameras", default="left,right", show_default=True,
+              help="Which of the two rig cameras to render.")
+@click.option("--clutter", type=click.IntRange(min=0), default=6, show_default=True,
+              help="Number of random objects in the background.")
+@click.option("--seed", type=int, default=0, show_default=True,
+              help="Seeds the noise and clock jitter: same seeds, same files.")
+@click.option("--scene-seed", type=int, default=0, show_default=True,
+              help="Seeds the clutter layout; keep it the same for runs of one rig.")
+@arm_option
+@click.option("--overwrite", is_flag=True,
+              help="Replace recordings already in OUT (folders with an intrinsic.json only).")
+def command(out, kind, poses, frames, speed, fps, noise, cameras, clutter, seed, scene_seed, arm,
+            overwrite):
+    """Simulate the arm seen by two D435-like cameras; write OUT/left and OUT/right.
+
+    Each is an Open3D frame folder (SPEC.md) with robot_state.csv logged at 5 Hz, the true
+    camera_pose.json and ground-truth masks/.
+    """
+    from o3dtrack.sim.simulate import simulate_run
+
+    names = [n.strip() for n in cameras.split(",") if n.strip()]
+    bars = []  # made at the first frame, so that a run refused up front prints no bar
+
+    def progress(done, total):
+        if not bars:
+            bars.append(bar(f"simulate {kind}", total))
+        updater(bars[0])(done)
+
+    try:
+        report = simulate_run(out, kind, arm, pose_deg=list(poses) or None, frames=frames,
+                              speed=speed, fps=fps, noise=noise, cameras=names, clutter=clutter,
+                              seed=seed, scene_seed=scene_seed, overwrite=overwrite,
+                              progress=progress)
+    finally:
+        for b in bars:
+            b.close()
+    render_ms = ", ".join(f"{name} {1000 * s / report.frames:.1f} ms"
+                          for name, s in report.render_seconds.items())
+    click.echo(f"wrote {report.frames} frames x {len(report.cameras)} cameras to {out} in "
+               f"{report.seconds:.1f} s ({report.frames_per_second:.1f} frames/s per camera, "
+               f"render {render_ms} per frame)")

@@ -1,0 +1,49 @@
+"""``o3dtrack snapshot``."""
+
+from pathlib import Path
+
+import click
+
+from o3dtrack.cli.options import arm_option, calib_option, output_option, size_option
+
+
+@click.command("snapshot")
+@click.argument("recording", type=click.Path(path_type=Path))
+@calib_option()
+@click.option("--model", type=click.Path(file_okay=False, path_type=Path),
+              help="Draw this model's estimate of the frame (graph or CNN).")
+@click.option("--logged", is_flag=True, help="Draw the robot log's state at the frame instead.")
+@click.option("--frame", "index", type=click.IntRange(min=0), default=0, show_default=True)
+@output_option(help="PNG to write.")
+@size_option("800x600", "Image size, WxH.")
+@arm_option
+def command(recording, calib, model, logged, index, output, size, arm):
+    """Render one frame headless: its arm cloud in the robot frame and the skeleton over it."""
+    import numpy as np
+
+    from o3dtrack.io.recording import Recording
+    from o3dtrack.models import load_model
+    from o3dtrack.pipeline import Camera, make_tracker
+    from o3dtrack.render import SnapshotRenderer
+
+    camera = Camera.load(calib, arm)
+    rec = Recording(recording)
+    if index >= len(rec):
+        raise click.BadParameter(f"{recording} has {len(rec)} frames", param_hint="--frame")
+    points = camera.cloud(rec.frame(index))
+    angles = None
+    if logged:
+        truth, inside = rec.state_at()
+        if not inside[index]:
+            raise click.ClickException(f"{recording}: no robot state at frame {index}")
+        angles = np.radians(truth[index])
+    elif model is not None:
+        result = make_tracker(load_model(model, arm), camera).estimate(points)
+        if result.status != "ok":
+            click.echo(f"o3dtrack: frame {index}: {result.status}; drawing the cloud only", err=True)
+        angles = result.angles
+    with SnapshotRenderer(*size) as renderer:
+        renderer.render(points, None if angles is None else arm.key_points(angles), output)
+    drawn = "" if angles is None else \
+        ", angles " + ", ".join(f"{a:.1f}" for a in np.degrees(angles)) + " deg"
+    click.echo(f"wrote {output} ({len(points)} points{drawn})")

@@ -1,0 +1,140 @@
+"""``o3dtrack train graph`` and ``o3dtrack train cnn``."""
+
+import sys
+from pathlib import Path
+
+import click
+
+from o3dtrack.cli.options import (
+    arm_option,
+    bar,
+    calib_option,
+    check_pairs,
+    clouds_with_bar,
+    output_option,
+    updater,
+)
+
+
+@click.group("train")
+def command():
+    """Train a model on a training recording (with its robot log)."""
+
+
+def _runs(train_paths, calib_paths, arm, label):
+    """(recording, clouds, angles) of each training recording, through its camera."""
+    from o3dtrack.io.recording import Recording
+    from o3dtrack.pipeline import Camera
+
+    check_pairs(train_paths, calib_paths, "--train recording")
+    cameras = [Camera.load(c, arm) for c in calib_paths]  # a bad calibration fails before minutes
+    runs = []
+    for path, camera in zip(train_paths, cameras):
+        rec = Recording(path)
+        runs.append((rec, *clouds_with_bar(rec, camera, label)))
+    return runs
+
+
+@command.command("graph")
+@click.option("--train", "train_path", required=True, type=click.Path(path_type=Path),
+              help="Training recording (the grid run), with robot_state.csv.")
+@calib_option()
+@output_option(folder=True, help="Model directory to write.")
+@click.option("--n-kmeans", type=click.IntRange(min=4), default=40, show_default=True)
+@click.option("--n-graph", type=click.IntRange(min=1), default=4, show_default=True)
+@click.option("--correction", type=click.Choice(["huber", "sgd", "mlp"]), default="huber",
+              show_default=True,
+              help="Regressor that corrects the fit (huber = Huber on Nyström features).")
+@arm_option
+def graph(train_path, calib, output, n_kmeans, n_graph, correction, arm):
+    """Fit the skeleton graph over the training run and learn its correction."""
+    from o3dtrack.models import GraphModel
+
+    ((rec, clouds, truth),) = _runs([train_path], [calib], arm, "train graph")
+    with bar("train graph: fit", len(clouds)) as b:
+        model = GraphModel(arm, n_kmeans=n_kmeans, n_graph=n_graph, correction=correction).fit(
+            clouds, truth, timestamps=rec.timestamps, progress=updater(b))
+    model.save(output, training={"recording": str(train_path), "calibration": str(calib)})
+    m = model.metrics_
+    click.echo(f"{output}: trained on {m['frames']} frames; training MAE per angle "
+               f"{m['train_mae_deg_raw']} deg raw, {m['train_mae_deg_corrected']} deg corrected")
+
+
+def _epoch_bar(config):
+    """A bar over training steps that shows the epoch as a whole number and the loss."""
+    progress_bar = bar("train cnn", unit="step")
+
+    def progress(epoch, step, steps, loss, planned):
+        progress_bar.total = planned * steps  # the schedule, cut to what the time limit allows
+        progress_bar.update(epoch * steps + step - progress_bar.n)
+        progress_bar.set_postfix_str(f"epoch {epoch + 1}/{planned}, loss {loss:.4f}",
+                                     refresh=False)
+    return progress_bar, progress
+
+
+@command.command("cnn")
+@click.option("--train", "train_paths", required=True, multiple=True,
+              type=click.Path(path_type=Path),
+              help="Training recording with robot_state.csv; repeat for several cameras (clouds "
+                   "are in the robot frame, so one network serves them all).")
+@calib_option(multiple=True, help="Calibration of each --train recording, in the same order.")
+@output_option(folder=True, help="Model directory to write.")
+@click.option("--epochs", type=click.IntRange(min=1), default=30, show_default=True)
+@click.option("--every", type=click.IntRange(min=1), default=1, show_default=True,
+              help="Use every N-th training frame.")
+@click.option("--max-minutes", type=click.FloatRange(min=0, min_open=True), default=15.0,
+              show_default=True, help="Stop after this long and keep the best weights.")
+@click.option("--batch-size", type=click.IntRange(min=1), default=16, show_default=True)
+@click.option("--lr", type=click.FloatRange(min=0, min_open=True), default=2e-3, show_default=True)
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--patch", type=click.Choice(["2", "4", "8", "16"]), default=None,
+              help="Footprint (voxels) of the first strided conv, the finest level the network "
+                   "sees.  [default: 8]")
+@click.option("--channels", default=None,
+              help="Comma-separated widths of the stages, log2(16 / patch) + 3 of them.  "
+                   "[default: 16,32,48,32 for patch 8; 16,32,64,96,32 for patch 4]")
+@arm_option
+def cnn(train_paths, calib, output, epochs, every, max_minutes, batch_size, lr, seed, patch,
+        channels, arm):
+    """Train the sparse 3D CNN on 1 mm voxels of the arm cloud (80/20 split, early stopping).
+
+    Ctrl-C stops training and keeps the best weights so far.
+    """
+    import numpy as np
+
+    from o3dtrack.cnn.network import WIDTHS, check_widths
+    from o3dtrack.cnn.train import TrainConfig
+    from o3dtrack.models import CnnModel
+    from o3dtrack.pipeline import training_frames
+
+    network = {}
+    if patch is not None:
+        network["patch"] = int(patch)
+        network["channels"] = WIDTHS.get(int(patch), ())
+    if channels is not None:
+        try:
+            network["channels"] = tuple(int(c) for c in channels.split(","))
+        except ValueError:
+            raise click.BadParameter(f"expected comma-separated integers, got {channels!r}",
+                                     param_hint="--channels") from None
+    config = TrainConfig(epochs=epochs, max_minutes=max_minutes, batch_size=batch_size, lr=lr,
+                         seed=seed, **network)
+    try:  # before the clouds, which take minutes
+        check_widths(config.channels, config.patch)
+    except ValueError as exc:
+        raise click.BadParameter(str(exc), param_hint="--channels") from None
+    runs = _runs(train_paths, calib, arm, "train cnn")
+    picked = [(clouds, truth, training_frames(clouds, truth, every=every))
+              for _, clouds, truth in runs]
+    clouds = [c[i] for c, _, idx in picked for i in idx]
+    truth = np.concatenate([t[idx] for _, t, idx in picked])
+    progress_bar, progress = _epoch_bar(config)
+    with progress_bar:
+        model = CnnModel(arm, config=config).fit(
+            clouds, truth, run=(runs[0][1], runs[0][0].timestamps), progress=progress,
+            log=lambda line: progress_bar.write(line, file=sys.stderr))
+    model.save(output, training={"recordings": [str(p) for p in train_paths],
+                                 "calibrations": [str(p) for p in calib], "frames": len(clouds)})
+    t = model.training_
+    click.echo(f"{output}: {t['stopped']}; best epoch {t['best_epoch']}, validation MAE per "
+               f"angle {t['best_val_mae_deg']} deg")

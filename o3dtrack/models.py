@@ -1,0 +1,319 @@
+"""Models: what is learned from a training run, and the model directory that stores it (SPEC).
+
+A model directory holds ``manifest.json`` (kind, o3dtrack version, configuration, training
+metrics), the Kalman model of the angles in ``kalman.json``, and the kind's weights: a graph model
+its correction in ``correction.npz``, a CNN model its network in ``weights.safetensors``. Nothing
+in it is pickled, so a model from someone else cannot run code.
+
+Both kinds follow scikit-learn's shape: the constructor stores parameters, ``fit`` learns and
+returns ``self``, learned state ends in ``_``. A model knows nothing of cameras: a tracker
+(``o3dtrack.pipeline``) binds a fitted model to a calibrated camera.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from o3dtrack import __version__
+from o3dtrack.cloud import MIN_ARM_POINTS
+from o3dtrack.correction import CORRECTIONS, load_correction
+from o3dtrack.errors import O3dTrackError, check_fitted
+from o3dtrack.graphfit import GraphFitter, fit_run
+
+MANIFEST = "manifest.json"
+SMOOTHER = "kalman.json"
+CORRECTION = "correction.npz"
+WEIGHTS = "weights.safetensors"
+KINDS = ("graph", "cnn")
+#: Consecutive training frames the smoother's EM sees: enough for the three angles' noise and
+#: motion spread, while EM stays a few seconds.
+SMOOTHER_FRAMES = 1500
+#: Fewer training frames than this, with an arm and a robot state, cannot fit a correction.
+MIN_TRAINING_FRAMES = 20
+
+
+class ModelError(O3dTrackError, ValueError):
+    """A model directory is missing, of another kind, or unreadable."""
+
+
+def read_manifest(path):
+    """The manifest.json of a model directory, as a dict with a known ``kind``."""
+    path = Path(path)
+    try:
+        manifest = json.loads((path / MANIFEST).read_text())
+    except FileNotFoundError:
+        raise ModelError(f"{path}: no {MANIFEST} (not a model directory)") from None
+    except (OSError, ValueError) as exc:
+        raise ModelError(f"{path}/{MANIFEST}: unreadable ({exc})") from None
+    if not isinstance(manifest, dict) or "kind" not in manifest:
+        raise ModelError(f"{path}/{MANIFEST}: no model kind")
+    if manifest["kind"] not in KINDS:
+        raise ModelError(f"{path}: unknown model kind {manifest['kind']!r} (expected "
+                         f"{' or '.join(KINDS)})")
+    return manifest
+
+
+def _write_manifest(path, kind, **fields):
+    manifest = {"kind": kind, "o3dtrack_version": __version__, "input_frame": "robot", **fields}
+    (Path(path) / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
+
+
+def _expect_kind(path, manifest, kind):
+    if manifest.get("kind") != kind:
+        raise ModelError(f"{path}: a {manifest.get('kind')!r} model, not a {kind} model")
+
+
+def fit_smoother(predicted, timestamps):
+    """A KalmanSmoother fitted by EM on a model's predictions over consecutive training frames.
+
+    Parameters
+    ----------
+    predicted : ndarray, shape (n, 3), radians, NaN where the model gave none
+    timestamps : ndarray, shape (n,), seconds
+    """
+    from o3dtrack.smoothing import KalmanSmoother
+
+    timestamps = np.asarray(timestamps, dtype=float)[:SMOOTHER_FRAMES]
+    dt = float(np.median(np.diff(timestamps))) if len(timestamps) > 1 else 1 / 30
+    return KalmanSmoother(dt=dt).fit(predicted[:SMOOTHER_FRAMES])
+
+
+def _load_smoother(path):
+    from o3dtrack.smoothing import KalmanSmoother
+
+    file = Path(path) / SMOOTHER
+    return KalmanSmoother.load(file) if file.is_file() else None
+
+
+def _mae_deg(predicted, truth):
+    return np.degrees(np.abs(predicted - truth).mean(axis=0)).round(3).tolist()
+
+
+class GraphModel:
+    """The graph tracker's model: the graph fit's parameters and its learnt correction.
+
+    Parameters
+    ----------
+    arm : o3dtrack.robot.ArmModel
+    n_kmeans, n_graph : int
+        Centres the cloud is reduced to, and points along each edge (``GraphFitter``).
+    correction : str
+        A key of ``o3dtrack.correction.CORRECTIONS``.
+
+    Attributes
+    ----------
+    correction_ : fitted correction regressor
+    smoother_ : KalmanSmoother or None
+        Fitted on the corrected training fits, when ``fit`` had the frame times.
+    metrics_ : dict
+        Training frames and MAE per angle (degrees), raw and corrected.
+    """
+
+    kind = "graph"
+
+    def __init__(self, arm, *, n_kmeans=40, n_graph=4, correction="huber"):
+        if correction not in CORRECTIONS:
+            raise ModelError(f"unknown correction {correction!r} (expected "
+                             f"{', '.join(sorted(CORRECTIONS))})")
+        self.arm, self.n_kmeans, self.n_graph, self.correction = arm, n_kmeans, n_graph, correction
+
+    @property
+    def config(self):
+        return {"n_kmeans": self.n_kmeans, "n_graph": self.n_graph}
+
+    def fitter(self):
+        """A new GraphFitter with this model's parameters (each tracker keeps its own, since
+        it warm-starts from the previous frame)."""
+        return GraphFitter(self.arm, **self.config)
+
+    def fit(self, clouds, angles, *, timestamps=None, progress=None):
+        """Fit the graph over a training run's clouds and learn the correction against its log.
+
+        Parameters
+        ----------
+        clouds : list of ndarray (n_i, 3), robot frame, consecutive frames
+        angles : ndarray, shape (n, 3), radians, NaN where the robot log has no state
+        timestamps : ndarray, shape (n,), seconds, optional
+            Frame times: with them, a Kalman smoother is fitted on the corrected fits.
+        progress : callable(done) or None
+
+        Returns
+        -------
+        self
+        """
+        raw, _ = fit_run(self.fitter(), clouds, progress=progress)
+        use = np.isfinite(raw).all(axis=1) & np.isfinite(angles).all(axis=1)
+        if use.sum() < MIN_TRAINING_FRAMES:
+            raise ModelError(f"only {use.sum()} training frames with an arm and a robot state; "
+                             f"need at least {MIN_TRAINING_FRAMES} to train")
+        self.correction_ = CORRECTIONS[self.correction]().fit(raw[use], angles[use])
+        self.smoother_ = None
+        if timestamps is not None:
+            fitted = np.isfinite(raw).all(axis=1)
+            predicted = np.full_like(raw, np.nan)
+            predicted[fitted] = self.correction_.predict(raw[fitted])
+            self.smoother_ = fit_smoother(predicted, timestamps)
+        self.metrics_ = {"frames": int(use.sum()), "correction": self.correction,
+                         "train_mae_deg_raw": _mae_deg(raw[use], angles[use]),
+                         "train_mae_deg_corrected":
+                             _mae_deg(self.correction_.predict(raw[use]), angles[use])}
+        return self
+
+    def correct(self, angles):
+        """Corrected angles (3,), radians, of one raw fit."""
+        check_fitted(self, "correction_")
+        return self.correction_.predict(np.asarray(angles)[None])[0]
+
+    def save(self, path, *, training=None):
+        """Write the model directory; ``training`` (dict) is stored in the manifest."""
+        check_fitted(self, "correction_")
+        path = Path(path)
+        path.mkdir(parents=True, exist_ok=True)
+        self.correction_.save(path / CORRECTION)
+        if self.smoother_ is not None:
+            self.smoother_.save(path / SMOOTHER)
+        _write_manifest(path, self.kind, config=self.config,
+                        training={**(training or {}), **self.metrics_})
+        return path
+
+    @classmethod
+    def load(cls, path, arm, manifest=None):
+        path = Path(path)
+        manifest = read_manifest(path) if manifest is None else manifest
+        _expect_kind(path, manifest, cls.kind)
+        try:
+            config = manifest["config"]
+            model = cls(arm, n_kmeans=int(config["n_kmeans"]), n_graph=int(config["n_graph"]),
+                        correction=manifest.get("training", {}).get("correction", "huber"))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ModelError(f"{path}/{MANIFEST}: malformed graph configuration ({exc})") from None
+        model.correction_ = load_correction(path / CORRECTION)
+        model.smoother_ = _load_smoother(path)
+        model.metrics_ = manifest.get("training", {})
+        return model
+
+
+class CnnModel:
+    """The sparse 3D CNN's model: the network and the coder of its inputs and outputs.
+
+    Parameters
+    ----------
+    arm : o3dtrack.robot.ArmModel
+    config : o3dtrack.cnn.train.TrainConfig, optional
+
+    Attributes
+    ----------
+    net_ : o3dtrack.cnn.network.ArmNet
+    coder_ : o3dtrack.cnn.network.CloudCoder
+    smoother_ : KalmanSmoother or None
+    training_ : dict
+        The training curve and how training stopped.
+    """
+
+    kind = "cnn"
+
+    def __init__(self, arm, *, config=None):
+        self.arm, self.config = arm, config
+
+    def fit(self, clouds, angles, *, run=None, progress=None, log=None):
+        """Train the network on clouds (robot frame) and their true angles.
+
+        Parameters
+        ----------
+        clouds : list of ndarray (n_i, 3), robot frame
+            Training clouds, of one or several cameras of a rig.
+        angles : ndarray, shape (n, 3), radians
+        run : (clouds, timestamps), optional
+            Consecutive frames of a training run: a Kalman smoother is fitted on the network's
+            predictions over them.
+        progress, log : see ``o3dtrack.cnn.train.train_cnn``
+
+        Returns
+        -------
+        self
+        """
+        from o3dtrack.cnn.train import TrainConfig, train_cnn
+
+        self.config = self.config or TrainConfig()
+        result = train_cnn(clouds, angles, self.arm, config=self.config, progress=progress,
+                           log=log)
+        self.net_, self.coder_ = result.net, result.coder
+        self.training_ = {"history": result.history, "best_epoch": result.best_epoch,
+                          "best_val_mae_deg": result.best_val_mae_deg, "stopped": result.stopped}
+        self.smoother_ = None
+        if run is not None:
+            self.smoother_ = self._fit_smoother(*run)
+        return self
+
+    def _fit_smoother(self, clouds, timestamps):
+        clouds = clouds[:SMOOTHER_FRAMES]
+        has = np.array([len(c) >= MIN_ARM_POINTS for c in clouds])
+        predicted = np.full((len(clouds), 3), np.nan)
+        predicted[has] = self.predict([c for c, h in zip(clouds, has) if h])
+        return fit_smoother(predicted, timestamps)
+
+    def predict(self, clouds):
+        """Angles (n, 3), radians, of clouds (robot frame), before clipping to the limits."""
+        from o3dtrack.cnn.train import predict_angles
+
+        check_fitted(self, "net_")
+        return predict_angles(self.net_, self.coder_, clouds)
+
+    def save(self, path, *, training=None):
+        """Write the model directory; ``training`` (dict) is stored in the manifest."""
+        from safetensors.torch import save_file
+
+        check_fitted(self, "net_")
+        path = Path(path)
+        path.mkdir(parents=True, exist_ok=True)
+        save_file({k: v.contiguous() for k, v in self.net_.state_dict().items()},
+                  str(path / WEIGHTS))
+        if self.smoother_ is not None:
+            self.smoother_.save(path / SMOOTHER)
+        _write_manifest(path, self.kind, input=self.coder_.to_dict(),
+                        network={"channels": list(self.net_.channels), "patch": self.net_.patch},
+                        output="(B - heading) / b_scale, L and R scaled to [-1, 1] over their "
+                               "limits",
+                        config=self.config.to_dict() if self.config else {},
+                        training=training or {}, **self.training_)
+        return path
+
+    @classmethod
+    def load(cls, path, arm, manifest=None):
+        """A CNN model directory; the weights must match the network exactly."""
+        from safetensors import SafetensorError
+        from safetensors.torch import load_file
+
+        from o3dtrack.cnn.network import ArmNet, CloudCoder
+
+        path = Path(path)
+        manifest = read_manifest(path) if manifest is None else manifest
+        _expect_kind(path, manifest, cls.kind)
+        model = cls(arm)
+        try:
+            model.coder_ = coder = CloudCoder.from_dict(manifest["input"])
+            network = manifest["network"]
+            # directories written before the patch was configurable hold the 4-voxel network
+            net = ArmNet(coder.grid.size, network["channels"], patch=network.get("patch", 4))
+            net.load_state_dict(load_file(str(path / WEIGHTS)), strict=True)
+        except FileNotFoundError:
+            raise ModelError(f"{path}: no {WEIGHTS}") from None
+        except (KeyError, RuntimeError, ValueError, SafetensorError) as exc:
+            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            raise ModelError(f"{path}: weights do not match the network ({first})") from None
+        model.net_ = net.eval()
+        model.smoother_ = _load_smoother(path)
+        model.training_ = {k: manifest.get(k) for k in ("history", "best_epoch",
+                                                         "best_val_mae_deg", "stopped")}
+        return model
+
+
+def load_model(path, arm):
+    """The model of a directory, GraphModel or CnnModel, by its manifest's kind."""
+    manifest = read_manifest(path)
+    if manifest["kind"] == "graph":
+        return GraphModel.load(path, arm, manifest)
+    return CnnModel.load(path, arm, manifest)

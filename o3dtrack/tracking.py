@@ -1,0 +1,162 @@
+"""The tracking loop: frames from a source -> tracker -> Kalman filter -> the SPEC CSV.
+
+:func:`track_source` is the one loop behind ``o3dtrack track`` and the demo. Each row is written
+and flushed as its frame is done, so an interruption loses none; a frame that cannot be read, has
+no depth or no arm is a row with that status and the stream goes on. With offline smoothing the
+rows are written filtered (online) as they come, and the file is replaced at the end, atomically,
+by the smoothed run.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from o3dtrack.io.output import TrackWriter, rewrite_track
+from o3dtrack.io.sources import BadFrame
+from o3dtrack.pipeline import TrackResult
+
+SMOOTHING = ("auto", "offline", "online", "none")
+
+
+def smoothed(results, smoother, arm, timestamps=None):
+    """Offline: the results of a whole run with the angles of the ok frames smoothed."""
+    angles = np.array([r.angles if r.status == "ok" else np.full(3, np.nan) for r in results])
+    if not len(results) or not np.isfinite(angles).any():
+        return list(results)
+    out = smoother.smooth(angles.reshape(-1, 3), timestamps)
+    return [TrackResult.from_angles(a, arm, r.residual) if r.status == "ok" else r
+            for r, a in zip(results, out)]
+
+
+def filtered(result, online, arm, timestamp=None):
+    """Online: one frame's result after the Kalman update (misses update with no observation)."""
+    angles = online.update(result.angles if result.status == "ok" else None, timestamp)
+    if result.status != "ok":
+        return result
+    return TrackResult.from_angles(angles, arm, result.residual)
+
+
+def smoothing_mode(smooth, smoother, live):
+    """The smoothing a run gets: ``smooth`` (one of :data:`SMOOTHING`), with 'auto' online for a
+    live source and offline for a recording, and 'none' without a smoother."""
+    if smooth not in SMOOTHING:
+        raise ValueError(f"Expected smooth in {SMOOTHING}, got {smooth!r}")
+    if smoother is None or smooth == "none":
+        return "none"
+    if smooth == "auto":
+        return "online" if live else "offline"
+    return smooth
+
+
+@dataclass
+class TrackRun:
+    """What :func:`track_source` did.
+
+    Attributes
+    ----------
+    frames : list of (index, timestamp)
+    raw : list of TrackResult
+        The tracker's estimate of each frame.
+    online : list of TrackResult
+        What was written as each frame came (the online filter's output, or ``raw``).
+    final : list of TrackResult
+        What the file holds at the end (offline smoothed, or ``online``).
+    mode : str
+        The smoothing applied: 'offline', 'online' or 'none'.
+    ended : str or None
+        Why the source stopped before its end (a truncated file), or None.
+    seconds : float
+    """
+
+    frames: list = field(default_factory=list)
+    raw: list = field(default_factory=list)
+    online: list = field(default_factory=list)
+    final: list = field(default_factory=list)
+    mode: str = "none"
+    ended: str | None = None
+    seconds: float = 0.0
+
+    @property
+    def counts(self):
+        """Rows per status, in order of first appearance."""
+        counts = {}
+        for result in self.final:
+            counts[result.status] = counts.get(result.status, 0) + 1
+        return counts
+
+    @property
+    def fps(self):
+        return len(self.frames) / max(self.seconds, 1e-9)
+
+
+def track_source(source, tracker, output, *, smoother=None, smooth="auto", max_frames=None,
+                 on_row=None, on_frame=None, on_bad_frame=None, progress=None):
+    """Track every frame of ``source`` and write the SPEC CSV.
+
+    Parameters
+    ----------
+    source : o3dtrack.io.sources.Source
+        Yields frames or BadFrame items; ``source.live`` and ``source.ended`` are read.
+    tracker : GraphTracker or CnnTracker
+    output : str or Path
+        The CSV to write.
+    smoother : KalmanSmoother or None
+    smooth : one of :data:`SMOOTHING`
+    max_frames : int or None
+        Stop after this many frames.
+    on_row : callable(dict) or None
+        Each row as written (the SPEC columns), e.g. to print it as JSON.
+    on_frame : callable(n, index, points, result) or None
+        Each frame's cloud (None when there is none) and the written result, e.g. snapshots.
+    on_bad_frame : callable(BadFrame) or None
+    progress : callable(done, fps) or None
+        After each frame.
+
+    Returns
+    -------
+    TrackRun
+    """
+    mode = smoothing_mode(smooth, smoother, source.live)
+    online = smoother.online() if mode in ("online", "offline") else None
+    arm = tracker.arm
+    run = TrackRun(mode=mode)
+    tracker.reset()
+    started = time.perf_counter()
+    with TrackWriter(output) as writer:
+        for n, item in enumerate(source):
+            if max_frames is not None and n >= max_frames:
+                break
+            points = None
+            if isinstance(item, BadFrame):
+                if on_bad_frame is not None:
+                    on_bad_frame(item)
+                raw = TrackResult("bad_frame")
+            elif not (item.depth > 0).any():
+                raw = TrackResult("no_depth")
+            else:
+                points = tracker.cloud(item)
+                raw = tracker.estimate(points)
+            stamp = item.timestamp
+            result = raw if online is None else filtered(
+                raw, online, arm, stamp if np.isfinite(stamp) else None)
+            writer.write(item.index, stamp, result)
+            run.frames.append((item.index, stamp))
+            run.raw.append(raw)
+            run.online.append(result)
+            if on_row is not None:
+                on_row(writer.row_dict(item.index, stamp, result))
+            if on_frame is not None:
+                on_frame(n, item.index, points, result)
+            if progress is not None:
+                progress(n + 1, (n + 1) / max(time.perf_counter() - started, 1e-9))
+    run.ended = source.ended
+    run.final = run.online
+    if mode == "offline" and run.frames:
+        stamps = np.array([t for _, t in run.frames], dtype=float)
+        run.final = smoothed(run.raw, smoother, arm, stamps if np.isfinite(stamps).all() else None)
+        rewrite_track(output, [(i, t, r) for (i, t), r in zip(run.frames, run.final)])
+    run.seconds = time.perf_counter() - started
+    return run
