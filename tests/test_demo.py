@@ -30,13 +30,13 @@ def test_the_demo_runs_through_and_reports(tmp_path):
             assert m["frames"] == len(test) and m["misses"] == int((~ok).sum())
         # 40x-fast runs and two epochs: a working chain, not the targets; a broken one (wrong
         # frame, wrong camera, untrained correction) is off by tens of degrees
-        print(cam, {k: round(v["err_alpha_deg"], 2) for k, v in metrics.items()})
-        assert metrics[f"graph/{cam}/test"]["err_alpha_deg"] < 6.0
+        assert metrics[f"graph/{cam}/test"]["err_alpha_deg"] < 6.0  # 3.7-3.9 measured
+        assert metrics[f"cnn/{cam}/test"]["err_alpha_deg"] < 15.0  # 8.3 after two epochs
     calibration = report.split("Calibration (3 poses")[1].split("\n\n")[0].splitlines()[3:]
     for row in calibration:  # the hold run at 1.5 FPS: fewer frames a pose than a real run
         camera, _, rotation, origin, _ = row.split()
         assert float(rotation) < 1.5 and float(origin) < 6.0, row
-    assert "Table 4" in report and "graph err_alpha" in report
+    assert "Table 4" in report and "graph left err_alpha" in report
     assert len(list((tmp_path / "snapshots").glob("*.png"))) >= 8
     assert len(list((tmp_path / "plots").glob("*.png"))) == 12
     assert any(line.startswith("== train the CNN") for line in lines)
