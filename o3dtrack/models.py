@@ -61,9 +61,13 @@ def _write_manifest(path, kind, **fields):
     (Path(path) / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
 
 
-def _expect_kind(path, manifest, kind):
+def _manifest_of(path, kind, manifest=None):
+    """(path, manifest) of a model directory of ``kind`` (its manifest, if already read)."""
+    path = Path(path)
+    manifest = read_manifest(path) if manifest is None else manifest
     if manifest.get("kind") != kind:
         raise ModelError(f"{path}: a {manifest.get('kind')!r} model, not a {kind} model")
+    return path, manifest
 
 
 def fit_smoother(predicted, timestamps):
@@ -181,9 +185,7 @@ class GraphModel:
 
     @classmethod
     def load(cls, path, arm, manifest=None):
-        path = Path(path)
-        manifest = read_manifest(path) if manifest is None else manifest
-        _expect_kind(path, manifest, cls.kind)
+        path, manifest = _manifest_of(path, cls.kind, manifest)
         try:
             config = manifest["config"]
             model = cls(arm, n_kmeans=int(config["n_kmeans"]), n_graph=int(config["n_graph"]),
@@ -289,9 +291,7 @@ class CnnModel:
 
         from o3dtrack.cnn.network import ArmNet, CloudCoder
 
-        path = Path(path)
-        manifest = read_manifest(path) if manifest is None else manifest
-        _expect_kind(path, manifest, cls.kind)
+        path, manifest = _manifest_of(path, cls.kind, manifest)
         model = cls(arm)
         try:
             model.coder_ = coder = CloudCoder.from_dict(manifest["input"])
