@@ -68,7 +68,7 @@ class Camera:
 
 
 class _Tracker:
-    """What both trackers share: a frame's cloud from the camera, ``track`` =
+    """What both trackers share: a frame's cloud from the camera, ``track`` = its cloud and
     ``estimate(cloud(frame))``; subclasses give ``estimate(points) -> TrackResult``."""
 
     def __init__(self, model, camera):
@@ -78,9 +78,11 @@ class _Tracker:
         return self.camera.cloud(frame)
 
     def track(self, frame):
+        """A frame's arm cloud (None when the frame has no depth at all) and its estimate."""
         if not (frame.depth > 0).any():
-            return TrackResult("no_depth")
-        return self.estimate(self.cloud(frame))
+            return None, TrackResult("no_depth")
+        points = self.cloud(frame)
+        return points, self.estimate(points)
 
     def reset(self):
         """Forget the previous frames (a new run starts)."""

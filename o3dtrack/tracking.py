@@ -129,16 +129,12 @@ def track_source(source, tracker, output, *, smoother=None, smooth="auto", max_f
         for n, item in enumerate(source):
             if max_frames is not None and n >= max_frames:
                 break
-            points = None
             if isinstance(item, BadFrame):
                 if on_bad_frame is not None:
                     on_bad_frame(item)
-                raw = TrackResult("bad_frame")
-            elif not (item.depth > 0).any():
-                raw = TrackResult("no_depth")
+                points, raw = None, TrackResult("bad_frame")
             else:
-                points = tracker.cloud(item)
-                raw = tracker.estimate(points)
+                points, raw = tracker.track(item)
             stamp = item.timestamp
             result = raw if online is None else filtered(
                 raw, online, arm, stamp if np.isfinite(stamp) else None)

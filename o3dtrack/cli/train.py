@@ -60,7 +60,7 @@ def graph(train_path, calib, output, n_kmeans, n_graph, correction, arm):
                f"{m['train_mae_deg_raw']} deg raw, {m['train_mae_deg_corrected']} deg corrected")
 
 
-def _epoch_bar(config):
+def _epoch_bar():
     """A bar over training steps that shows the epoch as a whole number and the loss."""
     progress_bar = bar("train cnn", unit="step")
 
@@ -128,7 +128,7 @@ def cnn(train_paths, calib, output, epochs, every, max_minutes, batch_size, lr, 
               for _, clouds, truth in runs]
     clouds = [c[i] for c, _, idx in picked for i in idx]
     truth = np.concatenate([t[idx] for _, t, idx in picked])
-    progress_bar, progress = _epoch_bar(config)
+    progress_bar, progress = _epoch_bar()
     with progress_bar:
         model = CnnModel(arm, config=config).fit(
             clouds, truth, run=(runs[0][1], runs[0][0].timestamps), progress=progress,
