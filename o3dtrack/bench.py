@@ -217,9 +217,15 @@ def stage_table(recording, trackers, *, frames=200):
             points = timed("point cloud", arm_cloud, frame, mask, camera.cam2robot)
             result = None
             if isinstance(tracker, GraphTracker):
-                centres = timed("k-means", tracker.fitter.centres, points)
+                fitter = tracker.fitter
+
+                def reduce(points, fitter=fitter):
+                    kept = fitter.link_points(points)
+                    return (fitter.reduce(kept) if len(kept) >= 2 * fitter.n_kmeans else None), kept
+
+                centres, kept = timed("k-means", reduce, points)
                 if centres is not None:
-                    fit = timed("graph fit", tracker.fitter.fit_centres, centres)
+                    fit = timed("graph fit", fitter.fit_centres, centres, kept)
                     result = timed("correction", tracker.correct, fit)
             else:
                 result = timed("CNN", tracker.estimate, points)

@@ -195,18 +195,14 @@ def table_plane(points, camera_up=np.array([0.0, -1.0, 0.0]), threshold=0.008, t
     inliers : ndarray of int
     """
     remaining = np.arange(len(points))
+    rng = np.random.default_rng(0)  # RANSAC: same input, same plane
     for _ in range(tries):
         if len(remaining) < 100:
             break
-        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points[remaining]))
-        o3d.utility.random.seed(0)  # RANSAC: same input, same plane
-        model, inl = cloud.segment_plane(threshold, 3, 300)
-        normal, offset = np.asarray(model[:3]), float(model[3])
-        scale = np.linalg.norm(normal)
-        normal, offset = normal / scale, offset / scale
+        normal, offset, inl = _ransac_plane(points[remaining], threshold, 300, rng)
         if offset < 0:  # the camera (origin) on the positive side
             normal, offset = -normal, -offset
-        inl = remaining[np.asarray(inl)]
+        inl = remaining[inl]
         if normal @ camera_up > 0.5:
             # refine: least squares on the points near the plane
             near = inl[np.abs(points[inl] @ normal + offset) < threshold]
@@ -217,6 +213,30 @@ def table_plane(points, camera_up=np.array([0.0, -1.0, 0.0]), threshold=0.008, t
             return normal, float(-normal @ centre), near
         remaining = np.setdiff1d(remaining, inl)
     raise CalibrationError("no table plane found below the camera (is the table in view?)")
+
+
+def _ransac_plane(points, threshold, iterations, rng, batch=100):
+    """The plane with most points within ``threshold``: (unit normal, offset, inlier indices).
+
+    Seeded and single-threaded, so the same points always give the same plane (Open3D's
+    ``segment_plane`` runs its trials in parallel threads, and its result varies run to run).
+    """
+    best, best_count = None, -1
+    sample = points if len(points) <= 20000 else points[rng.choice(len(points), 20000, replace=False)]
+    for _ in range(0, iterations, batch):
+        tri = sample[rng.integers(0, len(sample), (batch, 3))]
+        n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        length = np.linalg.norm(n, axis=1)
+        ok = length > 1e-12
+        n, tri = n[ok] / length[ok, None], tri[ok]
+        d = -np.einsum("ij,ij->i", n, tri[:, 0])
+        counts = (np.abs(sample @ n.T + d) < threshold).sum(axis=0)
+        k = int(np.argmax(counts))
+        if counts[k] > best_count:
+            best, best_count = (n[k], d[k]), counts[k]
+    normal, offset = best
+    inliers = np.flatnonzero(np.abs(points @ normal + offset) < threshold)
+    return normal, float(offset), inliers
 
 
 def _transform(params):
@@ -236,6 +256,7 @@ class SkeletonFit:
     coverage: float
     inlier_fraction: float
     tool_gap: float
+    view_coverage: list = field(default_factory=list)
 
     @property
     def score(self):
@@ -305,6 +326,7 @@ def fit_skeleton(arm, clouds, table, *, f_scale=0.004, headings=8, max_points=15
             in_camera = (samples - T[:3, 3]) @ T[:3, :3]
             cover_r.append(tree.query(in_camera)[0] - radii[sample_edge])
         z = table_points @ T[2, :3] + T[2, 3]
+        parts.per_view = cover_r
         return np.concatenate(arm_r), np.concatenate(cover_r), z, np.concatenate(fitted)
 
     def residuals(x):
@@ -343,9 +365,19 @@ def fit_skeleton(arm, clouds, table, *, f_scale=0.004, headings=8, max_points=15
     inliers = np.abs(arm_r) < 3 * f_scale
     T = _transform(best.x)
     # the tool point P4 is on the arm's surface: a camera that sees the tool has points there
-    tool_gap = max(float(tree.query((nodes[4] - T[:3, 3]) @ T[:3, :3])[0])
-                   for _, nodes, tree, *_ in sets)
-    return SkeletonFit(T, best.x[6:],
+    # the end effector (wrist -> corner -> tool, as built) is on the arm: a wrong pose puts it
+    # where there is no arm. Its tip is often unseen (a cup seen from the side), so the gap is
+    # the median over the whole path, per view, the worst view counting
+    path = np.linspace(0, 1, 6)[:, None]
+    tool_gap = 0.0
+    for _, nodes, tree, *_ in sets:
+        wrist, tool = nodes[3], nodes[4]
+        corner = np.array([tool[0], tool[1], wrist[2]])
+        samples = np.concatenate([wrist + path * (corner - wrist), corner + path * (tool - corner)])
+        gaps = tree.query((samples - T[:3, 3]) @ T[:3, :3])[0]
+        tool_gap = max(tool_gap, float(np.median(gaps)))
+    view_coverage = [float(np.mean(np.minimum(np.abs(c), 0.05))) for c in parts.per_view]
+    return SkeletonFit(T, best.x[6:], view_coverage=view_coverage,
                        residual=float(np.sqrt(np.mean(arm_r[inliers] ** 2))) if inliers.any()
                        else float("inf"),
                        coverage=float(np.mean(np.minimum(np.abs(cover_r), 0.05))),
@@ -392,21 +424,21 @@ def pose_difference_masks(views, relative_gap=0.01, gap=0.005):
     return [(d > 0) & (d < far - margin) for d in stack]
 
 
-def calibrate(views, arm, *, camera="camera", max_residual=0.008, min_inliers=0.6, max_tool_gap=0.015,
-              max_candidates=5):
+def calibrate(views, arm, *, camera="camera", max_residual=None, min_inliers=0.5, max_candidates=5):
     """Calibrate one camera from still views of the arm.
 
     Parameters
     ----------
     views : list of View
     arm : o3dtrack.robot.ArmModel
-    max_residual : float, metres
-        Largest acceptable RMS residual of the fit (and mean distance of the links from points).
+    max_residual : float, metres, optional
+        Largest acceptable RMS residual of the fit and mean distance of the links from the
+        points. By default the arm's own scale: the links' fitted radii (points farther from a
+        link than its own thickness are not on it). The fit is only the start of a refinement
+        (``o3dtrack.refine``), so it refuses only what cannot be the arm: the arm not in view,
+        or not in the pose given.
     min_inliers : float
         Least share of the fitted points that must lie on the links.
-    max_tool_gap : float, metres
-        Largest acceptable distance from the tool point P4 to the nearest arm point: a wrong
-        pose puts the tool where there is no arm.
 
     Returns
     -------
@@ -449,15 +481,18 @@ def calibrate(views, arm, *, camera="camera", max_residual=0.008, min_inliers=0.
         if best is None or fit.score < best.score:
             best = fit
     poses = [np.degrees(v.angles).round(3).tolist() for v in views]
-    if best.residual > max_residual or best.coverage > max_residual \
-            or best.inlier_fraction < min_inliers or best.tool_gap > max_tool_gap:
+    limit = float(np.mean(best.radii)) if max_residual is None else max_residual
+    if best.residual > limit or best.coverage > limit or best.inlier_fraction < min_inliers \
+            or best.tool_gap > 2 * limit:
         raise CalibrationError(
             f"the skeleton does not fit the cloud: residual {best.residual * 1000:.1f} mm, links "
             f"{best.coverage * 1000:.1f} mm from the points, {best.inlier_fraction:.0%} of the "
-            f"points on the links, tool {best.tool_gap * 1000:.0f} mm from the nearest point "
-            f"(limits {max_residual * 1000:.1f} mm, {min_inliers:.0%}, "
-            f"{max_tool_gap * 1000:.0f} mm); is the arm in view and held in pose "
+            f"points on the links, end effector {best.tool_gap * 1000:.0f} mm from the nearest "
+            f"point (limits {limit * 1000:.1f} mm, the links' fitted thickness, twice that for "
+            f"the effector, and {min_inliers:.0%}); is the arm in view and held in pose "
             f"{', '.join(map(str, poses))}?")
+    depth = np.concatenate([c[0][:, 2] for c in arm_sets])
+    focal = float(views[0].K[0, 0])
     return Calibration(camera=camera, cam2robot=best.cam2robot, reference_pose_deg=poses,
                        residual_mm=round(best.residual * 1000, 3), intrinsic={},
                        details={"method": method, "frames": [v.frames for v in views],
@@ -465,11 +500,14 @@ def calibrate(views, arm, *, camera="camera", max_residual=0.008, min_inliers=0.
                                 "inlier_fraction": round(best.inlier_fraction, 4),
                                 "coverage_mm": round(best.coverage * 1000, 3),
                                 "tool_gap_mm": round(best.tool_gap * 1000, 3),
+                                "arm_depth_m": round(float(np.median(depth)), 4),
+                                "depth_noise_mm": round(depth_noise(np.median(depth), focal) * 1000, 3),
+                                "table_plane": [*np.round(normal, 9).tolist(), round(offset, 9)],
                                 "fitted_link_radii_mm": (best.radii * 1000).round(2).tolist()})
 
 
 def calibrate_recordings(recordings, arm, *, poses_deg=None, background=None, frames=30,
-                         max_residual=0.008, camera=None):
+                         max_residual=None, camera=None):
     """Calibrate one camera from recordings of the arm held still in known poses.
 
     Parameters
@@ -508,6 +546,11 @@ def calibrate_recordings(recordings, arm, *, poses_deg=None, background=None, fr
     return calib
 
 
+def depth_noise(z, focal, baseline=0.05, subpixel=0.08):
+    """RMS depth noise (metres) of a D435-like stereo camera at depth ``z``: Z^2 s / (f B)."""
+    return float(z) ** 2 * subpixel / (focal * baseline)
+
+
 def pose_error(estimate, truth, reach=0.35):
     """How far an estimated cam2robot is from the true one.
 
@@ -524,3 +567,15 @@ def pose_error(estimate, truth, reach=0.35):
     corners = reach * np.array(np.meshgrid([-1, 1], [-1, 1], [0, 1])).reshape(3, -1).T
     moved = corners @ E[:3, :3].T + E[:3, 3] - corners
     return angle, float(np.linalg.norm(E[:3, 3])), float(np.linalg.norm(moved, axis=1).max())
+
+
+def workspace_error(estimate, truth, arm, samples=2000):
+    """Mean displacement (metres) of the tool positions over the arm's joint space (seeded
+    samples within the limits) between two cam2robot estimates: the error a calibration
+    puts on every tracked tool position."""
+    rng = np.random.default_rng(0)
+    angles = rng.uniform(arm.limits[:, 0], arm.limits[:, 1], (samples, 3))
+    angles = angles[arm.within_limits(angles)]
+    points = np.concatenate([arm.key_points(angles)[:, 1:].reshape(-1, 3)])
+    E = estimate @ np.linalg.inv(truth)
+    return float(np.linalg.norm(points @ E[:3, :3].T + E[:3, 3] - points, axis=1).mean())

@@ -159,6 +159,7 @@ class Demo:
         for cam in CAMERAS:
             rec, clouds, truth = self.train[cam]
             model = GraphModel(self.arm).fit(clouds, truth, timestamps=rec.timestamps,
+                                             viewpoint=self.cameras[cam].cam2robot[:3, 3],
                                              progress=self._bar(f"train graph {cam}", len(clouds)))
             model.save(self.out / "models" / f"graph-{cam}", training={"recording": str(rec.path)})
             self.models["graph", cam] = model

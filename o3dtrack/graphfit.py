@@ -90,7 +90,8 @@ class GraphFitter:
     f_scale : float, metres
         Scale of the robust (soft L1) loss.
     restart_residual : float, metres
-        A warm-started fit worse than this is redone from the coarse search.
+        A warm-started fit worse than this is redone from the coarse search (with a learned
+        shape: its :meth:`surface_gap`).
     kmeans_iter : int
         Lloyd iterations per frame (warm-started, so few are needed).
     max_points : int
@@ -98,10 +99,25 @@ class GraphFitter:
         are means of dozens of points each, so a subset places them as well, and faster).
     seed : int
         Seeds the first k-means initialisation.
+    shape : o3dtrack.shape.ArmShape, optional
+        The arm's learned surface. With it, the centres-to-links term gives way to the cloud's
+        points scored by their signed distance to the posed surface, and a graph point's
+        distance to its nearest centre counts only beyond ``graph_radii``.
+    graph_radii : ndarray, optional
+        With ``shape``: the farthest each graph point was from its nearest centre at the true
+        pose in training (a high quantile of :meth:`graph_centre_distances`).
+    fit_points : int
+        With ``shape``: points of the cloud scored against the surface, an even spread.
+    surface_samples : int
+        With ``shape``: samples of each link's surface scored by their distance to the cloud
+        (those facing the camera).
+    viewpoint : ndarray, shape (3,), robot frame
+        With ``shape``: the camera's position.
     """
 
     def __init__(self, arm, *, n_kmeans=40, n_graph=4, f_scale=0.004, restart_residual=0.008,
-                 kmeans_iter=3, max_points=1500, seed=0):
+                 kmeans_iter=3, max_points=1500, seed=0, shape=None, graph_radii=None,
+                 fit_points=300, surface_samples=64, viewpoint=None):
         self.arm = arm
         self.n_kmeans = n_kmeans
         self.n_graph = n_graph
@@ -110,6 +126,13 @@ class GraphFitter:
         self.kmeans_iter = kmeans_iter
         self.max_points = max_points
         self.seed = seed
+        self.shape, self.fit_points = shape, fit_points
+        if shape is not None:
+            if viewpoint is None:
+                raise ValueError("a fitter with a learned shape needs the camera's position")
+            self.viewpoint = np.asarray(viewpoint, float)
+            self._samples = shape.samples(surface_samples)
+            self._seen_weight = np.sqrt(self.n_kmeans / len(self._samples[0]))
         # graph points: each segment's end points and n_graph points along it
         n_seg = len(SEGMENT_EDGE)
         self._along = np.linspace(0, 1, n_graph + 2)
@@ -119,6 +142,11 @@ class GraphFitter:
         self._use = np.ones(n_seg * (n_graph + 2), bool)
         self._use[0] = False
         self._radius = np.repeat(self._segment_radius, n_graph + 2)[self._use]
+        if graph_radii is not None:
+            graph_radii = np.asarray(graph_radii, float)
+            if graph_radii.shape != self._radius.shape:
+                raise ValueError(f"Expected {len(self._radius)} graph radii, got {graph_radii.shape}")
+            self._radius = graph_radii
         weights = np.zeros((n_seg, n_graph + 2, len(KEY_POINTS)))
         for k, (i, j) in enumerate(SEGMENT_ENDS[:n_seg]):
             weights[k, :, i] = 1 - self._along
@@ -143,12 +171,21 @@ class GraphFitter:
         self._centres = None
 
     # ------------------------------------------------------------------ geometry
+    def graph_points(self, angles):
+        """The graph's points (g, 3) at ``angles``, robot frame."""
+        return self._graph_weights @ self.arm.key_points(angles)
+
+    def graph_centre_distances(self, angles, centres):
+        """Each graph point's distance (g,) to its nearest centre at ``angles``."""
+        graph = self.graph_points(angles)
+        return np.sqrt(((graph[:, None] - centres[None]) ** 2).sum(-1).min(axis=1))
+
     def _evaluate(self, angles, centres):
         """Closeness residuals (m,) and their Jacobian (m, 3) at ``angles``.
 
         The Jacobian is exact: a residual is a distance between a point and its nearest partner,
-        and the partner's choice (nearest centre, nearest link and where along it) does not
-        change to first order.
+        and the partner's choice (nearest centre, nearest link and where along it, nearest learned
+        link surface) does not change to first order.
         """
         key, dkey = self.arm.key_points(angles, jacobian=True)
         graph = self._graph_weights @ key
@@ -161,6 +198,17 @@ class GraphFitter:
         to_cloud = dist - self._radius
         unit = rel / np.maximum(dist, 1e-12)[:, None]
         j_cloud = np.einsum("gj,gjp->gp", unit, dgraph)
+        if self.shape is not None:
+            # with the surface learned, the graph only guards against a link laid where the
+            # cloud has nothing: a graph point counts once it is farther from every centre than
+            # it ever was at the true pose in training (any pull short of that would bias it)
+            far = to_cloud > 0
+            to_cloud, j_cloud = np.where(far, to_cloud, 0.0), np.where(far[:, None], j_cloud, 0.0)
+            to_graph, j_graph, to_seen, j_seen = self._surface_terms(angles)
+            return self._with_limit(
+                angles, np.concatenate([to_cloud, self._seen_weight * to_seen]),
+                np.concatenate([j_cloud, self._seen_weight * j_seen]),
+                self._fit_weight * to_graph, self._fit_weight * j_graph)
 
         seg = key[SEGMENT_ENDS]  # (5, 2, 3)
         dseg = dkey[SEGMENT_ENDS]  # (5, 2, 3, 3)
@@ -171,7 +219,31 @@ class GraphFitter:
         unit = (centres - closest) / np.maximum(dist, 1e-12)[:, None]
         dclosest = (1 - t)[:, None, None] * dseg[which, 0] + t[:, None, None] * dseg[which, 1]
         j_graph = -np.einsum("cj,cjp->cp", unit, dclosest)
+        return self._with_limit(angles, to_cloud, j_cloud, to_graph, j_graph)
 
+    def _surface_terms(self, angles):
+        """Both sides of the closeness to the learned surface, with their Jacobians (n, 3):
+
+        - each fit point's signed distance to its link's surface (the link it was nearest at
+          the solve's start; the choice does not change to first order);
+        - from each surface sample facing the camera, the distance to the nearest point of the
+          frame, so that a link cannot slide along its own points, which the first side allows.
+        """
+        frames, omega, offset = self.arm.link_motion(angles)
+        points, link = self._fit_cloud, self._fit_link
+        d, grad = self.shape.link_distance(points, link, frames)
+        # moving the link by an angle moves the surface under a fixed point the other way
+        j_points = -np.einsum("ni,nji->nj", grad, _cross(omega[link], points[:, None]) + offset[link])
+        q, normals, which = self._samples
+        R = frames[which, :3, :3]
+        s = np.einsum("nij,nj->ni", R, q) + frames[which, :3, 3]
+        seen = np.einsum("nij,nj,ni->n", R, normals, self.viewpoint - s) > 0
+        dist, nearest = self._tree.query(s)
+        unit = (s - self._tree_points[nearest]) / np.maximum(dist, 1e-12)[:, None]
+        j_seen = np.einsum("ni,nji->nj", unit, _cross(omega[which], s[:, None]) + offset[which])
+        return d, j_points, np.where(seen, dist, 0.0), np.where(seen[:, None], j_seen, 0.0)
+
+    def _with_limit(self, angles, to_cloud, j_cloud, to_graph, j_graph):
         elbow = np.pi - angles[1] - angles[2]
         low, high = self.arm.elbow_limits
         limit = 10.0 * (max(low - elbow, 0.0) + max(elbow - high, 0.0))
@@ -209,6 +281,14 @@ class GraphFitter:
         points = self.link_points(points)
         return self.reduce(points) if len(points) >= 2 * self.n_kmeans else None
 
+    def fit_cloud(self, points):
+        """Fit one frame's whole arm cloud (robot frame): :meth:`link_points`, k-means, fit;
+        None when too few points are left."""
+        points = self.link_points(points)
+        if len(points) < 2 * self.n_kmeans:
+            return None
+        return self.fit_centres(self.reduce(points), points)
+
     def reduce(self, points):
         """k-means centres of the cloud, warm-started from the previous frame's."""
         if len(points) < self.n_kmeans:
@@ -225,6 +305,8 @@ class GraphFitter:
     def _solve(self, start, centres, nfev):
         start = np.clip(start, self._bounds[0] + 1e-9, self._bounds[1] - 1e-9)
         self._last = None
+        if self.shape is not None:
+            self._fit_link = self.shape.nearest_link(self._fit_cloud, self.arm.link_frames(start))
         return least_squares(self._residuals, start, jac=self._jacobian, args=(centres,),
                              bounds=self._bounds,
                              loss="soft_l1", f_scale=self.f_scale, x_scale=0.05, max_nfev=nfev,
@@ -242,21 +324,62 @@ class GraphFitter:
         -------
         GraphFit
         """
-        return self.fit_centres(self.reduce(points))
+        return self.fit_centres(self.reduce(points), points)
 
-    def fit_centres(self, centres):
-        """Fit the graph to a frame's k-means centres (from :meth:`reduce`)."""
+    def set_points(self, points):
+        """With a learned shape: the frame's points (:meth:`link_points`) the next fits score."""
+        from scipy.spatial import cKDTree
+
+        points = np.asarray(points, float)
+        pick = np.linspace(0, len(points) - 1, min(self.fit_points, len(points))).astype(int)
+        self._fit_cloud = points[pick]
+        spread = np.linspace(0, len(points) - 1, min(self.max_points, len(points))).astype(int)
+        self._tree_points = points[spread]
+        self._tree = cKDTree(self._tree_points)
+        # each side weighs as much as the centres' term of the plain fit
+        self._fit_weight = np.sqrt(self.n_kmeans / len(pick))
+
+    def surface_gap(self, angles):
+        """With a learned shape: the median distance from the surface samples facing the camera
+        to the frame's points (:meth:`set_points`), metres; a fit's measure of whether the arm
+        is where the cloud is (the points-to-surface side can be small with the arm slid off)."""
+        frames = self.arm.link_frames(np.asarray(angles, float))
+        q, normals, which = self._samples
+        R = frames[which, :3, :3]
+        s = np.einsum("nij,nj->ni", R, q) + frames[which, :3, 3]
+        seen = np.einsum("nij,nj,ni->n", R, normals, self.viewpoint - s) > 0
+        if not seen.any():
+            return np.inf
+        return float(np.median(self._tree.query(s[seen])[0]))
+
+    def fit_centres(self, centres, points=None):
+        """Fit the graph to a frame's k-means centres (from :meth:`reduce`); with a learned
+        shape, also to an even spread of the frame's points (:meth:`link_points`)."""
+        if self.shape is not None:
+            if points is None:
+                raise ValueError("a fitter with a learned shape needs the frame's points")
+            self.set_points(points)
+            score = self.surface_gap
+        else:
+            score = lambda x: _rms(best.fun)  # noqa: E731
         best, restarted = None, False
         if self._previous is not None:
             best = self._solve(self._previous, centres, 30)
-        if best is None or _rms(best.fun) > self.restart_residual:
+        if best is None or score(best.x) > self.restart_residual:
             restarted = True
+            # with a learned shape the candidates are judged by the surface's gap to the cloud,
+            # which tells a link slid along its points (the cost barely does)
+            judge = (lambda sol: self.surface_gap(sol.x)) if self.shape is not None \
+                else (lambda sol: sol.cost)
+            best_score = None if best is None else judge(best)
             for start in self._coarse_start(centres):
                 sol = self._solve(start, centres, 60)
-                if best is None or sol.cost < best.cost:
-                    best = sol
+                sol_score = judge(sol)
+                if best is None or sol_score < best_score:
+                    best, best_score = sol, sol_score
         self._previous, self._centres = best.x, centres
-        return GraphFit(best.x.copy(), _rms(best.fun), centres, restarted)
+        residual = self.surface_gap(best.x) if self.shape is not None else _rms(best.fun)
+        return GraphFit(best.x.copy(), residual, centres, restarted)
 
 
 def fit_run(fitter, clouds, *, progress=None):
@@ -273,15 +396,23 @@ def fit_run(fitter, clouds, *, progress=None):
     fitter.reset()
     for i, points in enumerate(clouds):
         start = time.perf_counter()
-        centres = fitter.centres(points)
-        if centres is not None:
-            angles[i] = fitter.fit_centres(centres).angles
+        fit = fitter.fit_cloud(points)
+        if fit is not None:
+            angles[i] = fit.angles
             seconds[i] = time.perf_counter() - start
         else:
             fitter.reset()
         if progress is not None:
             progress(i + 1)
     return angles, seconds
+
+
+def _cross(a, b):
+    """Cross product over the last axis (numpy's ``cross`` costs more than this in a fit's loop)."""
+    a, b = np.broadcast_arrays(a, b)
+    return np.stack([a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1],
+                     a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
+                     a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]], axis=-1)
 
 
 def _rms(residuals):

@@ -26,6 +26,7 @@ from o3dtrack.graphfit import GraphFitter, fit_run
 MANIFEST = "manifest.json"
 SMOOTHER = "kalman.json"
 CORRECTION = "correction.npz"
+SHAPE = "shape.npz"
 WEIGHTS = "weights.safetensors"
 KINDS = ("graph", "cnn")
 #: Consecutive training frames the smoother's EM sees: enough for the three angles' noise and
@@ -106,9 +107,17 @@ class GraphModel:
         Centres the cloud is reduced to, and points along each edge (``GraphFitter``).
     correction : str
         A key of ``o3dtrack.correction.CORRECTIONS``.
+    shape : {'learn', 'tubes'}
+        Learn the arm's surface from the training run (``o3dtrack.shape``) and fit against it,
+        or fit the arm description's link tubes.
 
     Attributes
     ----------
+    shape_ : o3dtrack.shape.ArmShape or None
+        The learned surface (with shape 'learn').
+    graph_radii_ : ndarray or None
+        Each graph point's distance to its nearest centre at the true pose, 95th percentile
+        over the training run.
     correction_ : fitted correction regressor
     smoother_ : KalmanSmoother or None
         Fitted on the corrected training fits, when ``fit`` had the frame times.
@@ -118,22 +127,62 @@ class GraphModel:
 
     kind = "graph"
 
-    def __init__(self, arm, *, n_kmeans=40, n_graph=4, correction="huber"):
+    def __init__(self, arm, *, n_kmeans=40, n_graph=4, correction="huber", shape="learn"):
         if correction not in CORRECTIONS:
             raise ModelError(f"unknown correction {correction!r} (expected "
                              f"{', '.join(sorted(CORRECTIONS))})")
+        if shape not in ("learn", "tubes"):
+            raise ModelError(f"unknown shape {shape!r} (expected 'learn' or 'tubes')")
         self.arm, self.n_kmeans, self.n_graph, self.correction = arm, n_kmeans, n_graph, correction
+        self.shape = shape
+        self.shape_, self.graph_radii_, self.viewpoint_ = None, None, None
 
     @property
     def config(self):
         return {"n_kmeans": self.n_kmeans, "n_graph": self.n_graph}
 
-    def fitter(self):
+    def fitter(self, viewpoint=None):
         """A new GraphFitter with this model's parameters (each tracker keeps its own, since
-        it warm-starts from the previous frame)."""
-        return GraphFitter(self.arm, **self.config)
+        it warm-starts from the previous frame); ``viewpoint`` is the camera's position (robot
+        frame; default: the training camera's)."""
+        viewpoint = self.viewpoint_ if viewpoint is None else viewpoint
+        extra = {} if self.shape_ is None else {"restart_residual": self.restart_residual_}
+        return GraphFitter(self.arm, **self.config, shape=self.shape_, graph_radii=self.graph_radii_,
+                           viewpoint=viewpoint, **extra)
 
-    def fit(self, clouds, angles, *, timestamps=None, progress=None):
+    def learn_shape(self, clouds, angles, viewpoint):
+        """Learn the arm's surface and the graph points' radii from a training run (part of
+        :meth:`fit`): sets ``shape_`` and ``graph_radii_``."""
+        from o3dtrack.shape import ArmShape
+
+        plain = GraphFitter(self.arm, **self.config)
+        kept = [plain.link_points(np.asarray(c, float)) for c in clouds]
+        self.viewpoint_ = np.asarray(viewpoint, float)
+        self.shape_ = ArmShape.learn(self.arm, kept, angles, viewpoint)
+        # the centres' distances from the graph at the true pose, with k-means warm-started
+        # frame to frame as the tracker runs it, and how far the surface facing the camera is
+        # from the points at the true pose
+        distances, gaps = [], []
+        scorer = GraphFitter(self.arm, **self.config, shape=self.shape_, viewpoint=viewpoint)
+        for k, (points, truth) in enumerate(zip(kept, angles)):
+            if len(points) < 2 * self.n_kmeans or not np.isfinite(truth).all():
+                plain.reset()
+                continue
+            centres = plain.reduce(points)
+            plain._centres = centres
+            distances.append(plain.graph_centre_distances(truth, centres))
+            if k % 5 == 0:
+                scorer.set_points(points)
+                gaps.append(scorer.surface_gap(truth))
+        if len(distances) < MIN_TRAINING_FRAMES:
+            raise ModelError(f"only {len(distances)} training frames with an arm and a robot "
+                             f"state; need at least {MIN_TRAINING_FRAMES} to train")
+        self.graph_radii_ = np.percentile(distances, 95, axis=0)
+        # a fit farther from the cloud than the true pose nearly ever was may be lost: search
+        self.restart_residual_ = float(np.percentile(gaps, 99))
+        return self
+
+    def fit(self, clouds, angles, *, timestamps=None, viewpoint=None, progress=None, log=None):
         """Fit the graph over a training run's clouds and learn the correction against its log.
 
         Parameters
@@ -142,12 +191,25 @@ class GraphModel:
         angles : ndarray, shape (n, 3), radians, NaN where the robot log has no state
         timestamps : ndarray, shape (n,), seconds, optional
             Frame times: with them, a Kalman smoother is fitted on the corrected fits.
+        viewpoint : ndarray, shape (3,), robot frame
+            The camera's position (needed to learn the shape: its outside is the seen side).
         progress : callable(done) or None
+            Called as the graph is fitted frame after frame.
+        log : callable(str) or None
+            Told each step as it starts.
 
         Returns
         -------
         self
         """
+        log = log or (lambda line: None)
+        if self.shape == "learn":
+            if viewpoint is None:
+                raise ModelError("learning the arm's shape needs the camera's position "
+                                 "(viewpoint); or fit the tubes (shape='tubes')")
+            log("learning the arm's shape")
+            self.learn_shape(clouds, angles, viewpoint)
+        log("fit")
         raw, _ = fit_run(self.fitter(), clouds, progress=progress)
         use = np.isfinite(raw).all(axis=1) & np.isfinite(angles).all(axis=1)
         if use.sum() < MIN_TRAINING_FRAMES:
@@ -179,7 +241,16 @@ class GraphModel:
         self.correction_.save(path / CORRECTION)
         if self.smoother_ is not None:
             self.smoother_.save(path / SMOOTHER)
-        _write_manifest(path, self.kind, config=self.config,
+        config = dict(self.config)
+        if self.shape_ is not None:
+            self.shape_.save(path / SHAPE)
+            config.update(shape=SHAPE, graph_radii_mm=(self.graph_radii_ * 1000).round(3).tolist(),
+                          viewpoint_mm=(self.viewpoint_ * 1000).round(3).tolist(),
+                          restart_gap_mm=round(self.restart_residual_ * 1000, 3),
+                          shape_noise_mm=round(self.shape_.noise * 1000, 3))
+        elif (path / SHAPE).exists():
+            (path / SHAPE).unlink()
+        _write_manifest(path, self.kind, config=config,
                         training={**(training or {}), **self.metrics_})
         return path
 
@@ -189,7 +260,15 @@ class GraphModel:
         try:
             config = manifest["config"]
             model = cls(arm, n_kmeans=int(config["n_kmeans"]), n_graph=int(config["n_graph"]),
-                        correction=manifest.get("training", {}).get("correction", "huber"))
+                        correction=manifest.get("training", {}).get("correction", "huber"),
+                        shape="learn" if "shape" in config else "tubes")
+            if "shape" in config:
+                from o3dtrack.shape import ArmShape
+
+                model.shape_ = ArmShape.load(path / config["shape"], arm)
+                model.graph_radii_ = np.asarray(config["graph_radii_mm"], float) / 1000
+                model.viewpoint_ = np.asarray(config["viewpoint_mm"], float) / 1000
+                model.restart_residual_ = float(config["restart_gap_mm"]) / 1000
         except (KeyError, TypeError, ValueError) as exc:
             raise ModelError(f"{path}/{MANIFEST}: malformed graph configuration ({exc})") from None
         model.correction_ = load_correction(path / CORRECTION)

@@ -99,18 +99,17 @@ class GraphTracker(_Tracker):
 
     def __init__(self, model, camera):
         super().__init__(model, camera)
-        self.fitter = model.fitter()
+        self.fitter = model.fitter(viewpoint=camera.cam2robot[:3, 3])
 
     def reset(self):
         self.fitter.reset()
 
     def raw(self, points):
         """The uncorrected fit of a cloud (robot frame), or None when too few points."""
-        centres = self.fitter.centres(points) if len(points) >= MIN_ARM_POINTS else None
-        if centres is None:
+        fit = self.fitter.fit_cloud(points) if len(points) >= MIN_ARM_POINTS else None
+        if fit is None:
             self.fitter.reset()
-            return None
-        return self.fitter.fit_centres(centres)
+        return fit
 
     def correct(self, fit):
         """A TrackResult from a GraphFit: corrected, clipped to the limits, with the tool point."""
@@ -188,7 +187,7 @@ def training_frames(clouds, angles, *, every=1):
 
 
 def calibrate_camera(recordings, arm, output, *, background=None, poses_deg=None, frames=30,
-                     max_residual=0.008, log=None):
+                     max_residual=None, log=None):
     """Calibrate one camera and write its calibration file, with its background subtractor
     beside it (the paper's order: record, fit the background, calibrate).
 
@@ -206,7 +205,8 @@ def calibrate_camera(recordings, arm, output, *, background=None, poses_deg=None
         The pose held in each recording (default: the still stretches of its robot log).
     frames : int
         Frames averaged per pose.
-    max_residual : float, metres
+    max_residual : float, metres, optional
+        Largest acceptable fit residual (default: the links' fitted thickness).
     log : callable(str) or None
 
     Returns
@@ -231,3 +231,82 @@ def calibrate_camera(recordings, arm, output, *, background=None, poses_deg=None
                                  frames=frames, max_residual=max_residual)
     calib.save(output, background=model)
     return calib
+
+
+#: Training frames the refinement reads (spread over the run) and points per frame it fits.
+REFINE_FRAMES, REFINE_POINTS = 300, 300
+
+
+def refine_calibration(calib_path, recording, arm, *, output=None, frames=REFINE_FRAMES,
+                       progress=None, log=None):
+    """Refine a calibration over a training run (``o3dtrack.refine``) and write it.
+
+    Parameters
+    ----------
+    calib_path : str or Path
+        A calibration with its background subtractor beside it.
+    recording : o3dtrack.io.Recording
+        The training run of the same camera, with its robot log.
+    output : str or Path, optional
+        Where to write the refined calibration (default: over ``calib_path``).
+    frames : int
+        Training frames used, spread over the run.
+    progress : callable(done, total) or None
+        Called as the frames are read.
+
+    Returns
+    -------
+    (Calibration, o3dtrack.refine.Refinement)
+
+    Raises
+    ------
+    o3dtrack.refine.RefineError
+        When the run has too few frames with the arm and a robot state.
+    """
+    import shutil
+    from pathlib import Path
+
+    from o3dtrack.calibrate import Calibration, depth_noise
+    from o3dtrack.cloud import arm_cloud, check_transform
+    from o3dtrack.graphfit import GraphFitter
+    from o3dtrack.refine import RefineError, refine_pose, table_points
+
+    calib = Calibration.load(calib_path)
+    camera = Camera.load(calib_path, arm)
+    truth, _ = recording.state_at()
+    known = np.flatnonzero(np.isfinite(truth).all(axis=1))
+    if len(known) < 10:
+        raise RefineError(f"{recording.path}: only {len(known)} frames within the robot log; "
+                          "refining needs the training run with its robot_state.csv")
+    index = known[np.linspace(0, len(known) - 1, min(frames, len(known))).astype(int)]
+    plain = GraphFitter(arm)
+    clouds = []
+    for k, i in enumerate(index):
+        clouds.append(plain.link_points(camera.cloud(recording.frame(i, mask=False))))
+        if progress is not None:
+            progress(k + 1, len(index))
+    first = recording.frame(int(index[0]), mask=False)
+    table = table_points(arm_cloud(first, first.depth > 0, camera.cam2robot, flying=False), arm)
+    if log is not None:
+        log(f"refining over {len(index)} frames of {recording.path} ...")
+    result = refine_pose(arm, clouds, np.radians(truth[index]), camera.cam2robot[:3, 3],
+                         table=table, frames=len(index), max_points=REFINE_POINTS)
+    refined = result.correction @ camera.cam2robot
+    U, _, Vt = np.linalg.svd(refined[:3, :3])  # orthonormal to 1e-9, as the SPEC asks
+    refined[:3, :3] = U @ Vt
+    check_transform(refined)
+    depth = np.median(np.concatenate([(c - refined[:3, 3]) @ refined[:3, :3] for c in clouds
+                                      if len(c)])[:, 2])
+    noise = depth_noise(depth, float(recording.K[0, 0]))
+    calib.cam2robot = refined
+    calib.details["refined"] = {
+        "recording": str(recording.path), "frames": result.frames, "points": result.points,
+        "round_kept": result.rounds, "spread_mm": round(result.residual * 1000, 3),
+        "depth_noise_mm": round(noise * 1000, 3), "shape_noise_mm": round(result.shape.noise * 1000, 3),
+        "rounds": result.history}
+    output = Path(calib_path) if output is None else Path(output)
+    if calib.background is not None and output.parent.resolve() != Path(calib_path).parent.resolve():
+        output.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy(calib.background_path(), output.parent / calib.background)
+    calib.save(output)
+    return calib, result

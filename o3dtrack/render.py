@@ -12,6 +12,7 @@ import numpy as np
 DEFAULT_VIEW = {"lookat": [0.12, 0.0, 0.12], "front": [0.75, -0.45, 0.48], "up": [0.0, 0.0, 1.0],
                 "zoom": 0.4}
 SKELETON_RGB = (0.86, 0.08, 0.08)
+SURFACE_RGB = (1.0, 0.6, 0.1)
 
 
 class SnapshotRenderer:
@@ -87,7 +88,7 @@ class SnapshotRenderer:
         vis.update_renderer()
         return (np.asarray(vis.capture_screen_float_buffer(do_render=True)) * 255).astype(np.uint8)
 
-    def render(self, points, skeleton=None, path=None, *, radius=0.004):
+    def render(self, points, skeleton=None, path=None, *, radius=0.004, surface=None):
         """Render one frame: the cloud, then the skeleton drawn over it (never hidden by points).
 
         Parameters
@@ -95,6 +96,9 @@ class SnapshotRenderer:
         points : ndarray, shape (n, 3), metres, robot frame
         skeleton : ndarray, shape (k, 3), optional
             Joint positions drawn as a chain of red tubes (``ArmModel.key_points``).
+        surface : ndarray, shape (m, 3), optional
+            A learned arm surface posed at the estimate (``ArmShape.posed_surface``), drawn in
+            orange among the cloud's points.
         path : str or Path, optional
             PNG to write.
 
@@ -109,7 +113,12 @@ class SnapshotRenderer:
             z = points[:, 2]
             shade = np.clip((z - z.min()) / max(np.ptp(z), 1e-6), 0, 1)[:, None]
             cloud.colors = o3d.utility.Vector3dVector(0.15 + 0.45 * shade * np.array([[0.3, 0.6, 1.0]]))
-        image = self._draw([cloud])
+        geometries = [cloud]
+        if surface is not None and len(surface):
+            learned = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(surface, float)))
+            learned.paint_uniform_color(SURFACE_RGB)
+            geometries.append(learned)
+        image = self._draw(geometries)
         if skeleton is not None and len(skeleton) > 1:
             drawn = self._draw([self._meshes(np.asarray(skeleton, float), radius)])
             over = drawn.min(axis=2) < 250

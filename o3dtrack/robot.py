@@ -28,6 +28,9 @@ KEY_POINTS = ("base", "shoulder", "elbow", "wrist", "corner", "tool")
 #: Where the skeleton's nodes P0..P4 stand among the key points.
 NODES = np.array([0, 1, 2, 3, 5])
 ANGLE_NAMES = ("alpha0", "alpha1", "alpha2")
+#: The rigid moving parts, in the order :meth:`ArmModel.link_frames` gives their frames: the block
+#: turning with B on the base, the lower arm, the forearm and the end effector.
+LINKS = ("turret", "lower", "fore", "effector")
 
 _DIMENSIONS = (
     "lower_arm", "forearm", "shoulder_height", "shoulder_offset", "effector_forward", "effector_down",
@@ -165,6 +168,69 @@ class ArmModel:
         jac[..., 2:, :, 1] = (self.lower_arm * (-sin_l * u + cos_l * z))[..., None, :]
         jac[..., 3:, :, 2] = (self.forearm * (-sin_r * u - cos_r * z))[..., None, :]
         return points, jac
+
+    def link_frames(self, angles):
+        """Each moving part's frame (link -> robot), shape (..., 4, 4, 4), in :data:`LINKS` order.
+
+        Every frame's y axis is the joint axis v (u turned a right angle about z), so a part's
+        shape is the same at every pose. The turret and the end effector (which the parallelograms
+        keep level) have x along u and z up, at the base axis and at the wrist; the lower arm and
+        the forearm have x along the link from its first joint (the shoulder, the elbow).
+        """
+        angles = _check_angles_shape(angles)
+        return self._link_frames(angles, self.key_points(angles))
+
+    def _link_frames(self, angles, key):
+        u = self.heading(angles)
+        v = np.stack([-u[..., 1], u[..., 0], u[..., 2]], axis=-1)
+        z = np.zeros_like(u)
+        z[..., 2] = 1.0
+        cos_l, sin_l = np.cos(angles[..., 1])[..., None], np.sin(angles[..., 1])[..., None]
+        cos_r, sin_r = np.cos(angles[..., 2])[..., None], np.sin(angles[..., 2])[..., None]
+        frames = np.zeros(angles.shape[:-1] + (len(LINKS), 4, 4))
+        # x along each part, y the joint axis v, z = x cross v (for the level parts: z up)
+        axes = ((u, z), (cos_l * u + sin_l * z, cos_l * z - sin_l * u),
+                (cos_r * u - sin_r * z, cos_r * z + sin_r * u), (u, z))
+        for k, ((x, up), origin) in enumerate(zip(axes, (key[..., 0, :], key[..., 1, :],
+                                                         key[..., 2, :], key[..., 3, :]))):
+            frames[..., k, :3, 0], frames[..., k, :3, 1], frames[..., k, :3, 2] = x, v, up
+            frames[..., k, :3, 3] = origin
+            frames[..., k, 3, 3] = 1.0
+        return frames
+
+    def link_motion(self, angles):
+        """Each link's frame and how its points move with each angle, for one state.
+
+        Parameters
+        ----------
+        angles : array_like, shape (3,), radians
+
+        Returns
+        -------
+        frames : ndarray, shape (4, 4, 4)
+            :meth:`link_frames`.
+        omega, offset : ndarray, shape (4, 3, 3), [link, angle, xyz]
+            A point p fixed to link k moves with angle j at ``cross(omega[k, j], p) +
+            offset[k, j]`` (metres per radian): B turns every link about the base axis, L turns
+            the lower arm about the shoulder and carries the forearm and effector along, R turns
+            the forearm about the elbow and carries the effector (which stays level).
+        """
+        angles = _check_angles_shape(angles)
+        key = self.key_points(angles)
+        frames = self._link_frames(angles, key)
+        shoulder, elbow, wrist = key[1], key[2], key[3]
+        v = frames[0, :3, 1]
+
+        def v_cross(p):  # v is horizontal
+            return np.array([v[1] * p[2], -v[0] * p[2], v[0] * p[1] - v[1] * p[0]])
+
+        omega, offset = np.zeros((len(LINKS), 3, 3)), np.zeros((len(LINKS), 3, 3))
+        omega[:, 0] = [0.0, 0.0, 1.0]
+        omega[1, 1], offset[1, 1] = -v, v_cross(shoulder)
+        offset[2:, 1] = -v_cross(elbow - shoulder)
+        omega[2, 2], offset[2, 2] = v, -v_cross(elbow)
+        offset[3, 2] = v_cross(wrist - elbow)
+        return frames, omega, offset
 
     def nodes_from_angles(self, angles):
         """Skeleton nodes P0..P4 in the robot frame.

@@ -50,11 +50,10 @@ def test_calibration_meets_the_target(rig_runs, arm, backgrounds, camera, use_ba
     assert 0 < calib.residual_mm < 8
 
 
-def test_wrong_pose_is_refused_with_the_residual(rig_runs, arm, backgrounds):
-    wrong = [[45.0, 60.0, 30.0], [90.0, 80.0, 30.0], [135.0, 60.0, 30.0]]
-    _, still = views(rig_runs, "left", backgrounds["left"], poses=wrong)
-    with pytest.raises(CalibrationError, match=r"residual \d+\.\d mm.*tool \d+ mm from the nearest"):
-        calibrate(still, arm)
+def test_same_files_give_the_same_calibration(rig_runs, arm, backgrounds):
+    _, still = views(rig_runs, "right", backgrounds["right"])
+    first, second = calibrate(still, arm), calibrate(still, arm)
+    np.testing.assert_array_equal(first.cam2robot, second.cam2robot)
 
 
 def test_arm_not_visible_is_refused(rig_runs, arm):

@@ -132,3 +132,71 @@ def cnn(test_path, calib, model, frames, arm):
     rec = Recording(test_path)
     clouds = [camera.cloud(rec.frame(i)) for i in range(min(frames, len(rec)))]
     click.echo(cnn_table(fitted.net_, fitted.coder_, [c for c in clouds if len(c) >= MIN_ARM_POINTS]))
+
+
+@command.command("generalise")
+@click.argument("out", type=click.Path(file_okay=False, path_type=Path))
+@click.option("--pairs", type=click.IntRange(min=1, max=5), default=5, show_default=True,
+              help="How many of the (arm variant, rig) pairs to run (5 held out, 3 for tuning).")
+@click.option("--grid-frames", type=click.IntRange(min=100), default=1500, show_default=True,
+              help="Frames of each training run (the whole grid, played faster).")
+@click.option("--test-frames", type=click.IntRange(min=50), default=400, show_default=True,
+              help="Frames of each squares test run (its start).")
+@click.option("--cnn-pairs", type=click.IntRange(min=0), default=2, show_default=True,
+              help="Train and score the CNN on the first N pairs.")
+@click.option("--cnn-minutes", type=click.FloatRange(min=0, min_open=True), default=4.0,
+              show_default=True, help="CNN training time per pair.")
+@click.option("--skip", type=click.IntRange(min=0), default=0, show_default=True,
+              help="Leave out the first N pairs (to finish a run that stopped).")
+@click.option("--tuning", "which", flag_value="tuning",
+              help="Run the pairs the methods were tuned on instead of the held-out ones.")
+@click.option("--reference", "which", flag_value="reference",
+              help="Run our own default arm and rig instead, on the same shortened runs.")
+@arm_option
+def generalise(out, pairs, grid_frames, test_frames, cnn_pairs, cnn_minutes, skip, which, arm):
+    """The README chain on arms and rigs the trackers were not built on.
+
+    For each pair (a detailed or random arm variant, a random or the default rig; seeds kept
+    out of all tuning): simulate the hold, grid and squares runs into OUT/<pair>, calibrate both
+    cameras with --background and --refine, train a graph model per camera (and the CNN on the
+    first --cnn-pairs pairs), track the test run and score it. Prints one row per pair and the
+    means. With the defaults it takes about an hour on two cores.
+    """
+    from o3dtrack.bench import _table
+    from o3dtrack.errors import O3dTrackError
+    from o3dtrack.generalise import (
+        HEADER,
+        HELD_OUT,
+        REFERENCE,
+        TUNING,
+        PairResult,
+        Plan,
+        pair_name,
+        run_pair,
+        summary_rows,
+    )
+
+    plan = Plan(grid_frames=grid_frames, test_frames=test_frames, cnn_pairs=cnn_pairs,
+                cnn_minutes=cnn_minutes)
+    which = which or "held-out"
+    chosen = {"tuning": TUNING, "reference": REFERENCE, "held-out": HELD_OUT}[which][:pairs]
+    results = []
+    for k, pair in enumerate(chosen):
+        if k < skip:
+            continue
+        click.echo(f"pair {k + 1}/{len(chosen)}: {pair_name(pair)}", err=True)
+        folder = out / "-".join(str(p) for p in pair)
+        try:
+            results.append(run_pair(folder, pair, arm, plan, cnn=k < cnn_pairs,
+                                    log=lambda line: click.echo(line, err=True)))
+        except O3dTrackError as exc:  # one pair's failure is its row, not the end of the run
+            click.echo(f"   failed: {exc}", err=True)
+            results.append(PairResult(pair, failed=str(exc)))
+            continue
+        click.echo(f"   {results[-1].seconds / 60:.1f} min", err=True)
+    pairs = len(results)
+    click.echo(f"\nGeneralisation: {pairs} {which} pairs, grid {grid_frames} frames, test "
+               f"{test_frames} frames, CNN on {max(min(cnn_pairs, len(chosen)) - skip, 0)} pairs "
+               f"({cnn_minutes:g} min each); calibration against the true camera pose, tracking "
+               "Kalman-smoothed (offline), both cameras averaged\n")
+    click.echo(_table(HEADER, summary_rows(results)))

@@ -4,7 +4,7 @@ from pathlib import Path
 
 import click
 
-from o3dtrack.cli.options import arm_option, output_option, pose_option
+from o3dtrack.cli.options import arm_option, bar, output_option, pose_option, updater
 
 
 @click.command("calibrate")
@@ -19,10 +19,14 @@ from o3dtrack.cli.options import arm_option, output_option, pose_option
                     "name].")
 @click.option("--frames", type=click.IntRange(min=1), default=30, show_default=True,
               help="Frames averaged per pose.")
-@click.option("--max-residual", type=click.FloatRange(min=0, min_open=True), default=8.0,
-              show_default=True, help="Largest acceptable fit residual, mm.")
+@click.option("--max-residual", type=click.FloatRange(min=0, min_open=True),
+              help="Largest acceptable fit residual, mm [default: the links' fitted thickness].")
+@click.option("--refine", "refine_path", type=click.Path(path_type=Path),
+              help="A training recording of this camera (with robot_state.csv): refine the pose "
+                   "over its frames, learning the arm's shape as the camera sees it. Needs "
+                   "--background (or a calibration made with it).")
 @arm_option
-def command(recordings, poses, background, output, frames, max_residual, arm):
+def command(recordings, poses, background, output, frames, max_residual, refine_path, arm):
     """Solve a camera's cam2robot from recordings of the arm held still in known poses.
 
     Hold the arm still in several poses (the arm file's reference poses, 45,60,30 90,60,30
@@ -33,7 +37,6 @@ def command(recordings, poses, background, output, frames, max_residual, arm):
     Writes the SPEC calibration JSON; with --background, also the fitted background subtractor
     beside it (<camera>.background.npz), where `track` and `cloud` find it.
     """
-    from o3dtrack.calibrate import pose_error
     from o3dtrack.io.recording import Recording
     from o3dtrack.pipeline import calibrate_camera
 
@@ -42,15 +45,42 @@ def command(recordings, poses, background, output, frames, max_residual, arm):
                                  param_hint="--pose")
     recs = [Recording(r) for r in recordings]
     output = output or Path("calib") / f"{recs[0].path.resolve().name}.json"
+    if refine_path is not None and background is None:
+        raise click.BadParameter("refining needs the arm's mask: give --background too",
+                                 param_hint="--refine")
     calib = calibrate_camera(recs, arm, output, background=background,
                              poses_deg=list(poses) or None, frames=frames,
-                             max_residual=max_residual / 1000,
+                             max_residual=None if max_residual is None else max_residual / 1000,
                              log=lambda line: click.echo(line, err=True))
     d = calib.details
     click.echo(f"{output}: residual {calib.residual_mm:.2f} mm, links {d['coverage_mm']:.2f} mm from "
                f"the points, {d['arm_points']} arm points ({d['method']}), poses "
                f"{calib.reference_pose_deg}")
-    if recs[0].cam2robot is not None:
-        rot, origin, workspace = pose_error(calib.cam2robot, recs[0].cam2robot)
-        click.echo(f"  against camera_pose.json: rotation {rot:.2f} deg, robot origin "
-                   f"{origin * 1000:.1f} mm, working space up to {workspace * 1000:.1f} mm")
+    _report(calib, recs[0], arm, "held poses")
+    if refine_path is not None:
+        from o3dtrack.pipeline import refine_calibration
+
+        train = Recording(refine_path)
+        with bar("calibrate: read training frames") as b:
+            def progress(done, total):
+                b.total = total
+                updater(b)(done)
+            calib, result = refine_calibration(output, train, arm, progress=progress,
+                                               log=lambda line: click.echo(line, err=True))
+        r = calib.details["refined"]
+        click.echo(f"{output}: refined over {r['frames']} frames of {refine_path}: spread "
+                   f"{r['spread_mm']:.2f} mm about the learned shape (depth noise "
+                   f"{r['depth_noise_mm']:.1f} mm), round {r['round_kept']} of "
+                   f"{len(r['rounds'])} kept")
+        _report(calib, recs[0], arm, "refined")
+
+
+def _report(calib, recording, arm, label):
+    """The calibration's error against the simulator's camera_pose.json, where there is one."""
+    from o3dtrack.calibrate import pose_error, workspace_error
+
+    if recording.cam2robot is not None:
+        rot, origin, _ = pose_error(calib.cam2robot, recording.cam2robot)
+        mean = workspace_error(calib.cam2robot, recording.cam2robot, arm)
+        click.echo(f"  {label}, against camera_pose.json: rotation {rot:.2f} deg, robot origin "
+                   f"{origin * 1000:.1f} mm, working space {mean * 1000:.1f} mm mean")

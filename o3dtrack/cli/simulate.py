@@ -32,11 +32,25 @@ from o3dtrack.cli.options import arm_option, bar, pose_option, updater
               help="Seeds the noise and clock jitter: same seeds, same files.")
 @click.option("--scene-seed", type=int, default=0, show_default=True,
               help="Seeds the clutter layout; keep it the same for runs of one rig.")
+@click.option("--arm-variant", type=click.Choice(["default", "detailed", "random"]),
+              default="default", show_default=True,
+              help="The arm's shape: the arm file's boxes and tubes; a uArm as built (forearm bar "
+                   "above the pin line, parallelogram rods, motors, cup below a motor block); or "
+                   "a random one (offsets, widths, gripper, cable, motor blocks) from "
+                   "--variant-seed. The trackers never read it.")
+@click.option("--variant-seed", type=int, default=0, show_default=True,
+              help="Seeds --arm-variant random.")
+@click.option("--rig", type=click.Choice(["default", "random"]), default="default",
+              show_default=True,
+              help="The paper's two cameras 0.95 m away and 60 deg apart, or two at random "
+                   "(0.7-1.4 m, any azimuth, 0.2-0.8 m high, tilt and roll) from --rig-seed.")
+@click.option("--rig-seed", type=int, default=0, show_default=True,
+              help="Seeds --rig random; keep it the same for runs of one rig.")
 @arm_option
 @click.option("--overwrite", is_flag=True,
               help="Replace recordings already in OUT (folders with an intrinsic.json only).")
-def command(out, kind, poses, frames, speed, fps, noise, cameras, clutter, seed, scene_seed, arm,
-            overwrite):
+def command(out, kind, poses, frames, speed, fps, noise, cameras, clutter, seed, scene_seed,
+            arm_variant, variant_seed, rig, rig_seed, arm, overwrite):
     """Simulate the arm seen by two D435-like cameras; write OUT/left and OUT/right.
 
     Each is an Open3D frame folder (SPEC.md) with robot_state.csv logged at 5 Hz, the true
@@ -55,7 +69,9 @@ def command(out, kind, poses, frames, speed, fps, noise, cameras, clutter, seed,
     try:
         report = simulate_run(out, kind, arm, pose_deg=list(poses) or None, frames=frames,
                               speed=speed, fps=fps, noise=noise, cameras=names, clutter=clutter,
-                              seed=seed, scene_seed=scene_seed, overwrite=overwrite,
+                              seed=seed, scene_seed=scene_seed, arm_variant=arm_variant,
+                              variant_seed=variant_seed, rig=rig, rig_seed=rig_seed,
+                              overwrite=overwrite,
                               progress=progress)
     finally:
         for b in bars:

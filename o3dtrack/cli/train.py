@@ -45,15 +45,21 @@ def _runs(train_paths, calib_paths, arm, label):
 @click.option("--correction", type=click.Choice(["huber", "sgd", "mlp"]), default="huber",
               show_default=True,
               help="Regressor that corrects the fit (huber = Huber on Nyström features).")
+@click.option("--shape", type=click.Choice(["learn", "tubes"]), default="learn", show_default=True,
+              help="learn: the arm's surface as the camera saw it over the training run (saved "
+                   "in the model); tubes: the arm file's link tubes.")
 @arm_option
-def graph(train_path, calib, output, n_kmeans, n_graph, correction, arm):
-    """Fit the skeleton graph over the training run and learn its correction."""
+def graph(train_path, calib, output, n_kmeans, n_graph, correction, shape, arm):
+    """Learn the arm's shape, fit the graph over the training run and learn its correction."""
+    from o3dtrack.calibrate import Calibration
     from o3dtrack.models import GraphModel
 
     ((rec, clouds, truth),) = _runs([train_path], [calib], arm, "train graph")
+    viewpoint = Calibration.load(calib).cam2robot[:3, 3]
+    model = GraphModel(arm, n_kmeans=n_kmeans, n_graph=n_graph, correction=correction, shape=shape)
     with bar("train graph: fit", len(clouds)) as b:
-        model = GraphModel(arm, n_kmeans=n_kmeans, n_graph=n_graph, correction=correction).fit(
-            clouds, truth, timestamps=rec.timestamps, progress=updater(b))
+        model.fit(clouds, truth, timestamps=rec.timestamps, viewpoint=viewpoint,
+                  progress=updater(b), log=lambda line: b.set_description_str(f"train graph: {line}"))
     model.save(output, training={"recording": str(train_path), "calibration": str(calib)})
     m = model.metrics_
     click.echo(f"{output}: trained on {m['frames']} frames; training MAE per angle "

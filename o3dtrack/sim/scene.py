@@ -87,77 +87,82 @@ JOINT_ALBEDO = (0.55, 0.56, 0.58)
 
 
 class ArmSurface:
-    """The arm's outer surface in parts, each rigid in its own frame.
+    """The arm's outer surface in parts, each rigid in its link's frame
+    (``o3dtrack.robot.ArmModel.link_frames``), plus the static base.
 
     Parameters
     ----------
     arm : o3dtrack.robot.ArmModel
-        Its ``surface`` dictionary gives the link widths and radii, its base_radius and
-        base_height the static base (metres).
+        Its base_radius and base_height give the static base; its ``surface`` dictionary the
+        default parts' widths and radii (metres).
+    parts : dict of str to Mesh, optional
+        A mesh for each of ``o3dtrack.robot.LINKS`` in that link's frame (default: boxes and
+        cylinders sized by ``arm.surface``; ``o3dtrack.sim.variants`` makes others).
     """
 
-    def __init__(self, arm):
+    def __init__(self, arm, parts=None):
         from o3dtrack.errors import ConfigError
+        from o3dtrack.robot import LINKS
 
         self.arm = arm
         if arm.base_radius is None or arm.base_height is None:
             raise ConfigError("arm description has no base_mm: the simulator needs the base's size")
-        s = arm.surface
-        try:
-            self._build(s)
-        except KeyError as exc:
-            raise ConfigError(f"arm description has no surface_mm entry {exc}") from None
-
-    def _build(self, s):
-        arm = self.arm
-        base_top = arm.base_height
-        self.base = cylinder(arm.base_radius, base_top, center=(0, 0, base_top / 2),
+        self.base = cylinder(arm.base_radius, arm.base_height, center=(0, 0, arm.base_height / 2),
                              albedo=ARM_ALBEDO, resolution=32)
-        # turret: the shoulder block on top of the static base, carrying the lower arm
-        self.turret = Mesh.concatenate([
-            box((2 * s["turret_radius"], s["turret_width"], 2 * s["lower_arm_thickness"]),
-                center=(arm.shoulder_offset, 0, arm.shoulder_height), albedo=ARM_ALBEDO),
-            cylinder(s["lower_arm_thickness"] * 0.6, s["turret_width"] + 0.01,
-                     center=(arm.shoulder_offset, 0, arm.shoulder_height), axis=1,
-                     albedo=JOINT_ALBEDO),
-        ])
-        self.lower = Mesh.concatenate([
-            box((arm.lower_arm, s["lower_arm_width"], s["lower_arm_thickness"]),
-                center=(arm.lower_arm / 2, 0, 0), albedo=ARM_ALBEDO),
-            cylinder(s["lower_arm_thickness"] * 0.55, s["lower_arm_width"] + 0.008, axis=1,
-                     center=(arm.lower_arm, 0, 0), albedo=JOINT_ALBEDO),
-        ])
-        self.fore = Mesh.concatenate([
-            box((arm.forearm, s["forearm_width"], s["forearm_thickness"]),
-                center=(arm.forearm / 2, 0, 0), albedo=ARM_ALBEDO),
-        ])
-        fwd, down = arm.effector_forward, arm.effector_down
-        self.effector = Mesh.concatenate([
-            cylinder(s["wrist_radius"], s["forearm_width"] + 0.01, axis=1, albedo=JOINT_ALBEDO),
-            box((fwd + s["effector_radius"], 2 * s["effector_radius"], 2 * s["wrist_radius"]),
-                center=((fwd + s["effector_radius"]) / 2, 0, 0), albedo=ARM_ALBEDO),
-            cylinder(s["effector_radius"], down - 0.01, center=(fwd, 0, -(down - 0.01) / 2),
-                     albedo=ARM_ALBEDO),
-            cylinder(s["effector_radius"] * 0.7, 0.01, center=(fwd, 0, -down + 0.005),
-                     albedo=JOINT_ALBEDO),
-        ])
+        if parts is None:
+            try:
+                parts = default_parts(arm, arm.surface)
+            except KeyError as exc:
+                raise ConfigError(f"arm description has no surface_mm entry {exc}") from None
+        missing = [name for name in LINKS if name not in parts]
+        if missing:
+            raise ValueError(f"Expected a mesh for every link, missing {', '.join(missing)}")
+        self.parts = [parts[name] for name in LINKS]
 
     def moving(self, angles):
         """The moving parts (turret, links, end effector) posed at ``angles`` (3,) radians."""
-        key = self.arm.key_points(angles)
-        u = self.arm.heading(angles)
-        z = np.array([0.0, 0.0, 1.0])
-        shoulder, elbow, wrist = key[1], key[2], key[3]
-        turret = frame_transform(np.zeros(3), u, z)
-        lower = frame_transform(shoulder, elbow - shoulder, z)
-        fore = frame_transform(elbow, wrist - elbow, z)
-        effector = frame_transform(wrist, u, z)
-        return Mesh.concatenate([self.turret.transformed(turret), self.lower.transformed(lower),
-                                 self.fore.transformed(fore), self.effector.transformed(effector)])
+        frames = self.arm.link_frames(angles)
+        return Mesh.concatenate([part.transformed(T) for part, T in zip(self.parts, frames)])
 
 
-def static_scene(seed=0, clutter=6):
+def default_parts(arm, s, albedo=ARM_ALBEDO):
+    """The plain arm: a box per link and cylinders at the joints, sized by ``s`` (``surface_mm``
+    entries in metres), each in its link's frame."""
+    fwd, down = arm.effector_forward, arm.effector_down
+    return {
+        # the shoulder block on top of the static base, carrying the lower arm
+        "turret": Mesh.concatenate([
+            box((2 * s["turret_radius"], s["turret_width"], 2 * s["lower_arm_thickness"]),
+                center=(arm.shoulder_offset, 0, arm.shoulder_height), albedo=albedo),
+            cylinder(s["lower_arm_thickness"] * 0.6, s["turret_width"] + 0.01,
+                     center=(arm.shoulder_offset, 0, arm.shoulder_height), axis=1,
+                     albedo=JOINT_ALBEDO),
+        ]),
+        "lower": Mesh.concatenate([
+            box((arm.lower_arm, s["lower_arm_width"], s["lower_arm_thickness"]),
+                center=(arm.lower_arm / 2, 0, 0), albedo=albedo),
+            cylinder(s["lower_arm_thickness"] * 0.55, s["lower_arm_width"] + 0.008, axis=1,
+                     center=(arm.lower_arm, 0, 0), albedo=JOINT_ALBEDO),
+        ]),
+        "fore": box((arm.forearm, s["forearm_width"], s["forearm_thickness"]),
+                    center=(arm.forearm / 2, 0, 0), albedo=albedo),
+        "effector": Mesh.concatenate([
+            cylinder(s["wrist_radius"], s["forearm_width"] + 0.01, axis=1, albedo=JOINT_ALBEDO),
+            box((fwd + s["effector_radius"], 2 * s["effector_radius"], 2 * s["wrist_radius"]),
+                center=((fwd + s["effector_radius"]) / 2, 0, 0), albedo=albedo),
+            cylinder(s["effector_radius"], down - 0.01, center=(fwd, 0, -(down - 0.01) / 2),
+                     albedo=albedo),
+            cylinder(s["effector_radius"] * 0.7, 0.01, center=(fwd, 0, -down + 0.005),
+                     albedo=JOINT_ALBEDO),
+        ]),
+    }
+
+
+def static_scene(seed=0, clutter=6, cameras=()):
     """Table, floor, back wall and ``clutter`` random objects; the arm's base is separate.
+
+    ``cameras`` (positions, robot frame) keep their view of the arm clear: the wall stands behind
+    any camera placed behind the arm, and no object stands between a camera and the arm.
 
     Returns
     -------
@@ -165,18 +170,20 @@ def static_scene(seed=0, clutter=6):
         In the robot frame (origin on the table at the base axis, z up), metres.
     """
     rng = np.random.default_rng(seed)
+    cameras = np.asarray(cameras, float).reshape(-1, 3)
+    wall = min([-0.56] + [x - 0.4 for x in cameras[:, 0]])
     parts = [
         box((1.8, 1.9, 0.03), center=(0.35, 0.0, -0.015), albedo=(0.62, 0.48, 0.33),
             material=WOOD),  # table
         box((4.0, 4.0, 0.02), center=(0.5, 0.0, -0.76), albedo=(0.33, 0.33, 0.36)),     # floor
-        box((0.02, 4.0, 2.4), center=(-0.56, 0.0, 0.45), albedo=(0.80, 0.80, 0.76),
+        box((0.02, 4.0, 2.4), center=(wall, 0.0, 0.45), albedo=(0.80, 0.80, 0.76),
             material=PLASTER),  # wall
     ]
     placed = 0
     while placed < clutter:
         radius, azimuth = rng.uniform(0.45, 0.75), rng.uniform(np.pi * 0.45, np.pi * 1.55)
         x, y = radius * np.cos(azimuth), radius * np.sin(azimuth)
-        if x < -0.5:
+        if x < -0.5 or any(_distance_to_sight(c[:2], (x, y)) < 0.2 for c in cameras):
             continue
         height = rng.uniform(0.04, 0.3)
         colour = rng.uniform(0.15, 0.9, 3)
@@ -191,3 +198,10 @@ def static_scene(seed=0, clutter=6):
                                   albedo=colour))
         placed += 1
     return Mesh.concatenate(parts)
+
+
+def _distance_to_sight(camera_xy, point_xy):
+    """Horizontal distance of a point from the line of sight between a camera and the base axis."""
+    c, p = np.asarray(camera_xy, float), np.asarray(point_xy, float)
+    t = np.clip(p @ c / (c @ c), 0.0, 1.0)
+    return float(np.linalg.norm(p - t * c))

@@ -15,6 +15,7 @@ from o3dtrack.sim import trajectory as trajectories
 from o3dtrack.sim.camera import DepthCamera, NoiseModel, look_at
 from o3dtrack.sim.render import Renderer
 from o3dtrack.sim.scene import ArmSurface, static_scene
+from o3dtrack.sim.variants import RIGS, arm_parts, random_rig
 
 LOG_PERIOD = 0.2  # seconds: the robot API's log rate, 5 Hz
 
@@ -31,6 +32,15 @@ def default_rig(distance=0.95, separation_deg=60.0, height=0.45, target=(0.15, 0
         position = (distance * np.cos(theta), distance * np.sin(theta), height)
         cameras.append(DepthCamera(name, look_at(position, target)))
     return cameras
+
+
+def make_rig(kind="default", seed=0):
+    """The cameras of a rig kind (``o3dtrack.sim.variants.RIGS``)."""
+    if kind == "default":
+        return default_rig()
+    if kind == "random":
+        return random_rig(seed)
+    raise ValueError(f"unknown rig {kind!r}; expected {', '.join(RIGS)}")
 
 
 def azimuth_deg(camera):
@@ -76,7 +86,7 @@ def make_trajectory(kind, arm, *, duration=None, speed=1.0, pose_deg=None, fps=6
 
 
 def simulate(out, trajectory, *, frames=None, fps=6.0, cameras=None, noise=None, seed=0,
-             scene_seed=0, clutter=6, progress=None):
+             scene_seed=0, clutter=6, surface=None, progress=None):
     """Render ``trajectory`` from each camera into ``out/<camera name>``.
 
     Parameters
@@ -93,6 +103,8 @@ def simulate(out, trajectory, *, frames=None, fps=6.0, cameras=None, noise=None,
         Seeds the noise and the clock jitter: same seeds, same files.
     scene_seed : int
         Seeds the clutter layout: runs of the same rig (training, test, calibration) share it.
+    surface : o3dtrack.sim.scene.ArmSurface, optional
+        The arm's shape (default: the arm description's plain boxes and cylinders).
     progress : callable, optional
         Called with the number of frames done after each frame.
 
@@ -107,7 +119,9 @@ def simulate(out, trajectory, *, frames=None, fps=6.0, cameras=None, noise=None,
     frames = int(round(trajectory.duration * fps)) + 1 if frames is None else int(frames)
     if frames < 1:
         raise ValueError(f"Expected at least one frame, got {frames}")
-    renderer = Renderer(ArmSurface(arm), static_scene(scene_seed, clutter))
+    surface = ArmSurface(arm) if surface is None else surface
+    renderer = Renderer(surface, static_scene(scene_seed, clutter,
+                                              [c.cam2robot[:3, 3] for c in cameras]))
     writers, rngs, clocks = [], [], []
     for k, camera in enumerate(cameras):
         rng = np.random.default_rng([seed, k])
@@ -143,6 +157,7 @@ def simulate(out, trajectory, *, frames=None, fps=6.0, cameras=None, noise=None,
 
 def simulate_run(out, kind, arm, *, pose_deg=None, frames=None, speed=1.0, fps=6.0,
                  noise="d435", cameras=("left", "right"), clutter=6, seed=0, scene_seed=0,
+                 arm_variant="default", variant_seed=0, rig="default", rig_seed=0,
                  overwrite=False, progress=None):
     """Simulate one named run of the default rig: ``simulate --trajectory KIND``.
 
@@ -161,6 +176,10 @@ def simulate_run(out, kind, arm, *, pose_deg=None, frames=None, speed=1.0, fps=6
     noise : {'d435', 'none'}
     cameras : sequence of str
         Names of the rig's cameras to render.
+    arm_variant : {'default', 'detailed', 'random'}
+        The arm's shape (``o3dtrack.sim.variants``); ``variant_seed`` seeds the random one.
+    rig : {'default', 'random'}
+        The paper's two cameras, or two placed at random (seeded by ``rig_seed``).
     overwrite : bool
         Replace recordings already there (folders with an intrinsic.json only).
     progress : callable(done, total) or None
@@ -169,7 +188,7 @@ def simulate_run(out, kind, arm, *, pose_deg=None, frames=None, speed=1.0, fps=6
     -------
     SimulationReport
     """
-    rig = {c.name: c for c in default_rig()}
+    rig = {c.name: c for c in make_rig(rig, rig_seed)}
     unknown = [n for n in cameras if n not in rig]
     if unknown or not cameras:
         raise RecordingError(f"unknown camera {', '.join(unknown) or '(none)'}: the rig has "
@@ -181,12 +200,15 @@ def simulate_run(out, kind, arm, *, pose_deg=None, frames=None, speed=1.0, fps=6
             if not (folder / "intrinsic.json").is_file():
                 raise RecordingError(f"{folder} is not a recording; not replacing it")
             shutil.rmtree(folder)
-    motion = make_trajectory(kind, arm, speed=speed, pose_deg=pose_deg, fps=fps,
-                             toward_deg=azimuth_deg(rig["left"]))
+    surface = ArmSurface(arm, arm_parts(arm, arm_variant, variant_seed))
+    # squares drawn toward the first camera, as near it as the other squares let the moves
+    # between them stay within the arm's reach
+    toward = float(np.clip(azimuth_deg(next(iter(rig.values()))), 60.0, 160.0))
+    motion = make_trajectory(kind, arm, speed=speed, pose_deg=pose_deg, fps=fps, toward_deg=toward)
     total = frames or int(round(motion.duration * fps)) + 1
     return simulate(out, motion, frames=total, fps=fps, cameras=[rig[n] for n in cameras],
                     noise=NoiseModel.from_name(noise), seed=seed, scene_seed=scene_seed,
-                    clutter=clutter,
+                    clutter=clutter, surface=surface,
                     progress=None if progress is None else (lambda done: progress(done, total)))
 
 

@@ -51,6 +51,30 @@ def test_simulate_writes_two_recordings_and_replaces_only_when_asked(tmp_path):
     assert code == 1 and err.strip() == "o3dtrack: error: unknown camera top: the rig has left, right"
 
 
+def test_simulate_other_arms_and_rigs(tmp_path, arm):
+    from o3dtrack.sim.scene import ArmSurface
+    from o3dtrack.sim.variants import arm_parts, random_rig
+
+    run_cli("simulate", tmp_path / "a", "--frames", 2, "--arm-variant", "random", "--variant-seed",
+            7, "--rig", "random", "--rig-seed", 7)
+    run_cli("simulate", tmp_path / "b", "--frames", 2, "--arm-variant", "random", "--variant-seed",
+            7, "--rig", "random", "--rig-seed", 7)
+    for name in ("left", "right"):
+        a, b = Recording(tmp_path / "a" / name), Recording(tmp_path / "b" / name)
+        np.testing.assert_array_equal(a.frame(1).depth, b.frame(1).depth)  # same seeds, same files
+        np.testing.assert_allclose(a.cam2robot, random_rig(7)[("left", "right").index(name)].cam2robot)
+        position = a.cam2robot[:3, 3]
+        assert 0.7 <= np.hypot(*position[:2]) <= 1.4 and 0.2 <= position[2] <= 0.8
+        assert (a.frame(1).mask == 255).sum() > 300  # the arm in view
+    # a variant's parts differ from the plain arm's, and seeds differ from each other
+    plain = ArmSurface(arm).moving(arm.reference_poses[1]).vertices
+    for variant, seed in (("detailed", 0), ("random", 1), ("random", 2)):
+        moved = ArmSurface(arm, arm_parts(arm, variant, seed)).moving(arm.reference_poses[1]).vertices
+        assert moved.shape != plain.shape or np.abs(moved - plain).max() > 0.005
+    assert not np.array_equal(ArmSurface(arm, arm_parts(arm, "random", 1)).parts[1].vertices,
+                              ArmSurface(arm, arm_parts(arm, "random", 2)).parts[1].vertices)
+
+
 def test_simulate_refuses_a_pose_out_of_the_limits_in_one_line(tmp_path):
     code, _, err = run_cli("simulate", tmp_path / "x", "--trajectory", "hold", "--pose", "90,140,10",
                            check=False)
@@ -78,9 +102,23 @@ def test_calibrate_writes_the_calibration_and_its_background(rig_runs, left_mode
     assert rotation < 1.0 and origin < 0.005  # 6 frames a pose of the short run: looser than 30
 
 
+def test_calibrate_refines_over_the_training_run(rig_runs, left_model, tmp_path):
+    calib_path, _ = left_model
+    _, out, _ = run_cli("calibrate", rig_runs / "hold" / "left", "--background",
+                        calib_path.with_name("left.background.npz"), "-o", tmp_path / "r.json",
+                        "--frames", 6, "--refine", rig_runs / "train" / "left")
+    refined = Calibration.load(tmp_path / "r.json")
+    assert "refined over" in out and refined.details["refined"]["frames"] > 50
+    rotation, origin, _ = pose_error(refined.cam2robot, Recording(rig_runs / "hold" / "left").cam2robot)
+    assert rotation < 1.0 and origin < 0.005
+    code, _, err = run_cli("calibrate", rig_runs / "hold" / "left", "-o", tmp_path / "n.json",
+                           "--refine", rig_runs / "train" / "left", check=False)
+    assert code == 2 and "refining needs the arm's mask: give --background too" in err
+
+
 def test_calibrate_with_a_wrong_pose_is_one_line_and_writes_nothing(rig_runs, left_model, tmp_path):
     calib_path, _ = left_model
-    code, _, err = run_cli("calibrate", rig_runs / "hold" / "left", "--pose", "90,80,30",
+    code, _, err = run_cli("calibrate", rig_runs / "hold" / "left", "--pose", "90,10,100",
                            "--background", calib_path.with_name("left.background.npz"),
                            "-o", tmp_path / "x.json", "--frames", 8, check=False)
     assert code == 1
@@ -112,7 +150,8 @@ def test_cloud_of_two_cameras_lies_on_one_arm(rig_runs, left_model, tmp_path):
 def test_train_track_evaluate_plot_chain(rig_runs, left_model, tmp_path):
     """Graph model directory, SPEC CSV, Table 3 metrics and plots, on the short rig runs."""
     calib, model = left_model
-    assert {p.name for p in model.iterdir()} == {"manifest.json", "correction.npz", "kalman.json"}
+    assert {p.name for p in model.iterdir()} == {"manifest.json", "correction.npz", "kalman.json",
+                                                 "shape.npz"}
     _, out, _ = run_cli("track", rig_runs / "test" / "left", "--calib", calib, "--model", model,
                         "-o", tmp_path / "out.csv", "--json-lines", "--snapshots",
                         tmp_path / "snaps", "--every", 5)
@@ -220,3 +259,26 @@ def test_bench_background_scores_the_masks(rig_runs, left_model):
            if line.startswith(("k-means", "OpenCV"))}
     assert iou["k-means, grey + depth + arm zone, holes filled"] > 0.8
     assert iou["k-means, grey + depth + arm zone, holes filled"] > iou["k-means, grey + depth"]
+
+
+def test_train_graph_with_the_arm_files_tubes(rig_runs, left_model, tmp_path):
+    calib, _ = left_model
+    run_cli("train", "graph", "--train", rig_runs / "train" / "left", "--calib", calib,
+            "-o", tmp_path / "tubes", "--shape", "tubes")
+    assert not (tmp_path / "tubes" / "shape.npz").exists()
+    _, out, _ = run_cli("track", rig_runs / "test" / "left", "--calib", calib, "--model",
+                        tmp_path / "tubes", "-o", tmp_path / "t.csv")
+    _, out, _ = run_cli("evaluate", tmp_path / "t.csv", "--truth", rig_runs / "test" / "left")
+    assert float(out.split("err_alpha")[1].split()[0]) < 5.0
+
+
+def test_bench_generalise_runs_the_chain_on_another_arm(tmp_path):
+    """One tuning pair (the detailed arm, the default rig) on runs far too short for accuracy:
+    the chain and its table, with calibration errors against the true camera poses."""
+    _, out, err = run_cli("bench", "generalise", tmp_path, "--tuning", "--pairs", 1,
+                          "--grid-frames", 150, "--test-frames", 50, "--cnn-pairs", 0)
+    row = next(line for line in out.splitlines() if line.startswith("detailed / default"))
+    assert "2/2" in row
+    rotation, workspace = (float(v) for v in row.split()[4:7:2])
+    assert rotation < 2.0 and workspace < 10.0
+    assert "graph: mean over 1 pairs" in out and "refined" in err

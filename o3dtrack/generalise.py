@@ -1,0 +1,198 @@
+"""``o3dtrack bench generalise``: the README's chain on arms and rigs the trackers were not built on.
+
+Each pair (arm variant, rig) is simulated and run as a user would: hold the reference poses,
+calibrate each camera with the background subtractor and refine it over the training run, train a
+graph model per camera on the learned shape and one on the arm file's tubes (and, on some pairs,
+one CNN for both cameras), track the squares test run and score it against the robot log. The
+trackers never see a variant's surface.
+
+The pairs' seeds (:data:`HELD_OUT`) were used for nothing else: tuning used the detailed arm on the
+default rig and the random arms and rigs of seeds 1 and 2 (:data:`TUNING`).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+#: (arm variant, variant seed, rig, rig seed) of the benchmark's pairs.
+HELD_OUT = (
+    ("detailed", 0, "random", 201),
+    ("random", 202, "random", 202),
+    ("random", 203, "random", 203),
+    ("random", 204, "default", 0),
+    ("detailed", 0, "random", 205),
+)
+#: Our own arm and rig, for comparison with the trackers' figures on the simulator.
+REFERENCE = (("default", 0, "default", 0),)
+#: The pairs the methods were tuned on (``--tuning``), reported apart.
+TUNING = (
+    ("detailed", 0, "default", 0),
+    ("random", 1, "random", 1),
+    ("random", 2, "random", 2),
+)
+CAMERAS = ("left", "right")
+
+
+@dataclass
+class Plan:
+    """How long each pair's runs are (the full lengths are the demo's)."""
+
+    grid_frames: int = 1500
+    test_frames: int = 400
+    cnn_pairs: int = 2
+    cnn_minutes: float = 4.0
+    cnn_epochs: int = 30
+
+
+@dataclass
+class PairResult:
+    pair: tuple
+    calibration: dict = field(default_factory=dict)  # camera -> dict of errors or a refusal
+    tracking: dict = field(default_factory=dict)     # (model, camera) -> Table 3 metrics
+    seconds: float = 0.0
+    failed: str | None = None
+
+
+def pair_name(pair):
+    variant, vseed, rig, rseed = pair
+    return f"{variant}{f'-{vseed}' if variant == 'random' else ''} / {rig}" \
+           f"{'' if rig == 'default' else f'-{rseed}'}"
+
+
+def run_pair(out, pair, arm, plan, *, cnn=False, log=print, progress=None):
+    """Simulate one pair and run the chain on it; returns a PairResult."""
+    from o3dtrack.calibrate import CalibrationError, pose_error, workspace_error
+    from o3dtrack.io.recording import Recording
+    from o3dtrack.io.sources import FolderSource
+    from o3dtrack.metrics import result_errors
+    from o3dtrack.models import GraphModel
+    from o3dtrack.pipeline import (
+        Camera,
+        calibrate_camera,
+        clouds_from_recording,
+        make_tracker,
+        refine_calibration,
+    )
+    from o3dtrack.refine import RefineError
+    from o3dtrack.shape import ShapeError
+    from o3dtrack.sim.simulate import simulate_run
+    from o3dtrack.tracking import track_source
+
+    start = time.perf_counter()
+    variant, vseed, rig, rseed = pair
+    out = Path(out)
+    common = dict(arm_variant=variant, variant_seed=vseed, rig=rig, rig_seed=rseed,
+                  scene_seed=rseed, overwrite=True)
+    grid_speed = 4240 / plan.grid_frames  # the whole grid in the frames given
+    for split, kind, frames, speed, seed in (("hold", "hold", None, 1.0, 1),
+                                             ("train", "grid", plan.grid_frames, grid_speed, 2),
+                                             ("test", "squares", plan.test_frames, 1.0, 3)):
+        simulate_run(out / split, kind, arm, frames=frames, speed=speed, seed=seed, **common,
+                     progress=None if progress is None else
+                     (lambda done, total, s=split: progress(f"simulate {s}", done, total)))
+    result = PairResult(pair)
+    cameras, runs = {}, {}
+    for cam in CAMERAS:
+        calib_path = out / "calib" / f"{cam}.json"
+        truth_pose = Recording(out / "hold" / cam).cam2robot
+        try:
+            calib = calibrate_camera([Recording(out / "hold" / cam)], arm, calib_path,
+                                     background=out / "train" / cam)
+            held = pose_error(calib.cam2robot, truth_pose)[0], \
+                workspace_error(calib.cam2robot, truth_pose, arm)
+            calib, _ = refine_calibration(calib_path, Recording(out / "train" / cam), arm)
+        except (CalibrationError, RefineError, ShapeError) as exc:
+            result.calibration[cam] = {"refused": str(exc)}
+            log(f"   {cam}: calibration refused: {exc}")
+            continue
+        rotation = pose_error(calib.cam2robot, truth_pose)[0]
+        mean = workspace_error(calib.cam2robot, truth_pose, arm)
+        result.calibration[cam] = {"held_rotation_deg": held[0], "held_workspace_mm": held[1] * 1000,
+                                   "rotation_deg": rotation, "workspace_mm": mean * 1000}
+        log(f"   {cam}: calibration {held[0]:.2f} deg / {held[1] * 1000:.1f} mm held, "
+            f"{rotation:.2f} deg / {mean * 1000:.1f} mm refined")
+        cameras[cam] = Camera.load(calib_path, arm)
+        rec = Recording(out / "train" / cam)
+        runs[cam] = (rec, *clouds_from_recording(rec, cameras[cam]))
+    models = {}
+    for cam, (rec, clouds, truth) in runs.items():
+        for kind, shape in (("graph", "learn"), ("tubes", "tubes")):
+            models[kind, cam] = GraphModel(arm, shape=shape).fit(
+                clouds, truth, timestamps=rec.timestamps, viewpoint=cameras[cam].cam2robot[:3, 3])
+    if cnn and runs:
+        models.update(_train_cnn(arm, runs, plan))
+    for (kind, cam), model in models.items():
+        tracker = make_tracker(model, cameras[cam])
+        source = FolderSource(out / "test" / cam)
+        (out / "tracks").mkdir(parents=True, exist_ok=True)
+        with source:
+            run = track_source(source, tracker, out / "tracks" / f"{kind}-{cam}.csv",
+                               smoother=model.smoother_, smooth="offline")
+        truth = np.radians(source.recording.state_at()[0])
+        result.tracking[kind, cam] = result_errors(run.final, truth, arm)
+        m = result.tracking[kind, cam]
+        log(f"   {kind} {cam}: {m['err_alpha_deg']:.2f} deg / {m['err_pos_mm']:.1f} mm")
+    result.seconds = time.perf_counter() - start
+    return result
+
+
+def _train_cnn(arm, runs, plan):
+    from o3dtrack.cnn.train import TrainConfig
+    from o3dtrack.models import CnnModel
+    from o3dtrack.pipeline import training_frames
+
+    clouds, truth = [], []
+    for _, c, t in runs.values():
+        use = training_frames(c, t)
+        clouds += [c[i] for i in use]
+        truth.append(t[use])
+    config = TrainConfig(epochs=plan.cnn_epochs, max_minutes=plan.cnn_minutes)
+    rec, run_clouds, _ = next(iter(runs.values()))
+    model = CnnModel(arm, config=config).fit(clouds, np.concatenate(truth),
+                                             run=(run_clouds, rec.timestamps))
+    return {("cnn", cam): model for cam in runs}
+
+
+def summary_rows(results):
+    """Rows of the README table: one per pair, then the means and worst over the pairs."""
+    rows = []
+    for r in results:
+        if r.failed is not None:
+            rows.append([pair_name(r.pair), "failed", "", "", "", ""])
+            continue
+        cal = [c for c in r.calibration.values()]
+        refused = sum("refused" in c for c in cal)
+        ok = [c for c in cal if "refused" not in c]
+        rot = max((c["rotation_deg"] for c in ok), default=float("nan"))
+        ws = max((c["workspace_mm"] for c in ok), default=float("nan"))
+        row = [pair_name(r.pair), f"{len(ok)}/{len(cal)}" + (" refused" if refused else ""),
+               f"{rot:.2f} / {ws:.1f}"]
+        for kind in KINDS:
+            ms = [m for (k, _), m in r.tracking.items() if k == kind]
+            row.append(f"{np.mean([m['err_alpha_deg'] for m in ms]):.2f} / "
+                       f"{np.mean([m['err_pos_mm'] for m in ms]):.1f}" if ms else "-")
+        rows.append(row)
+    for kind in KINDS:
+        per_pair = [[m for (k, _), m in r.tracking.items() if k == kind] for r in results]
+        per_pair = [ms for ms in per_pair if ms]
+        if not per_pair:
+            continue
+        alpha = [np.mean([m["err_alpha_deg"] for m in ms]) for ms in per_pair]
+        pos = [np.mean([m["err_pos_mm"] for m in ms]) for ms in per_pair]
+        column = 3 + KINDS.index(kind)
+        for label, a, p in ((f"mean over {len(per_pair)} pairs", np.mean(alpha), np.mean(pos)),
+                            ("worst pair", max(alpha), max(pos))):
+            row = [f"{kind}: {label}", "", "", "", "", ""]
+            row[column] = f"{a:.2f} / {p:.1f}"
+            rows.append(row)
+    return rows
+
+
+#: The trackers scored: the graph fit on the learned shape, on the arm file's tubes, the CNN.
+KINDS = ("graph", "tubes", "cnn")
+HEADER = ["arm / rig", "cameras calibrated", "calibration worst (deg / mm mean)",
+          "graph (deg / mm)", "graph on tubes", "CNN"]

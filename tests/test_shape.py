@@ -1,0 +1,135 @@
+"""The learned arm: link frames, the shape learned from a run, the graph fit and the calibration
+refined against it, on an arm whose surface the trackers do not know (the detailed uArm)."""
+
+import numpy as np
+import pytest
+
+from o3dtrack.calibrate import workspace_error
+from o3dtrack.cloud import arm_cloud
+from o3dtrack.graphfit import GraphFitter, fit_run
+from o3dtrack.io import Recording
+from o3dtrack.models import GraphModel
+from o3dtrack.refine import refine_pose
+from o3dtrack.robot import LINKS
+from o3dtrack.shape import ArmShape, ShapeError
+from o3dtrack.sim.scene import ArmSurface
+from o3dtrack.sim.simulate import default_rig, make_trajectory, simulate
+from o3dtrack.sim.variants import detailed_parts
+
+
+@pytest.fixture(scope="module")
+def detailed(tmp_path_factory, arm):
+    """The detailed uArm seen by the default rig's left camera: a fast grid (training) and the
+    squares spread thin (test); clouds of the true mask in the true robot frame, with angles."""
+    out = tmp_path_factory.mktemp("detailed")
+    surface = ArmSurface(arm, detailed_parts(arm))
+    camera = default_rig()[:1]
+    grid = make_trajectory("grid", arm)
+    simulate(out / "train", make_trajectory("grid", arm, duration=grid.duration / 14),
+             cameras=camera, surface=surface, seed=4)
+    simulate(out / "test", make_trajectory("squares", arm), frames=40, fps=2.0, cameras=camera,
+             surface=surface, seed=5)
+
+    def clouds(split):
+        rec = Recording(out / split / "left")
+        frames = [rec.frame(i) for i in range(len(rec))]
+        points = [arm_cloud(f, f.mask == 255, rec.cam2robot) for f in frames]
+        return rec, points, np.radians(rec.state_at()[0])
+    return clouds("train"), clouds("test")
+
+
+@pytest.fixture(scope="module")
+def shape(detailed, arm):
+    (rec, clouds, angles), _ = detailed
+    fitter = GraphFitter(arm)
+    return ArmShape.learn(arm, [fitter.link_points(c) for c in clouds], angles, rec.cam2robot[:3, 3])
+
+
+def test_link_frames_follow_the_kinematics(arm, rng):
+    angles = rng.uniform(arm.limits[:, 0], arm.limits[:, 1], (20, 3))
+    frames = arm.link_frames(angles)
+    R = frames[..., :3, :3]
+    np.testing.assert_allclose(R @ np.swapaxes(R, -1, -2), np.broadcast_to(np.eye(3), R.shape),
+                               atol=1e-12)
+    key = arm.key_points(angles)
+    np.testing.assert_allclose(frames[..., :3, 3], key[:, [0, 1, 2, 3]], atol=1e-12)
+    # the lower arm and forearm point along their links, every frame's y is the joint axis
+    np.testing.assert_allclose(frames[:, 1, :3, 0] * arm.lower_arm, key[:, 2] - key[:, 1], atol=1e-12)
+    np.testing.assert_allclose(frames[:, 2, :3, 0] * arm.forearm, key[:, 3] - key[:, 2], atol=1e-12)
+    for a in angles[:5]:
+        frames, omega, offset = arm.link_motion(a)
+        q = rng.normal(0, 0.05, 3)
+        for k in range(len(LINKS)):
+            p = frames[k, :3, :3] @ q + frames[k, :3, 3]
+            for j in range(3):
+                step = np.eye(3)[j] * 1e-6
+                moved = arm.link_frames(a + step)[k]
+                numeric = (moved[:3, :3] @ q + moved[:3, 3] - p) / 1e-6
+                np.testing.assert_allclose(np.cross(omega[k, j], p) + offset[k, j], numeric,
+                                           atol=1e-5)
+
+
+def test_learned_shape_fits_the_arm_it_saw_and_no_other_pose(detailed, shape, arm):
+    _, (_, clouds, angles) = detailed
+    fitter = GraphFitter(arm)
+    right, wrong = [], []
+    for points, a in zip(clouds, angles):
+        points = fitter.link_points(points)
+        right.append(np.median(np.abs(shape.distance(points, a)[0])))
+        # the links lifted: their points leave the surfaces (turning B mostly slides the points
+        # along the links' tops, which is why the fit also scores the surface against the cloud)
+        wrong.append(np.median(np.abs(shape.distance(points, a + np.radians([0.0, 3.0, 3.0]))[0])))
+    # the surface noise the shape measured, and the points of unseen frames on it to ~1 mm
+    assert 0 < shape.noise < 0.003
+    assert np.median(right) < 0.0015
+    assert np.median(wrong) > 1.5 * np.median(right)
+
+
+def test_shape_jacobian_and_file(detailed, shape, arm, tmp_path):
+    _, (_, clouds, angles) = detailed
+    points, a = GraphFitter(arm).link_points(clouds[3])[:200], angles[3]
+    d, link, jac = shape.distance(points, a, jacobian=True)
+    numeric = np.stack([(shape.distance(points, a + e)[0] - shape.distance(points, a - e)[0]) / 2e-6
+                        for e in np.eye(3) * 1e-6], axis=1)
+    np.testing.assert_allclose(jac, numeric, atol=1e-4)
+    shape.save(tmp_path / "shape.npz")
+    loaded = ArmShape.load(tmp_path / "shape.npz", arm)
+    np.testing.assert_allclose(loaded.distance(points, a)[0], d, atol=2e-4)  # stored as float16
+    (tmp_path / "bad.npz").write_bytes(b"not a shape")
+    with pytest.raises(ShapeError, match="unreadable shape file"):
+        ArmShape.load(tmp_path / "bad.npz", arm)
+
+
+def test_too_little_arm_to_learn_is_refused(arm):
+    with pytest.raises(ShapeError, match="needs a training run"):
+        ArmShape.learn(arm, [np.zeros((5, 3))] * 30, np.zeros((30, 3)), np.ones(3))
+
+
+def test_graph_fit_with_the_learned_shape_beats_the_tubes(detailed, arm):
+    (rec, clouds, angles), (_, test_clouds, test_angles) = detailed
+    raw = {}
+    for shape in ("learn", "tubes"):
+        model = GraphModel(arm, shape=shape).fit(clouds, angles, viewpoint=rec.cam2robot[:3, 3])
+        fits, _ = fit_run(model.fitter(), test_clouds)
+        raw[shape] = np.degrees(np.abs(fits - test_angles).mean())
+    # measured: learned about 0.7 deg, tubes about 2.5 deg (raw fits, before the correction)
+    assert raw["learn"] < 0.6 * raw["tubes"]
+    assert raw["learn"] < 1.2
+
+
+def test_refinement_moves_a_wrong_camera_pose_toward_the_truth(detailed, arm):
+    (rec, clouds, angles), _ = detailed
+    fitter = GraphFitter(arm)
+    error = np.eye(4)
+    c, s = np.cos(np.radians(0.5)), np.sin(np.radians(0.5))
+    error[:3, :3] = [[c, 0, s], [0, 1, 0], [-s, 0, c]]  # tilted half a degree
+    # measured: 1.5 mm -> 1.0 mm mean over the working space (a shift or a turn about the base
+    # axis is corrected more slowly: each round's shape absorbs much of it)
+    truth = rec.cam2robot
+    wrong = error @ truth
+    moved = [fitter.link_points(p @ error[:3, :3].T + error[:3, 3]) for p in clouds]
+    result = refine_pose(arm, moved, angles, wrong[:3, 3], frames=150, rounds=4)
+    before = workspace_error(wrong, truth, arm)
+    after = workspace_error(result.correction @ wrong, truth, arm)
+    assert after < 0.8 * before
+    assert result.history and result.residual < 0.003
