@@ -256,7 +256,6 @@ class SkeletonFit:
     coverage: float
     inlier_fraction: float
     tool_gap: float
-    view_coverage: list = field(default_factory=list)
 
     @property
     def score(self):
@@ -326,7 +325,6 @@ def fit_skeleton(arm, clouds, table, *, f_scale=0.004, headings=8, max_points=15
             in_camera = (samples - T[:3, 3]) @ T[:3, :3]
             cover_r.append(tree.query(in_camera)[0] - radii[sample_edge])
         z = table_points @ T[2, :3] + T[2, 3]
-        parts.per_view = cover_r
         return np.concatenate(arm_r), np.concatenate(cover_r), z, np.concatenate(fitted)
 
     def residuals(x):
@@ -376,8 +374,7 @@ def fit_skeleton(arm, clouds, table, *, f_scale=0.004, headings=8, max_points=15
         samples = np.concatenate([wrist + path * (corner - wrist), corner + path * (tool - corner)])
         gaps = tree.query((samples - T[:3, 3]) @ T[:3, :3])[0]
         tool_gap = max(tool_gap, float(np.median(gaps)))
-    view_coverage = [float(np.mean(np.minimum(np.abs(c), 0.05))) for c in parts.per_view]
-    return SkeletonFit(T, best.x[6:], view_coverage=view_coverage,
+    return SkeletonFit(T, best.x[6:],
                        residual=float(np.sqrt(np.mean(arm_r[inliers] ** 2))) if inliers.any()
                        else float("inf"),
                        coverage=float(np.mean(np.minimum(np.abs(cover_r), 0.05))),

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import least_squares
 
-from o3dtrack.robot import KEY_POINTS, distance_to_segments
+from o3dtrack.robot import KEY_POINTS, distance_to_segments, point_velocities
 
 #: The links as segments between key points (``o3dtrack.robot.KEY_POINTS``): the moving ones first,
 #: lower arm P1-P2, forearm P2-P3, and the end effector as it is built, forward from the wrist P3
@@ -204,7 +204,7 @@ class GraphFitter:
             # it ever was at the true pose in training (any pull short of that would bias it)
             far = to_cloud > 0
             to_cloud, j_cloud = np.where(far, to_cloud, 0.0), np.where(far[:, None], j_cloud, 0.0)
-            to_graph, j_graph, to_seen, j_seen = self._surface_terms(angles)
+            to_graph, j_graph, to_seen, j_seen = self._surface_terms(angles, key)
             return self._with_limit(
                 angles, np.concatenate([to_cloud, self._seen_weight * to_seen]),
                 np.concatenate([j_cloud, self._seen_weight * j_seen]),
@@ -221,7 +221,7 @@ class GraphFitter:
         j_graph = -np.einsum("cj,cjp->cp", unit, dclosest)
         return self._with_limit(angles, to_cloud, j_cloud, to_graph, j_graph)
 
-    def _surface_terms(self, angles):
+    def _surface_terms(self, angles, key):
         """Both sides of the closeness to the learned surface, with their Jacobians (n, 3):
 
         - each fit point's signed distance to its link's surface (the link it was nearest at
@@ -229,19 +229,24 @@ class GraphFitter:
         - from each surface sample facing the camera, the distance to the nearest point of the
           frame, so that a link cannot slide along its own points, which the first side allows.
         """
-        frames, omega, offset = self.arm.link_motion(angles)
+        frames, omega, offset = self.arm.link_motion(angles, key)
         points, link = self._fit_cloud, self._fit_link
         d, grad = self.shape.link_distance(points, link, frames)
-        # moving the link by an angle moves the surface under a fixed point the other way
-        j_points = -np.einsum("ni,nji->nj", grad, _cross(omega[link], points[:, None]) + offset[link])
+        j_points = self.shape.angle_jacobian(points, link, grad, omega, offset)
+        s, seen = self._posed_samples(frames)
+        which = self._samples[2]
+        dist, nearest = self._tree.query(s)
+        unit = (s - self._tree_points[nearest]) / np.maximum(dist, 1e-12)[:, None]
+        j_seen = np.einsum("ni,nji->nj", unit, point_velocities(s, which, omega, offset))
+        return d, j_points, np.where(seen, dist, 0.0), np.where(seen[:, None], j_seen, 0.0)
+
+    def _posed_samples(self, frames):
+        """The learned surface's samples posed by the link ``frames`` (robot frame), and which
+        of them face the camera."""
         q, normals, which = self._samples
         R = frames[which, :3, :3]
         s = np.einsum("nij,nj->ni", R, q) + frames[which, :3, 3]
-        seen = np.einsum("nij,nj,ni->n", R, normals, self.viewpoint - s) > 0
-        dist, nearest = self._tree.query(s)
-        unit = (s - self._tree_points[nearest]) / np.maximum(dist, 1e-12)[:, None]
-        j_seen = np.einsum("ni,nji->nj", unit, _cross(omega[which], s[:, None]) + offset[which])
-        return d, j_points, np.where(seen, dist, 0.0), np.where(seen[:, None], j_seen, 0.0)
+        return s, np.einsum("nij,nj,ni->n", R, normals, self.viewpoint - s) > 0
 
     def _with_limit(self, angles, to_cloud, j_cloud, to_graph, j_graph):
         elbow = np.pi - angles[1] - angles[2]
@@ -343,11 +348,7 @@ class GraphFitter:
         """With a learned shape: the median distance from the surface samples facing the camera
         to the frame's points (:meth:`set_points`), metres; a fit's measure of whether the arm
         is where the cloud is (the points-to-surface side can be small with the arm slid off)."""
-        frames = self.arm.link_frames(np.asarray(angles, float))
-        q, normals, which = self._samples
-        R = frames[which, :3, :3]
-        s = np.einsum("nij,nj->ni", R, q) + frames[which, :3, 3]
-        seen = np.einsum("nij,nj,ni->n", R, normals, self.viewpoint - s) > 0
+        s, seen = self._posed_samples(self.arm.link_frames(np.asarray(angles, float)))
         if not seen.any():
             return np.inf
         return float(np.median(self._tree.query(s[seen])[0]))
@@ -359,27 +360,28 @@ class GraphFitter:
             if points is None:
                 raise ValueError("a fitter with a learned shape needs the frame's points")
             self.set_points(points)
-            score = self.surface_gap
-        else:
-            score = lambda x: _rms(best.fun)  # noqa: E731
-        best, restarted = None, False
+        best, restarted, quality = None, False, None
         if self._previous is not None:
             best = self._solve(self._previous, centres, 30)
-        if best is None or score(best.x) > self.restart_residual:
+            quality = self._quality(best)
+        if best is None or quality > self.restart_residual:
             restarted = True
-            # with a learned shape the candidates are judged by the surface's gap to the cloud,
-            # which tells a link slid along its points (the cost barely does)
-            judge = (lambda sol: self.surface_gap(sol.x)) if self.shape is not None \
-                else (lambda sol: sol.cost)
-            best_score = None if best is None else judge(best)
             for start in self._coarse_start(centres):
                 sol = self._solve(start, centres, 60)
-                sol_score = judge(sol)
-                if best is None or sol_score < best_score:
-                    best, best_score = sol, sol_score
+                sol_quality = self._quality(sol)
+                # with a learned shape the candidates are judged by the surface's gap to the
+                # cloud, which tells a link slid along its points (the cost barely does)
+                better = best is None or (sol_quality < quality if self.shape is not None
+                                          else sol.cost < best.cost)
+                if better:
+                    best, quality = sol, sol_quality
         self._previous, self._centres = best.x, centres
-        residual = self.surface_gap(best.x) if self.shape is not None else _rms(best.fun)
-        return GraphFit(best.x.copy(), residual, centres, restarted)
+        return GraphFit(best.x.copy(), quality, centres, restarted)
+
+    def _quality(self, sol):
+        """A solution's residual: with a learned shape its :meth:`surface_gap`, else the robust
+        spread of its closeness residuals."""
+        return self.surface_gap(sol.x) if self.shape is not None else _rms(sol.fun)
 
 
 def fit_run(fitter, clouds, *, progress=None):
@@ -405,14 +407,6 @@ def fit_run(fitter, clouds, *, progress=None):
         if progress is not None:
             progress(i + 1)
     return angles, seconds
-
-
-def _cross(a, b):
-    """Cross product over the last axis (numpy's ``cross`` costs more than this in a fit's loop)."""
-    a, b = np.broadcast_arrays(a, b)
-    return np.stack([a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1],
-                     a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
-                     a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]], axis=-1)
 
 
 def _rms(residuals):

@@ -23,7 +23,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from o3dtrack.errors import O3dTrackError
-from o3dtrack.shape import ArmShape
+from o3dtrack.shape import ArmShape, usable_frames
 
 
 class RefineError(O3dTrackError, ValueError):
@@ -106,18 +106,11 @@ def refine_pose(arm, clouds, angles, viewpoint, *, table=None, rounds=4, frames=
     Refinement
     """
     angles = np.asarray(angles, float)
-    usable = np.flatnonzero(np.isfinite(angles).all(axis=1)
-                            & np.array([len(c) >= 20 for c in clouds]))
-    if len(usable) < 10:
-        raise RefineError(f"only {len(usable)} training frames show the arm with a robot state; "
+    usable, pick, picked = usable_frames(clouds, angles, frames, max_points)
+    if usable < 10:
+        raise RefineError(f"only {usable} training frames show the arm with a robot state; "
                           "refining needs the training run with its robot log")
-    pick = usable[np.linspace(0, len(usable) - 1, min(frames, len(usable))).astype(int)]
-    sets = []
-    for i in pick:
-        c = np.asarray(clouds[i], float)
-        if len(c) > max_points:
-            c = c[np.linspace(0, len(c) - 1, max_points).astype(int)]
-        sets.append((c, angles[i]))
+    sets = [(c, angles[i]) for i, c in zip(pick, picked)]
     n_arm = sum(len(c) for c, _ in sets)
     table = np.empty((0, 3)) if table is None else np.asarray(table, float)
     table_weight = 0.5 * np.sqrt(n_arm / max(len(table), 1))

@@ -198,12 +198,14 @@ class ArmModel:
             frames[..., k, 3, 3] = 1.0
         return frames
 
-    def link_motion(self, angles):
+    def link_motion(self, angles, key=None):
         """Each link's frame and how its points move with each angle, for one state.
 
         Parameters
         ----------
         angles : array_like, shape (3,), radians
+        key : ndarray, shape (6, 3), optional
+            :meth:`key_points` at ``angles``, where the caller has them already.
 
         Returns
         -------
@@ -216,7 +218,7 @@ class ArmModel:
             the forearm about the elbow and carries the effector (which stays level).
         """
         angles = _check_angles_shape(angles)
-        key = self.key_points(angles)
+        key = self.key_points(angles) if key is None else key
         frames = self._link_frames(angles, key)
         shoulder, elbow, wrist = key[1], key[2], key[3]
         v = frames[0, :3, 1]
@@ -332,6 +334,19 @@ class ArmModel:
                 f"180 - alpha1 - alpha2 = {np.degrees(elbow[bad][0]):.2f} deg is outside its range "
                 f"[{low:.2f}, {high:.2f}] deg")
         return angles
+
+
+def point_velocities(points, link, omega, offset):
+    """How points fixed to links move with each angle: (n, 3 angles, 3), metres per radian.
+
+    ``points`` (n, 3) robot frame, ``link`` (n,) the link each is fixed to, ``omega`` and
+    ``offset`` from :meth:`ArmModel.link_motion`.
+    """
+    a, b = np.broadcast_arrays(omega[link], points[:, None])
+    cross = np.stack([a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1],
+                      a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
+                      a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]], axis=-1)
+    return cross + offset[link]
 
 
 def distance_to_segments(points, segments):

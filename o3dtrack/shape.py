@@ -27,7 +27,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from o3dtrack.errors import O3dTrackError
-from o3dtrack.robot import LINKS
+from o3dtrack.robot import LINKS, distance_to_segments, point_velocities
 
 VOXEL = 0.002
 #: Grid margin around a link's surface: a point farther than this is scored by the distance to the
@@ -55,13 +55,23 @@ def link_segments(arm):
 
 
 def _tube_distance(local, segments, radius):
-    best = np.full(len(local), np.inf)
-    for a, b in segments:
-        a, b = np.asarray(a), np.asarray(b)
-        ab = b - a
-        t = np.clip((local - a) @ ab / (ab @ ab), 0, 1)
-        best = np.minimum(best, np.linalg.norm(local - a - t[:, None] * ab, axis=1))
-    return np.abs(best - radius)
+    return np.abs(distance_to_segments(local, np.asarray(segments, float))[0] - radius)
+
+
+def usable_frames(clouds, angles, frames, max_points):
+    """The frames a run can teach the arm's shape with: a robot state and an arm (20 points or
+    more). Returns the count of such frames, and at most ``frames`` of them spread over the run:
+    their indices and their clouds, each an even spread of at most ``max_points`` points."""
+    usable = np.flatnonzero(np.isfinite(angles).all(axis=1)
+                            & np.array([len(c) >= 20 for c in clouds]))
+    pick = usable[np.linspace(0, len(usable) - 1, min(frames, len(usable))).astype(int)]
+    picked = []
+    for i in pick:
+        c = np.asarray(clouds[i], float)
+        if len(c) > max_points:
+            c = c[np.linspace(0, len(c) - 1, max_points).astype(int)]
+        picked.append(c)
+    return len(usable), pick, picked
 
 
 class ArmShape:
@@ -173,8 +183,9 @@ class ArmShape:
         d, g = self._lookup(local, link, True)
         return d, np.einsum("nij,nj->ni", R, g)
 
-    def distance(self, points, angles, *, jacobian=False, eps=1e-6):
-        """Distance of robot-frame points to the arm posed at ``angles``: the nearest link's.
+    def distance(self, points, angles, *, jacobian=False):
+        """Signed distance of robot-frame points to the arm posed at ``angles``: the nearest
+        link's.
 
         Parameters
         ----------
@@ -190,35 +201,26 @@ class ArmShape:
         link : ndarray, shape (n,), int
         jac : ndarray, shape (n, 3) (with ``jacobian``)
         """
-        angles = np.asarray(angles, float)
+        frames, omega, offset = self.arm.link_motion(angles)
+        link = self.nearest_link(points, frames)
+        d, grad = self.link_distance(points, link, frames)
         if not jacobian:
-            inv = np.linalg.inv(self.arm.link_frames(angles))
-            local = np.einsum("kij,nj->kni", inv[:, :3, :3], points) + inv[:, None, :3, 3]
-            d = self.local_distance(local)
-            link = np.abs(d).argmin(axis=0)
-            return d[link, np.arange(len(points))], link
-        steps = np.concatenate([angles[None], angles + eps * np.eye(3), angles - eps * np.eye(3)])
-        inv = np.linalg.inv(self.arm.link_frames(steps))  # (7, 4, 4, 4)
-        local = np.einsum("kij,nj->kni", inv[0, :, :3, :3], points) + inv[0, :, None, :3, 3]
-        d, grad = self.local_distance(local, gradient=True)
-        link = np.abs(d).argmin(axis=0)
-        n = np.arange(len(points))
-        dinv = (inv[1:4] - inv[4:7]) / (2 * eps)  # (3, 4, 4, 4): by angle, link
-        dl = dinv[:, link, :3, :3]  # (3, n, 3, 3)
-        dlocal = np.einsum("jnab,nb->jna", dl, points) + dinv[:, link][..., :3, 3]
-        jac = np.einsum("na,jna->nj", grad[link, n], dlocal)
-        return d[link, n], link, jac
+            return d, link
+        return d, link, self.angle_jacobian(points, link, grad, omega, offset)
+
+    @staticmethod
+    def angle_jacobian(points, link, grad, omega, offset):
+        """The derivative (n, 3) by the angles of the distances of fixed points to the surfaces
+        of their links, from the distances' gradients (n, 3) by the points (robot frame) and
+        ``ArmModel.link_motion``: moving a link moves its surface under a fixed point the
+        other way."""
+        return -np.einsum("ni,nji->nj", grad, point_velocities(points, link, omega, offset))
 
     def point_gradient(self, points, angles):
-        """Distance of robot-frame points (n, 3) to the arm at ``angles``, and its gradient by
-        the points' positions (n, 3), robot frame."""
+        """Signed distance of robot-frame points (n, 3) to the arm at ``angles``, and its
+        gradient by the points' positions (n, 3), robot frame."""
         frames = self.arm.link_frames(np.asarray(angles, float))
-        inv = np.linalg.inv(frames)
-        local = np.einsum("kij,nj->kni", inv[:, :3, :3], points) + inv[:, None, :3, 3]
-        d, grad = self.local_distance(local, gradient=True)
-        link = np.abs(d).argmin(axis=0)
-        n = np.arange(len(points))
-        return d[link, n], np.einsum("nij,nj->ni", frames[link, :3, :3], grad[link, n])
+        return self.link_distance(points, self.nearest_link(points, frames), frames)
 
     def samples(self, per_link=64):
         """An even spread of each link's surface: points (m, 3), normals (m, 3), link (m,)."""
@@ -256,17 +258,12 @@ class ArmShape:
         """
         angles = np.asarray(angles, float)
         viewpoints = np.broadcast_to(np.asarray(viewpoints, float), (len(clouds), 3))
-        usable = np.flatnonzero(np.isfinite(angles).all(axis=1)
-                                & np.array([len(c) >= 20 for c in clouds]))
-        if len(usable) < 10:
-            raise ShapeError(f"only {len(usable)} frames with an arm and a robot state; the arm's "
+        usable, pick, picked = usable_frames(clouds, angles, frames, max_points)
+        if usable < 10:
+            raise ShapeError(f"only {usable} frames with an arm and a robot state; the arm's "
                              "shape needs a training run")
-        pick = usable[np.linspace(0, len(usable) - 1, min(frames, len(usable))).astype(int)]
         local, views = [], []  # per frame: (4, n, 3) the points, and unit vectors to the camera,
-        for i in pick:         # in every link's frame
-            c = np.asarray(clouds[i], float)
-            if len(c) > max_points:
-                c = c[np.linspace(0, len(c) - 1, max_points).astype(int)]
+        for i, c in zip(pick, picked):  # in every link's frame
             inv = np.linalg.inv(arm.link_frames(angles[i]))
             view = viewpoints[i] - c
             view /= np.linalg.norm(view, axis=1, keepdims=True)
