@@ -115,6 +115,7 @@ class View:
     K: np.ndarray
     depth_scale: float
     frames: int
+    held: bool = True  # False: a single frame of a training run, the arm moving
 
 
 def still_segments(recording, *, tolerance_deg=0.05, min_frames=3):
@@ -272,7 +273,7 @@ LOOSE_RADIUS = 0.06
 
 
 def fit_skeleton(arm, clouds, table, *, f_scale=0.004, headings=8, max_points=1500,
-                 samples_per_edge=8, rng=None):
+                 samples_per_edge=8, effector_views=1.0, rng=None):
     """Solve cam2robot from arm clouds in known poses and table points.
 
     The cost is two-sided, as the tracker's: each point's distance to the nearest link, less that
@@ -285,6 +286,9 @@ def fit_skeleton(arm, clouds, table, *, f_scale=0.004, headings=8, max_points=15
     arm : o3dtrack.robot.ArmModel
     clouds : list of (points (n, 3) camera frame, angles (3,) radians)
     table : tuple (normal, offset, points (m, 3)) from :func:`table_plane`, camera frame
+    effector_views : float
+        Share of the views whose end effector must lie on the arm: all of a few held poses, half
+        of a training run's frames (in some of which the camera does not see it at all).
 
     Returns
     -------
@@ -362,18 +366,17 @@ def fit_skeleton(arm, clouds, table, *, f_scale=0.004, headings=8, max_points=15
     arm_r = arm_r[fitted]
     inliers = np.abs(arm_r) < 3 * f_scale
     T = _transform(best.x)
-    # the tool point P4 is on the arm's surface: a camera that sees the tool has points there
     # the end effector (wrist -> corner -> tool, as built) is on the arm: a wrong pose puts it
-    # where there is no arm. Its tip is often unseen (a cup seen from the side), so the gap is
-    # the median over the whole path, per view, the worst view counting
+    # where there is no arm. Its tip is often unseen (a cup seen from the side), so each view's
+    # gap is the median over the whole path, and the views' ``effector_views`` quantile counts
     path = np.linspace(0, 1, 6)[:, None]
-    tool_gap = 0.0
+    view_gaps = []
     for _, nodes, tree, *_ in sets:
         wrist, tool = nodes[3], nodes[4]
         corner = np.array([tool[0], tool[1], wrist[2]])
         samples = np.concatenate([wrist + path * (corner - wrist), corner + path * (tool - corner)])
-        gaps = tree.query((samples - T[:3, 3]) @ T[:3, :3])[0]
-        tool_gap = max(tool_gap, float(np.median(gaps)))
+        view_gaps.append(float(np.median(tree.query((samples - T[:3, 3]) @ T[:3, :3])[0])))
+    tool_gap = float(np.quantile(view_gaps, effector_views))
     return SkeletonFit(T, best.x[6:],
                        residual=float(np.sqrt(np.mean(arm_r[inliers] ** 2))) if inliers.any()
                        else float("inf"),
@@ -421,7 +424,8 @@ def pose_difference_masks(views, relative_gap=0.01, gap=0.005):
     return [(d > 0) & (d < far - margin) for d in stack]
 
 
-def calibrate(views, arm, *, camera="camera", max_residual=None, min_inliers=0.5, max_candidates=5):
+def calibrate(views, arm, *, camera="camera", max_residual=None, min_inliers=0.5, max_candidates=5,
+              effector_views=1.0):
     """Calibrate one camera from still views of the arm.
 
     Parameters
@@ -436,6 +440,8 @@ def calibrate(views, arm, *, camera="camera", max_residual=None, min_inliers=0.5
         or not in the pose given.
     min_inliers : float
         Least share of the fitted points that must lie on the links.
+    effector_views : float
+        Share of the views in which the end effector must lie on the arm (:func:`fit_skeleton`).
 
     Returns
     -------
@@ -474,10 +480,13 @@ def calibrate(views, arm, *, camera="camera", max_residual=None, min_inliers=0.5
     # with several views, candidates are paired by rank; one view tries each candidate
     for k in range(max(len(c) for c in arm_sets)):
         clouds = [(c[min(k, len(c) - 1)], v.angles) for c, v in zip(arm_sets, views)]
-        fit = fit_skeleton(arm, clouds, (normal, offset, table_points))
+        fit = fit_skeleton(arm, clouds, (normal, offset, table_points),
+                           effector_views=effector_views)
         if best is None or fit.score < best.score:
             best = fit
-    poses = [np.degrees(v.angles).round(3).tolist() for v in views]
+    poses = [np.degrees(v.angles).round(3).tolist() for v in views if v.held]
+    moving = sum(not v.held for v in views)
+    shown = ", ".join(map(str, poses)) + (f" (and {moving} training frames)" if moving else "")
     limit = float(np.mean(best.radii)) if max_residual is None else max_residual
     if best.residual > limit or best.coverage > limit or best.inlier_fraction < min_inliers \
             or best.tool_gap > 2 * limit:
@@ -487,12 +496,13 @@ def calibrate(views, arm, *, camera="camera", max_residual=None, min_inliers=0.5
             f"points on the links, end effector {best.tool_gap * 1000:.0f} mm from the nearest "
             f"point (limits {limit * 1000:.1f} mm, the links' fitted thickness, twice that for "
             f"the effector, and {min_inliers:.0%}); is the arm in view and held in pose "
-            f"{', '.join(map(str, poses))}?")
+            f"{shown}?")
     depth = np.concatenate([c[0][:, 2] for c in arm_sets])
     focal = float(views[0].K[0, 0])
     return Calibration(camera=camera, cam2robot=best.cam2robot, reference_pose_deg=poses,
                        residual_mm=round(best.residual * 1000, 3), intrinsic={},
-                       details={"method": method, "frames": [v.frames for v in views],
+                       details={"method": method, "frames": [v.frames for v in views if v.held],
+                                "training_views": moving,
                                 "arm_points": int(sum(len(c[0]) for c in arm_sets)),
                                 "inlier_fraction": round(best.inlier_fraction, 4),
                                 "coverage_mm": round(best.coverage * 1000, 3),
@@ -503,8 +513,24 @@ def calibrate(views, arm, *, camera="camera", max_residual=None, min_inliers=0.5
                                 "fitted_link_radii_mm": (best.radii * 1000).round(2).tolist()})
 
 
+def moving_views(recording, arm, background, count=12):
+    """Single frames of a training run as views: ``count`` frames spread over the stretch the
+    robot log covers, each with the log's pose and the background subtractor's mask."""
+    angles, inside = recording.state_at()
+    known = np.flatnonzero(inside & np.isfinite(angles).all(axis=1))
+    if len(known) == 0:
+        raise CalibrationError(f"{recording.path}: no frame within its robot_state.csv")
+    views = []
+    for i in known[evenly_spaced(len(known), count)]:
+        frame = recording.frame(int(i), mask=False)
+        views.append(View(frame.depth, background.predict(frame),
+                          arm.check_angles(np.radians(angles[i])), recording.K,
+                          recording.depth_scale, 1, held=False))
+    return views
+
+
 def calibrate_recordings(recordings, arm, *, poses_deg=None, background=None, frames=30,
-                         max_residual=None, camera=None):
+                         max_residual=None, camera=None, training=None):
     """Calibrate one camera from recordings of the arm held still in known poses.
 
     Parameters
@@ -517,6 +543,11 @@ def calibrate_recordings(recordings, arm, *, poses_deg=None, background=None, fr
         Segments the arm; without it, the poses' differences (or geometry, for one pose) do.
     frames : int
         Frames averaged per pose.
+    training : o3dtrack.io.Recording, optional
+        A training run of the same camera with its robot log: frames spread over it join the
+        holds as further poses (:func:`moving_views`). Three holds pin a skeleton that is not
+        the arm's true shape poorly, and one of them may hide part of the arm; the run's poses
+        span the working space. Needs ``background``.
 
     Returns
     -------
@@ -538,7 +569,16 @@ def calibrate_recordings(recordings, arm, *, poses_deg=None, background=None, fr
             views.append(still_view(rec, arm.check_angles(np.radians(pose)), frames=frames,
                                     background=background, indices=indices))
     camera = camera or recordings[0].path.resolve().name
-    calib = calibrate(views, arm, camera=camera, max_residual=max_residual)
+    share = 1.0
+    if training is not None:
+        if background is None:
+            raise CalibrationError("calibrating with a training run needs the background "
+                                   "subtractor (give --background)")
+        views += moving_views(training, arm, background)
+        share = 0.5
+    calib = calibrate(views, arm, camera=camera, max_residual=max_residual, effector_views=share)
+    if training is not None:
+        calib.details["training_frames"] = str(training.path)
     calib.intrinsic = dict(recordings[0].intrinsic)
     return calib
 

@@ -101,7 +101,7 @@ def run_pair(out, pair, arm, plan, *, cnn=False, log=print, progress=None):
         truth_pose = Recording(out / "hold" / cam).cam2robot
         try:
             calib = calibrate_camera([Recording(out / "hold" / cam)], arm, calib_path,
-                                     background=out / "train" / cam)
+                                     background=out / "train" / cam, training=out / "train" / cam)
             held = pose_error(calib.cam2robot, truth_pose)[0], \
                 workspace_error(calib.cam2robot, truth_pose, arm)
             calib, _ = refine_calibration(calib_path, Recording(out / "train" / cam), arm)

@@ -187,7 +187,7 @@ def training_frames(clouds, angles, *, every=1):
 
 
 def calibrate_camera(recordings, arm, output, *, background=None, poses_deg=None, frames=30,
-                     max_residual=None, log=None):
+                     max_residual=None, training=None, log=None):
     """Calibrate one camera and write its calibration file, with its background subtractor
     beside it (the paper's order: record, fit the background, calibrate).
 
@@ -207,6 +207,9 @@ def calibrate_camera(recordings, arm, output, *, background=None, poses_deg=None
         Frames averaged per pose.
     max_residual : float, metres, optional
         Largest acceptable fit residual (default: the links' fitted thickness).
+    training : str or Path, optional
+        The camera's training run: some of its frames join the holds as poses
+        (``calibrate_recordings``).
     log : callable(str) or None
 
     Returns
@@ -228,7 +231,8 @@ def calibrate_camera(recordings, arm, output, *, background=None, poses_deg=None
                 log(f"fitting the background subtractor on {background} ...")
             model = KMeansBackground().fit(Recording(background))
     calib = calibrate_recordings(recordings, arm, poses_deg=poses_deg, background=model,
-                                 frames=frames, max_residual=max_residual)
+                                 frames=frames, max_residual=max_residual,
+                                 training=None if training is None else Recording(training))
     calib.save(output, background=model)
     return calib
 
@@ -301,7 +305,7 @@ def refine_calibration(calib_path, recording, arm, *, output=None, frames=REFINE
     calib.cam2robot = refined
     calib.details["refined"] = {
         "recording": str(recording.path), "frames": result.frames, "points": result.points,
-        "round_kept": result.rounds, "spread_mm": round(result.residual * 1000, 3),
+        "rounds_run": result.rounds, "spread_mm": round(result.residual * 1000, 3),
         "depth_noise_mm": round(noise * 1000, 3), "shape_noise_mm": round(result.shape.noise * 1000, 3),
         "rounds": result.history}
     output = Path(calib_path) if output is None else Path(output)

@@ -1,15 +1,23 @@
-"""Calibration refined over a training run: shape given pose, then pose given shape, until both settle.
+"""Calibration refined over a training run: the camera pose that makes the arm agree with itself.
 
 A hold calibration (``o3dtrack.calibrate``) fits the arm description's tubes to three still poses;
 a real arm is not tubes, so the camera pose it gives is off by the shape's mismatch. A training run
-holds hundreds of known poses across the working space. With the camera pose held, the arm's shape
-is learned from them (``o3dtrack.shape.ArmShape``); with that shape held, the camera pose that
-lays every frame's points on the posed shape is solved by Gauss-Newton (robust weights) over all
-frames at once. A pose error cannot hide in the shape: the same camera error moves a link's points
-differently in the link's frame at each pose, so a shape learned under a wrong pose is blurred and
-the right pose makes the points agree. Each round's shape absorbs part of the pose's error, so the
-rounds are judged by how well one shape explains all frames (the spread of the points about it),
-and the pose that explains them best is kept.
+holds hundreds of known poses across the working space. Carried into a link's own frame with the
+robot log's angles, every frame's points of that link land on the same surface only when the camera
+pose is right: a pose error moves them differently at each pose (a turn about the base axis, for
+one, shifts a point sideways in proportion to its distance from the axis, which changes with the
+joints). The refinement finds the pose that makes the frames agree, and never needs the shape:
+
+1. learn the shape under the current pose (``o3dtrack.shape.ArmShape``), only to know which link
+   each point is on and where the link's surface roughly runs: a set of short columns, each a
+   surface sample and its normal;
+2. give each point the column its camera ray crosses (the D435's noise runs along the ray, so the
+   ray, not the nearest sample, says which part of the surface a noisy point saw);
+3. the residual of a point is its height along the column's normal less the mean height of all the
+   frames' points in that column, and the Gauss-Newton step moves the camera pose with both: the
+   point by its own frame's link pose, the mean by the others'. A shape learned and then held would
+   absorb most of the pose's error (it would be the blurred mean); the columns cannot, because
+   every frame's points keep their place in them whatever their height.
 
 The table keeps the robot's z on its plane: points of the first frame on the table (z near 0, out of
 the arm's reach of the base) add their height to the fit.
@@ -20,6 +28,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from o3dtrack.errors import O3dTrackError
@@ -41,11 +50,12 @@ class Refinement:
     shape : ArmShape
         The shape learned under the refined pose.
     rounds : int
-        The round whose pose was kept (0: the first calibration's).
+        Rounds run (each learns the shape again and takes Gauss-Newton steps).
     residual : float, metres
-        Robust spread (1.4826 x median absolute) of the points' signed distances to that shape.
+        Robust spread (1.4826 x median absolute) of the points' heights about their columns'
+        means, at the last step: how well the frames agree.
     history : list of dict
-        Each round's update and the spread before it.
+        Each round's update and the spread at its last step.
     frames, points : int
     """
 
@@ -81,9 +91,81 @@ def table_points(cloud, arm, *, band=0.01, reach=0.6, max_points=2000):
     return points
 
 
-def refine_pose(arm, clouds, angles, viewpoint, *, table=None, rounds=4, frames=300, max_points=300,
-                tolerance_deg=0.01, tolerance_m=2e-5, progress=None):
-    """Refine the robot frame of arm clouds against the arm's learned shape.
+def _pose_rows(p, R):
+    """d(link-frame point)/d(pose update) for robot-frame points p (n, 3) and their links'
+    rotations R (n, 3, 3): R^T [-[p]x | I], shape (n, 3, 6)."""
+    z = np.zeros(len(p))
+    skew = np.stack([np.stack([z, p[:, 2], -p[:, 1]], -1),
+                     np.stack([-p[:, 2], z, p[:, 0]], -1),
+                     np.stack([p[:, 1], -p[:, 0], z], -1)], axis=1)  # -[p]x
+    full = np.concatenate([skew, np.broadcast_to(np.eye(3), (len(p), 3, 3))], axis=2)
+    return np.einsum("nji,njk->nik", R, full)
+
+
+#: Half-length of a column along its normal: the largest gap a first calibration leaves between a
+#: point and the surface it belongs to (2 degrees at 0.3 m). A shorter column would keep only the
+#: points that already agree with the current pose.
+COLUMN_LENGTH = 0.01
+#: Columns are the learned surface thinned to one sample per cell of this many voxels; a point
+#: belongs to a column whose axis its ray passes within 3/4 of a cell.
+COLUMN_CELL = 2
+#: Rays more grazing than this to a column's surface cross it too far from where they hit it.
+MIN_INCIDENCE = 0.3
+
+
+def _columns(shape):
+    """Per link: column centres (m, 3) and normals (m, 3), link frame, and a KD-tree of them."""
+    cell = COLUMN_CELL * shape.voxel
+    columns = []
+    for surface, normal in zip(shape.surfaces, shape.normals):
+        _, first = np.unique(np.floor(surface / cell).astype(np.int64), axis=0, return_index=True)
+        columns.append((surface[first], normal[first], cKDTree(surface[first])))
+    return columns
+
+
+def _column_rows(arm, columns, cell, sets, link, viewpoint, C):
+    """Each usable point's column (global index), its height along the column's normal, and the
+    height's derivative by the pose update (n, 6)."""
+    offsets = np.concatenate([[0], np.cumsum([len(c[0]) for c in columns])[:-1]])
+    ids, heights, rows = [], [], []
+    for (points, angles), links in zip(sets, link):
+        p = _apply(C, points)
+        view = viewpoint - p
+        view /= np.linalg.norm(view, axis=1, keepdims=True)
+        frames = arm.link_frames(angles)
+        for k, (centre, normal, tree) in enumerate(columns):
+            sel = links == k
+            if not sel.any():
+                continue
+            R, o = frames[k, :3, :3], frames[k, :3, 3]
+            local, ray = (p[sel] - o) @ R, view[sel] @ R
+            dist, idx = tree.query(local, k=6, distance_upper_bound=COLUMN_LENGTH + cell)
+            found = np.isfinite(dist)
+            idx = np.where(found, idx, 0)
+            rel = local[:, None] - centre[idx]
+            height = np.einsum("nkj,nkj->nk", rel, normal[idx])
+            cos = np.einsum("nj,nkj->nk", ray, normal[idx])
+            ok = found & (cos > MIN_INCIDENCE) & (np.abs(height) < COLUMN_LENGTH)
+            hit = rel - (height / np.where(ok, cos, 1.0))[..., None] * ray[:, None]  # on the plane
+            lateral = np.where(ok, np.einsum("nkj,nkj->nk", hit, hit), np.inf)
+            best = lateral.argmin(axis=1)
+            take = lateral[np.arange(len(local)), best] < (0.75 * cell) ** 2
+            if not take.any():
+                continue
+            column = idx[np.arange(len(local)), best][take]
+            n = normal[column]
+            ids.append(offsets[k] + column)
+            heights.append(np.einsum("nj,nj->n", n, local[take]))
+            rows.append(np.einsum("nj,njk->nk", n, _pose_rows(p[sel][take], np.broadcast_to(
+                R, (int(take.sum()), 3, 3)))))
+    if not ids:
+        return np.empty(0, int), np.empty(0), np.empty((0, 6))
+    return np.concatenate(ids), np.concatenate(heights), np.concatenate(rows)
+
+
+def refine_pose(arm, clouds, angles, viewpoint, *, table=None, rounds=6, steps=4, frames=300,
+                max_points=300, tolerance_deg=0.005, tolerance_m=1e-5, progress=None):
+    """Refine the robot frame of arm clouds so that every frame's points of each link agree.
 
     Parameters
     ----------
@@ -96,7 +178,10 @@ def refine_pose(arm, clouds, angles, viewpoint, *, table=None, rounds=4, frames=
     table : ndarray (m, 3) or None
         Table points, same frame (:func:`table_points`).
     rounds : int
-        At most this many shape-then-pose rounds.
+        Times the shape is learned again (under the pose refined so far) to reassign the points
+        to links and columns.
+    steps : int
+        Gauss-Newton steps per round.
     frames, max_points : int
         Frames used (spread over the run) and points per frame.
     progress : callable(round, rotation_deg, translation_mm, correction) or None
@@ -114,58 +199,61 @@ def refine_pose(arm, clouds, angles, viewpoint, *, table=None, rounds=4, frames=
     n_arm = sum(len(c) for c, _ in sets)
     table = np.empty((0, 3)) if table is None else np.asarray(table, float)
     table_weight = 0.5 * np.sqrt(n_arm / max(len(table), 1))
-    C, history, best = np.eye(4), [], None
-    for round_ in range(rounds + 1):
+    viewpoint = np.asarray(viewpoint, float)
+    C, history, spread, kept = np.eye(4), [], float("nan"), 0
+
+    def learn(C):
         moved = [_apply(C, c) for c, _ in sets]
-        shape = ArmShape.learn(arm, moved, np.array([a for _, a in sets]),
-                               _apply(C, np.asarray(viewpoint, float)[None])[0], frames=len(sets),
-                               max_points=max_points)
-        step, spread = np.eye(4), None
-        for _ in range(6):  # Gauss-Newton on the pose, the shape held
-            rows, res = [], []
-            for points, (_, a) in zip(moved, sets):
-                p = _apply(step, points)
-                d, g = shape.point_gradient(p, a)
-                rows.append(np.hstack([np.cross(p, g), g]))
-                res.append(d)
-            J, r = np.concatenate(rows), np.concatenate(res)
-            residual = float(1.4826 * np.median(np.abs(r)))
-            if spread is None:
-                # how well one shape explains every frame under this pose: the measure the
-                # rounds are judged by (each round's shape absorbs some of the pose's error,
-                # so the rounds need not keep improving, and the sharpest pose is kept)
-                spread = residual
-                if best is None or spread < best[0]:
-                    best = (spread, C, shape, round_)
-                if round_ == rounds:
-                    break
-            # Tukey's biweight at the residuals' own robust scale: the mask's strays (background
-            # beside the arm's outline, a shadow) sit off the surface on the same side in every
-            # frame, and any weight left to them would pull the pose toward them
-            c = 4.685 * max(residual, 1e-4)
-            w = np.where(np.abs(r) < c, (1 - (r / c) ** 2) ** 2, 0.0)
+        return moved, ArmShape.learn(arm, moved, np.array([a for _, a in sets]),
+                                     _apply(C, viewpoint[None])[0], frames=len(sets),
+                                     max_points=max_points)
+
+    for round_ in range(rounds):
+        moved, shape = learn(C)
+        link = [shape.nearest_link(p, arm.link_frames(a)) for p, (_, a) in zip(moved, sets)]
+        columns = _columns(shape)
+        cell = COLUMN_CELL * shape.voxel
+        start = C.copy()
+        for _ in range(steps):
+            column, height, J = _column_rows(arm, columns, cell, sets, link,
+                                             _apply(C, viewpoint[None])[0], C)
+            if len(column) < 100:
+                raise RefineError("too few of the arm's points agree on a surface to refine the "
+                                  "calibration; is the training run of this camera?")
+            # column-centred heights and derivatives, Tukey's biweight at their own robust scale
+            # (the mask's strays sit off the surface, and any weight left to them pulls the pose)
+            w = np.ones(len(height))
+            m = int(column.max()) + 1
+            for _ in range(3):
+                total = np.maximum(np.bincount(column, w, minlength=m), 1e-12)
+                r = height - (np.bincount(column, w * height, minlength=m) / total)[column]
+                spread = float(1.4826 * np.median(np.abs(r)))
+                c = 4.685 * max(spread, 1e-4)
+                w = np.where(np.abs(r) < c, (1 - (r / c) ** 2) ** 2, 0.0)
+            w *= (np.bincount(column, minlength=m) >= 5)[column]  # a column many frames share
+            total = np.maximum(np.bincount(column, w, minlength=m), 1e-12)
+            mean_J = np.stack([np.bincount(column, w * J[:, j], minlength=m) for j in range(6)],
+                              axis=1) / total[:, None]
+            J = J - mean_J[column]
             if len(table):
-                z = _apply(step, table)
+                z = _apply(C, table)
                 zrow = np.zeros((len(table), 6))
                 zrow[:, 0], zrow[:, 1], zrow[:, 5] = z[:, 1], -z[:, 0], 1.0
                 J = np.vstack([J, table_weight * zrow])
                 r = np.concatenate([r, table_weight * z[:, 2]])
                 w = np.concatenate([w, np.ones(len(table))])
-            A = J.T @ (w[:, None] * J) + 1e-9 * np.eye(6)
+            A = J.T @ (w[:, None] * J) + 1e-12 * np.eye(6)
             delta = -np.linalg.solve(A, J.T @ (w * r))
-            step = _update(delta) @ step
-            if np.linalg.norm(delta[:3]) < 1e-6 and np.linalg.norm(delta[3:]) < 1e-6:
-                break
-        if round_ == rounds:
-            break
-        C = step @ C
+            C = _update(delta) @ C
+        step = C @ np.linalg.inv(start)
         rot = float(np.degrees(np.linalg.norm(Rotation.from_matrix(step[:3, :3]).as_rotvec())))
         move = float(np.linalg.norm(step[:3, 3]))
         history.append({"rotation_deg": round(rot, 4), "translation_mm": round(move * 1000, 3),
                         "spread_mm": round(spread * 1000, 3)})
+        kept = round_ + 1
         if progress is not None:
             progress(round_ + 1, rot, move * 1000, C)
         if rot < tolerance_deg and move < tolerance_m:
             break
-    spread, C, shape, kept = best
+    _, shape = learn(C)
     return Refinement(C, shape, kept, spread, history, len(sets), n_arm)

@@ -5,9 +5,11 @@ of the link it lies on (``ArmModel.link_frames``). Over hundreds of frames seen 
 points of a link pile up on its surface as a shell as thick as the depth noise. Learning a link's
 surface is then:
 
-1. assign each point to a link: the nearest link tube (``links_mm`` radii) on the first pass, the
-   nearest learned surface on the next, where points farther than the data's own spread
-   (median + 4 robust sigmas) are dropped as mask errors;
+1. assign each point to a link: on the first pass, the link in whose frame the most other frames
+   put a point in the same 4 mm cell (a link's points stay put in its own frame and move in every
+   other; the background moves in all of them), the nearest link tube (``links_mm`` radii) when
+   there are too few frames to tell; on the next pass, the nearest learned surface, where points
+   farther than the data's own spread (median + 4 robust sigmas) are dropped as mask errors;
 2. bin the points in 2 mm voxels, and keep the voxels that many points share (a point of the
    background lands in a different link-frame place each frame; the surface does not move);
 3. thin the shell: each voxel's centroid is projected onto the plane fitted to its neighbours
@@ -269,12 +271,15 @@ class ArmShape:
             view /= np.linalg.norm(view, axis=1, keepdims=True)
             local.append(np.einsum("kij,nj->kni", inv[:, :3, :3], c) + inv[:, None, :3, 3])
             views.append(np.einsum("kij,nj->kni", inv[:, :3, :3], view))
+        owner = np.repeat(np.arange(len(picked)), [len(c) for c in picked])
         local, views = np.concatenate(local, axis=1), np.concatenate(views, axis=1)
-        segments = link_segments(arm)
-        radius = np.asarray(arm.link_radii, float)
-        d = np.stack([_tube_distance(local[k], segments[k], radius[k]) for k in range(len(LINKS))])
-        link = d.argmin(axis=0)
-        keep = np.ones(local.shape[1], bool)
+        link, keep = _rigid_assignment(local, owner, voxel)
+        if link is None:  # too few frames to tell the links apart by motion: the tubes do
+            segments = link_segments(arm)
+            radius = np.asarray(arm.link_radii, float)
+            d = np.stack([_tube_distance(local[k], segments[k], radius[k])
+                          for k in range(len(LINKS))])
+            link, keep = d.argmin(axis=0), np.ones(local.shape[1], bool)
         shape = None
         for round_ in range(passes):
             shape = cls._from_points(arm, [(local[k][(link == k) & keep], views[k][(link == k) & keep])
@@ -348,6 +353,40 @@ class ArmShape:
             raise ShapeError(f"{path}: shape file not found") from None
         except (OSError, ValueError, KeyError) as exc:
             raise ShapeError(f"{path}: unreadable shape file ({exc})") from None
+
+
+def _rigid_assignment(local, owner, voxel, cell_voxels=2):
+    """Each point's link: the one in whose frame the most other frames put a point near it.
+
+    A point of link k lands at the same place in link k's frame in every frame that sees it; in
+    any other link's frame it moves with the joints between the two, and the background moves in
+    every link frame. So the count of distinct frames sharing a point's cell (``cell_voxels``
+    voxels wide) in each link's frame says which link carries it, with no assumed shape. Points
+    whose best count is no better than what scattered points reach are left out.
+
+    Returns (link (n,), keep (n,) bool), or (None, None) when there are too few frames.
+    """
+    frames = int(owner.max()) + 1 if len(owner) else 0
+    if frames < 20:
+        return None, None
+    size = cell_voxels * voxel
+    counts = []
+    for points in local:
+        cell = np.floor(points / size).astype(np.int64)
+        cell -= cell.min(axis=0)
+        key = (cell[:, 0] * (cell[:, 1].max() + 1) + cell[:, 1]) * (cell[:, 2].max() + 1) + cell[:, 2]
+        _, cell_id = np.unique(key, return_inverse=True)
+        seen = np.unique(cell_id.ravel() * frames + owner)  # (cell, frame) pairs
+        per_cell = np.bincount(seen // frames, minlength=int(cell_id.max()) + 1)
+        counts.append(per_cell[cell_id.ravel()])
+    counts = np.stack(counts)
+    link = counts.argmax(axis=0)
+    best = counts[link, np.arange(len(link))]
+    # the background and other links' points scatter: their best counts are the second-best
+    # counts of the arm's points, so a point must beat the typical runner-up
+    runner_up = np.sort(counts, axis=0)[-2]
+    keep = best > np.median(runner_up)
+    return link, keep
 
 
 def _thin_surface(points, views, voxel):

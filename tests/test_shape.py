@@ -3,8 +3,9 @@ refined against it, on an arm whose surface the trackers do not know (the detail
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
-from o3dtrack.calibrate import workspace_error
+from o3dtrack.calibrate import pose_error, workspace_error
 from o3dtrack.cloud import arm_cloud
 from o3dtrack.graphfit import GraphFitter, fit_run
 from o3dtrack.io import Recording
@@ -117,19 +118,21 @@ def test_graph_fit_with_the_learned_shape_beats_the_tubes(detailed, arm):
     assert raw["learn"] < 1.2
 
 
-def test_refinement_moves_a_wrong_camera_pose_toward_the_truth(detailed, arm):
+def test_refinement_brings_a_wrong_camera_pose_back_to_the_truth(detailed, arm):
     (rec, clouds, angles), _ = detailed
     fitter = GraphFitter(arm)
+    # a turn about the base axis with a shift and a tilt: the error a tube fit of the holds
+    # leaves on an arm that is not tubes, and the kind a learned shape absorbs when held fixed
     error = np.eye(4)
-    c, s = np.cos(np.radians(0.5)), np.sin(np.radians(0.5))
-    error[:3, :3] = [[c, 0, s], [0, 1, 0], [-s, 0, c]]  # tilted half a degree
-    # measured: 1.5 mm -> 1.0 mm mean over the working space (a shift or a turn about the base
-    # axis is corrected more slowly: each round's shape absorbs much of it)
+    error[:3, :3] = Rotation.from_euler("zy", [1.5, 0.5], degrees=True).as_matrix()
+    error[:3, 3] = [0.003, -0.002, 0.0]
     truth = rec.cam2robot
     wrong = error @ truth
     moved = [fitter.link_points(p @ error[:3, :3].T + error[:3, 3]) for p in clouds]
-    result = refine_pose(arm, moved, angles, wrong[:3, 3], frames=150, rounds=4)
-    before = workspace_error(wrong, truth, arm)
-    after = workspace_error(result.correction @ wrong, truth, arm)
-    assert after < 0.8 * before
+    result = refine_pose(arm, moved, angles, wrong[:3, 3], frames=150)
+    refined = result.correction @ wrong
+    before, after = workspace_error(wrong, truth, arm), workspace_error(refined, truth, arm)
+    # measured: 5.1 mm -> 1.0 mm mean over the working space, 1.58 -> 0.17 deg
+    assert after < 0.25 * before
+    assert pose_error(refined, truth)[0] < 0.3
     assert result.history and result.residual < 0.003

@@ -23,8 +23,9 @@ from o3dtrack.cli.options import arm_option, bar, output_option, pose_option, up
               help="Largest acceptable fit residual, mm [default: the links' fitted thickness].")
 @click.option("--refine", "refine_path", type=click.Path(path_type=Path),
               help="A training recording of this camera (with robot_state.csv): refine the pose "
-                   "over its frames, learning the arm's shape as the camera sees it. Needs "
-                   "--background (or a calibration made with it).")
+                   "over its frames, so that every frame's points of each link agree (and, where "
+                   "the holds alone do not fit, add some of its frames as poses). Needs "
+                   "--background.")
 @arm_option
 def command(recordings, poses, background, output, frames, max_residual, refine_path, arm):
     """Solve a camera's cam2robot from recordings of the arm held still in known poses.
@@ -51,7 +52,7 @@ def command(recordings, poses, background, output, frames, max_residual, refine_
     calib = calibrate_camera(recs, arm, output, background=background,
                              poses_deg=list(poses) or None, frames=frames,
                              max_residual=None if max_residual is None else max_residual / 1000,
-                             log=lambda line: click.echo(line, err=True))
+                             training=refine_path, log=lambda line: click.echo(line, err=True))
     d = calib.details
     click.echo(f"{output}: residual {calib.residual_mm:.2f} mm, links {d['coverage_mm']:.2f} mm from "
                f"the points, {d['arm_points']} arm points ({d['method']}), poses "
@@ -68,10 +69,9 @@ def command(recordings, poses, background, output, frames, max_residual, refine_
             calib, result = refine_calibration(output, train, arm, progress=progress,
                                                log=lambda line: click.echo(line, err=True))
         r = calib.details["refined"]
-        click.echo(f"{output}: refined over {r['frames']} frames of {refine_path}: spread "
-                   f"{r['spread_mm']:.2f} mm about the learned shape (depth noise "
-                   f"{r['depth_noise_mm']:.1f} mm), round {r['round_kept']} of "
-                   f"{len(r['rounds'])} kept")
+        click.echo(f"{output}: refined over {r['frames']} frames of {refine_path} in "
+                   f"{r['rounds_run']} rounds: the frames agree on each link's surface within "
+                   f"{r['spread_mm']:.2f} mm (depth noise {r['depth_noise_mm']:.1f} mm)")
         _report(calib, recs[0], arm, "refined")
 
 
