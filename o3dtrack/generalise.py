@@ -46,6 +46,7 @@ class Plan:
     cnn_pairs: int = 2
     cnn_minutes: float = 4.0
     cnn_epochs: int = 30
+    calibration_only: bool = False  # stop each pair after its cameras are calibrated
 
 
 @dataclass
@@ -88,9 +89,9 @@ def run_pair(out, pair, arm, plan, *, cnn=False, log=print, progress=None):
     common = dict(arm_variant=variant, variant_seed=vseed, rig=rig, rig_seed=rseed,
                   scene_seed=rseed, overwrite=True)
     grid_speed = 4240 / plan.grid_frames  # the whole grid in the frames given
-    for split, kind, frames, speed, seed in (("hold", "hold", None, 1.0, 1),
-                                             ("train", "grid", plan.grid_frames, grid_speed, 2),
-                                             ("test", "squares", plan.test_frames, 1.0, 3)):
+    runs = (("hold", "hold", None, 1.0, 1), ("train", "grid", plan.grid_frames, grid_speed, 2),
+            ("test", "squares", plan.test_frames, 1.0, 3))
+    for split, kind, frames, speed, seed in runs[:2] if plan.calibration_only else runs:
         simulate_run(out / split, kind, arm, frames=frames, speed=speed, seed=seed, **common,
                      progress=None if progress is None else
                      (lambda done, total, s=split: progress(f"simulate {s}", done, total)))
@@ -115,6 +116,8 @@ def run_pair(out, pair, arm, plan, *, cnn=False, log=print, progress=None):
                                    "rotation_deg": rotation, "workspace_mm": mean * 1000}
         log(f"   {cam}: calibration {held[0]:.2f} deg / {held[1] * 1000:.1f} mm held, "
             f"{rotation:.2f} deg / {mean * 1000:.1f} mm refined")
+        if plan.calibration_only:
+            continue
         cameras[cam] = Camera.load(calib_path, arm)
         rec = Recording(out / "train" / cam)
         runs[cam] = (rec, *clouds_from_recording(rec, cameras[cam]))

@@ -148,12 +148,15 @@ def cnn(test_path, calib, model, frames, arm):
               show_default=True, help="CNN training time per pair.")
 @click.option("--skip", type=click.IntRange(min=0), default=0, show_default=True,
               help="Leave out the first N pairs (to finish a run that stopped).")
+@click.option("--calibration-only", is_flag=True,
+              help="Only simulate the hold and training runs and calibrate (minutes a pair).")
 @click.option("--tuning", "which", flag_value="tuning",
               help="Run the pairs the methods were tuned on instead of the held-out ones.")
 @click.option("--reference", "which", flag_value="reference",
               help="Run our own default arm and rig instead, on the same shortened runs.")
 @arm_option
-def generalise(out, pairs, grid_frames, test_frames, cnn_pairs, cnn_minutes, skip, which, arm):
+def generalise(out, pairs, grid_frames, test_frames, cnn_pairs, cnn_minutes, calibration_only,
+               skip, which, arm):
     """The README chain on arms and rigs the trackers were not built on.
 
     For each pair (a detailed or random arm variant, a random or the default rig; seeds kept
@@ -177,7 +180,7 @@ def generalise(out, pairs, grid_frames, test_frames, cnn_pairs, cnn_minutes, ski
     )
 
     plan = Plan(grid_frames=grid_frames, test_frames=test_frames, cnn_pairs=cnn_pairs,
-                cnn_minutes=cnn_minutes)
+                cnn_minutes=cnn_minutes, calibration_only=calibration_only)
     which = which or "held-out"
     chosen = {"tuning": TUNING, "reference": REFERENCE, "held-out": HELD_OUT}[which][:pairs]
     results = []
@@ -195,8 +198,10 @@ def generalise(out, pairs, grid_frames, test_frames, cnn_pairs, cnn_minutes, ski
             continue
         click.echo(f"   {results[-1].seconds / 60:.1f} min", err=True)
     pairs = len(results)
-    click.echo(f"\nGeneralisation: {pairs} {which} pairs, grid {grid_frames} frames, test "
-               f"{test_frames} frames, CNN on {max(min(cnn_pairs, len(chosen)) - skip, 0)} pairs "
-               f"({cnn_minutes:g} min each); calibration against the true camera pose, tracking "
-               "Kalman-smoothed (offline), both cameras averaged\n")
+    runs = "calibration only" if calibration_only else (
+        f"test {test_frames} frames, CNN on {max(min(cnn_pairs, len(chosen)) - skip, 0)} pairs "
+        f"({cnn_minutes:g} min each)")
+    click.echo(f"\nGeneralisation: {pairs} {which} pairs, grid {grid_frames} frames, {runs}; "
+               "calibration against the true camera pose, tracking Kalman-smoothed (offline), "
+               "both cameras averaged\n")
     click.echo(_table(HEADER, summary_rows(results)))
