@@ -7,7 +7,8 @@ one CNN for both cameras), track the squares test run and score it against the r
 trackers never see a variant's surface.
 
 The pairs' seeds (:data:`HELD_OUT`) were used for nothing else: tuning used the detailed arm on the
-default rig and the random arms and rigs of seeds 1 and 2 (:data:`TUNING`).
+default rig, the random arms and rigs of seeds 1-3 and the detailed arm on random rig 4
+(:data:`TUNING`).
 """
 
 from __future__ import annotations
@@ -33,6 +34,8 @@ TUNING = (
     ("detailed", 0, "default", 0),
     ("random", 1, "random", 1),
     ("random", 2, "random", 2),
+    ("random", 3, "random", 3),
+    ("detailed", 0, "random", 4),
 )
 CAMERAS = ("left", "right")
 

@@ -163,7 +163,7 @@ def _column_rows(arm, columns, cell, sets, link, viewpoint, C):
     return np.concatenate(ids), np.concatenate(heights), np.concatenate(rows)
 
 
-def refine_pose(arm, clouds, angles, viewpoint, *, table=None, rounds=6, steps=4, frames=300,
+def refine_pose(arm, clouds, angles, viewpoint, *, table=None, rounds=12, steps=4, frames=300,
                 max_points=300, tolerance_deg=0.005, tolerance_m=1e-5, progress=None):
     """Refine the robot frame of arm clouds so that every frame's points of each link agree.
 
@@ -200,7 +200,7 @@ def refine_pose(arm, clouds, angles, viewpoint, *, table=None, rounds=6, steps=4
     table = np.empty((0, 3)) if table is None else np.asarray(table, float)
     table_weight = 0.5 * np.sqrt(n_arm / max(len(table), 1))
     viewpoint = np.asarray(viewpoint, float)
-    C, history, spread, kept = np.eye(4), [], float("nan"), 0
+    C, history, spread, run = np.eye(4), [], float("nan"), 0
 
     def learn(C):
         moved = [_apply(C, c) for c, _ in sets]
@@ -250,10 +250,10 @@ def refine_pose(arm, clouds, angles, viewpoint, *, table=None, rounds=6, steps=4
         move = float(np.linalg.norm(step[:3, 3]))
         history.append({"rotation_deg": round(rot, 4), "translation_mm": round(move * 1000, 3),
                         "spread_mm": round(spread * 1000, 3)})
-        kept = round_ + 1
+        run = round_ + 1
         if progress is not None:
             progress(round_ + 1, rot, move * 1000, C)
         if rot < tolerance_deg and move < tolerance_m:
             break
     _, shape = learn(C)
-    return Refinement(C, shape, kept, spread, history, len(sets), n_arm)
+    return Refinement(C, shape, run, spread, history, len(sets), n_arm)
