@@ -111,6 +111,8 @@ COLUMN_LENGTH = 0.01
 COLUMN_CELL = 2
 #: Rays more grazing than this to a column's surface cross it too far from where they hit it.
 MIN_INCIDENCE = 0.3
+#: Columns a point's ray is tried against: the nearest to where it meets the surface.
+CANDIDATES = 16
 
 
 def _columns(shape):
@@ -139,16 +141,25 @@ def _column_rows(arm, columns, cell, sets, link, viewpoint, C):
                 continue
             R, o = frames[k, :3, :3], frames[k, :3, 3]
             local, ray = (p[sel] - o) @ R, view[sel] @ R
-            dist, idx = tree.query(local, k=6, distance_upper_bound=COLUMN_LENGTH + cell)
-            found = np.isfinite(dist)
-            idx = np.where(found, idx, 0)
-            rel = local[:, None] - centre[idx]
-            height = np.einsum("nkj,nkj->nk", rel, normal[idx])
-            cos = np.einsum("nj,nkj->nk", ray, normal[idx])
-            ok = found & (cos > MIN_INCIDENCE) & (np.abs(height) < COLUMN_LENGTH)
-            hit = rel - (height / np.where(ok, cos, 1.0))[..., None] * ray[:, None]  # on the plane
-            lateral = np.where(ok, np.einsum("nkj,nkj->nk", hit, hit), np.inf)
-            best = lateral.argmin(axis=1)
+            # the candidates are the columns near where the ray meets the surface, not near the
+            # point, which the depth noise has moved along the ray: the nearest columns to the
+            # point would depend on its noise, and the choice would bias the heights. A first
+            # pass finds the surface from the point, the second looks around the hit
+            near = local
+            for _ in range(2):
+                dist, idx = tree.query(near, k=CANDIDATES, distance_upper_bound=COLUMN_LENGTH + cell)
+                found = np.isfinite(dist)
+                idx = np.where(found, idx, 0)
+                rel = local[:, None] - centre[idx]
+                height = np.einsum("nkj,nkj->nk", rel, normal[idx])
+                cos = np.einsum("nj,nkj->nk", ray, normal[idx])
+                ok = found & (cos > MIN_INCIDENCE) & (np.abs(height) < COLUMN_LENGTH)
+                hit = rel - (height / np.where(ok, cos, 1.0))[..., None] * ray[:, None]  # on the plane
+                lateral = np.where(ok, np.einsum("nkj,nkj->nk", hit, hit), np.inf)
+                best = lateral.argmin(axis=1)
+                at = np.arange(len(local))
+                met = np.isfinite(lateral[at, best])
+                near = np.where(met[:, None], centre[idx[at, best]] + hit[at, best], local)
             take = lateral[np.arange(len(local)), best] < (0.75 * cell) ** 2
             if not take.any():
                 continue

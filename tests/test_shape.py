@@ -132,8 +132,7 @@ def test_refinement_brings_a_wrong_camera_pose_back_to_the_truth(detailed, arm):
     result = refine_pose(arm, moved, angles, wrong[:3, 3], frames=150)
     refined = result.correction @ wrong
     before, after = workspace_error(wrong, truth, arm), workspace_error(refined, truth, arm)
-    # measured: 5.1 mm -> 1.7 mm mean over the working space; the rest is the 1-2 mm the
-    # refinement drifts toward the camera even from the true pose (README, Calibration)
-    assert after < 0.4 * before
-    assert pose_error(refined, truth)[0] < 0.3  # measured 1.58 -> 0.21 deg
+    # measured: 5.1 mm -> 0.9 mm mean over the working space
+    assert after < 0.3 * before
+    assert pose_error(refined, truth)[0] < 0.3  # measured 1.58 -> 0.17 deg
     assert result.history and result.residual < 0.003

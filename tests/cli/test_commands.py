@@ -113,9 +113,9 @@ def test_calibrate_refines_over_the_training_run(rig_runs, left_model, tmp_path)
     assert refined.details["training_views"] > 0  # the run's frames joined the holds
     truth = Recording(rig_runs / "hold" / "left").cam2robot
     rotation, origin, _ = pose_error(refined.cam2robot, truth)
-    # this run's 107 frames are too few for the refinement to beat the holds (measured 0.07 deg,
-    # 5.5 mm mean over the working space; the holds alone 2.0 mm); tests/test_shape.py and
-    # `bench generalise` measure it on runs long enough
+    # this run's 107 frames are too few for the refinement to beat the holds (measured 0.09 deg,
+    # 6.1 mm mean over the working space; the holds with the run's frames 3.6 mm, alone 2.0 mm);
+    # tests/test_shape.py and `bench generalise` measure it on runs long enough
     assert rotation < 0.5 and workspace_error(refined.cam2robot, truth, ArmModel.load()) < 0.008
     code, _, err = run_cli("calibrate", rig_runs / "hold" / "left", "-o", tmp_path / "n.json",
                            "--refine", rig_runs / "train" / "left", check=False)
