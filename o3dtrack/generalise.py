@@ -92,9 +92,9 @@ def run_pair(out, pair, arm, plan, *, cnn=False, log=print, progress=None):
     common = dict(arm_variant=variant, variant_seed=vseed, rig=rig, rig_seed=rseed,
                   scene_seed=rseed, overwrite=True)
     grid_speed = 4240 / plan.grid_frames  # the whole grid in the frames given
-    runs = (("hold", "hold", None, 1.0, 1), ("train", "grid", plan.grid_frames, grid_speed, 2),
-            ("test", "squares", plan.test_frames, 1.0, 3))
-    for split, kind, frames, speed, seed in runs[:2] if plan.calibration_only else runs:
+    splits = (("hold", "hold", None, 1.0, 1), ("train", "grid", plan.grid_frames, grid_speed, 2),
+              ("test", "squares", plan.test_frames, 1.0, 3))
+    for split, kind, frames, speed, seed in splits[:2] if plan.calibration_only else splits:
         simulate_run(out / split, kind, arm, frames=frames, speed=speed, seed=seed, **common,
                      progress=None if progress is None else
                      (lambda done, total, s=split: progress(f"simulate {s}", done, total)))

@@ -125,21 +125,20 @@ def _columns(shape):
     return columns
 
 
-def _column_rows(arm, columns, cell, sets, link, viewpoint, C):
+def _column_rows(columns, cell, sets, frames, link, viewpoint, C):
     """Each usable point's column (global index), its height along the column's normal, and the
-    height's derivative by the pose update (n, 6)."""
+    height's derivative by the pose update (n, 6). ``frames``: each set's link frames."""
     offsets = np.concatenate([[0], np.cumsum([len(c[0]) for c in columns])[:-1]])
     ids, heights, rows = [], [], []
-    for (points, angles), links in zip(sets, link):
+    for (points, _), pose, links in zip(sets, frames, link):
         p = _apply(C, points)
         view = viewpoint - p
         view /= np.linalg.norm(view, axis=1, keepdims=True)
-        frames = arm.link_frames(angles)
         for k, (centre, normal, tree) in enumerate(columns):
             sel = links == k
             if not sel.any():
                 continue
-            R, o = frames[k, :3, :3], frames[k, :3, 3]
+            R, o = pose[k, :3, :3], pose[k, :3, 3]
             local, ray = (p[sel] - o) @ R, view[sel] @ R
             # the candidates are the columns near where the ray meets the surface, not near the
             # point, which the depth noise has moved along the ray: the nearest columns to the
@@ -160,10 +159,10 @@ def _column_rows(arm, columns, cell, sets, link, viewpoint, C):
                 at = np.arange(len(local))
                 met = np.isfinite(lateral[at, best])
                 near = np.where(met[:, None], centre[idx[at, best]] + hit[at, best], local)
-            take = lateral[np.arange(len(local)), best] < (0.75 * cell) ** 2
+            take = lateral[at, best] < (0.75 * cell) ** 2
             if not take.any():
                 continue
-            column = idx[np.arange(len(local)), best][take]
+            column = idx[at, best][take]
             n = normal[column]
             ids.append(offsets[k] + column)
             heights.append(np.einsum("nj,nj->n", n, local[take]))
@@ -211,6 +210,7 @@ def refine_pose(arm, clouds, angles, viewpoint, *, table=None, rounds=12, steps=
     table = np.empty((0, 3)) if table is None else np.asarray(table, float)
     table_weight = 0.5 * np.sqrt(n_arm / max(len(table), 1))
     viewpoint = np.asarray(viewpoint, float)
+    frames = [arm.link_frames(a) for _, a in sets]  # the log's poses: fixed throughout
     C, history, spread, run = np.eye(4), [], float("nan"), 0
 
     def learn(C):
@@ -221,12 +221,12 @@ def refine_pose(arm, clouds, angles, viewpoint, *, table=None, rounds=12, steps=
 
     for round_ in range(rounds):
         moved, shape = learn(C)
-        link = [shape.nearest_link(p, arm.link_frames(a)) for p, (_, a) in zip(moved, sets)]
+        link = [shape.nearest_link(p, f) for p, f in zip(moved, frames)]
         columns = _columns(shape)
         cell = COLUMN_CELL * shape.voxel
         start = C.copy()
         for _ in range(steps):
-            column, height, J = _column_rows(arm, columns, cell, sets, link,
+            column, height, J = _column_rows(columns, cell, sets, frames, link,
                                              _apply(C, viewpoint[None])[0], C)
             if len(column) < 100:
                 raise RefineError("too few of the arm's points agree on a surface to refine the "

@@ -23,9 +23,8 @@ from o3dtrack.cli.options import arm_option, bar, output_option, pose_option, up
               help="Largest acceptable fit residual, mm [default: the links' fitted thickness].")
 @click.option("--refine", "refine_path", type=click.Path(path_type=Path),
               help="A training recording of this camera (with robot_state.csv): refine the pose "
-                   "over its frames, so that every frame's points of each link agree (and, where "
-                   "the holds alone do not fit, add some of its frames as poses). Needs "
-                   "--background.")
+                   "over its frames, so that every frame's points of each link agree; 12 of its "
+                   "frames also join the holds as poses of the first fit. Needs --background.")
 @arm_option
 def command(recordings, poses, background, output, frames, max_residual, refine_path, arm):
     """Solve a camera's cam2robot from recordings of the arm held still in known poses.
