@@ -113,11 +113,16 @@ class GraphFitter:
         (those facing the camera).
     viewpoint : ndarray, shape (3,), robot frame
         With ``shape``: the camera's position.
+    seen_scale : float, metres, optional
+        With ``shape``: beyond about this distance a surface sample's gap to the cloud stops
+        pulling (its residual saturates). A sample that faces the camera may still be hidden,
+        by another link or out of the cloud, and a hidden sample's pull, growing with its gap,
+        would drag the arm toward the points that are seen.
     """
 
     def __init__(self, arm, *, n_kmeans=40, n_graph=4, f_scale=0.004, restart_residual=0.008,
                  kmeans_iter=3, max_points=1500, seed=0, shape=None, graph_radii=None,
-                 fit_points=300, surface_samples=64, viewpoint=None):
+                 fit_points=300, surface_samples=64, viewpoint=None, seen_scale=None):
         self.arm = arm
         self.n_kmeans = n_kmeans
         self.n_graph = n_graph
@@ -127,6 +132,7 @@ class GraphFitter:
         self.max_points = max_points
         self.seed = seed
         self.shape, self.fit_points = shape, fit_points
+        self.seen_scale = seen_scale
         if shape is not None:
             if viewpoint is None:
                 raise ValueError("a fitter with a learned shape needs the camera's position")
@@ -238,15 +244,20 @@ class GraphFitter:
         dist, nearest = self._tree.query(s)
         unit = (s - self._tree_points[nearest]) / np.maximum(dist, 1e-12)[:, None]
         j_seen = np.einsum("ni,nji->nj", unit, point_velocities(s, which, omega, offset))
+        if self.seen_scale is not None:  # c tanh(d / c): the gap itself near 0, flat far off
+            t = np.tanh(dist / self.seen_scale)
+            dist, j_seen = self.seen_scale * t, j_seen * (1 - t * t)[:, None]
         return d, j_points, np.where(seen, dist, 0.0), np.where(seen[:, None], j_seen, 0.0)
 
     def _posed_samples(self, frames):
         """The learned surface's samples posed by the link ``frames`` (robot frame), and which
-        of them face the camera."""
+        of them face the camera and can have points (those in the base zone cannot: its points
+        are left out of every frame, :meth:`link_points`)."""
         q, normals, which = self._samples
         R = frames[which, :3, :3]
         s = np.einsum("nij,nj->ni", R, q) + frames[which, :3, 3]
-        return s, np.einsum("nij,nj,ni->n", R, normals, self.viewpoint - s) > 0
+        facing = np.einsum("nij,nj,ni->n", R, normals, self.viewpoint - s) > 0
+        return s, facing & ~self.arm.in_base_zone(s)
 
     def _with_limit(self, angles, to_cloud, j_cloud, to_graph, j_graph):
         elbow = np.pi - angles[1] - angles[2]

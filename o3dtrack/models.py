@@ -34,6 +34,9 @@ KINDS = ("graph", "cnn")
 SMOOTHER_FRAMES = 1500
 #: Fewer training frames than this, with an arm and a robot state, cannot fit a correction.
 MIN_TRAINING_FRAMES = 20
+#: A learned-shape fit's seen samples saturate at this multiple of their median gap to the cloud
+#: at the true pose in training (``GraphFitter(seen_scale=)``).
+SEEN_SCALE = 3.0
 
 
 class ModelError(O3dTrackError, ValueError):
@@ -136,6 +139,7 @@ class GraphModel:
         self.arm, self.n_kmeans, self.n_graph, self.correction = arm, n_kmeans, n_graph, correction
         self.shape = shape
         self.shape_, self.graph_radii_, self.viewpoint_ = None, None, None
+        self.seen_scale_ = None
 
     @property
     def config(self):
@@ -146,7 +150,8 @@ class GraphModel:
         it warm-starts from the previous frame); ``viewpoint`` is the camera's position (robot
         frame; default: the training camera's)."""
         viewpoint = self.viewpoint_ if viewpoint is None else viewpoint
-        extra = {} if self.shape_ is None else {"restart_residual": self.restart_residual_}
+        extra = {} if self.shape_ is None else {"restart_residual": self.restart_residual_,
+                                                "seen_scale": self.seen_scale_}
         return GraphFitter(self.arm, **self.config, shape=self.shape_, graph_radii=self.graph_radii_,
                            viewpoint=viewpoint, **extra)
 
@@ -180,6 +185,9 @@ class GraphModel:
         self.graph_radii_ = np.percentile(distances, 95, axis=0)
         # a fit farther from the cloud than the true pose nearly ever was may be lost: search
         self.restart_residual_ = float(np.percentile(gaps, 99))
+        # a seen sample's typical gap at the true pose is the median gap: a few times it is no
+        # longer the fit's error but a sample the camera did not see
+        self.seen_scale_ = SEEN_SCALE * float(np.median(gaps))
         return self
 
     def fit(self, clouds, angles, *, timestamps=None, viewpoint=None, progress=None, log=None):
@@ -247,6 +255,7 @@ class GraphModel:
             config.update(shape=SHAPE, graph_radii_mm=(self.graph_radii_ * 1000).round(3).tolist(),
                           viewpoint_mm=(self.viewpoint_ * 1000).round(3).tolist(),
                           restart_gap_mm=round(self.restart_residual_ * 1000, 3),
+                          seen_scale_mm=round(self.seen_scale_ * 1000, 3),
                           shape_noise_mm=round(self.shape_.noise * 1000, 3))
         elif (path / SHAPE).exists():
             (path / SHAPE).unlink()
@@ -269,6 +278,8 @@ class GraphModel:
                 model.graph_radii_ = np.asarray(config["graph_radii_mm"], float) / 1000
                 model.viewpoint_ = np.asarray(config["viewpoint_mm"], float) / 1000
                 model.restart_residual_ = float(config["restart_gap_mm"]) / 1000
+                if "seen_scale_mm" in config:  # models saved before it was learned have none
+                    model.seen_scale_ = float(config["seen_scale_mm"]) / 1000
         except (KeyError, TypeError, ValueError) as exc:
             raise ModelError(f"{path}/{MANIFEST}: malformed graph configuration ({exc})") from None
         model.correction_ = load_correction(path / CORRECTION)

@@ -108,14 +108,30 @@ def test_too_little_arm_to_learn_is_refused(arm):
 
 def test_graph_fit_with_the_learned_shape_beats_the_tubes(detailed, arm):
     (rec, clouds, angles), (_, test_clouds, test_angles) = detailed
-    raw = {}
+    raw, models = {}, {}
     for shape in ("learn", "tubes"):
-        model = GraphModel(arm, shape=shape).fit(clouds, angles, viewpoint=rec.cam2robot[:3, 3])
-        fits, _ = fit_run(model.fitter(), test_clouds)
+        models[shape] = GraphModel(arm, shape=shape).fit(clouds, angles,
+                                                         viewpoint=rec.cam2robot[:3, 3])
+        fits, _ = fit_run(models[shape].fitter(), test_clouds)
         raw[shape] = np.degrees(np.abs(fits - test_angles).mean())
-    # measured: learned about 0.7 deg, tubes about 2.5 deg (raw fits, before the correction)
+    # measured: learned about 0.9 deg, tubes about 2.5 deg (raw fits, before the correction)
     assert raw["learn"] < 0.6 * raw["tubes"]
     assert raw["learn"] < 1.2
+    # something hides the elbow (30 mm about it): the surface there faces the camera but has no
+    # points, and its samples must not drag the arm toward what is seen (measured: 1.02 deg with
+    # the learned saturation, 1.26 deg without)
+    hidden = [p[np.linalg.norm(p - arm.key_points(a)[2], axis=1) > 0.03]
+              for p, a in zip(test_clouds, test_angles)]
+    learned = models["learn"]
+    assert 0.005 < learned.seen_scale_ < 0.03
+    occluded = {}
+    for scale in (learned.seen_scale_, None):
+        fitter = learned.fitter()
+        fitter.seen_scale = scale
+        fits, _ = fit_run(fitter, hidden)
+        occluded[scale] = np.degrees(np.abs(fits - test_angles).mean())
+    assert occluded[learned.seen_scale_] < 1.2 * raw["learn"]
+    assert occluded[learned.seen_scale_] < 0.9 * occluded[None]
 
 
 def test_refinement_brings_a_wrong_camera_pose_back_to_the_truth(detailed, arm):
