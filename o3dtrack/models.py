@@ -37,9 +37,6 @@ MIN_TRAINING_FRAMES = 20
 #: A learned-shape fit's seen samples saturate at this multiple of their median gap to the cloud
 #: at the true pose in training (``GraphFitter(seen_scale=)``).
 SEEN_SCALE = 3.0
-#: Training fits beyond this many robust sigmas of the run's fit error are lost, and left out of
-#: the correction's training (``_lost_fits``).
-LOST_SPREAD = 3.0
 
 
 class ModelError(O3dTrackError, ValueError):
@@ -226,8 +223,7 @@ class GraphModel:
         if use.sum() < MIN_TRAINING_FRAMES:
             raise ModelError(f"only {use.sum()} training frames with an arm and a robot state; "
                              f"need at least {MIN_TRAINING_FRAMES} to train")
-        lost = use & _lost_fits(raw, angles, use)
-        self.correction_ = CORRECTIONS[self.correction]().fit(raw[use & ~lost], angles[use & ~lost])
+        self.correction_ = CORRECTIONS[self.correction]().fit(raw[use], angles[use])
         self.smoother_ = None
         if timestamps is not None:
             fitted = np.isfinite(raw).all(axis=1)
@@ -235,7 +231,6 @@ class GraphModel:
             predicted[fitted] = self.correction_.predict(raw[fitted])
             self.smoother_ = fit_smoother(predicted, timestamps)
         self.metrics_ = {"frames": int(use.sum()), "correction": self.correction,
-                         "lost_fits_left_out": int(lost.sum()),
                          "train_mae_deg_raw": _mae_deg(raw[use], angles[use]),
                          "train_mae_deg_corrected":
                              _mae_deg(self.correction_.predict(raw[use]), angles[use])}
@@ -291,19 +286,6 @@ class GraphModel:
         model.smoother_ = _load_smoother(path)
         model.metrics_ = manifest.get("training", {})
         return model
-
-
-def _lost_fits(raw, angles, use, spread=LOST_SPREAD):
-    """Training frames (n,) whose raw fit is lost: its worst joint's error is beyond the median
-    plus ``spread`` robust sigmas of that error over the run. No correction maps a fit in the
-    wrong basin back, and fitting them bends the correction of the frames it can correct."""
-    err = np.abs(raw - angles).max(axis=1)
-    valid = err[use]
-    median = np.median(valid)
-    # a run of near-perfect fits has a robust sigma near 0: its fits are not lost for that
-    sigma = max(1.4826 * np.median(np.abs(valid - median)), median / 3)
-    with np.errstate(invalid="ignore"):
-        return err > median + spread * sigma
 
 
 class CnnModel:

@@ -32,21 +32,3 @@ def test_unfitted_and_bad_shapes(tmp_path):
     (tmp_path / "x.npz").write_bytes(b"junk")
     with pytest.raises(CorrectionError, match="cannot read correction model"):
         HuberNystroem.load(tmp_path / "x.npz")
-
-
-def test_lost_training_fits_are_found_from_the_runs_own_error(rng):
-    from o3dtrack.models import _lost_fits
-
-    truth = rng.uniform([0.3, 0.2, 0.1], [2.8, 1.8, 1.5], (1000, 3))
-    raw = truth + 0.01 * np.sin(2 * truth) + rng.normal(0, np.radians(0.5), truth.shape)
-    lost = np.zeros(len(raw), bool)
-    lost[rng.choice(len(raw), 80, replace=False)] = True
-    raw[lost, 2] += np.radians(15.0)  # the forearm fitted in the wrong basin
-    raw[5] = np.nan  # a frame without a fit is neither
-    use = np.isfinite(raw).all(axis=1)
-    found = _lost_fits(raw, truth, use)
-    assert found[lost].mean() > 0.95
-    assert found[~lost & use].mean() < 0.03
-    assert not found[5]
-    # near-perfect fits: none of them is lost
-    assert not _lost_fits(truth + 1e-9, truth, np.ones(len(truth), bool)).any()
