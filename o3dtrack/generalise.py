@@ -7,8 +7,8 @@ one CNN for both cameras), track the squares test run and score it against the r
 trackers never see a variant's surface.
 
 The pairs' seeds (:data:`HELD_OUT`) were used for nothing else: tuning used the detailed arm on the
-default rig, the random arms and rigs of seeds 1-3 and the detailed arm on random rig 4
-(:data:`TUNING`).
+default rig, the random arms and rigs of seeds 1-3 and the detailed arm on random rigs 4 and 2
+(:data:`TUNING`; random rig 2 has a camera behind the arm, low).
 """
 
 from __future__ import annotations
@@ -36,6 +36,7 @@ TUNING = (
     ("random", 2, "random", 2),
     ("random", 3, "random", 3),
     ("detailed", 0, "random", 4),
+    ("detailed", 0, "random", 2),
 )
 CAMERAS = ("left", "right")
 
