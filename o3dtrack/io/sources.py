@@ -8,6 +8,8 @@ is left in ``source.ended``. Colour comes aligned to depth.
 
 from __future__ import annotations
 
+import dataclasses
+import datetime
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -220,11 +222,27 @@ class Db3Source(_PipelineSource):
             raise SourceError(f"{path}: not a readable RealSense recording ({exc})") from None
         self._start(config)
         self._playback = self._profile.get_device().as_playback()
+        # the pipeline starts playing in real time, and may drop the first frameset before the
+        # playback turns non-real-time: pause, rewind and go on frame by frame
+        self._playback.pause()
         self._playback.set_real_time(False)
+        try:
+            self._playback.seek(datetime.timedelta(0))
+        except RuntimeError:  # a file that cannot seek plays on from where it is
+            pass
+        self._playback.resume()
 
     def __iter__(self):
         stopped = lambda: self._playback.current_status() == self._rs.playback_status.stopped  # noqa: E731
-        return self._frames(stopped)
+        last, index = -np.inf, 0
+        for frame in self._frames(stopped):
+            # a frameset read before the rewind comes again after it: keep the first
+            if isinstance(frame, Frame):
+                if frame.timestamp <= last:
+                    continue
+                last = frame.timestamp
+            yield dataclasses.replace(frame, index=index)
+            index += 1
 
 
 class RealSenseSource(_PipelineSource):
