@@ -255,8 +255,9 @@ class GraphModel:
             config.update(shape=SHAPE, graph_radii_mm=(self.graph_radii_ * 1000).round(3).tolist(),
                           viewpoint_mm=(self.viewpoint_ * 1000).round(3).tolist(),
                           restart_gap_mm=round(self.restart_residual_ * 1000, 3),
-                          seen_scale_mm=round(self.seen_scale_ * 1000, 3),
                           shape_noise_mm=round(self.shape_.noise * 1000, 3))
+            if self.seen_scale_ is not None:  # a model loaded from before it was learned
+                config.update(seen_scale_mm=round(self.seen_scale_ * 1000, 3))
         elif (path / SHAPE).exists():
             (path / SHAPE).unlink()
         _write_manifest(path, self.kind, config=config,

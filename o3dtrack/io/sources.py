@@ -8,7 +8,6 @@ is left in ``source.ended``. Colour comes aligned to depth.
 
 from __future__ import annotations
 
-import dataclasses
 import datetime
 from dataclasses import dataclass
 from pathlib import Path
@@ -159,9 +158,12 @@ class _PipelineSource(Source):
                                                                         k.ppx, k.ppy)
             self._align = None if same else rs.align(rs.stream.depth)
 
-    def _frames(self, stop):
+    def _frames(self, stop, *, rewound=False):
+        """The stream's frames; with ``rewound`` (a playback sent back to its start after it
+        began), a frameset whose timestamp does not pass the last one was read before the
+        rewind and is skipped."""
         rs = self._rs
-        i = 0
+        i, last = 0, -np.inf
         while True:
             try:
                 ok, frames = self._pipeline.try_wait_for_frames(self.timeout_ms)
@@ -187,6 +189,9 @@ class _PipelineSource(Source):
             except RuntimeError as exc:
                 yield BadFrame(i, float("nan"), f"unreadable frame ({exc})")
             else:
+                if rewound and stamp <= last:
+                    continue
+                last = stamp
                 yield Frame(i, float(stamp), color_image, depth_image, self._K,
                             self._depth_scale)
             i += 1
@@ -234,15 +239,7 @@ class Db3Source(_PipelineSource):
 
     def __iter__(self):
         stopped = lambda: self._playback.current_status() == self._rs.playback_status.stopped  # noqa: E731
-        last, index = -np.inf, 0
-        for frame in self._frames(stopped):
-            # a frameset read before the rewind comes again after it: keep the first
-            if isinstance(frame, Frame):
-                if frame.timestamp <= last:
-                    continue
-                last = frame.timestamp
-            yield dataclasses.replace(frame, index=index)
-            index += 1
+        return self._frames(stopped, rewound=True)
 
 
 class RealSenseSource(_PipelineSource):
