@@ -127,7 +127,10 @@ def run_pair(out, pair, arm, plan, *, cnn=False, log=print, progress=None):
         runs[cam] = (rec, *clouds_from_recording(rec, cameras[cam]))
     models = {}
     for cam, (rec, clouds, truth) in runs.items():
-        for kind, shape in (("graph", "learn"), ("tubes", "tubes")):
+        # an arm read from a URDF is also fitted with its meshes as they are
+        shapes = (("graph", "learn"), ("tubes", "tubes")) + \
+            ((("mesh", "mesh"),) if arm.meshes is not None else ())
+        for kind, shape in shapes:
             models[kind, cam] = GraphModel(arm, shape=shape).fit(
                 clouds, truth, timestamps=rec.timestamps, viewpoint=cameras[cam].cam2robot[:3, 3])
     if cnn and runs:
@@ -169,7 +172,7 @@ def summary_rows(results):
     rows = []
     for r in results:
         if r.failed is not None:
-            rows.append([pair_name(r.pair), "failed", "", "", "", ""])
+            rows.append([pair_name(r.pair), "failed"] + [""] * (len(HEADER) - 2))
             continue
         cal = [c for c in r.calibration.values()]
         refused = sum("refused" in c for c in cal)
@@ -193,13 +196,19 @@ def summary_rows(results):
         column = 3 + KINDS.index(kind)
         for label, a, p in ((f"mean over {len(per_pair)} pairs", np.mean(alpha), np.mean(pos)),
                             ("worst pair", max(alpha), max(pos))):
-            row = [f"{kind}: {label}", "", "", "", "", ""]
+            row = [f"{kind}: {label}"] + [""] * (len(HEADER) - 1)
             row[column] = f"{a:.2f} / {p:.1f}"
             rows.append(row)
     return rows
 
 
-#: The trackers scored: the graph fit on the learned shape, on the arm file's tubes, the CNN.
-KINDS = ("graph", "tubes", "cnn")
+#: The trackers scored: the graph fit on the learned shape, on the arm file's tubes, the CNN,
+#: and on a URDF arm's meshes as they are.
+KINDS = ("graph", "tubes", "cnn", "mesh")
 HEADER = ["arm / rig", "cameras calibrated", "calibration worst (deg / mm mean)",
-          "graph (deg / mm)", "graph on tubes", "CNN"]
+          "graph (deg / mm)", "graph on tubes", "CNN", "graph on meshes"]
+
+
+def urdf_pairs(pairs):
+    """The pairs' rigs with an arm read from a URDF: drawn with its own meshes, not a variant."""
+    return tuple(dict.fromkeys(("default", 0, rig, seed) for _, _, rig, seed in pairs))

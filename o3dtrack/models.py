@@ -110,14 +110,15 @@ class GraphModel:
         Centres the cloud is reduced to, and points along each edge (``GraphFitter``).
     correction : str
         A key of ``o3dtrack.correction.CORRECTIONS``.
-    shape : {'learn', 'tubes'}
+    shape : {'learn', 'tubes', 'mesh'}
         Learn the arm's surface from the training run (``o3dtrack.shape``) and fit against it,
-        or fit the arm description's link tubes.
+        fit the arm description's link tubes, or fit the meshes of an arm read from a URDF as
+        they are.
 
     Attributes
     ----------
     shape_ : o3dtrack.shape.ArmShape or None
-        The learned surface (with shape 'learn').
+        The learned surface (with shape 'learn'), or the meshes' (with 'mesh').
     graph_radii_ : ndarray or None
         Each graph point's distance to its nearest centre at the true pose, 95th percentile
         over the training run.
@@ -134,8 +135,11 @@ class GraphModel:
         if correction not in CORRECTIONS:
             raise ModelError(f"unknown correction {correction!r} (expected "
                              f"{', '.join(sorted(CORRECTIONS))})")
-        if shape not in ("learn", "tubes"):
-            raise ModelError(f"unknown shape {shape!r} (expected 'learn' or 'tubes')")
+        if shape not in ("learn", "tubes", "mesh"):
+            raise ModelError(f"unknown shape {shape!r} (expected 'learn', 'tubes' or 'mesh')")
+        if shape == "mesh" and arm.meshes is None:
+            raise ModelError("shape 'mesh' needs an arm read from a URDF with meshes (--arm "
+                             "robot.urdf)")
         self.arm, self.n_kmeans, self.n_graph, self.correction = arm, n_kmeans, n_graph, correction
         self.shape = shape
         self.shape_, self.graph_radii_, self.viewpoint_ = None, None, None
@@ -163,7 +167,8 @@ class GraphModel:
         plain = GraphFitter(self.arm, **self.config)
         kept = [plain.link_points(np.asarray(c, float)) for c in clouds]
         self.viewpoint_ = np.asarray(viewpoint, float)
-        self.shape_ = ArmShape.learn(self.arm, kept, angles, viewpoint)
+        self.shape_ = (ArmShape.from_meshes(self.arm) if self.shape == "mesh" else
+                       ArmShape.learn(self.arm, kept, angles, viewpoint))
         # the centres' distances from the graph at the true pose, with k-means warm-started
         # frame to frame as the tracker runs it, and how far the surface facing the camera is
         # from the points at the true pose
@@ -211,7 +216,7 @@ class GraphModel:
         self
         """
         log = log or (lambda line: None)
-        if self.shape == "learn":
+        if self.shape in ("learn", "mesh"):
             if viewpoint is None:
                 raise ModelError("learning the arm's shape needs the camera's position "
                                  "(viewpoint); or fit the tubes (shape='tubes')")
@@ -252,7 +257,8 @@ class GraphModel:
         config = dict(self.config)
         if self.shape_ is not None:
             self.shape_.save(path / SHAPE)
-            config.update(shape=SHAPE, graph_radii_mm=(self.graph_radii_ * 1000).round(3).tolist(),
+            config.update(shape=SHAPE, shape_from=self.shape,
+                          graph_radii_mm=(self.graph_radii_ * 1000).round(3).tolist(),
                           viewpoint_mm=(self.viewpoint_ * 1000).round(3).tolist(),
                           restart_gap_mm=round(self.restart_residual_ * 1000, 3),
                           shape_noise_mm=round(self.shape_.noise * 1000, 3))
@@ -271,7 +277,8 @@ class GraphModel:
             config = manifest["config"]
             model = cls(arm, n_kmeans=int(config["n_kmeans"]), n_graph=int(config["n_graph"]),
                         correction=manifest.get("training", {}).get("correction", "huber"),
-                        shape="learn" if "shape" in config else "tubes")
+                        shape="tubes")
+            model.shape = config.get("shape_from", "learn") if "shape" in config else "tubes"
             if "shape" in config:
                 from o3dtrack.shape import ArmShape
 

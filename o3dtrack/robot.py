@@ -76,6 +76,10 @@ class ArmModel:
     surface : dict of str to float, metres
         Shape of the arm's surface, used by the simulator only.
     name : str
+    meshes : dict of str to tuple, optional
+        The arm's surface as a URDF gave it (``o3dtrack.urdf``): for the static ``base`` (robot
+        frame) and each of :data:`LINKS` (its link's frame), (vertices (n, 3) metres, triangles
+        (m, 3) int, albedo (m, 3) RGB). None for a TOML description.
     """
 
     lower_arm: float
@@ -92,11 +96,19 @@ class ArmModel:
     base_height: float | None = None
     surface: dict = field(default_factory=dict)
     name: str = "arm"
+    meshes: dict | None = field(default=None, repr=False, compare=False)
 
     @classmethod
     def load(cls, path=None):
-        """Read an arm description from TOML (the bundled uArm Swift Pro when ``path`` is None)."""
+        """Read an arm description from TOML (the bundled uArm Swift Pro when ``path`` is None),
+        or from a URDF with meshes (a ``.urdf`` path; see ``o3dtrack.urdf``)."""
         path = Path(path) if path is not None else default_arm_path()
+        if path.suffix.lower() == ".urdf":
+            from o3dtrack.urdf import load_urdf
+
+            if not path.is_file():
+                raise ConfigError(f"{path}: arm description not found")
+            return load_urdf(path)
         try:
             data = tomllib.loads(path.read_text())
         except FileNotFoundError:

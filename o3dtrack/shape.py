@@ -8,8 +8,10 @@ surface is then:
 1. assign each point to a link: on the first pass, the link in whose frame the most other frames
    put a point in the same 4 mm cell (a link's points stay put in its own frame and move in every
    other; the background moves in all of them), the nearest link tube (``links_mm`` radii) when
-   there are too few frames to tell; on the next pass, the nearest learned surface, where points
-   farther than the data's own spread (median + 4 robust sigmas) are dropped as mask errors;
+   there are too few frames to tell, or for an arm read from a URDF the nearest of its meshes
+   (``ArmShape.from_meshes``); on the next pass, the nearest learned surface; on a pass by
+   surfaces, points farther than the data's own spread (median + 4 robust sigmas) are dropped
+   as mask errors;
 2. bin the points in 2 mm voxels, and keep the voxels that many points share (a point of the
    background lands in a different link-frame place each frame; the surface does not move);
 3. thin the shell: each voxel's centroid is projected onto the plane fitted to its neighbours
@@ -18,7 +20,8 @@ surface is then:
 4. tabulate the distance to the thinned surface on a 2 mm grid around the link, so that a point's
    distance to the posed arm is a trilinear lookup with its gradient.
 
-Nothing of the simulator's shape (``surface_mm``) is read: the shape is what the camera saw.
+Nothing of the simulator's shape (``surface_mm``) is read: the shape is what the camera saw. A
+URDF's meshes are only where learning starts.
 """
 
 from __future__ import annotations
@@ -273,7 +276,10 @@ class ArmShape:
             views.append(np.einsum("kij,nj->kni", inv[:, :3, :3], view))
         owner = np.repeat(np.arange(len(picked)), [len(c) for c in picked])
         local, views = np.concatenate(local, axis=1), np.concatenate(views, axis=1)
-        link, keep = _rigid_assignment(local, owner, voxel)
+        if arm.meshes is not None:  # the arm's own meshes say where each link is
+            link, keep = _nearest_surface(cls.from_meshes(arm, voxel=voxel), local)
+        else:
+            link, keep = _rigid_assignment(local, owner, voxel)
         if link is None:  # too few frames to tell the links apart by motion: the tubes do
             segments = link_segments(arm)
             radius = np.asarray(arm.link_radii, float)
@@ -285,18 +291,14 @@ class ArmShape:
             shape = cls._from_points(arm, [(local[k][(link == k) & keep], views[k][(link == k) & keep])
                                            for k in range(len(LINKS))], len(pick), voxel)
             if round_ + 1 < passes:
-                d = np.abs(shape.local_distance(local))
-                link = d.argmin(axis=0)
-                best = d[link, np.arange(len(link))]
-                med = np.median(best)
-                keep = best < med + 4 * 1.4826 * np.median(np.abs(best - med))
+                link, keep = _nearest_surface(shape, local)
             if progress is not None:
                 progress(round_ + 1)
         return shape
 
     @classmethod
     def _from_points(cls, arm, per_link, frames, voxel):
-        origins, shapes, grids, surfaces, normals, noises = [], [], [], [], [], []
+        surfaces, normals, noises = [], [], []
         for k, (points, views) in enumerate(per_link):
             if len(points) < 50:
                 raise ShapeError(f"the {LINKS[k]} was seen too little to learn its shape "
@@ -305,26 +307,39 @@ class ArmShape:
             if len(surface) < 10:
                 raise ShapeError(f"the {LINKS[k]} was seen too little to learn its shape (no "
                                  "surface the frames agree on); is it in view in the training run?")
-            lo = surface.min(axis=0) - MARGIN
-            hi = surface.max(axis=0) + MARGIN
-            n = np.ceil((hi - lo) / voxel).astype(int) + 1
-            axes = [lo[j] + voxel * np.arange(n[j]) for j in range(3)]
-            nodes = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
-            _, nearest = cKDTree(surface).query(nodes, workers=-1)
-            rel = nodes - surface[nearest]
-            across = np.einsum("nj,nj->n", rel, normal[nearest])
-            lateral = np.sqrt(np.maximum(np.einsum("nj,nj->n", rel, rel) - across ** 2, 0))
-            # across the surface: the signed distance to the sample's tangent plane, exact
-            # between samples; beyond the samples' spacing it grows into the distance to them
-            grid = np.sign(across) * np.hypot(across, np.maximum(lateral - 1.5 * voxel, 0))
-            origins.append(lo)
-            shapes.append(n)
-            grids.append(grid.reshape(n).astype(np.float32))
             surfaces.append(surface)
             normals.append(normal)
             noises.append(noise)
-        return cls(arm, origins, shapes, grids, surfaces, normals, float(np.median(noises)), frames,
-                   voxel)
+        return cls._from_surfaces(arm, surfaces, normals, float(np.median(noises)), frames, voxel)
+
+    @classmethod
+    def _from_surfaces(cls, arm, surfaces, normals, noise, frames, voxel):
+        """The shape of each link's surface samples and their normals: their distance grids."""
+        grids = [_distance_grid(s, n, voxel) for s, n in zip(surfaces, normals)]
+        return cls(arm, [g[0] for g in grids], [g[1] for g in grids], [g[2] for g in grids],
+                   surfaces, normals, noise, frames, voxel)
+
+    @classmethod
+    def from_meshes(cls, arm, *, voxel=VOXEL):
+        """The shape an arm's meshes give (an arm read from a URDF), learned from no frames:
+        each link's surface sampled about once a voxel, with the triangles' outward normals.
+        Its noise is 0, as a mesh has none; the depth's is the data's to tell."""
+        from o3dtrack.urdf import mesh_area, surface_samples
+
+        if arm.meshes is None:
+            raise ShapeError("this arm description has no meshes (a URDF's) to take a shape from")
+        rng = np.random.default_rng(0)
+        surfaces, normals = [], []
+        for name in LINKS:
+            vertices, triangles = arm.meshes[name][:2]
+            count = int(8 * mesh_area(vertices, triangles) / voxel ** 2) + 100
+            points, normal = surface_samples(vertices, triangles, count, rng, normals=True)
+            # one sample a voxel: the first to land in it
+            _, first = np.unique(np.floor(points / voxel).astype(np.int64), axis=0,
+                                 return_index=True)
+            surfaces.append(points[np.sort(first)])
+            normals.append(normal[np.sort(first)])
+        return cls._from_surfaces(arm, surfaces, normals, 0.0, 0, voxel)
 
     # ------------------------------------------------------------------ files
     def save(self, path):
@@ -353,6 +368,35 @@ class ArmShape:
             raise ShapeError(f"{path}: shape file not found") from None
         except (OSError, ValueError, KeyError) as exc:
             raise ShapeError(f"{path}: unreadable shape file ({exc})") from None
+
+
+def _nearest_surface(shape, local):
+    """Each point's link (n,): the one whose surface is nearest; and which to keep (n,): those
+    no farther than the data's own spread (median + 4 robust sigmas), the rest being mask
+    errors. ``local`` (4, n, 3): the points in each link's frame."""
+    d = np.abs(shape.local_distance(local))
+    link = d.argmin(axis=0)
+    best = d[link, np.arange(len(link))]
+    med = np.median(best)
+    return link, best < med + 4 * 1.4826 * np.median(np.abs(best - med))
+
+
+def _distance_grid(surface, normal, voxel):
+    """The signed distance to surface samples (m, 3) with unit normals on a grid about them:
+    (first node (3,), nodes along each axis (3,), grid (float32))."""
+    lo = surface.min(axis=0) - MARGIN
+    hi = surface.max(axis=0) + MARGIN
+    n = np.ceil((hi - lo) / voxel).astype(int) + 1
+    axes = [lo[j] + voxel * np.arange(n[j]) for j in range(3)]
+    nodes = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    _, nearest = cKDTree(surface).query(nodes, workers=-1)
+    rel = nodes - surface[nearest]
+    across = np.einsum("nj,nj->n", rel, normal[nearest])
+    lateral = np.sqrt(np.maximum(np.einsum("nj,nj->n", rel, rel) - across ** 2, 0))
+    # across the surface: the signed distance to the sample's tangent plane, exact between
+    # samples; beyond the samples' spacing it grows into the distance to them
+    grid = np.sign(across) * np.hypot(across, np.maximum(lateral - 1.5 * voxel, 0))
+    return lo, n, grid.reshape(n).astype(np.float32)
 
 
 def _rigid_assignment(local, owner, voxel, cell_voxels=2):

@@ -9,7 +9,7 @@ from o3dtrack.calibrate import pose_error, workspace_error
 from o3dtrack.cloud import arm_cloud
 from o3dtrack.graphfit import GraphFitter, fit_run
 from o3dtrack.io import Recording
-from o3dtrack.models import GraphModel
+from o3dtrack.models import GraphModel, ModelError
 from o3dtrack.refine import refine_pose
 from o3dtrack.robot import LINKS
 from o3dtrack.shape import ArmShape, ShapeError
@@ -106,14 +106,25 @@ def test_too_little_arm_to_learn_is_refused(arm):
         ArmShape.learn(arm, [np.zeros((5, 3))] * 30, np.zeros((30, 3)), np.ones(3))
 
 
-def test_graph_fit_with_the_learned_shape_beats_the_tubes(detailed, arm):
+def _raw_error_deg(model, clouds, angles):
+    fits, _ = fit_run(model.fitter(), clouds)
+    return np.degrees(np.abs(fits - angles).mean())
+
+
+@pytest.fixture(scope="module")
+def graph_models(detailed, arm):
+    """Graph models of the detailed arm's training run, on the learned shape and on the tubes,
+    and their raw fits' mean error on the test run (degrees)."""
     (rec, clouds, angles), (_, test_clouds, test_angles) = detailed
-    raw, models = {}, {}
-    for shape in ("learn", "tubes"):
-        models[shape] = GraphModel(arm, shape=shape).fit(clouds, angles,
-                                                         viewpoint=rec.cam2robot[:3, 3])
-        fits, _ = fit_run(models[shape].fitter(), test_clouds)
-        raw[shape] = np.degrees(np.abs(fits - test_angles).mean())
+    models = {shape: GraphModel(arm, shape=shape).fit(clouds, angles,
+                                                      viewpoint=rec.cam2robot[:3, 3])
+              for shape in ("learn", "tubes")}
+    return models, {k: _raw_error_deg(m, test_clouds, test_angles) for k, m in models.items()}
+
+
+def test_graph_fit_with_the_learned_shape_beats_the_tubes(detailed, graph_models, arm):
+    _, (_, test_clouds, test_angles) = detailed
+    models, raw = graph_models
     # measured: learned about 0.9 deg, tubes about 2.5 deg (raw fits, before the correction)
     assert raw["learn"] < 0.6 * raw["tubes"]
     assert raw["learn"] < 1.2
@@ -132,6 +143,30 @@ def test_graph_fit_with_the_learned_shape_beats_the_tubes(detailed, arm):
         occluded[scale] = np.degrees(np.abs(fits - test_angles).mean())
     assert occluded[learned.seen_scale_] < 1.2 * raw["learn"]
     assert occluded[learned.seen_scale_] < 0.9 * occluded[None]
+
+
+def test_a_urdf_arms_meshes_are_a_shape_and_where_learning_starts(detailed, graph_models, arm,
+                                                                 tmp_path):
+    pytest.importorskip("yourdfpy")
+    from o3dtrack.robot import ArmModel
+    from o3dtrack.urdf import write_urdf
+
+    (rec, clouds, angles), (_, test_clouds, test_angles) = detailed
+    surface = ArmSurface(arm, detailed_parts(arm))
+    cad = ArmModel.load(write_urdf(tmp_path / "arm.urdf", arm, dict(zip(LINKS, surface.parts)),
+                                   surface.base))
+    raw = {}
+    for shape in ("mesh", "learn"):
+        model = GraphModel(cad, shape=shape).fit(clouds, angles, viewpoint=rec.cam2robot[:3, 3])
+        raw[shape] = _raw_error_deg(model, test_clouds, test_angles)
+    # the arm's own meshes, exact here, fit better than what one camera's run taught; learning
+    # from them keeps some of that (measured: meshes 0.28 deg, learned from the meshes 0.53,
+    # learned from the motion alone 0.94)
+    learned = graph_models[1]["learn"]
+    assert raw["mesh"] < 0.5 * learned
+    assert raw["learn"] < 0.85 * learned
+    with pytest.raises(ModelError, match="URDF"):
+        GraphModel(arm, shape="mesh")
 
 
 def test_refinement_brings_a_wrong_camera_pose_back_to_the_truth(detailed, arm):

@@ -163,7 +163,8 @@ def generalise(out, pairs, grid_frames, test_frames, cnn_pairs, cnn_minutes, cal
     out of all tuning): simulate the hold, grid and squares runs into OUT/<pair>, calibrate both
     cameras with --background and --refine, train a graph model per camera (and the CNN on the
     first --cnn-pairs pairs), track the test run and score it. Prints one row per pair and the
-    means. With the defaults it takes about an hour on two cores.
+    means. With the defaults it takes about an hour on two cores. With --arm a URDF, that arm
+    (its own meshes) stands on each pair's rig, and its meshes are fitted as they are too.
     """
     from o3dtrack.bench import _table
     from o3dtrack.errors import O3dTrackError
@@ -177,12 +178,16 @@ def generalise(out, pairs, grid_frames, test_frames, cnn_pairs, cnn_minutes, cal
         pair_name,
         run_pair,
         summary_rows,
+        urdf_pairs,
     )
 
     plan = Plan(grid_frames=grid_frames, test_frames=test_frames, cnn_pairs=cnn_pairs,
                 cnn_minutes=cnn_minutes, calibration_only=calibration_only)
     which = which or "held-out"
-    chosen = {"tuning": TUNING, "reference": REFERENCE, "held-out": HELD_OUT}[which][:pairs]
+    chosen = {"tuning": TUNING, "reference": REFERENCE, "held-out": HELD_OUT}[which]
+    if arm.meshes is not None:  # the user's own arm on the pairs' rigs
+        chosen = urdf_pairs(chosen)
+    chosen = chosen[:pairs]
     results = []
     for k, pair in enumerate(chosen):
         if k < skip:
@@ -201,7 +206,8 @@ def generalise(out, pairs, grid_frames, test_frames, cnn_pairs, cnn_minutes, cal
     runs = "calibration only" if calibration_only else (
         f"test {test_frames} frames, CNN on {max(min(cnn_pairs, len(chosen)) - skip, 0)} pairs "
         f"({cnn_minutes:g} min each)")
-    click.echo(f"\nGeneralisation: {pairs} {which} pairs, grid {grid_frames} frames, {runs}; "
-               "calibration against the true camera pose, tracking Kalman-smoothed (offline), "
+    arm_line = f"arm {arm.name} (URDF), " if arm.meshes is not None else ""
+    click.echo(f"\nGeneralisation: {arm_line}{pairs} {which} pairs, grid {grid_frames} frames, "
+               f"{runs}; calibration against the true camera pose, tracking Kalman-smoothed (offline), "
                "both cameras averaged\n")
     click.echo(_table(HEADER, summary_rows(results)))

@@ -66,8 +66,10 @@ def _register():
         cloud,
         demo,
         evaluate,
+        export_urdf,
         info,
         plot,
+        record,
         simulate,
         snapshot,
         track,
@@ -75,8 +77,9 @@ def _register():
     )
 
     for module in (simulate, info, calibrate, cloud, train, track, snapshot, plot, evaluate,
-                   bench, demo):
+                   bench, demo, export_urdf, record):
         cli.add_command(module.command)
+    cli.add_command(record.virtual_arm)
 
 
 _register()

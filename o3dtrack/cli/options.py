@@ -14,10 +14,12 @@ def _load_arm(ctx, param, value):
     return ArmModel.load(value)
 
 
-#: ``--arm FILE.toml``: the command receives the loaded ``ArmModel`` (the bundled uArm by default).
+#: ``--arm FILE.toml|FILE.urdf``: the command receives the loaded ``ArmModel`` (the bundled uArm
+#: by default).
 arm_option = click.option(
     "--arm", type=click.Path(dir_okay=False, exists=True, path_type=Path), callback=_load_arm,
-    help="Arm description TOML [default: the bundled uArm Swift Pro].")
+    help="Arm description: a TOML, or a URDF whose links have meshes (see `export-urdf`) "
+         "[default: the bundled uArm Swift Pro].")
 
 
 def calib_option(*, multiple=False, required=True, help=None):

@@ -45,9 +45,11 @@ def _runs(train_paths, calib_paths, arm, label):
 @click.option("--correction", type=click.Choice(["huber", "sgd", "mlp"]), default="huber",
               show_default=True,
               help="Regressor that corrects the fit (huber = Huber on Nyström features).")
-@click.option("--shape", type=click.Choice(["learn", "tubes"]), default="learn", show_default=True,
+@click.option("--shape", type=click.Choice(["learn", "tubes", "mesh"]), default="learn",
+              show_default=True,
               help="learn: the arm's surface as the camera saw it over the training run (saved "
-                   "in the model); tubes: the arm file's link tubes.")
+                   "in the model), starting from a URDF arm's meshes where --arm is one; tubes: "
+                   "the arm file's link tubes; mesh: a URDF arm's meshes as they are.")
 @arm_option
 def graph(train_path, calib, output, n_kmeans, n_graph, correction, shape, arm):
     """Learn the arm's shape, fit the graph over the training run and learn its correction."""

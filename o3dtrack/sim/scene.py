@@ -94,7 +94,8 @@ class ArmSurface:
     ----------
     arm : o3dtrack.robot.ArmModel
         Its base_radius and base_height give the static base; its ``surface`` dictionary the
-        default parts' widths and radii (metres).
+        default parts' widths and radii (metres). An arm read from a URDF brings its own
+        meshes, base included.
     parts : dict of str to Mesh, optional
         A mesh for each of ``o3dtrack.robot.LINKS`` in that link's frame (default: boxes and
         cylinders sized by ``arm.surface``; ``o3dtrack.sim.variants`` makes others).
@@ -105,10 +106,18 @@ class ArmSurface:
         from o3dtrack.robot import LINKS
 
         self.arm = arm
-        if arm.base_radius is None or arm.base_height is None:
+        if arm.meshes is not None:  # a URDF's surfaces
+            given = {name: Mesh(np.asarray(v, float), np.asarray(f, np.int64),
+                                np.asarray(albedo, float), np.full(len(f), PLAIN))
+                     for name, (v, f, albedo) in arm.meshes.items()}
+            self.base = given.pop("base")
+            parts = given if parts is None else parts
+        elif arm.base_radius is None or arm.base_height is None:
             raise ConfigError("arm description has no base_mm: the simulator needs the base's size")
-        self.base = cylinder(arm.base_radius, arm.base_height, center=(0, 0, arm.base_height / 2),
-                             albedo=ARM_ALBEDO, resolution=32)
+        else:
+            self.base = cylinder(arm.base_radius, arm.base_height,
+                                 center=(0, 0, arm.base_height / 2), albedo=ARM_ALBEDO,
+                                 resolution=32)
         if parts is None:
             try:
                 parts = default_parts(arm, arm.surface)

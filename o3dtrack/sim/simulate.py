@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from o3dtrack.errors import RecordingError
+from o3dtrack.errors import ConfigError, RecordingError
 from o3dtrack.io.recording import RecordingWriter
 from o3dtrack.sim import trajectory as trajectories
 from o3dtrack.sim.camera import DepthCamera, NoiseModel, look_at
@@ -177,7 +177,8 @@ def simulate_run(out, kind, arm, *, pose_deg=None, frames=None, speed=1.0, fps=6
     cameras : sequence of str
         Names of the rig's cameras to render.
     arm_variant : {'default', 'detailed', 'random'}
-        The arm's shape (``o3dtrack.sim.variants``); ``variant_seed`` seeds the random one.
+        The arm's shape (``o3dtrack.sim.variants``); ``variant_seed`` seeds the random one. An
+        arm from a URDF has its own meshes and only 'default'.
     rig : {'default', 'random'}
         The paper's two cameras, or two placed at random (seeded by ``rig_seed``).
     overwrite : bool
@@ -188,6 +189,9 @@ def simulate_run(out, kind, arm, *, pose_deg=None, frames=None, speed=1.0, fps=6
     -------
     SimulationReport
     """
+    if arm.meshes is not None and arm_variant != "default":
+        raise ConfigError(f"--arm-variant {arm_variant} redraws the TOML arm's shapes; an arm read "
+                          "from a URDF is drawn with its own meshes")
     rig = {c.name: c for c in make_rig(rig, rig_seed)}
     unknown = [n for n in cameras if n not in rig]
     if unknown or not cameras:

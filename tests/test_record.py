@@ -1,0 +1,155 @@
+"""`o3dtrack record` on the virtual rig (the simulated uArm on a pseudo-terminal, simulated
+cameras drawing where its links truly are), end to end, and the faults of real hardware."""
+
+import errno
+
+import numpy as np
+import pytest
+
+from conftest import run_cli
+from o3dtrack.calibrate import Calibration, pose_error, workspace_error
+from o3dtrack.io import Recording
+from o3dtrack.io.recording import Frame, RecordingWriter
+from o3dtrack.record import CameraStats, LiveCamera, record_run
+from o3dtrack.sim.virtual_arm import VirtualArm
+
+pytest.importorskip("serial")
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    """Holds, a short grid and a short squares run recorded from the virtual rig's left camera."""
+    out = tmp_path_factory.mktemp("record")
+    for split, args in (("hold", ["--trajectory", "hold", "--hold-seconds", "1.5"]),
+                        ("train", ["--trajectory", "grid", "--duration", "45"]),
+                        ("test", ["--trajectory", "squares", "--duration", "15"])):
+        _, out_text, _ = run_cli("record", out / split, "--camera", "sim:left", "--robot",
+                                 "virtual", *args)
+        assert "0 dropped" in out_text
+    return out, out_text
+
+
+def test_the_virtual_rig_records_a_run_on_one_clock(recorded):
+    out, text = recorded
+    rec = Recording(out / "train" / "left")
+    # 6 FPS for 45 s, and the log at 25 Hz over the same span, on the same clock
+    assert abs(len(rec) - 6 * 45) <= 3
+    states = np.loadtxt(out / "train" / "left" / "robot_state.csv", delimiter=",", skiprows=1)
+    assert states[0, 0] < rec.timestamps[1] and states[-1, 0] > rec.timestamps[-2]
+    assert np.median(np.diff(states[:, 0])) == pytest.approx(1 / 25, abs=0.005)
+    # the log interpolated to the frames against where the links were (the SPEC's 0.3 deg)
+    worst = float(text.split("99th percentile, ")[1].split()[0])
+    assert worst < 0.3
+    # the grid moved every joint
+    assert np.all(np.ptp(states[:, 1:], axis=0) > 15.0)
+
+
+def test_calibrate_train_track_evaluate_on_a_recorded_run(recorded, arm, tmp_path):
+    out, _ = recorded
+    calib = tmp_path / "left.json"
+    run_cli("calibrate", out / "hold" / "left", "--background", out / "train" / "left",
+            "--refine", out / "train" / "left", "-o", calib)
+    truth = Recording(out / "hold" / "left").cam2robot
+    estimate = Calibration.load(calib).cam2robot
+    assert pose_error(estimate, truth)[0] < 1.0
+    assert workspace_error(estimate, truth, arm) < 0.005
+    run_cli("train", "graph", "--train", out / "train" / "left", "--calib", calib,
+            "-o", tmp_path / "graph")
+    run_cli("track", out / "test" / "left", "--calib", calib, "--model", tmp_path / "graph",
+            "-o", tmp_path / "t.csv")
+    _, text, _ = run_cli("evaluate", tmp_path / "t.csv", "--truth", out / "test" / "left")
+    # a 45 s grid is a tenth of a training run: the fit holds to a few degrees
+    assert float(text.split("err_alpha")[1].split()[0]) < 4.0
+
+
+def _rows(folder):
+    return sum(1 for _ in open(folder / "frames.csv")) - 1
+
+
+def test_a_robot_that_stops_answering_ends_the_run_and_keeps_the_frames(arm, tmp_path):
+    virtual = VirtualArm(arm, start_deg=np.degrees(arm.reference_poses[0]), silent_after_s=2.0)
+    report = record_run(tmp_path, ["sim:left"], virtual, arm, "hold", hold_s=1.0)
+    assert report.ended is not None and "no reply" in report.ended
+    frames = report.cameras["left"].frames
+    assert frames >= 6 and _rows(tmp_path / "left") == frames
+    assert len(Recording(tmp_path / "left")) == frames
+
+
+def test_a_port_that_answers_garbage_is_named(arm, tmp_path):
+    virtual = VirtualArm(arm, garbage=True)
+    report = record_run(tmp_path, ["sim:left"], virtual, arm, "hold", hold_s=1.0)
+    assert "not the uArm's protocol" in report.ended
+
+
+def test_no_robot_and_a_target_out_of_reach_are_one_line(tmp_path):
+    code, _, err = run_cli("record", tmp_path / "a", "--camera", "sim:left", "--robot",
+                           "/dev/no-such-port", check=False)
+    assert code == 1 and len(err.strip().splitlines()) == 1 and "serial port" in err
+    code, _, err = run_cli("record", tmp_path / "b", "--camera", "sim:left", "--robot", "virtual",
+                           "--trajectory", "hold", "--pose", "90,150,30", check=False)
+    assert code == 1 and "alpha1 = 150.00 deg is outside its range" in err
+    assert not (tmp_path / "b").exists()  # refused before anything was written
+
+
+def test_a_full_disk_ends_the_run_and_keeps_what_was_written(arm, tmp_path, monkeypatch):
+    real = RecordingWriter.write_frame
+
+    def write_frame(self, *args, **kwargs):
+        if self.count >= 5:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real(self, *args, **kwargs)
+
+    monkeypatch.setattr(RecordingWriter, "write_frame", write_frame)
+    virtual = VirtualArm(arm, start_deg=np.degrees(arm.reference_poses[0]))
+    report = record_run(tmp_path, ["sim:left"], virtual, arm, "hold", hold_s=2.0)
+    assert "No space left on device" in report.ended
+    assert _rows(tmp_path / "left") == 5 == report.cameras["left"].frames
+    assert len(Recording(tmp_path / "left")) == 5
+
+
+class _Unplugged:
+    """A RealSense source whose camera goes away after a few frames, as the SDK reports it."""
+
+    name = "realsense:123"
+
+    def __init__(self, frames):
+        self.frames, self.ended = frames, None
+
+    def __iter__(self):
+        for i in range(self.frames):
+            yield Frame(i, i / 30.0 if i < 3 else (i + 2) / 30.0, np.zeros((4, 6, 3), np.uint8),
+                        np.full((4, 6), 500, np.uint16), np.eye(3), 1000.0)
+        self.ended = "realsense:123: no frame for 2 s"
+
+
+def test_a_camera_unplugged_mid_run_ends_its_stream_with_the_reason():
+    import threading
+
+    camera = LiveCamera(_Unplugged(6), fps=30)
+    camera.first_frame()
+    assert (camera.width, camera.height) == (6, 4)
+    stats = CameraStats()
+    got = list(camera.frames(threading.Event(), lambda: 1.0, 0.0, stats))
+    assert len(got) == 6 and stats.ended == "realsense:123: no frame for 2 s"
+    assert stats.dropped == 2  # the device's clock skipped two frames between 2 and 3
+
+
+def test_a_db3_plays_as_a_live_camera_through_the_realsense_sdk(recorded, arm, tmp_path):
+    """The RealSense SDK's code path: a .db3 played back by pyrealsense2 as a camera, in real
+    time, while the (virtual) robot is logged; the file's end ends the run, keeping it all."""
+    pytest.importorskip("pyrealsense2")
+    from o3dtrack.io.sources import write_db3
+
+    out, _ = recorded
+    source = Recording(out / "test" / "left")
+    write_db3(tmp_path / "cam.db3", source, fps=6)
+    report = record_run(tmp_path / "rec", [tmp_path / "cam.db3"], "virtual", arm, "free",
+                        duration=60.0)
+    assert report.ended is not None  # the file ended before the 60 s
+    played = Recording(tmp_path / "rec" / "cam")
+    assert len(played) == report.cameras["cam"].frames >= len(source) - 1
+    # paced by the file's own clock: the frames' host times keep the recording's spacing
+    np.testing.assert_allclose(np.diff(played.timestamps), np.diff(source.timestamps)[:len(played) - 1],
+                               atol=0.05)
+    np.testing.assert_allclose(played.K, source.K, atol=1e-3)
+    np.testing.assert_array_equal(played.frame(3).depth, source.frame(3).depth)
