@@ -383,7 +383,8 @@ def open_camera(spec, *, virtual=None, arm=None, fps=6.0, seed=0, clutter=6):
     if text == "realsense" or text.startswith("realsense:"):
         from o3dtrack.io.sources import RealSenseSource
 
-        return LiveCamera(RealSenseSource(text.partition(":")[2] or None, fps=int(fps)), fps)
+        serial = text.partition(":")[2] or None
+        return LiveCamera(RealSenseSource(serial, fps=int(fps)), fps, name=serial or "realsense")
     if text.lower().endswith(".db3"):  # a recorded camera played back as a live one
         from pathlib import Path
 
@@ -394,7 +395,7 @@ def open_camera(spec, *, virtual=None, arm=None, fps=6.0, seed=0, clutter=6):
                          "sim:left|right")
 
 
-def record_run(out, camera_specs, robot_spec, arm, kind, *, poses_deg=None, hold_s=5.0,
+def record_run(out, camera_specs, robot_spec, arm, kind, *, names=None, poses_deg=None, hold_s=5.0,
                duration=None, fps=6.0, rate_hz=25.0, speed_mm_s=60.0, progress=None):
     """Record ``kind`` (a ``simulate`` motion, or 'free': the motors released and the arm moved
     by hand) from the cameras into ``out/<camera>``, driving the robot at ``robot_spec``: a
@@ -403,6 +404,9 @@ def record_run(out, camera_specs, robot_spec, arm, kind, *, poses_deg=None, hold
 
     Parameters
     ----------
+    names : list of str or None
+        Each camera's folder name (default: its serial number, the .db3's name, the simulated
+        camera's name).
     duration : float or None, seconds
         Stop after this long (the motion's start; for 'free', how long to record).
     progress : callable(done, total, state_deg, report) or None
@@ -430,6 +434,12 @@ def record_run(out, camera_specs, robot_spec, arm, kind, *, poses_deg=None, hold
         robot = stack.enter_context(UArm.open(port))
         cameras = [open_camera(spec, virtual=virtual, arm=arm, fps=fps, seed=k)
                    for k, spec in enumerate(camera_specs)]
+        for camera, name in zip(cameras, names or []):
+            camera.name = name
+        taken = [c.name for c in cameras]
+        if len(set(taken)) != len(taken):
+            raise RecordingError(f"two cameras would record into one folder ({', '.join(taken)}); "
+                                 "name them apart with --name")
         recorder = Recorder(out, cameras, robot, arm, rate_hz=rate_hz, speed_mm_s=speed_mm_s)
         recorder.start()
         end = np.inf if duration is None else recorder.t0 + duration

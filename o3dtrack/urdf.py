@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from o3dtrack.errors import ConfigError
+from o3dtrack.errors import ConfigError, JointLimitError
 
 #: Names a tool frame goes by in URDFs.
 TOOL_NAMES = ("tool", "tcp", "tool0", "tip")
@@ -90,6 +90,10 @@ def load_urdf(path):
     if "reference_poses_deg" in extra:
         rows = [r for r in extra["reference_poses_deg"].split(",") if r.strip()]
         poses = np.radians([_numbers(r, path, "reference_poses_deg", 3) for r in rows])
+        try:
+            partial.check_angles(poses)
+        except JointLimitError as exc:
+            raise ConfigError(f"{path}: <o3dtrack reference_poses_deg>: {exc}") from None
     else:
         poses = default_reference_poses(partial)
     return ArmModel(**dims, limits=limits, elbow_limits=elbow,

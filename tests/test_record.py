@@ -54,7 +54,7 @@ def test_calibrate_train_track_evaluate_on_a_recorded_run(recorded, arm, tmp_pat
     assert pose_error(estimate, truth)[0] < 1.0
     assert workspace_error(estimate, truth, arm) < 0.005
     run_cli("train", "graph", "--train", out / "train" / "left", "--calib", calib,
-            "-o", tmp_path / "graph")
+            "-o", tmp_path / "graph", "--shape", "tubes")  # our own arm: its tubes will do
     run_cli("track", out / "test" / "left", "--calib", calib, "--model", tmp_path / "graph",
             "-o", tmp_path / "t.csv")
     _, text, _ = run_cli("evaluate", tmp_path / "t.csv", "--truth", out / "test" / "left")
@@ -89,6 +89,12 @@ def test_no_robot_and_a_target_out_of_reach_are_one_line(tmp_path):
                            "--trajectory", "hold", "--pose", "90,150,30", check=False)
     assert code == 1 and "alpha1 = 150.00 deg is outside its range" in err
     assert not (tmp_path / "b").exists()  # refused before anything was written
+    code, _, err = run_cli("record", tmp_path / "c", "--camera", "sim:left", "--camera",
+                           "sim:left", "--robot", "virtual", check=False)
+    assert code == 1 and "--name" in err and not (tmp_path / "c").exists()
+    code, _, err = run_cli("record", tmp_path / "d", "--camera", "sim:left", "--name", "a",
+                           "--name", "b", "--robot", "virtual", check=False)
+    assert code == 2 and "one --name per --camera" in err
 
 
 def test_a_full_disk_ends_the_run_and_keeps_what_was_written(arm, tmp_path, monkeypatch):
@@ -153,3 +159,39 @@ def test_a_db3_plays_as_a_live_camera_through_the_realsense_sdk(recorded, arm, t
                                atol=0.05)
     np.testing.assert_allclose(played.K, source.K, atol=1e-3)
     np.testing.assert_array_equal(played.frame(3).depth, source.frame(3).depth)
+
+
+def test_ctrl_c_stops_the_arm_then_the_recording_and_keeps_it(tmp_path):
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    process = subprocess.Popen(
+        [sys.executable, "-c", "from o3dtrack.cli import main; main()", "record", str(tmp_path),
+         "--camera", "sim:left", "--robot", "virtual", "--trajectory", "grid"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    folder = tmp_path / "left"
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and (not (folder / "frames.csv").exists()
+                                           or _rows(folder) < 12):
+        time.sleep(0.2)
+    process.send_signal(signal.SIGINT)
+    out, err = process.communicate(timeout=30)
+    assert process.returncode == 130, err
+    assert "interrupted; what was recorded is kept" in err and "Traceback" not in err
+    frames = int(out.split("left: ")[1].split()[0])
+    assert frames >= 12 and _rows(folder) == frames == len(Recording(folder))
+    states = np.loadtxt(folder / "robot_state.csv", delimiter=",", skiprows=1)
+    assert len(states) > 2 * frames  # 25 Hz against 6 FPS
+
+
+def test_two_cameras_record_into_their_named_folders_on_one_clock(tmp_path):
+    run_cli("record", tmp_path, "--camera", "sim:left", "--camera", "sim:right", "--name", "a",
+            "--name", "b", "--robot", "virtual", "--trajectory", "hold", "--hold-seconds", "0.5")
+    a, b = Recording(tmp_path / "a"), Recording(tmp_path / "b")
+    assert abs(len(a) - len(b)) <= 1 and len(a) >= 6
+    assert np.abs(a.timestamps[:5] - b.timestamps[:5]).max() < 1e-9  # the same ticks
+    assert (tmp_path / "a" / "robot_state.csv").read_text() == \
+        (tmp_path / "b" / "robot_state.csv").read_text()
+    assert not np.allclose(a.cam2robot, b.cam2robot)

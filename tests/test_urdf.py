@@ -141,17 +141,20 @@ def test_simulating_a_urdf_arm_draws_its_meshes(exported, arm, tmp_path):
                      **common)
 
 
-def test_bench_generalise_puts_a_urdf_arm_on_the_rigs(exported, tmp_path):
-    """The detailed arm as a URDF on the first tuning pair's rig (the default), on runs far too
-    short for accuracy: the chain, with the meshes fitted as they are beside the learned shape."""
-    _, out, _ = run_cli("bench", "generalise", tmp_path, "--tuning", "--pairs", 1, "--arm", exported,
-                        "--grid-frames", 150, "--test-frames", 50, "--cnn-pairs", 0)
-    assert "(URDF)" in out
-    row = next(line for line in out.splitlines() if line.startswith("default / default"))
-    assert "2/2" in row
-    mesh = next(line for line in out.splitlines() if line.startswith("mesh: mean over 1 pairs"))
-    alpha, pos = float(mesh.split()[-3]), float(mesh.split()[-1])
-    assert alpha < 1.0 and pos < 6.0
+def test_bench_generalise_puts_a_urdf_arm_on_each_rig_and_reports_its_meshes():
+    """`bench generalise --arm robot.urdf`: each pair's rig once, with the URDF's own arm, and the
+    fit on its meshes in a column of its own (the chain itself runs in tests/cli)."""
+    from o3dtrack.generalise import HEADER, TUNING, PairResult, summary_rows, urdf_pairs
+
+    pairs = urdf_pairs(TUNING)
+    assert all(variant == "default" for variant, *_ in pairs)
+    assert [p[2:] for p in pairs] == list(dict.fromkeys(p[2:] for p in TUNING))
+    result = PairResult(pairs[0], calibration={"left": {"rotation_deg": 0.1, "workspace_mm": 1.0}})
+    result.tracking = {("graph", "left"): {"err_alpha_deg": 0.3, "err_pos_mm": 1.7},
+                       ("mesh", "left"): {"err_alpha_deg": 0.16, "err_pos_mm": 0.8}}
+    rows = summary_rows([result])
+    assert rows[0][HEADER.index("graph on meshes")] == "0.16 / 0.8"
+    assert any(r[0] == "mesh: mean over 1 pairs" for r in rows)
 
 
 @pytest.mark.parametrize("edit, message", [
@@ -162,6 +165,9 @@ def test_bench_generalise_puts_a_urdf_arm_on_the_rigs(exported, tmp_path):
      "4 actuated joints"),
     # the base turning about a tilted axis: the shoulder's height changes with B
     (lambda r: _joint(r, "B").find("axis").set("xyz", "0.2 0 1"), "does not move like a uArm"),
+    # a calibration pose the joints cannot reach
+    (lambda r: r.find("o3dtrack").set("reference_poses_deg", "90 150 30"),
+     "outside its range"),
     # a mesh file that is not there
     (lambda r: r.find("link/visual/geometry/mesh").set("filename", "meshes/none.stl"),
      "cannot read mesh"),

@@ -13,6 +13,9 @@ from o3dtrack.cli.options import arm_option, bar, pose_option
               help="realsense[:SERIAL]; FILE.db3 (a recording played back through the RealSense "
                    "SDK as a live camera); or sim:left|sim:right (a camera of the simulator's rig "
                    "drawing the virtual arm). Repeat for several; each records into OUT/<name>.")
+@click.option("--name", "names", multiple=True,
+              help="A folder name for each --camera, in order [default: the camera's serial "
+                   "number, the .db3's name, or the simulated camera's].")
 @click.option("--robot", required=True,
               help="The uArm's serial port (/dev/ttyACM0), or 'virtual': the simulated uArm on a "
                    "pseudo-terminal, driven through the same serial code.")
@@ -34,7 +37,7 @@ from o3dtrack.cli.options import arm_option, bar, pose_option
 @click.option("--speed", type=click.FloatRange(min=1, max=200), default=60.0, show_default=True,
               help="The tool's speed between targets, mm/s.")
 @arm_option
-def command(out, cameras, robot, kind, poses, hold_seconds, duration, fps, rate, speed, arm):
+def command(out, cameras, names, robot, kind, poses, hold_seconds, duration, fps, rate, speed, arm):
     """Record a run: frames from each camera and the robot's state, on one clock.
 
     Drives the arm through the motion (each target checked against the arm's limits first),
@@ -42,6 +45,10 @@ def command(out, cameras, robot, kind, poses, hold_seconds, duration, fps, rate,
     Ctrl-C stops the arm, then the recording, and keeps everything written.
     """
     from o3dtrack.record import record_run
+
+    if names and len(names) != len(cameras):
+        raise click.BadParameter(f"give one --name per --camera ({len(cameras)} cameras, "
+                                 f"{len(names)} names)", param_hint="--name")
 
     bars = []  # made at the first target, so that a run refused up front prints no bar
 
@@ -57,7 +64,8 @@ def command(out, cameras, robot, kind, poses, hold_seconds, duration, fps, rate,
         b.set_postfix_str(f"{frames}{pose}")
 
     try:
-        report = record_run(out, cameras, robot, arm, kind, poses_deg=list(poses) or None,
+        report = record_run(out, cameras, robot, arm, kind, names=names or None,
+                            poses_deg=list(poses) or None,
                             hold_s=hold_seconds, duration=duration, fps=fps, rate_hz=rate,
                             speed_mm_s=speed, progress=progress)
     finally:
