@@ -126,10 +126,10 @@ def run_pair(out, pair, arm, plan, *, cnn=False, log=print, progress=None):
         rec = Recording(out / "train" / cam)
         runs[cam] = (rec, *clouds_from_recording(rec, cameras[cam]))
     models = {}
+    # an arm read from a URDF is also fitted with its meshes as they are
+    shapes = (("graph", "learn"), ("tubes", "tubes")) + \
+        ((("mesh", "mesh"),) if arm.meshes is not None else ())
     for cam, (rec, clouds, truth) in runs.items():
-        # an arm read from a URDF is also fitted with its meshes as they are
-        shapes = (("graph", "learn"), ("tubes", "tubes")) + \
-            ((("mesh", "mesh"),) if arm.meshes is not None else ())
         for kind, shape in shapes:
             models[kind, cam] = GraphModel(arm, shape=shape).fit(
                 clouds, truth, timestamps=rec.timestamps, viewpoint=cameras[cam].cam2robot[:3, 3])

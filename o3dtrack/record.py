@@ -306,11 +306,12 @@ class Recorder:
         self._check()
         tool = self.arm.tool_from_angles(np.radians(target)) * 1000
         start = self.state_deg()
-        distance = np.inf if start is None else np.linalg.norm(
+        # mm to go; before the first report, as far as the arm can reach across
+        distance = 300.0 if start is None else np.linalg.norm(
             tool - self.arm.tool_from_angles(np.radians(start)) * 1000)
         sent = self.clock()
         self.robot.move_tool(tool, self.speed * 60)
-        timeout = timeout or (5.0 + 3 * (distance if np.isfinite(distance) else 300) / self.speed)
+        timeout = timeout or (5.0 + 3 * distance / self.speed)
         arrived = self.logger.wait_for(
             lambda s: s.time > sent and np.all(np.abs(s.angles_deg - target) < ARRIVED_DEG),
             timeout)

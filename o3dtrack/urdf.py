@@ -25,6 +25,7 @@ elbow_limits_deg="10 151" reference_poses_deg="45 60 30, 90 60 30"/>`` in ``<rob
 
 from __future__ import annotations
 
+import dataclasses
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
@@ -96,10 +97,10 @@ def load_urdf(path):
             raise ConfigError(f"{path}: <o3dtrack reference_poses_deg>: {exc}") from None
     else:
         poses = default_reference_poses(partial)
-    return ArmModel(**dims, limits=limits, elbow_limits=elbow,
-                    link_radii=link_radii_from_meshes(partial, meshes), reference_poses=poses,
-                    base_radius=float(np.hypot(base[:, 0], base[:, 1]).max()),
-                    base_height=float(base[:, 2].max()), name=robot.robot.name, meshes=meshes)
+    return dataclasses.replace(partial, link_radii=link_radii_from_meshes(partial, meshes),
+                               reference_poses=poses,
+                               base_radius=float(np.hypot(base[:, 0], base[:, 1]).max()),
+                               base_height=float(base[:, 2].max()), meshes=meshes)
 
 
 class _Chain:

@@ -33,8 +33,6 @@ def command(out, arm_variant, variant_seed, arm, overwrite):
         raise ConfigError(f"{out}: the file name must end in .urdf")
     if not overwrite and (out.exists() or (out.parent / "meshes").exists()):
         raise ConfigError(f"{out} or its meshes/ folder exists; pass --overwrite to replace them")
-    if arm.meshes is not None and arm_variant != "default":
-        raise ConfigError("--arm-variant redraws the TOML arm's shapes; this --arm is a URDF")
     surface = ArmSurface(arm, arm_parts(arm, arm_variant, variant_seed))
     write_urdf(out, arm, dict(zip(LINKS, surface.parts)), surface.base)
     click.echo(f"wrote {out} and its meshes in {out.parent / 'meshes'}")

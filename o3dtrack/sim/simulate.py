@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from o3dtrack.errors import ConfigError, RecordingError
+from o3dtrack.errors import RecordingError
 from o3dtrack.io.recording import RecordingWriter
 from o3dtrack.sim import trajectory as trajectories
 from o3dtrack.sim.camera import DepthCamera, NoiseModel, look_at
@@ -189,9 +189,7 @@ def simulate_run(out, kind, arm, *, pose_deg=None, frames=None, speed=1.0, fps=6
     -------
     SimulationReport
     """
-    if arm.meshes is not None and arm_variant != "default":
-        raise ConfigError(f"--arm-variant {arm_variant} redraws the TOML arm's shapes; an arm read "
-                          "from a URDF is drawn with its own meshes")
+    surface = ArmSurface(arm, arm_parts(arm, arm_variant, variant_seed))
     rig = {c.name: c for c in make_rig(rig, rig_seed)}
     unknown = [n for n in cameras if n not in rig]
     if unknown or not cameras:
@@ -204,7 +202,6 @@ def simulate_run(out, kind, arm, *, pose_deg=None, frames=None, speed=1.0, fps=6
             if not (folder / "intrinsic.json").is_file():
                 raise RecordingError(f"{folder} is not a recording; not replacing it")
             shutil.rmtree(folder)
-    surface = ArmSurface(arm, arm_parts(arm, arm_variant, variant_seed))
     # squares drawn toward the first camera, as near it as the other squares let the moves
     # between them stay within the arm's reach
     toward = float(np.clip(azimuth_deg(next(iter(rig.values()))), 60.0, 160.0))

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from o3dtrack.errors import ConfigError
 from o3dtrack.sim.camera import DepthCamera, look_at
 from o3dtrack.sim.scene import (
     ARM_ALBEDO,
@@ -137,7 +138,16 @@ def random_parts(arm, seed):
 
 
 def arm_parts(arm, variant="default", seed=0):
-    """The parts of an arm variant (``ARM_VARIANTS``) for ``o3dtrack.sim.scene.ArmSurface``."""
+    """The parts of an arm variant (``ARM_VARIANTS``) for ``o3dtrack.sim.scene.ArmSurface``.
+
+    Raises
+    ------
+    ConfigError
+        For a variant other than 'default' of an arm read from a URDF (it has its own meshes).
+    """
+    if variant != "default" and arm.meshes is not None:
+        raise ConfigError(f"--arm-variant {variant} redraws the TOML arm's shapes; an arm read "
+                          "from a URDF is drawn with its own meshes")
     if variant == "default":
         return None
     if variant == "detailed":

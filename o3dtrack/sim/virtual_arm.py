@@ -88,7 +88,6 @@ class VirtualArm:
         self.attached = True
         self._first = None
         self._lock = threading.Lock()
-        self.commands = 0
 
     # ------------------------------------------------------------------ state
     def motor_deg(self, t=None):
@@ -101,17 +100,6 @@ class VirtualArm:
         """Where the links are, degrees (3,): the motors' angle less half the backlash, against
         the way each last turned."""
         return self.motor_deg(t) - 0.5 * self.backlash * self._direction
-
-    def moving(self, t=None):
-        t = self.clock() if t is None else t
-        return any(t < m.t0 + m.duration for m in self._moves)
-
-    def move_by_hand(self, angles_deg):
-        """Put the detached arm somewhere (a person moving it); the motors follow freely."""
-        now = self.clock()
-        with self._lock:
-            for j, a in enumerate(np.asarray(angles_deg, float)):
-                self._moves[j] = _Move(a, a, now, self.speed, self.accel)
 
     def _go(self, target_deg, duration=None):
         """Start the joints given in ``target_deg`` (NaN: carries on as it was) toward it; with
@@ -136,19 +124,11 @@ class VirtualArm:
                 if g != c:
                     self._direction[j] = np.sign(g - c)
 
-    def stop(self):
-        """Hold every joint where it is now."""
-        now = self.clock()
-        with self._lock:
-            self._moves = [_Move(m.at(now), m.at(now), now, self.speed, self.accel)
-                           for m in self._moves]
-
     # ------------------------------------------------------------------ protocol
     def handle(self, line):
         """The reply lines to one command line (none while silent)."""
         now = self.clock()
         self._first = now if self._first is None else self._first
-        self.commands += 1
         if self.silent_after is not None and now - self._first > self.silent_after:
             return []
         if self.garbage:
