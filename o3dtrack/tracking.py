@@ -16,6 +16,7 @@ import numpy as np
 
 from o3dtrack.io.output import TrackWriter, rewrite_track
 from o3dtrack.io.sources import BadFrame
+from o3dtrack.monitor import Monitor
 from o3dtrack.pipeline import TrackResult
 
 SMOOTHING = ("auto", "offline", "online", "none")
@@ -64,6 +65,10 @@ class TrackRun:
         What was written as each frame came (the online filter's output, or ``raw``).
     final : list of TrackResult
         What the file holds at the end (offline smoothed, or ``online``).
+    checks : list of o3dtrack.monitor.Check
+        With a monitor, its verdict on each frame.
+    events : list of dict
+        With a monitor, the events it raised.
     mode : str
         The smoothing applied: 'offline', 'online' or 'none'.
     ended : str or None
@@ -75,6 +80,8 @@ class TrackRun:
     raw: list = field(default_factory=list)
     online: list = field(default_factory=list)
     final: list = field(default_factory=list)
+    checks: list = field(default_factory=list)
+    events: list = field(default_factory=list)
     mode: str = "none"
     ended: str | None = None
     seconds: float = 0.0
@@ -83,8 +90,10 @@ class TrackRun:
     def counts(self):
         """Rows per status, in order of first appearance."""
         counts = {}
-        for result in self.final:
-            counts[result.status] = counts.get(result.status, 0) + 1
+        verdicts = [c.status for c in self.checks] or [None] * len(self.final)
+        for result, verdict in zip(self.final, verdicts):
+            status = verdict or result.status
+            counts[status] = counts.get(status, 0) + 1
         return counts
 
     @property
@@ -93,7 +102,8 @@ class TrackRun:
 
 
 def track_source(source, tracker, output, *, smoother=None, smooth="auto", max_frames=None,
-                 on_row=None, on_frame=None, on_bad_frame=None, progress=None):
+                 monitor=None, on_row=None, on_event=None, on_frame=None, on_bad_frame=None,
+                 progress=None, stop=None):
     """Track every frame of ``source`` and write the SPEC CSV.
 
     Parameters
@@ -107,26 +117,39 @@ def track_source(source, tracker, output, *, smoother=None, smooth="auto", max_f
     smooth : one of :data:`SMOOTHING`
     max_frames : int or None
         Stop after this many frames.
+    monitor : o3dtrack.monitor.Monitor or RobotColumns, optional
+        Adds its columns to each row (the robot's state, the divergence) and its status (an
+        alarm). Its verdict is on what is written as the frame comes, so a monitor with a
+        verdict refuses offline smoothing.
     on_row : callable(dict) or None
-        Each row as written (the SPEC columns), e.g. to print it as JSON.
+        Each row as written (with the monitor's columns), e.g. to print it as JSON.
+    on_event : callable(dict) or None
+        Each monitor event as it is raised.
     on_frame : callable(n, index, points, result) or None
         Each frame's cloud (None when there is none) and the written result, e.g. snapshots.
     on_bad_frame : callable(BadFrame) or None
     progress : callable(done, fps) or None
         After each frame.
+    stop : callable(TrackRun) -> bool, optional
+        Asked after each frame; True ends the run there (e.g. at the first alarm).
 
     Returns
     -------
     TrackRun
     """
     mode = smoothing_mode(smooth, smoother, source.live)
+    if mode == "offline" and isinstance(monitor, Monitor):
+        raise ValueError("a monitor judges each frame as it comes: smooth 'online' or 'none'")
     online = smoother.online() if mode in ("online", "offline") else None
     arm = tracker.arm
     run = TrackRun(mode=mode)
     tracker.reset()
+    if monitor is not None:
+        monitor.reset()
     started = time.perf_counter()
-    with TrackWriter(output) as writer:
+    with TrackWriter(output, () if monitor is None else monitor.columns) as writer:
         for n, item in enumerate(source):
+            arrived = time.monotonic()
             if max_frames is not None and n >= max_frames:
                 break
             if isinstance(item, BadFrame):
@@ -138,21 +161,34 @@ def track_source(source, tracker, output, *, smoother=None, smooth="auto", max_f
             stamp = item.timestamp
             result = raw if online is None else filtered(
                 raw, online, arm, stamp if np.isfinite(stamp) else None)
-            writer.write(item.index, stamp, result)
+            row = {}
+            if monitor is not None:
+                check = monitor.check(item.index, stamp, result, arrived)
+                row = {"status": check.status, "values": check.values}
+                run.checks.append(check)
+                if check.event is not None:
+                    run.events.append(check.event)
+                    if on_event is not None:
+                        on_event(check.event)
+            writer.write(item.index, stamp, result, **row)
             run.frames.append((item.index, stamp))
             run.raw.append(raw)
             run.online.append(result)
             if on_row is not None:
-                on_row(writer.row_dict(item.index, stamp, result))
+                on_row(writer.row_dict(item.index, stamp, result, **row))
             if on_frame is not None:
                 on_frame(n, item.index, points, result)
             if progress is not None:
                 progress(n + 1, (n + 1) / max(time.perf_counter() - started, 1e-9))
+            if stop is not None and stop(run):
+                break
     run.ended = source.ended
     run.final = run.online
     if mode == "offline" and run.frames:
         stamps = np.array([t for _, t in run.frames], dtype=float)
         run.final = smoothed(run.raw, smoother, arm, stamps if np.isfinite(stamps).all() else None)
-        rewrite_track(output, [(i, t, r) for (i, t), r in zip(run.frames, run.final)])
+        values = [c.values for c in run.checks] or [()] * len(run.final)
+        rewrite_track(output, [(i, t, r, v) for (i, t), r, v in zip(run.frames, run.final, values)],
+                      () if monitor is None else monitor.columns)
     run.seconds = time.perf_counter() - started
     return run

@@ -1,8 +1,10 @@
-"""``o3dtrack bench`` and its tables: Table 4 (alone), ``background``, ``graph``, ``cnn``."""
+"""``o3dtrack bench`` and its tables: Table 4 (alone), ``background``, ``graph``, ``cnn``,
+``monitor``."""
 
 from pathlib import Path
 
 import click
+import numpy as np
 
 from o3dtrack.cli.options import arm_option, calib_option, clouds_with_bar, model_option
 
@@ -132,6 +134,71 @@ def cnn(test_path, calib, model, frames, arm):
     rec = Recording(test_path)
     clouds = [camera.cloud(rec.frame(i)) for i in range(min(frames, len(rec)))]
     click.echo(cnn_table(fitted.net_, fitted.coder_, [c for c in clouds if len(c) >= MIN_ARM_POINTS]))
+
+
+@command.command("monitor")
+@click.option("--test", "test_path", required=True, type=click.Path(path_type=Path),
+              help="A test recording with its robot log (the truth of where the arm is).")
+@calib_option()
+@model_option(multiple=True, help="A model directory; repeat to compare models.")
+@click.option("--faults", type=click.IntRange(min=1), default=12, show_default=True,
+              help="Faults of each kind injected (lost steps, collisions, occlusions).")
+@click.option("--factor", type=click.FloatRange(min=0, min_open=True),
+              help="Thresholds as this multiple of the model's measured error [default: as "
+                   "`monitor`].")
+@click.option("--seed", type=int, default=0, show_default=True)
+@arm_option
+def monitor(test_path, calib, model, faults, factor, seed, arm):
+    """The safety monitor on a recorded run: false alarms on the run as it is, and faults
+    injected into it (lost steps of 3 and 6 degrees in each joint, collisions that stop the arm
+    in the images while the log moves on, a hand over the arm), with the time to each alarm."""
+    from o3dtrack.bench import _table
+    from o3dtrack.faults import FAULT_DEG, FAULT_MM, bench_monitor
+    from o3dtrack.io.recording import Recording
+    from o3dtrack.models import load_model
+    from o3dtrack.monitor import FACTOR, Thresholds
+    from o3dtrack.pipeline import Camera, make_tracker
+
+    rows = []
+    for path in model:
+        fitted = load_model(path, arm)
+        tracker = make_tracker(fitted, Camera.load(calib, arm))
+        thresholds = Thresholds.for_model(fitted, arm, factor=factor or FACTOR)
+        click.echo(f"{path.name}: {thresholds.describe()}", err=True)
+        result = bench_monitor(Recording(test_path), tracker, fitted.smoother_, thresholds,
+                               faults=faults, seed=seed,
+                               log=lambda line: click.echo(line, err=True))
+        rows.extend(monitor_rows(path.name, result, thresholds))
+    click.echo(f"Monitor on {test_path} (faults of {FAULT_DEG:g} deg or {FAULT_MM:g} mm and more "
+               "are due to be alarmed within 0.5 s)\n")
+    click.echo(_table(["model", "case", "cases", "alarmed", "in 0.5 s", "delay median / worst s",
+                       "note"], rows))
+
+
+def monitor_rows(name, result, thresholds):
+    """The table rows of one model's ``bench_monitor`` result."""
+    rows = [[name, "normal run", result["frames"], result["false_alarms"], "-", "-",
+             f"largest divergence {result['max_deg']:.2f} deg / {result['max_mm']:.1f} mm "
+             f"(thresholds {thresholds.deg:.2f} / {thresholds.mm:.1f}); "
+             f"monitor {result['ms']:.3f} ms/frame"]]
+    groups = {}
+    for fault in result["faults"]:
+        key = fault.kind + ("" if fault.kind != "lost steps" else
+                            f" {abs(float(fault.detail.split()[2])):.0f} deg")
+        groups.setdefault(key, []).append(fault)
+    for key, group in groups.items():
+        due = [f for f in group if f.due is not None]
+        delays = [f.delay for f in due if f.delay is not None]
+        quick = sum(d <= 0.5 for d in delays)
+        rows.append([name, key, len(due), len(delays), quick,
+                     f"{np.median(delays):.2f} / {max(delays):.2f}" if delays else "-",
+                     f"{len(group) - len(due)} never reached the size" if len(due) < len(group)
+                     else ""])
+    occ = result["occlusions"]
+    rows.append([name, "hand over the arm, 1 s", len(occ), sum(o["alarms"] > 0 for o in occ), "-",
+                 "-", f"{sum(o['blind'] > 0 for o in occ)} went blind (no fault: an alarm is "
+                      "false)"])
+    return rows
 
 
 @command.command("generalise")

@@ -68,6 +68,7 @@ def _register():
         evaluate,
         export_urdf,
         info,
+        monitor,
         plot,
         record,
         simulate,
@@ -77,7 +78,7 @@ def _register():
     )
 
     for module in (simulate, info, calibrate, cloud, train, track, snapshot, plot, evaluate,
-                   bench, demo, export_urdf, record):
+                   bench, demo, export_urdf, record, monitor):
         cli.add_command(module.command)
     cli.add_command(record.virtual_arm)
 

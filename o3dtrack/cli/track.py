@@ -1,4 +1,4 @@
-"""``o3dtrack track``."""
+"""``o3dtrack track``, and the tracking run it shares with ``o3dtrack monitor``."""
 
 import json
 from pathlib import Path
@@ -8,30 +8,100 @@ import click
 from o3dtrack.cli.options import arm_option, bar, calib_option, model_option, output_option
 
 
+def source_options(function):
+    """The options of a tracking run's source and tracker (``track`` and ``monitor``)."""
+    for option in reversed([
+        click.argument("source"),
+        calib_option(),
+        model_option(),
+        output_option(help="Output CSV (SPEC), one row per frame, flushed as it goes."),
+        click.option("--json-lines", is_flag=True,
+                     help="Also write each row to stdout as a JSON object."),
+        click.option("--max-frames", type=click.IntRange(min=1), help="Stop after N frames."),
+        click.option("--size", type=click.Choice(["640x480", "848x480"]), default="640x480",
+                     show_default=True, help="Depth mode of a live camera."),
+        click.option("--fps", type=click.IntRange(min=6, max=90), default=30, show_default=True,
+                     help="Frame rate of a live camera."),
+        click.option("--cnn-backend", type=click.Choice(["native", "spconv"]), default="native",
+                     show_default=True,
+                     help="Sparse layers for a CNN model: o3dtrack's own or spconv's."),
+        click.option("--rate", type=click.FloatRange(min=5), default=25.0, show_default=True,
+                     help="Polls per second of a robot on its serial port (--robot PORT)."),
+        arm_option,
+    ]):
+        function = option(function)
+    return function
+
+
+def load_tracker(model, calib, arm, cnn_backend, smooth):
+    """The fitted model and its tracker on the calibrated camera."""
+    from o3dtrack.models import load_model
+    from o3dtrack.pipeline import Camera, make_tracker
+
+    fitted = load_model(model, arm)
+    tracker = make_tracker(fitted, Camera.load(calib, arm), cnn_backend=cnn_backend)
+    if smooth in ("offline", "online") and fitted.smoother_ is None:
+        raise click.ClickException(f"{model} has no Kalman smoother (kalman.json); retrain it or "
+                                   "use --smooth none")
+    return fitted, tracker
+
+
+def run_tracking(stack, source, fitted, tracker, output, *, smooth, json_lines, max_frames, size,
+                 fps, monitor=None, snapshots=None, every=30, on_event=None, stop=None):
+    """Open ``source`` and track it into ``output`` (``o3dtrack.tracking.track_source``), with
+    a progress bar (a rate line for a live camera) and bad frames told on stderr."""
+    from o3dtrack.io.sources import open_source
+    from o3dtrack.render import SnapshotWriter
+    from o3dtrack.tracking import track_source
+
+    width, height = (int(v) for v in size.split("x"))
+    src = stack.enter_context(open_source(source, width=width, height=height, fps=fps))
+    total = src.length if max_frames is None or src.length is None else min(src.length, max_frames)
+    progress_bar = stack.enter_context(bar(Path(str(source)).name or "track", total,
+                                           disable=src.live))
+    writer = None
+    if snapshots is not None:
+        writer = stack.enter_context(SnapshotWriter(snapshots, tracker.arm, every=every))
+
+    def progress(done, rate):
+        progress_bar.update(1)
+        if src.live and done % 30 == 0:
+            click.echo(f"\rtrack: {done} frames, {rate:.1f} FPS", err=True, nl=False)
+
+    return track_source(
+        src, tracker, output, smoother=fitted.smoother_, smooth=smooth, max_frames=max_frames,
+        monitor=monitor, on_row=(lambda row: click.echo(json.dumps(row))) if json_lines else None,
+        on_event=on_event, on_frame=writer,
+        on_bad_frame=lambda bad: click.echo(f"o3dtrack: frame {bad.index}: {bad.reason}", err=True),
+        progress=progress, stop=stop)
+
+
+def summarise(run, output, *, err):
+    """The run's last lines: why it ended early, if it did, and its rows per status."""
+    if run.ended:
+        click.echo(f"o3dtrack: {run.ended}; the {len(run.frames)} rows before it are in {output}",
+                   err=True)
+    summary = ", ".join(f"{k} {v}" for k, v in run.counts.items())
+    click.echo(f"{output}: {len(run.frames)} frames ({summary}), {run.fps:.1f} FPS, smoothing "
+               f"{run.mode}", err=err)
+
+
 @click.command("track")
-@click.argument("source")
-@calib_option()
-@model_option()
-@output_option(help="Output CSV (SPEC), one row per frame, flushed as it goes.")
+@source_options
 @click.option("--smooth", type=click.Choice(["auto", "offline", "online", "none"]), default="auto",
               show_default=True,
               help="Kalman smoothing: offline for recordings (rows are written filtered, then the "
                    "file is replaced by the smoothed run at the end), online for live cameras.")
-@click.option("--json-lines", is_flag=True, help="Also write each row to stdout as a JSON object.")
 @click.option("--snapshots", type=click.Path(file_okay=False, path_type=Path),
               help="Folder for PNG snapshots: the cloud in the robot frame and the fitted skeleton.")
 @click.option("--every", type=click.IntRange(min=1), default=30, show_default=True,
               help="Snapshot every N-th frame.")
-@click.option("--max-frames", type=click.IntRange(min=1), help="Stop after N frames.")
-@click.option("--size", type=click.Choice(["640x480", "848x480"]), default="640x480",
-              show_default=True, help="Depth mode of a live camera.")
-@click.option("--fps", type=click.IntRange(min=6, max=90), default=30, show_default=True,
-              help="Frame rate of a live camera.")
-@click.option("--cnn-backend", type=click.Choice(["native", "spconv"]), default="native",
-              show_default=True, help="Sparse layers for a CNN model: o3dtrack's own or spconv's.")
-@arm_option
-def command(source, calib, model, output, smooth, json_lines, snapshots, every, max_frames, size,
-            fps, cnn_backend, arm):
+@click.option("--robot",
+              help="Log the robot's reported state beside each row (robot_alpha0_deg ...): a "
+                   "robot_state.csv on the frames' clock, or the uArm's serial port, polled as "
+                   "the frames come. `o3dtrack monitor` also judges the difference.")
+def command(source, calib, model, output, json_lines, max_frames, size, fps, cnn_backend, rate,
+            arm, smooth, snapshots, every, robot):
     """Track the arm in SOURCE and write the SPEC CSV.
 
     SOURCE is a recording folder, a RealSense .bag (ROS1) or .db3 (ROS2) file, or
@@ -40,42 +110,13 @@ def command(source, calib, model, output, smooth, json_lines, snapshots, every, 
     """
     from contextlib import ExitStack
 
-    from o3dtrack.io.sources import open_source
-    from o3dtrack.models import load_model
-    from o3dtrack.pipeline import Camera, make_tracker
-    from o3dtrack.render import SnapshotWriter
-    from o3dtrack.tracking import track_source
+    from o3dtrack.monitor import RobotColumns, open_robot
 
-    fitted = load_model(model, arm)
-    tracker = make_tracker(fitted, Camera.load(calib, arm), cnn_backend=cnn_backend)
-    if smooth in ("offline", "online") and fitted.smoother_ is None:
-        raise click.ClickException(f"{model} has no Kalman smoother (kalman.json); retrain it or "
-                                   "use --smooth none")
-    width, height = (int(v) for v in size.split("x"))
+    fitted, tracker = load_tracker(model, calib, arm, cnn_backend, smooth)
     with ExitStack() as stack:
-        src = stack.enter_context(open_source(source, width=width, height=height, fps=fps))
-        total = src.length if max_frames is None or src.length is None else min(src.length,
-                                                                                   max_frames)
-        progress_bar = stack.enter_context(bar("track", total, disable=src.live))
-        writer = None
-        if snapshots is not None:
-            writer = stack.enter_context(SnapshotWriter(snapshots, arm, every=every))
-
-        def progress(done, rate):
-            progress_bar.update(1)
-            if src.live and done % 30 == 0:
-                click.echo(f"\rtrack: {done} frames, {rate:.1f} FPS", err=True, nl=False)
-
-        run = track_source(
-            src, tracker, output, smoother=fitted.smoother_, smooth=smooth, max_frames=max_frames,
-            on_row=(lambda row: click.echo(json.dumps(row))) if json_lines else None,
-            on_frame=writer,
-            on_bad_frame=lambda bad: click.echo(f"o3dtrack: frame {bad.index}: {bad.reason}",
-                                                err=True),
-            progress=progress)
-    if run.ended:
-        click.echo(f"o3dtrack: {run.ended}; the {len(run.frames)} rows before it are in {output}",
-                   err=True)
-    summary = ", ".join(f"{k} {v}" for k, v in run.counts.items())
-    click.echo(f"{output}: {len(run.frames)} frames ({summary}), {run.fps:.1f} FPS, smoothing "
-               f"{run.mode}", err=json_lines)
+        columns = None if robot is None else RobotColumns(open_robot(robot, rate_hz=rate,
+                                                                     stack=stack))
+        run = run_tracking(stack, source, fitted, tracker, output, smooth=smooth,
+                           json_lines=json_lines, max_frames=max_frames, size=size, fps=fps,
+                           monitor=columns, snapshots=snapshots, every=every)
+    summarise(run, output, err=json_lines)

@@ -17,26 +17,36 @@ COLUMNS = ("frame", "timestamp_s", "alpha0_deg", "alpha1_deg", "alpha2_deg", "x_
 class TrackWriter:
     """Append tracker rows to a CSV; every row is flushed at once, so an interruption loses none."""
 
-    def __init__(self, path):
-        self.path = path
+    def __init__(self, path, extra=()):
+        self.path, self.extra = path, tuple(extra)
         self._file = open(path, "w", newline="")
-        self._file.write(",".join(COLUMNS) + "\n")
+        self._file.write(",".join(COLUMNS + self.extra) + "\n")
         self._file.flush()
 
-    def write(self, index, timestamp, result):
-        self._file.write(",".join(_values(index, timestamp, result)) + "\n")
+    def write(self, index, timestamp, result, *, status=None, values=()):
+        """One row; ``status`` replaces the result's (an estimate stays in its columns), and
+        ``values`` fill the extra columns (None for empty)."""
+        self._file.write(",".join(self._values(index, timestamp, result, status, values)) + "\n")
         self._file.flush()
 
-    @staticmethod
-    def row_dict(index, timestamp, result):
-        """The row as a dict of the SPEC columns (numbers as numbers, empty as None)."""
+    def row_dict(self, index, timestamp, result, *, status=None, values=()):
+        """The row as a dict of its columns (numbers as numbers, empty as None)."""
         out = {}
-        for key, value in zip(COLUMNS, _values(index, timestamp, result)):
+        for key, value in zip(COLUMNS + self.extra,
+                              self._values(index, timestamp, result, status, values)):
             if key == "status":
                 out[key] = value
             else:
                 out[key] = None if value == "" else (int(value) if key == "frame" else float(value))
         return out
+
+    def _values(self, index, timestamp, result, status, values):
+        if len(values) != len(self.extra):
+            raise ValueError(f"Expected {len(self.extra)} extra values, got {len(values)}")
+        row = _values(index, timestamp, result)
+        if status is not None:
+            row[8] = status
+        return row + ["" if v is None or not np.isfinite(v) else f"{v:.3f}" for v in values]
 
     def close(self):
         self._file.close()
@@ -58,14 +68,15 @@ def _values(index, timestamp, result):
     return [str(index), f"{timestamp:.6f}", *values]
 
 
-def rewrite_track(path, rows):
-    """Replace a tracker CSV by ``rows`` (index, timestamp, result) at once: a new file renamed
-    over the old, so an interruption leaves one or the other, whole."""
+def rewrite_track(path, rows, extra=()):
+    """Replace a tracker CSV by ``rows`` (index, timestamp, result, or with the extra columns'
+    values as a fourth item) at once: a new file renamed over the old, so an interruption
+    leaves one or the other, whole."""
     path = Path(path)
     partial = path.with_name(path.name + ".partial")
-    with TrackWriter(partial) as writer:
-        for index, timestamp, result in rows:
-            writer.write(index, timestamp, result)
+    with TrackWriter(partial, extra) as writer:
+        for index, timestamp, result, *values in rows:
+            writer.write(index, timestamp, result, values=values[0] if values else ())
     os.replace(partial, path)
 
 

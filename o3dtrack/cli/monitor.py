@@ -1,0 +1,74 @@
+"""``o3dtrack monitor``."""
+
+import json
+
+import click
+
+from o3dtrack.cli.track import load_tracker, run_tracking, source_options, summarise
+
+#: The exit status of ``--exit-on-alarm`` (1 is bad input, 2 a bug, 130 Ctrl-C).
+ALARM_STATUS = 3
+
+
+@click.command("monitor")
+@source_options
+@click.option("--robot", required=True,
+              help="The robot's reported state: its robot_state.csv (on the frames' clock) or the "
+                   "uArm's serial port, polled as the frames come.")
+@click.option("--smooth", type=click.Choice(["online", "none"]), default="online",
+              show_default=True, help="Kalman filter of the estimates (no look-ahead).")
+@click.option("--factor", type=click.FloatRange(min=0, min_open=True), default=None,
+              help="The thresholds as this multiple of the model's measured mean angle error "
+                   "[default: 6].")
+@click.option("--max-deg", type=click.FloatRange(min=0, min_open=True),
+              help="Alarm threshold on the largest joint difference, degrees [default: derived "
+                   "from the model].")
+@click.option("--max-mm", type=click.FloatRange(min=0, min_open=True),
+              help="Alarm threshold on the tool's distance, mm [default: derived from the model].")
+@click.option("--confirm", type=click.FloatRange(min=0), default=0.15, show_default=True,
+              help="Seconds (and at least two frames) above a threshold before the alarm.")
+@click.option("--blind", type=click.FloatRange(min=0, min_open=True), default=1.0,
+              show_default=True, help="Seconds without an estimate before a 'blind' event.")
+@click.option("--exit-on-alarm", is_flag=True,
+              help=f"Stop at the first 'diverged' alarm and exit with status {ALARM_STATUS} (the "
+                   "rows so far are kept).")
+def command(source, calib, model, output, json_lines, max_frames, size, fps, cnn_backend, rate,
+            arm, robot, smooth, factor, max_deg, max_mm, confirm, blind, exit_on_alarm):
+    """Watch the arm in SOURCE against the state the robot reports.
+
+    Each row (the SPEC CSV) gets the robot's angles and the divergence of the estimate from them.
+    A divergence above the thresholds for --confirm seconds is an alarm: the rows' status is
+    'diverged' (the estimate stays in its columns) and one JSON event line goes to stderr, and to
+    stdout with --json-lines. 'blind' (no estimate for --blind seconds) and 'robot_silent' (no
+    robot state near a frame) are events too; a frame without an estimate alone is not an alarm.
+    """
+    from contextlib import ExitStack
+
+    from o3dtrack.monitor import FACTOR, Monitor, Thresholds, open_robot
+
+    fitted, tracker = load_tracker(model, calib, arm, cnn_backend, smooth)
+    thresholds = Thresholds.for_model(fitted, arm, factor=FACTOR if factor is None else factor,
+                                      deg=max_deg, mm=max_mm, confirm_s=confirm, blind_s=blind)
+    click.echo(f"monitor: {thresholds.describe()}", err=True)
+
+    def on_event(event):
+        line = json.dumps(event)
+        click.echo(line, err=True)
+        if json_lines:
+            click.echo(line)
+
+    def stop(run):
+        return exit_on_alarm and any(e["event"] == "diverged" for e in run.events[-1:])
+
+    with ExitStack() as stack:
+        watch = Monitor(arm, open_robot(robot, rate_hz=rate, stack=stack), thresholds)
+        run = run_tracking(stack, source, fitted, tracker, output, smooth=smooth,
+                           json_lines=json_lines, max_frames=max_frames, size=size, fps=fps,
+                           monitor=watch, on_event=on_event, stop=stop)
+    summarise(run, output, err=json_lines)
+    alarms = [e for e in run.events if e["event"] == "diverged"]
+    click.echo(f"monitor: {len(alarms)} alarm(s), "
+               f"{sum(e['event'] == 'blind' for e in run.events)} blind, "
+               f"{sum(e['event'] == 'robot_silent' for e in run.events)} robot silent", err=True)
+    if exit_on_alarm and alarms:
+        raise SystemExit(ALARM_STATUS)

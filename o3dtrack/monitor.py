@@ -1,0 +1,375 @@
+"""The safety monitor: the tracker's estimate against the state the robot reports.
+
+The robot's state comes from its log (a robot_state.csv on the frames' clock) or from its serial
+port, polled beside the tracker (the state at a frame is then the log interpolated to the host
+time the frame arrived, the clock ``record`` times frames on). Each frame gets the reported
+angles, the divergence of the estimate from them (the largest joint difference, degrees, and the
+tool's distance, mm) and a status:
+
+- ``diverged``: the divergence has been above a threshold for ``confirm_s`` (the estimate is
+  kept in its columns). One event starts each episode and a ``recovered`` event ends it.
+- ``blind``: no estimate for ``blind_s`` in a row. A single miss is not an alarm.
+- ``occluded``: the estimate does not explain its cloud (its fit residual is over twice the
+  run's typical residual): something other than the arm is in the arm's zone, such as a hand.
+  The estimate is kept in its columns but not judged, and the frame counts towards ``blind``.
+- ``robot_silent``: the robot's log has no state near the frame.
+
+The thresholds default to a multiple of the model's own measured error (:meth:`Thresholds.for_model`).
+"""
+
+from __future__ import annotations
+
+import collections
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from o3dtrack.errors import O3dTrackError
+
+#: The columns a monitor run adds (SPEC), and those ``track --robot`` adds.
+ROBOT_COLUMNS = ("robot_alpha0_deg", "robot_alpha1_deg", "robot_alpha2_deg")
+MONITOR_COLUMNS = ROBOT_COLUMNS + ("divergence_deg", "divergence_mm")
+
+#: The default threshold as a multiple of the model's measured mean angle error. A frame's
+#: largest joint error is a few times the mean (the largest of three, and its tail), and a new
+#: run is less accurate than the run the error was measured on.
+FACTOR = 5.0
+#: A fit whose residual is this many times the run's typical (median) residual does not explain
+#: its cloud; normal fits stay within about 1.5 times it.
+OCCLUDED_FACTOR = 2.0
+#: A robot state older than this many of its log's intervals is not judged against.
+STALE = 2.5
+#: Trusted residuals the typical residual is the median of.
+RESIDUAL_WINDOW = 200
+
+
+class MonitorError(O3dTrackError, ValueError):
+    """The robot's state or the thresholds cannot be had."""
+
+
+# ---------------------------------------------------------------------------- the robot's state
+class RobotLog:
+    """A recorded robot log: the state at a time is its linear interpolation.
+
+    Parameters
+    ----------
+    times : ndarray, shape (n,), seconds, increasing
+    angles_deg : ndarray, shape (n, 3)
+    silent_s : float, optional
+        A time longer than this after the log's last sample before it has no state. Default:
+        five of the log's median intervals, at least 0.5 s.
+    """
+
+    def __init__(self, times, angles_deg, *, silent_s=None, name="robot log"):
+        self.times = np.asarray(times, float)
+        self.angles = np.asarray(angles_deg, float).reshape(-1, 3)
+        if len(self.times) < 2:
+            raise MonitorError(f"{name}: needs at least two states")
+        self.interval = float(np.median(np.diff(self.times)))
+        self.silent_s = default_silence(self.interval) if silent_s is None else float(silent_s)
+        self.name = name
+
+    @classmethod
+    def from_csv(cls, path, **kwargs):
+        """A robot_state.csv (SPEC)."""
+        from o3dtrack.io.recording import STATE_COLUMNS, _check_monotonic, _read_csv
+
+        rows = _read_csv(path, STATE_COLUMNS)
+        if len(rows) < 2:
+            raise MonitorError(f"{path}: needs at least two rows to interpolate")
+        _check_monotonic(path, rows[:, 0])
+        return cls(rows[:, 0], rows[:, 1:], name=str(path), **kwargs)
+
+    def at(self, timestamp, arrived=None):
+        """The state (3,), degrees, at a frame time and its age (seconds since the log's last
+        sample before the time); None for the state where the log is silent: more than
+        ``silent_s`` after that sample, as a live log would be. Across a gap the last state
+        holds, not the interpolation."""
+        t = float(timestamp)
+        if not np.isfinite(t) or t < self.times[0] - self.silent_s:
+            return None, np.inf
+        k = int(np.searchsorted(self.times, t, side="right")) - 1
+        if k < 0:
+            return self.angles[0].copy(), 0.0
+        age = t - self.times[k]
+        if age > self.silent_s:
+            return None, age
+        if k == len(self.times) - 1 or self.times[k + 1] - self.times[k] > self.silent_s:
+            return self.angles[k].copy(), age
+        return np.array([np.interp(t, self.times, self.angles[:, j]) for j in range(3)]), 0.0
+
+    def close(self):
+        pass
+
+
+def default_silence(interval):
+    """How long without a state counts as silence, from the log's own interval."""
+    return max(0.5, 5.0 * float(interval))
+
+
+class LiveRobot:
+    """A robot polled over its serial port beside the tracker (``StateLogger``).
+
+    The state at a frame is the log interpolated to the host time the frame arrived (the
+    latest sample when the frame is newer than it), or None when the latest sample is older
+    than ``silent_s``.
+
+    Parameters
+    ----------
+    robot : o3dtrack.io.uarm.UArm
+    rate_hz : float
+    write : callable(StateSample) or None
+        Also called with every sample (to keep a robot_state.csv).
+    """
+
+    def __init__(self, robot, *, rate_hz=25.0, silent_s=None, write=None, clock=time.monotonic):
+        from o3dtrack.io.uarm import StateLogger
+
+        self.robot, self.clock, self.name = robot, clock, robot.name
+        self.interval = 1.0 / rate_hz
+        self.silent_s = default_silence(self.interval) if silent_s is None else float(silent_s)
+        self._samples = collections.deque(maxlen=max(8, int(4 * rate_hz)))
+        self._lock = threading.Lock()
+        self._write = write
+        self.logger = StateLogger(robot, self._keep, rate_hz=rate_hz).start()
+
+    def _keep(self, sample):
+        with self._lock:
+            self._samples.append(sample)
+        if self._write is not None:
+            self._write(sample)
+
+    @property
+    def error(self):
+        return self.logger.error
+
+    def at(self, timestamp, arrived=None):
+        """The state at the host time a frame arrived, and its age (see RobotLog.at)."""
+        t = self.clock() if arrived is None else float(arrived)
+        with self._lock:
+            samples = list(self._samples)
+        if not samples or t - samples[-1].time > self.silent_s:
+            return None, np.inf if not samples else t - samples[-1].time
+        times = np.array([s.time for s in samples])
+        angles = np.array([s.angles_deg for s in samples])
+        if t >= times[-1]:
+            return angles[-1].copy(), t - times[-1]
+        return np.array([np.interp(t, times, angles[:, j]) for j in range(3)]), 0.0
+
+    def close(self):
+        self.logger.stop()
+
+
+# ---------------------------------------------------------------------------- the thresholds
+@dataclass(frozen=True)
+class Thresholds:
+    """When the estimate and the robot disagree.
+
+    Attributes
+    ----------
+    deg : float
+        Largest joint difference (degrees) above which a frame diverges.
+    mm : float
+        Tool distance (mm) above which a frame diverges.
+    confirm_s : float
+        How long the divergence must last before the alarm (at least two frames).
+    blind_s : float
+        How long without an estimate before a ``blind`` event.
+    basis : str
+        Where the numbers came from (printed at start).
+    """
+
+    deg: float
+    mm: float
+    confirm_s: float = 0.15
+    blind_s: float = 1.0
+    basis: str = "given"
+
+    @classmethod
+    def for_model(cls, model, arm, *, factor=FACTOR, deg=None, mm=None, **kwargs):
+        """Thresholds of ``factor`` times the model's measured mean angle error, and the tool
+        distance that error makes at the arm's reach; ``deg`` or ``mm`` override either."""
+        error, where = model_error_deg(model)
+        reach_mm = 1000 * float(arm.lower_arm + arm.forearm)
+        derived_deg = factor * error
+        derived_mm = np.radians(derived_deg) * reach_mm
+        basis = (f"{factor:g} x the model's {where} mean angle error {error:.2f} deg; the tool "
+                 f"distance that makes at the arm's {reach_mm:.0f} mm reach")
+        if deg is not None or mm is not None:
+            basis = "given" if deg is not None and mm is not None else basis + " (one given)"
+        return cls(float(derived_deg if deg is None else deg),
+                   float(derived_mm if mm is None else mm), basis=basis, **kwargs)
+
+    def describe(self):
+        return (f"alarm above {self.deg:.2f} deg or {self.mm:.1f} mm for {self.confirm_s:g} s; "
+                f"blind after {self.blind_s:g} s without an estimate ({self.basis})")
+
+
+def model_error_deg(model):
+    """The model's own measured mean angle error (degrees) and where it was measured: the
+    CNN's validation error, the graph model's corrected error over its training run."""
+    metrics = getattr(model, "metrics_", None) or {}
+    for key, where in (("best_val_mae_deg", "validation"),
+                       ("train_mae_deg_corrected", "training-run")):
+        value = metrics.get(key)
+        if value is not None:
+            error = float(np.mean(value))
+            if np.isfinite(error) and error > 0:
+                return error, where
+    raise MonitorError("the model's manifest holds no measured error to derive the thresholds "
+                       "from; give --max-deg and --max-mm")
+
+
+# ---------------------------------------------------------------------------- the monitor
+@dataclass
+class Check:
+    """One frame's monitor verdict: the status of its row (None keeps the tracker's), the
+    values of :data:`MONITOR_COLUMNS` (None for empty), and the event it raised, if any."""
+
+    status: str | None
+    values: tuple
+    event: dict | None = None
+
+
+class Monitor:
+    """Compare each frame's estimate with the robot's reported state (see the module).
+
+    Parameters
+    ----------
+    arm : o3dtrack.robot.ArmModel
+    robot : RobotLog or LiveRobot
+    thresholds : Thresholds
+    """
+
+    columns = MONITOR_COLUMNS
+
+    def __init__(self, arm, robot, thresholds):
+        self.arm, self.robot, self.thresholds = arm, robot, thresholds
+        self.reset()
+
+    def reset(self):
+        self._above_since = None   # when the divergence went above the thresholds
+        self._blind_since = None
+        self.diverged = self.blind = self.silent = self.occluded = False
+        self.events = []
+        self._frames_above = 0
+        self._residuals = collections.deque(maxlen=RESIDUAL_WINDOW)
+
+    def _explains(self, result):
+        """Whether a fit explains its cloud: its residual against the run's typical one (a
+        result with no residual, or the first few, always do)."""
+        if result.residual is None:
+            return True
+        typical = np.median(self._residuals) if len(self._residuals) >= 10 else np.inf
+        if result.residual > OCCLUDED_FACTOR * typical:
+            return False
+        self._residuals.append(result.residual)
+        return True
+
+    def check(self, index, timestamp, result, arrived=None):
+        """The verdict on one frame (its result after the tracker's filter)."""
+        t = float(timestamp) if np.isfinite(timestamp) else (arrived or 0.0)
+        state, age = self.robot.at(timestamp, arrived)
+        robot_values = (None,) * 3 if state is None else tuple(float(v) for v in state)
+        event = None
+        if state is None:
+            if not self.silent:
+                self.silent = True
+                event = self._event("robot_silent", index, t, reason=getattr(
+                    getattr(self.robot, "error", None), "args", [""])[0] or None)
+            return Check("robot_silent", robot_values + (None, None), event)
+        if self.silent:
+            self.silent = False
+            event = self._event("robot_back", index, t)
+        seen = result.status == "ok"
+        if seen:
+            joints = np.abs(np.degrees(result.angles) - state)
+            tool = self.arm.tool_from_angles(np.radians(state))
+            deg = float(joints.max())
+            mm = float(1000 * np.linalg.norm(np.asarray(result.tool) - tool))
+        else:
+            deg = mm = None
+        if age > STALE * self.robot.interval:
+            # a state a few polls old is where the arm was, not where it is: not judged
+            self._above_since, self._frames_above = None, 0
+            return Check("diverged" if self.diverged else None, robot_values + (deg, mm), event)
+        explained = seen and self._explains(result)
+        if seen and not explained and not self.occluded:
+            self.occluded = True
+            event = self._event("occluded", index, t, residual_mm=round(1000 * result.residual, 2))
+        if not explained:
+            self._above_since, self._frames_above = None, 0
+            self._blind_since = t if self._blind_since is None else self._blind_since
+            if not self.blind and t - self._blind_since >= self.thresholds.blind_s:
+                self.blind = True
+                event = self._event("blind", index, t, since_s=round(self._blind_since, 6))
+            status = "blind" if self.blind else ("occluded" if seen else None)
+            return Check(status, robot_values + (deg, mm), event)
+        if self.blind:
+            event = self._event("seen", index, t)
+        self._blind_since, self.blind, self.occluded = None, False, False
+        above = deg > self.thresholds.deg or mm > self.thresholds.mm
+        if above:
+            self._above_since = t if self._above_since is None else self._above_since
+            self._frames_above += 1
+            if (not self.diverged and self._frames_above >= 2
+                    and t - self._above_since >= self.thresholds.confirm_s):
+                self.diverged = True
+                event = self._event("diverged", index, t, divergence_deg=round(deg, 3),
+                                    divergence_mm=round(mm, 2), joint=int(joints.argmax()),
+                                    since_s=round(self._above_since, 6))
+        else:
+            self._above_since, self._frames_above = None, 0
+            if self.diverged:
+                self.diverged = False
+                event = self._event("recovered", index, t, divergence_deg=round(deg, 3),
+                                    divergence_mm=round(mm, 2))
+        return Check("diverged" if self.diverged else None, robot_values + (deg, mm), event)
+
+    def _event(self, kind, index, timestamp, **extra):
+        event = {"event": kind, "frame": int(index), "timestamp_s": round(float(timestamp), 6),
+                 **{k: v for k, v in extra.items() if v is not None}}
+        self.events.append(event)
+        return event
+
+
+class RobotColumns:
+    """What ``track --robot`` adds to each row: the robot's reported state beside the
+    estimate, with no verdict."""
+
+    columns = ROBOT_COLUMNS
+
+    def __init__(self, robot):
+        self.robot = robot
+        self.events = []
+
+    def reset(self):
+        pass
+
+    def check(self, index, timestamp, result, arrived=None):
+        state, _ = self.robot.at(timestamp, arrived)
+        return Check(None, (None,) * 3 if state is None else tuple(float(v) for v in state))
+
+
+def open_robot(spec, *, rate_hz=25.0, stack=None):
+    """The robot's state named by ``spec``: a robot_state.csv, or a serial port polled live.
+
+    ``stack`` (an ExitStack) closes the port at the end."""
+    from pathlib import Path
+
+    from o3dtrack.io.uarm import UArm
+
+    path = Path(str(spec))
+    if path.suffix.lower() == ".csv" or path.is_file():
+        if not path.exists():
+            raise MonitorError(f"{path}: robot log not found")
+        return RobotLog.from_csv(path)
+    robot = UArm.open(spec)
+    if stack is not None:
+        stack.enter_context(robot)
+    live = LiveRobot(robot, rate_hz=rate_hz)
+    if stack is not None:
+        stack.callback(live.close)
+    return live

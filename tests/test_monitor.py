@@ -1,0 +1,188 @@
+"""The safety monitor: the estimate against the robot's reported state, its alarms and events."""
+
+import json
+
+import numpy as np
+import pytest
+
+from conftest import run_cli
+from o3dtrack.faults import lost_steps, occluded
+from o3dtrack.io.output import read_track
+from o3dtrack.io.recording import Recording
+from o3dtrack.monitor import Monitor, MonitorError, RobotLog, Thresholds
+from o3dtrack.pipeline import TrackResult
+
+FPS = 30.0
+
+
+def _run(arm, seconds=20.0, noise_deg=0.3, seed=0):
+    """A smooth motion logged at 25 Hz, and a tracker's estimates of it at 30 FPS: the truth
+    plus Gaussian noise, with a fit residual of about 3 mm."""
+    rng = np.random.default_rng(seed)
+    log_t = np.arange(0, seconds, 1 / 25)
+    log = np.stack([90 + 30 * np.sin(0.4 * log_t), 60 + 15 * np.sin(0.3 * log_t),
+                    30 + 10 * np.cos(0.5 * log_t)], axis=1)
+    stamps = np.arange(0.1, seconds - 0.1, 1 / FPS)
+    truth = np.stack([np.interp(stamps, log_t, log[:, j]) for j in range(3)], axis=1)
+    estimates = truth + rng.normal(0, noise_deg, truth.shape)
+    results = [TrackResult.from_angles(np.radians(a), arm, 0.003 + 0.0003 * rng.standard_normal())
+               for a in estimates]
+    return RobotLog(log_t, log), stamps, results
+
+
+def _watch(arm, robot, stamps, results, **kwargs):
+    monitor = Monitor(arm, robot, Thresholds(deg=2.0, mm=10.0, **kwargs))
+    return monitor, [monitor.check(k, t, r) for k, (t, r) in enumerate(zip(stamps, results))]
+
+
+def test_a_normal_run_raises_nothing_and_its_divergence_is_the_estimates_error(arm):
+    robot, stamps, results = _run(arm)
+    monitor, checks = _watch(arm, robot, stamps, results)
+    assert monitor.events == [] and all(c.status is None for c in checks)
+    for t, r, c in zip(stamps[::50], results[::50], checks[::50]):
+        truth, _ = robot.at(t)
+        np.testing.assert_allclose(c.values[:3], truth)
+        assert c.values[3] == pytest.approx(np.abs(np.degrees(r.angles) - truth).max())
+        tool = 1000 * arm.tool_from_angles(np.radians(truth))
+        assert c.values[4] == pytest.approx(np.linalg.norm(1000 * r.tool - tool))
+
+
+@pytest.mark.parametrize("joint", [0, 1, 2])
+def test_lost_steps_of_three_degrees_are_alarmed_within_half_a_second(arm, joint):
+    robot, stamps, results = _run(arm, seed=joint)
+    start = 8.0
+    monitor, checks = _watch(arm, lost_steps(robot, joint, 3.0, start), stamps, results)
+    alarms = [e for e in monitor.events if e["event"] == "diverged"]
+    assert len(alarms) == 1 and alarms[0]["joint"] == joint
+    assert start <= alarms[0]["timestamp_s"] <= start + 0.5
+    # the rows from the alarm on say so, with the estimate kept
+    after = [c for t, c in zip(stamps, checks) if t >= alarms[0]["timestamp_s"]]
+    assert all(c.status == "diverged" and c.values[3] > 2.0 for c in after[:-1])
+
+
+def test_a_short_spike_is_not_an_alarm_and_a_fault_that_ends_is_recovered(arm):
+    robot, stamps, results = _run(arm)
+    spiked = list(results)
+    spiked[100] = TrackResult.from_angles(spiked[100].angles + np.radians([0, 8, 0]), arm, 0.003)
+    monitor, _ = _watch(arm, robot, stamps, spiked)
+    assert monitor.events == []
+    # a 5-degree slip for 2 s, then the log agrees again
+    shifted = lost_steps(robot, 1, 5.0, 5.0)
+    shifted.angles[robot.times >= 7.0, 1] += 5.0
+    monitor, _ = _watch(arm, shifted, stamps, results)
+    assert [e["event"] for e in monitor.events] == ["diverged", "recovered"]
+    assert 7.0 <= monitor.events[1]["timestamp_s"] <= 7.2
+
+
+def test_misses_go_blind_only_when_they_last_and_a_silent_robot_is_its_own_event(arm):
+    robot, stamps, results = _run(arm)
+    missing = [TrackResult("no_arm") if 5.0 <= t < 5.5 or 10.0 <= t < 12.0 else r
+               for t, r in zip(stamps, results)]
+    monitor, checks = _watch(arm, robot, stamps, missing, blind_s=1.0)
+    assert [e["event"] for e in monitor.events] == ["blind", "seen"]
+    assert monitor.events[0]["timestamp_s"] == pytest.approx(11.0, abs=2.5 / FPS)
+    assert not any(c.status == "diverged" for c in checks)
+    # a 2 s gap in the robot's log
+    keep = (robot.times < 14.0) | (robot.times > 16.0)
+    gappy = RobotLog(robot.times[keep], robot.angles[keep])
+    monitor, checks = _watch(arm, gappy, stamps, results)
+    silent = [t for t, c in zip(stamps, checks) if c.status == "robot_silent"]
+    assert [e["event"] for e in monitor.events] == ["robot_silent", "robot_back"]
+    last = gappy.times[gappy.times < 14.0].max()
+    back = gappy.times[gappy.times > 16.0].min()
+    assert last + gappy.silent_s <= min(silent) and max(silent) < back
+    assert len(silent) >= (2.0 - gappy.silent_s) * FPS - 2
+
+
+def test_an_estimate_that_does_not_explain_its_cloud_is_occluded_not_diverged(arm):
+    robot, stamps, results = _run(arm)
+    # a hand over the arm: the fit is pulled 10 degrees off and its residual is five times
+    hand = [TrackResult.from_angles(r.angles + np.radians([10, 0, 0]), arm, 0.015)
+            if 6.0 <= t < 6.6 else r for t, r in zip(stamps, results)]
+    monitor, checks = _watch(arm, robot, stamps, hand)
+    assert [e["event"] for e in monitor.events] == ["occluded"]
+    assert {c.status for t, c in zip(stamps, checks) if 6.0 <= t < 6.6} == {"occluded"}
+
+
+def test_thresholds_come_from_the_models_measured_error(arm):
+    class Model:
+        metrics_ = {"best_val_mae_deg": [0.2, 0.4, 0.6]}
+
+    derived = Thresholds.for_model(Model(), arm, factor=5.0)
+    assert derived.deg == pytest.approx(2.0)
+    reach = 1000 * (arm.lower_arm + arm.forearm)
+    assert derived.mm == pytest.approx(np.radians(2.0) * reach)
+    assert "validation" in derived.describe()
+    assert Thresholds.for_model(Model(), arm, deg=1.0).deg == 1.0
+    Model.metrics_ = {}
+    with pytest.raises(MonitorError, match="--max-deg"):
+        Thresholds.for_model(Model(), arm)
+
+
+def test_an_occluder_is_nearer_the_camera_than_the_arm_it_covers(rig_runs):
+    frame = Recording(rig_runs / "test" / "left").frame(3)
+    v, u = np.argwhere(frame.mask == 255)[0]
+    covered = occluded(frame, (u, v), radius_px=20, in_front_m=0.15)
+    ring = (np.add.outer((np.arange(480) - v) ** 2, (np.arange(640) - u) ** 2) <= 400)
+    arm_depth = np.median(frame.depth[ring & (frame.depth > 0)]) / frame.depth_scale
+    assert np.all(covered.depth[ring] / frame.depth_scale == pytest.approx(arm_depth - 0.15, abs=2e-3))
+    assert np.array_equal(covered.depth[~ring], frame.depth[~ring])
+
+
+def test_track_logs_the_robot_beside_each_row_and_monitor_alarms_on_a_slip(rig_runs, left_model,
+                                                                          tmp_path):
+    calib, model = left_model
+    test = rig_runs / "test" / "left"
+    rec = Recording(test)
+    out = tmp_path / "track.csv"
+    run_cli("track", test, "--calib", calib, "--model", model, "-o", out, "--robot",
+            test / "robot_state.csv")
+    header = out.read_text().splitlines()[0].split(",")
+    assert header[-3:] == ["robot_alpha0_deg", "robot_alpha1_deg", "robot_alpha2_deg"]
+    rows = np.genfromtxt(out, delimiter=",", skip_header=1, usecols=(10, 11, 12))
+    truth, _ = rec.state_at()
+    np.testing.assert_allclose(rows, truth, atol=2e-3)
+
+    # the robot reports R 40 degrees off from the 6th frame on: the arm slipped
+    log = RobotLog.from_csv(test / "robot_state.csv")
+    slipped = lost_steps(log, 2, 40.0, rec.timestamps[5] - 1.0)
+    path = tmp_path / "slipped.csv"
+    np.savetxt(path, np.column_stack([slipped.times, slipped.angles]), delimiter=",",
+               header="timestamp_s,alpha0_deg,alpha1_deg,alpha2_deg", comments="", fmt="%.6f")
+    code, stdout, stderr = run_cli(
+        "monitor", test, "--calib", calib, "--model", model, "-o", tmp_path / "mon.csv",
+        "--robot", path, "--smooth", "none", "--max-deg", "20", "--max-mm", "150",
+        "--confirm", "0", "--json-lines", "--exit-on-alarm", check=False)
+    assert code == 3, stderr
+    assert "alarm above 20.00 deg or 150.0 mm" in stderr
+    events = [json.loads(line) for line in stdout.splitlines() if '"event"' in line]
+    assert [e["event"] for e in events] == ["diverged"] and events[0]["joint"] == 2
+    assert events[0]["frame"] == 6  # two frames above (5 and 6), then the alarm and the stop
+    index, _, angles, _, ok = read_track(tmp_path / "mon.csv")
+    assert index.tolist() == list(range(7))
+    status = [line.split(",")[8] for line in (tmp_path / "mon.csv").read_text().splitlines()[1:]]
+    assert status[-1] == "diverged" and "diverged" not in status[:-1]
+
+
+def test_a_robot_on_its_port_is_polled_beside_the_frames_until_it_falls_silent(arm):
+    import time
+
+    from o3dtrack.io.uarm import UArm
+    from o3dtrack.monitor import LiveRobot
+    from o3dtrack.sim.virtual_arm import VirtualArm, pty_port
+
+    virtual = VirtualArm(arm, start_deg=(80.0, 55.0, 25.0), noise_deg=0.0, backlash_deg=0.0,
+                         silent_after_s=1.0)
+    with pty_port(virtual) as path, UArm.open(path, timeout=0.3) as robot:
+        live = LiveRobot(robot, rate_hz=25.0)
+        try:
+            time.sleep(0.4)
+            state, age = live.at(None)
+            np.testing.assert_allclose(state, [80.0, 55.0, 25.0], atol=1e-3)
+            assert age < 2.5 / 25.0
+            time.sleep(1.5)  # the arm stops answering after 1 s
+            state, age = live.at(None)
+            assert state is None and age > live.silent_s
+            assert "no reply" in str(live.error)
+        finally:
+            live.close()
