@@ -47,15 +47,21 @@ class FaultResult:
         return max(0.0, self.alarm - self.due)
 
 
-def run_tracker(tracker, frames, smoother):
-    """The online-filtered results of consecutive frames (a fresh tracker and filter)."""
+def run_tracker(tracker, frames, smoother, screen):
+    """The online-filtered results of consecutive frames (a fresh tracker and filter), each raw
+    estimate screened by the monitor ``screen`` (reset first) before the filter sees it, and
+    the seconds the screening took."""
     tracker.reset()
+    screen.reset()
     online = None if smoother is None else smoother.online()
-    out = []
+    out, spent = [], 0.0
     for frame in frames:
-        _, raw = tracker.track(frame)
+        points, raw = tracker.track(frame)
+        started = time.perf_counter()
+        raw = screen.screen(raw, points)
+        spent += time.perf_counter() - started
         out.append(raw if online is None else filtered(raw, online, tracker.arm, frame.timestamp))
-    return out
+    return out, spent
 
 
 def replay(monitor, stamps, results):
@@ -112,8 +118,9 @@ def bench_monitor(recording, tracker, smoother, thresholds, *, faults=12, seed=0
     -------
     dict
         ``frames``, ``false_alarms`` (alarms on the run as recorded), ``max_deg``/``max_mm``
-        (its largest divergence), ``ms`` (the monitor's own time per frame), and ``faults``:
-        a list of FaultResult.
+        (its largest divergence), ``ms`` (the monitor's own time per frame: screening and
+        checking), ``faults`` (a list of FaultResult) and ``occlusions`` (per occlusion, the
+        alarms and blind events it raised).
     """
     log = log or (lambda line: None)
     arm = tracker.arm
@@ -122,11 +129,11 @@ def bench_monitor(recording, tracker, smoother, thresholds, *, faults=12, seed=0
     truth = RobotLog(*recording.robot_state, name=str(recording.path / "robot_state.csv"))
     log(f"tracking {len(recording)} frames of {recording.path}")
     frames = [recording.frame(i, mask=True) for i in range(len(recording))]
-    results = run_tracker(tracker, frames, smoother)
+    results, screening = run_tracker(tracker, frames, smoother, Monitor(arm, truth, thresholds))
     monitor = Monitor(arm, truth, thresholds)
     started = time.perf_counter()
     checks = replay(monitor, stamps, results)
-    ms = 1000 * (time.perf_counter() - started) / max(len(checks), 1)
+    ms = 1000 * (time.perf_counter() - started + screening) / max(len(checks), 1)
     normal = [c for c in checks if c.values[3] is not None]
     out = {"frames": len(frames), "false_alarms": sum(e["event"] == "diverged"
                                                       for e in monitor.events),
@@ -156,7 +163,7 @@ def bench_monitor(recording, tracker, smoother, thresholds, *, faults=12, seed=0
                                               timestamp=frames[i].timestamp)
                                       for i in range(i0, last)]
         seg_stamps = stamps[first:last]
-        seg_results = run_tracker(tracker, segment, smoother)
+        seg_results, _ = run_tracker(tracker, segment, smoother, Monitor(arm, truth, thresholds))
         checks = replay(Monitor(arm, truth, thresholds), seg_stamps, seg_results)
         stopped = truth.at(stamps[i0])[0]
         due = None
@@ -180,12 +187,14 @@ def bench_monitor(recording, tracker, smoother, thresholds, *, faults=12, seed=0
         if not len(pixels):
             continue
         v, u = pixels[rng.integers(len(pixels))]
-        z = frames[i0].depth[v, u] / frames[i0].depth_scale
+        z = np.median(frames[i0].depth[(frames[i0].mask == 255) & (frames[i0].depth > 0)]) \
+            / frames[i0].depth_scale
         radius = frames[i0].K[0, 0] * HAND_M / max(z, 0.3)
         segment = (frames[first:i0] + [occluded(f, (u, v), radius) for f in frames[i0:last]]
                    + frames[last:end])
         monitor = Monitor(arm, truth, thresholds)
-        replay(monitor, stamps[first:end], run_tracker(tracker, segment, smoother))
+        replay(monitor, stamps[first:end],
+               run_tracker(tracker, segment, smoother, Monitor(arm, truth, thresholds))[0])
         events = [e["event"] for e in monitor.events if e["timestamp_s"] >= stamps[i0]]
         occlusions.append({"alarms": events.count("diverged"), "blind": events.count("blind"),
                            "frames": last - i0})

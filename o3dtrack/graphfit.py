@@ -111,8 +111,9 @@ class GraphFitter:
     surface_samples : int
         With ``shape``: samples of each link's surface scored by their distance to the cloud
         (those facing the camera).
-    viewpoint : ndarray, shape (3,), robot frame
-        With ``shape``: the camera's position.
+    viewpoint : ndarray, shape (3,) or (k, 3), robot frame
+        With ``shape``: the camera's position, or the positions of the cameras whose clouds are
+        fused (a surface sample facing any of them can have points).
     seen_scale : float, metres, optional
         With ``shape``: beyond about this distance a surface sample's gap to the cloud stops
         pulling (its residual saturates). A sample that faces the camera may still be hidden,
@@ -136,7 +137,7 @@ class GraphFitter:
         if shape is not None:
             if viewpoint is None:
                 raise ValueError("a fitter with a learned shape needs the camera's position")
-            self.viewpoint = np.asarray(viewpoint, float)
+            self.viewpoint = np.asarray(viewpoint, float).reshape(-1, 3)
             self._samples = shape.samples(surface_samples)
             self._seen_weight = np.sqrt(self.n_kmeans / len(self._samples[0]))
         # graph points: each segment's end points and n_graph points along it
@@ -251,12 +252,15 @@ class GraphFitter:
 
     def _posed_samples(self, frames):
         """The learned surface's samples posed by the link ``frames`` (robot frame), and which
-        of them face the camera and can have points (those in the base zone cannot: its points
+        of them face a camera and can have points (those in the base zone cannot: its points
         are left out of every frame, :meth:`link_points`)."""
         q, normals, which = self._samples
         R = frames[which, :3, :3]
         s = np.einsum("nij,nj->ni", R, q) + frames[which, :3, 3]
-        facing = np.einsum("nij,nj,ni->n", R, normals, self.viewpoint - s) > 0
+        normal = np.einsum("nij,nj->ni", R, normals)
+        facing = np.zeros(len(s), bool)
+        for viewpoint in self.viewpoint:
+            facing |= np.einsum("ni,ni->n", normal, viewpoint - s) > 0
         return s, facing & ~self.arm.in_base_zone(s)
 
     def _with_limit(self, angles, to_cloud, j_cloud, to_graph, j_graph):

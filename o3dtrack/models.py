@@ -159,16 +159,27 @@ class GraphModel:
         return GraphFitter(self.arm, **self.config, shape=self.shape_, graph_radii=self.graph_radii_,
                            viewpoint=viewpoint, **extra)
 
-    def learn_shape(self, clouds, angles, viewpoint):
+    def learn_shape(self, clouds, angles, viewpoint, *, views=None):
         """Learn the arm's surface and the graph points' radii from a training run (part of
-        :meth:`fit`): sets ``shape_`` and ``graph_radii_``."""
+        :meth:`fit`): sets ``shape_`` and ``graph_radii_``.
+
+        ``views`` (clouds, angles, viewpoints), each cloud one camera's with that camera's
+        position, are what the surface is learned from when ``clouds`` are fused from several
+        cameras (``viewpoint`` then holds their positions, (k, 3))."""
         from o3dtrack.shape import ArmShape
 
         plain = GraphFitter(self.arm, **self.config)
         kept = [plain.link_points(np.asarray(c, float)) for c in clouds]
         self.viewpoint_ = np.asarray(viewpoint, float)
-        self.shape_ = (ArmShape.from_meshes(self.arm) if self.shape == "mesh" else
-                       ArmShape.learn(self.arm, kept, angles, viewpoint))
+        if self.shape == "mesh":
+            self.shape_ = ArmShape.from_meshes(self.arm)
+        elif views is None:
+            self.shape_ = ArmShape.learn(self.arm, kept, angles, viewpoint)
+        else:
+            view_clouds, view_angles, viewpoints = views
+            self.shape_ = ArmShape.learn(self.arm, [plain.link_points(np.asarray(c, float))
+                                                    for c in view_clouds],
+                                         view_angles, viewpoints)
         # the centres' distances from the graph at the true pose, with k-means warm-started
         # frame to frame as the tracker runs it, and how far the surface facing the camera is
         # from the points at the true pose
@@ -195,7 +206,8 @@ class GraphModel:
         self.seen_scale_ = SEEN_SCALE * float(np.median(gaps))
         return self
 
-    def fit(self, clouds, angles, *, timestamps=None, viewpoint=None, progress=None, log=None):
+    def fit(self, clouds, angles, *, timestamps=None, viewpoint=None, views=None, progress=None,
+            log=None):
         """Fit the graph over a training run's clouds and learn the correction against its log.
 
         Parameters
@@ -204,8 +216,12 @@ class GraphModel:
         angles : ndarray, shape (n, 3), radians, NaN where the robot log has no state
         timestamps : ndarray, shape (n,), seconds, optional
             Frame times: with them, a Kalman smoother is fitted on the corrected fits.
-        viewpoint : ndarray, shape (3,), robot frame
-            The camera's position (needed to learn the shape: its outside is the seen side).
+        viewpoint : ndarray, shape (3,) or (k, 3), robot frame
+            The camera's position (needed to learn the shape: its outside is the seen side), or
+            the positions of the cameras whose clouds ``clouds`` fuses.
+        views : (clouds, angles, viewpoints), optional
+            With fused clouds: each camera's own clouds, their angles and that camera's
+            position per cloud, to learn the surface from.
         progress : callable(done) or None
             Called as the graph is fitted frame after frame.
         log : callable(str) or None
@@ -221,7 +237,7 @@ class GraphModel:
                 raise ModelError("learning the arm's shape needs the camera's position "
                                  "(viewpoint); or fit the tubes (shape='tubes')")
             log("learning the arm's shape")
-            self.learn_shape(clouds, angles, viewpoint)
+            self.learn_shape(clouds, angles, viewpoint, views=views)
         log("fit")
         raw, _ = fit_run(self.fitter(), clouds, progress=progress)
         use = np.isfinite(raw).all(axis=1) & np.isfinite(angles).all(axis=1)

@@ -9,9 +9,10 @@ tool's distance, mm) and a status:
 - ``diverged``: the divergence has been above a threshold for ``confirm_s`` (the estimate is
   kept in its columns). One event starts each episode and a ``recovered`` event ends it.
 - ``blind``: no estimate for ``blind_s`` in a row. A single miss is not an alarm.
-- ``occluded``: the estimate does not explain its cloud (its fit residual is over twice the
-  run's typical residual): something other than the arm is in the arm's zone, such as a hand.
-  The estimate is kept in its columns but not judged, and the frame counts towards ``blind``.
+- ``occluded``: the estimate does not explain its cloud (a quarter more of its points lie off
+  the posed arm than is typical of the run, or its fit residual is over twice the run's
+  typical): something other than the arm is in the arm's zone, such as a hand. The frame is a
+  miss (for the Kalman filter too) and counts towards ``blind``.
 - ``robot_silent``: the robot's log has no state near the frame.
 
 The thresholds default to a multiple of the model's own measured error (:meth:`Thresholds.for_model`).
@@ -39,6 +40,10 @@ FACTOR = 5.0
 #: A fit whose residual is this many times the run's typical (median) residual does not explain
 #: its cloud; normal fits stay within about 1.5 times it.
 OCCLUDED_FACTOR = 2.0
+#: An estimate that leaves this share of its cloud more unexplained than the run's typical
+#: estimate does (``o3dtrack.pipeline.unexplained``) has something other than the arm in its
+#: cloud.
+OCCLUDED_SHARE = 0.25
 #: A robot state older than this many of its log's intervals is not judged against.
 STALE = 2.5
 #: Trusted residuals the typical residual is the median of.
@@ -255,21 +260,41 @@ class Monitor:
         self.diverged = self.blind = self.silent = self.occluded = False
         self.events = []
         self._frames_above = 0
-        self._residuals = collections.deque(maxlen=RESIDUAL_WINDOW)
+        # the trusted estimates' residuals and unexplained shares, and their medians
+        self._history = [collections.deque(maxlen=RESIDUAL_WINDOW) for _ in range(2)]
+        self._typical = [None, None]
+        self._counts = [0, 0]
 
-    def _explains(self, result):
-        """Whether a fit explains its cloud: its residual against the run's typical one (a
-        result with no residual, or the first few, always do)."""
-        if result.residual is None:
-            return True
-        typical = np.median(self._residuals) if len(self._residuals) >= 10 else np.inf
-        if result.residual > OCCLUDED_FACTOR * typical:
-            return False
-        self._residuals.append(result.residual)
-        return True
+    def screen(self, result, points=None):
+        """A raw estimate as the monitor trusts it, before the tracker's filter sees it: the
+        estimate itself, or an 'occluded' miss where it does not explain its cloud, against the
+        run's typical estimate (its share of unexplained points, ``o3dtrack.pipeline.unexplained``,
+        and its fit residual; a measure a result lacks, and the first few results, pass). The
+        filter then steps over it as over any miss, and is not dragged off by it."""
+        from o3dtrack.pipeline import TrackResult, unexplained
+
+        if result.status != "ok":
+            return result
+        share = None if points is None else unexplained(self.arm, points, result.angles)
+        values = (result.residual, share)
+        beyond = (lambda x, typical: x > OCCLUDED_FACTOR * typical,
+                  lambda x, typical: x > typical + OCCLUDED_SHARE)
+        for k, value in enumerate(values):
+            if value is not None and self._typical[k] is not None and beyond[k](value,
+                                                                                self._typical[k]):
+                return TrackResult("occluded", residual=result.residual)
+        for k, value in enumerate(values):
+            if value is None:
+                continue
+            self._history[k].append(value)
+            self._counts[k] += 1
+            if self._counts[k] % 10 == 0:  # the median moves slowly: taken every tenth value
+                self._typical[k] = float(np.median(self._history[k]))
+        return result
 
     def check(self, index, timestamp, result, arrived=None):
-        """The verdict on one frame (its result after the tracker's filter)."""
+        """The verdict on one frame: its result (:meth:`screen`-ed, after the tracker's
+        filter)."""
         t = float(timestamp) if np.isfinite(timestamp) else (arrived or 0.0)
         state, age = self.robot.at(timestamp, arrived)
         robot_values = (None,) * 3 if state is None else tuple(float(v) for v in state)
@@ -295,18 +320,17 @@ class Monitor:
             # a state a few polls old is where the arm was, not where it is: not judged
             self._above_since, self._frames_above = None, 0
             return Check("diverged" if self.diverged else None, robot_values + (deg, mm), event)
-        explained = seen and self._explains(result)
-        if seen and not explained and not self.occluded:
+        if result.status == "occluded" and not self.occluded:
             self.occluded = True
-            event = self._event("occluded", index, t, residual_mm=round(1000 * result.residual, 2))
-        if not explained:
+            event = self._event("occluded", index, t, residual_mm=None if result.residual is None
+                                else round(1000 * result.residual, 2))
+        if not seen:
             self._above_since, self._frames_above = None, 0
             self._blind_since = t if self._blind_since is None else self._blind_since
             if not self.blind and t - self._blind_since >= self.thresholds.blind_s:
                 self.blind = True
                 event = self._event("blind", index, t, since_s=round(self._blind_since, 6))
-            status = "blind" if self.blind else ("occluded" if seen else None)
-            return Check(status, robot_values + (deg, mm), event)
+            return Check("blind" if self.blind else None, robot_values + (None, None), event)
         if self.blind:
             event = self._event("seen", index, t)
         self._blind_since, self.blind, self.occluded = None, False, False

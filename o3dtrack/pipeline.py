@@ -17,12 +17,14 @@ from o3dtrack.cloud import MIN_ARM_POINTS, arm_cloud
 
 @dataclass
 class TrackResult:
-    """One frame's estimate: angles (3,) radians, tool (3,) metres, or a status other than 'ok'."""
+    """One frame's estimate: angles (3,) radians, tool (3,) metres, or a status other than 'ok';
+    ``cameras`` names the cameras whose clouds it fused ('+'-joined), where it fused several."""
 
     status: str
     angles: np.ndarray | None = None
     tool: np.ndarray | None = None
     residual: float | None = None
+    cameras: str | None = None
 
     @classmethod
     def from_angles(cls, angles, arm, residual=None):
@@ -65,6 +67,32 @@ class Camera:
         if self.mask is None:
             return arm_cloud(frame, frame.depth > 0, self.cam2robot, flying=False)
         return arm_cloud(frame, self.mask.predict(frame), self.cam2robot)
+
+
+#: Points of a cloud that :func:`unexplained` looks at (evenly spaced), enough for its share.
+UNEXPLAINED_POINTS = 200
+
+
+def unexplained(arm, points, angles):
+    """The share of a cloud (robot frame, less the base zone) farther from the posed arm's
+    moving links than twice the link's tube radius: points that are not on the arm where the
+    estimate puts it (a hand over the arm, a wrong fit)."""
+    from o3dtrack.graphfit import SEGMENT_EDGE, moving_segments
+
+    if not len(points):
+        return 0.0
+    points = points[::max(1, len(points) // UNEXPLAINED_POINTS)]
+    points = points[~arm.in_base_zone(points)]
+    if not len(points):
+        return 0.0
+    segments = moving_segments(arm, angles)
+    start, axis = segments[:, 0], segments[:, 1] - segments[:, 0]
+    rel = points[:, None, :] - start  # (n, 4, 3)
+    along = np.clip((rel * axis).sum(axis=2) / (axis * axis).sum(axis=1), 0.0, 1.0)
+    off = rel - along[..., None] * axis
+    # off the tube of the nearest link, in units of its radius
+    scaled = (off * off).sum(axis=2) / arm.link_radii[SEGMENT_EDGE] ** 2
+    return float(np.mean(scaled[np.arange(len(points)), scaled.argmin(axis=1)] > 4.0))
 
 
 class _Tracker:

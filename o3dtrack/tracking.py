@@ -10,11 +10,12 @@ by the smoothed run.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from o3dtrack.io.output import TrackWriter, rewrite_track
+from o3dtrack.fusion import FusedTracker
 from o3dtrack.io.sources import BadFrame
 from o3dtrack.monitor import Monitor
 from o3dtrack.pipeline import TrackResult
@@ -28,8 +29,8 @@ def smoothed(results, smoother, arm, timestamps=None):
     if not len(results) or not np.isfinite(angles).any():
         return list(results)
     out = smoother.smooth(angles.reshape(-1, 3), timestamps)
-    return [TrackResult.from_angles(a, arm, r.residual) if r.status == "ok" else r
-            for r, a in zip(results, out)]
+    return [replace(TrackResult.from_angles(a, arm, r.residual), cameras=r.cameras)
+            if r.status == "ok" else r for r, a in zip(results, out)]
 
 
 def filtered(result, online, arm, timestamp=None):
@@ -37,7 +38,7 @@ def filtered(result, online, arm, timestamp=None):
     angles = online.update(result.angles if result.status == "ok" else None, timestamp)
     if result.status != "ok":
         return result
-    return TrackResult.from_angles(angles, arm, result.residual)
+    return replace(TrackResult.from_angles(angles, arm, result.residual), cameras=result.cameras)
 
 
 def smoothing_mode(smooth, smoother, live):
@@ -147,7 +148,8 @@ def track_source(source, tracker, output, *, smoother=None, smooth="auto", max_f
     if monitor is not None:
         monitor.reset()
     started = time.perf_counter()
-    with TrackWriter(output, () if monitor is None else monitor.columns) as writer:
+    fused = isinstance(tracker, FusedTracker)
+    with TrackWriter(output, () if monitor is None else monitor.columns, cameras=fused) as writer:
         for n, item in enumerate(source):
             arrived = time.monotonic()
             if max_frames is not None and n >= max_frames:
@@ -158,6 +160,8 @@ def track_source(source, tracker, output, *, smoother=None, smooth="auto", max_f
                 points, raw = None, TrackResult("bad_frame")
             else:
                 points, raw = tracker.track(item)
+                if isinstance(monitor, Monitor):
+                    raw = monitor.screen(raw, points)
             stamp = item.timestamp
             result = raw if online is None else filtered(
                 raw, online, arm, stamp if np.isfinite(stamp) else None)
@@ -189,6 +193,6 @@ def track_source(source, tracker, output, *, smoother=None, smooth="auto", max_f
         run.final = smoothed(run.raw, smoother, arm, stamps if np.isfinite(stamps).all() else None)
         values = [c.values for c in run.checks] or [()] * len(run.final)
         rewrite_track(output, [(i, t, r, v) for (i, t), r, v in zip(run.frames, run.final, values)],
-                      () if monitor is None else monitor.columns)
+                      () if monitor is None else monitor.columns, cameras=fused)
     run.seconds = time.perf_counter() - started
     return run

@@ -99,9 +99,13 @@ def test_an_estimate_that_does_not_explain_its_cloud_is_occluded_not_diverged(ar
     # a hand over the arm: the fit is pulled 10 degrees off and its residual is five times
     hand = [TrackResult.from_angles(r.angles + np.radians([10, 0, 0]), arm, 0.015)
             if 6.0 <= t < 6.6 else r for t, r in zip(stamps, results)]
-    monitor, checks = _watch(arm, robot, stamps, hand)
+    monitor = Monitor(arm, robot, Thresholds(deg=2.0, mm=10.0))
+    screened = [monitor.screen(r) for r in hand]
+    checks = [monitor.check(k, t, r) for k, (t, r) in enumerate(zip(stamps, screened))]
     assert [e["event"] for e in monitor.events] == ["occluded"]
-    assert {c.status for t, c in zip(stamps, checks) if 6.0 <= t < 6.6} == {"occluded"}
+    assert {r.status for t, r in zip(stamps, screened) if 6.0 <= t < 6.6} == {"occluded"}
+    assert {r.status for t, r in zip(stamps, screened) if not 6.0 <= t < 6.6} == {"ok"}
+    assert not any(c.status for c in checks)  # a miss, not an alarm
 
 
 def test_thresholds_come_from_the_models_measured_error(arm):
@@ -186,3 +190,26 @@ def test_a_robot_on_its_port_is_polled_beside_the_frames_until_it_falls_silent(a
             assert "no reply" in str(live.error)
         finally:
             live.close()
+
+
+def test_the_unexplained_share_is_the_part_of_a_cloud_off_the_posed_arm(arm, rng):
+    from o3dtrack.graphfit import SEGMENT_EDGE, moving_segments
+    from o3dtrack.pipeline import unexplained
+
+    angles = np.radians([90.0, 60.0, 30.0])
+    segments = moving_segments(arm, angles)
+    # points on each moving link's tube, at its radius
+    t = rng.uniform(0, 1, (900, 1))
+    k = rng.integers(len(segments), size=900)
+    axis = segments[k, 0] + t * (segments[k, 1] - segments[k, 0])
+    offset = rng.normal(size=(900, 3))
+    offset /= np.linalg.norm(offset, axis=1, keepdims=True)
+    on_arm = axis + offset * arm.link_radii[SEGMENT_EDGE][k][:, None]
+    on_arm = on_arm[~arm.in_base_zone(on_arm)]
+    assert unexplained(arm, on_arm, angles) == 0.0
+    # a hand 15 cm in front of the forearm, a third of the cloud
+    hand = segments[1].mean(axis=0) + [0.0, -0.15, 0.0] + rng.normal(0, 0.02, (len(on_arm) // 2, 3))
+    share = unexplained(arm, np.concatenate([on_arm, hand]), angles)
+    assert share == pytest.approx(1 / 3, abs=0.07)
+    # the same cloud against a pose 20 degrees off in B: most of it is off the arm
+    assert unexplained(arm, on_arm, angles + np.radians([20.0, 0, 0])) > 0.5

@@ -201,6 +201,51 @@ def monitor_rows(name, result, thresholds):
     return rows
 
 
+@command.command("fusion")
+@click.option("--test", "test_paths", required=True, multiple=True,
+              type=click.Path(path_type=Path),
+              help="Each camera's recording of the same test run, with the robot log.")
+@calib_option(multiple=True)
+@model_option(multiple=True, help="Each camera's own model, in the order of --test.")
+@click.option("--fused", "fused_path", required=True, type=click.Path(file_okay=False,
+                                                                      path_type=Path),
+              help="The model for the fused clouds (train graph with every camera's --train).")
+@arm_option
+def fusion(test_paths, calib, model, fused_path, arm):
+    """Fused cameras against each camera alone, on one test run: Table 3's errors (offline
+    smoothed), the frames where the arm points at each camera, and ms per frame."""
+    from o3dtrack.bench import _table
+    from o3dtrack.cli.options import check_pairs
+    from o3dtrack.fusion import bench_fusion
+    from o3dtrack.io.recording import Recording
+    from o3dtrack.models import load_model
+
+    check_pairs(test_paths, calib, "--test recording")
+    check_pairs(test_paths, model, "--test recording")
+    runs = bench_fusion([Recording(p) for p in test_paths], calib,
+                        [load_model(m, arm) for m in model], load_model(fused_path, arm), arm,
+                        log=lambda line: click.echo(line, err=True))
+    names = list(runs[0]["pointing"])
+    header = ["cameras", "err_alpha deg", "err_pos mm"] + [f"pointing at {n}" for n in names] + \
+        ["ms/frame"]
+    rows = [[r["cameras"], f"{r['errors']['err_alpha_deg']:.2f}", f"{r['errors']['err_pos_mm']:.1f}"]
+            + [_pointing(r["pointing"][n]) for n in names] + [f"{r['ms']:.1f}"] for r in runs]
+    best = min(runs[:-1], key=lambda r: r["errors"]["err_alpha_deg"])
+    fused = runs[-1]["errors"]
+    click.echo(f"Fusion on {test_paths[0]} ... (one thread not pinned; tracking and reading)\n")
+    click.echo(_table(header, rows))
+    click.echo(f"\nfused / better single camera ({best['cameras']}): err_alpha "
+               f"{fused['err_alpha_deg'] / best['errors']['err_alpha_deg']:.2f}, err_pos "
+               f"{fused['err_pos_mm'] / best['errors']['err_pos_mm']:.2f} (target 0.8)")
+
+
+def _pointing(errors):
+    if not errors["frames"]:
+        return "- (0 frames)"
+    return (f"{errors['err_alpha_deg']:.2f} deg, {errors['err_pos_mm']:.1f} mm "
+            f"({errors['frames']} frames)")
+
+
 @command.command("generalise")
 @click.argument("out", type=click.Path(file_okay=False, path_type=Path))
 @click.option("--pairs", type=click.IntRange(min=1, max=5), default=5, show_default=True,

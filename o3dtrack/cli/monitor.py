@@ -32,9 +32,10 @@ ALARM_STATUS = 3
 @click.option("--exit-on-alarm", is_flag=True,
               help=f"Stop at the first 'diverged' alarm and exit with status {ALARM_STATUS} (the "
                    "rows so far are kept).")
-def command(source, calib, model, output, json_lines, max_frames, size, fps, cnn_backend, rate,
+def command(sources, calib, model, output, json_lines, max_frames, size, fps, cnn_backend, rate,
             arm, robot, smooth, factor, max_deg, max_mm, confirm, blind, exit_on_alarm):
-    """Watch the arm in SOURCE against the state the robot reports.
+    """Watch the arm in SOURCE (several: fused, as with `track`) against the state the robot
+    reports.
 
     Each row (the SPEC CSV) gets the robot's angles and the divergence of the estimate from them.
     A divergence above the thresholds for --confirm seconds is an alarm: the rows' status is
@@ -44,8 +45,10 @@ def command(source, calib, model, output, json_lines, max_frames, size, fps, cnn
     """
     from contextlib import ExitStack
 
+    from o3dtrack.cli.options import check_pairs
     from o3dtrack.monitor import FACTOR, Monitor, Thresholds, open_robot
 
+    check_pairs(sources, calib, "source")
     fitted, tracker = load_tracker(model, calib, arm, cnn_backend, smooth)
     thresholds = Thresholds.for_model(fitted, arm, factor=FACTOR if factor is None else factor,
                                       deg=max_deg, mm=max_mm, confirm_s=confirm, blind_s=blind)
@@ -62,7 +65,7 @@ def command(source, calib, model, output, json_lines, max_frames, size, fps, cnn
 
     with ExitStack() as stack:
         watch = Monitor(arm, open_robot(robot, rate_hz=rate, stack=stack), thresholds)
-        run = run_tracking(stack, source, fitted, tracker, output, smooth=smooth,
+        run = run_tracking(stack, sources, fitted, tracker, output, smooth=smooth,
                            json_lines=json_lines, max_frames=max_frames, size=size, fps=fps,
                            monitor=watch, on_event=on_event, stop=stop)
     summarise(run, output, err=json_lines)

@@ -11,8 +11,10 @@ from o3dtrack.cli.options import arm_option, bar, calib_option, model_option, ou
 def source_options(function):
     """The options of a tracking run's source and tracker (``track`` and ``monitor``)."""
     for option in reversed([
-        click.argument("source"),
-        calib_option(),
+        click.argument("sources", metavar="SOURCE...", nargs=-1, required=True),
+        calib_option(multiple=True, required=True,
+                     help="The calibration of each SOURCE, in order (its background subtractor "
+                          "beside it)."),
         model_option(),
         output_option(help="Output CSV (SPEC), one row per frame, flushed as it goes."),
         click.option("--json-lines", is_flag=True,
@@ -33,31 +35,43 @@ def source_options(function):
     return function
 
 
-def load_tracker(model, calib, arm, cnn_backend, smooth):
-    """The fitted model and its tracker on the calibrated camera."""
+def load_tracker(model, calibs, arm, cnn_backend, smooth):
+    """The fitted model and its tracker on the calibrated camera, or on several cameras fused
+    (``o3dtrack.fusion.FusedTracker``)."""
+    from o3dtrack.fusion import FusedTracker
     from o3dtrack.models import load_model
     from o3dtrack.pipeline import Camera, make_tracker
 
     fitted = load_model(model, arm)
-    tracker = make_tracker(fitted, Camera.load(calib, arm), cnn_backend=cnn_backend)
+    cameras = [Camera.load(calib, arm) for calib in calibs]
+    names = [c.name for c in cameras]
+    if len(set(names)) != len(names):
+        raise click.BadParameter(f"two calibrations name the same camera ({', '.join(names)})",
+                                 param_hint="--calib")
+    tracker = (make_tracker(fitted, cameras[0], cnn_backend=cnn_backend) if len(cameras) == 1
+               else FusedTracker(fitted, cameras, cnn_backend=cnn_backend))
     if smooth in ("offline", "online") and fitted.smoother_ is None:
         raise click.ClickException(f"{model} has no Kalman smoother (kalman.json); retrain it or "
                                    "use --smooth none")
     return fitted, tracker
 
 
-def run_tracking(stack, source, fitted, tracker, output, *, smooth, json_lines, max_frames, size,
+def run_tracking(stack, sources, fitted, tracker, output, *, smooth, json_lines, max_frames, size,
                  fps, monitor=None, snapshots=None, every=30, on_event=None, stop=None):
-    """Open ``source`` and track it into ``output`` (``o3dtrack.tracking.track_source``), with
-    a progress bar (a rate line for a live camera) and bad frames told on stderr."""
+    """Open the sources (several: matched in time, ``o3dtrack.fusion.MatchedSources``) and
+    track them into ``output`` (``o3dtrack.tracking.track_source``), with a progress bar (a
+    rate line for a live camera) and bad frames told on stderr."""
+    from o3dtrack.fusion import MatchedSources
     from o3dtrack.io.sources import open_source
     from o3dtrack.render import SnapshotWriter
     from o3dtrack.tracking import track_source
 
     width, height = (int(v) for v in size.split("x"))
-    src = stack.enter_context(open_source(source, width=width, height=height, fps=fps))
+    opened = [stack.enter_context(open_source(s, width=width, height=height, fps=fps))
+              for s in sources]
+    src = opened[0] if len(opened) == 1 else MatchedSources(opened)
     total = src.length if max_frames is None or src.length is None else min(src.length, max_frames)
-    progress_bar = stack.enter_context(bar(Path(str(source)).name or "track", total,
+    progress_bar = stack.enter_context(bar(Path(str(sources[0])).name or "track", total,
                                            disable=src.live))
     writer = None
     if snapshots is not None:
@@ -68,12 +82,16 @@ def run_tracking(stack, source, fitted, tracker, output, *, smooth, json_lines, 
         if src.live and done % 30 == 0:
             click.echo(f"\rtrack: {done} frames, {rate:.1f} FPS", err=True, nl=False)
 
-    return track_source(
+    run = track_source(
         src, tracker, output, smoother=fitted.smoother_, smooth=smooth, max_frames=max_frames,
         monitor=monitor, on_row=(lambda row: click.echo(json.dumps(row))) if json_lines else None,
         on_event=on_event, on_frame=writer,
         on_bad_frame=lambda bad: click.echo(f"o3dtrack: frame {bad.index}: {bad.reason}", err=True),
         progress=progress, stop=stop)
+    if len(opened) > 1:
+        progress_bar.close()
+        click.echo(f"o3dtrack: {src.report.describe(tracker.names)}", err=True)
+    return run
 
 
 def summarise(run, output, *, err):
@@ -100,23 +118,29 @@ def summarise(run, output, *, err):
               help="Log the robot's reported state beside each row (robot_alpha0_deg ...): a "
                    "robot_state.csv on the frames' clock, or the uArm's serial port, polled as "
                    "the frames come. `o3dtrack monitor` also judges the difference.")
-def command(source, calib, model, output, json_lines, max_frames, size, fps, cnn_backend, rate,
+def command(sources, calib, model, output, json_lines, max_frames, size, fps, cnn_backend, rate,
             arm, smooth, snapshots, every, robot):
     """Track the arm in SOURCE and write the SPEC CSV.
 
     SOURCE is a recording folder, a RealSense .bag (ROS1) or .db3 (ROS2) file, or
     realsense[:SERIAL] for a live camera. A frame that cannot be read or holds no arm is a row with
     a status; the stream goes on. Ctrl-C stops; every row written stays.
+
+    Several SOURCEs, each with its --calib, are one observer: their frames are matched to the
+    first's times (within half its frame interval), their arm clouds merged in the robot frame
+    and tracked as one; a `cameras` column names the cameras in each row.
     """
     from contextlib import ExitStack
 
+    from o3dtrack.cli.options import check_pairs
     from o3dtrack.monitor import RobotColumns, open_robot
 
+    check_pairs(sources, calib, "source")
     fitted, tracker = load_tracker(model, calib, arm, cnn_backend, smooth)
     with ExitStack() as stack:
         columns = None if robot is None else RobotColumns(open_robot(robot, rate_hz=rate,
                                                                      stack=stack))
-        run = run_tracking(stack, source, fitted, tracker, output, smooth=smooth,
+        run = run_tracking(stack, sources, fitted, tracker, output, smooth=smooth,
                            json_lines=json_lines, max_frames=max_frames, size=size, fps=fps,
                            monitor=columns, snapshots=snapshots, every=every)
     summarise(run, output, err=json_lines)

@@ -36,9 +36,12 @@ def _runs(train_paths, calib_paths, arm, label):
 
 
 @command.command("graph")
-@click.option("--train", "train_path", required=True, type=click.Path(path_type=Path),
-              help="Training recording (the grid run), with robot_state.csv.")
-@calib_option()
+@click.option("--train", "train_paths", required=True, multiple=True,
+              type=click.Path(path_type=Path),
+              help="Training recording (the grid run), with robot_state.csv. Repeat for the "
+                   "cameras of one rig recording the same run: the model then tracks their "
+                   "clouds fused (track with several sources).")
+@calib_option(multiple=True)
 @output_option(folder=True, help="Model directory to write.")
 @click.option("--n-kmeans", type=click.IntRange(min=4), default=40, show_default=True)
 @click.option("--n-graph", type=click.IntRange(min=1), default=4, show_default=True)
@@ -51,18 +54,47 @@ def _runs(train_paths, calib_paths, arm, label):
                    "in the model), starting from a URDF arm's meshes where --arm is one; tubes: "
                    "the arm file's link tubes; mesh: a URDF arm's meshes as they are.")
 @arm_option
-def graph(train_path, calib, output, n_kmeans, n_graph, correction, shape, arm):
-    """Learn the arm's shape, fit the graph over the training run and learn its correction."""
+def graph(train_paths, calib, output, n_kmeans, n_graph, correction, shape, arm):
+    """Learn the arm's shape, fit the graph over the training run and learn its correction.
+
+    With several --train recordings (one per camera of a rig, the same run), the shape is
+    learned from each camera's clouds and the graph fitted to their clouds fused frame by frame.
+    """
+    import numpy as np
+
     from o3dtrack.calibrate import Calibration
+    from o3dtrack.fusion import fuse_clouds, match_times
     from o3dtrack.models import GraphModel
 
-    ((rec, clouds, truth),) = _runs([train_path], [calib], arm, "train graph")
-    viewpoint = Calibration.load(calib).cam2robot[:3, 3]
+    runs = _runs(train_paths, calib, arm, "train graph")
+    poses = [Calibration.load(c).cam2robot for c in calib]
+    rec, clouds, truth = runs[0]
+    viewpoint, views = poses[0][:3, 3], None
+    if len(runs) > 1:
+        matches = [match_times(rec.timestamps, r.timestamps) for r, _, _ in runs[1:]]
+        for path, match in zip(train_paths[1:], matches):
+            click.echo(f"{path}: {int((match >= 0).sum())} of {len(rec)} frames of "
+                       f"{train_paths[0]} matched in time", err=True)
+        focal = [float(r.K[0, 0]) for r, _, _ in runs]
+        fused = []
+        for i, cloud in enumerate(clouds):
+            parts = [(cloud, poses[0], focal[0])]
+            parts += [(runs[k + 1][1][m[i]], poses[k + 1], focal[k + 1])
+                      for k, m in enumerate(matches) if m[i] >= 0]
+            fused.append(fuse_clouds(*zip(*parts)))
+        views = ([c for _, cs, _ in runs for c in cs], np.concatenate([t for _, _, t in runs]),
+                 np.concatenate([np.tile(p[:3, 3], (len(cs), 1)) for p, (_, cs, _) in
+                                 zip(poses, runs)]))
+        clouds, viewpoint = fused, np.array([p[:3, 3] for p in poses])
     model = GraphModel(arm, n_kmeans=n_kmeans, n_graph=n_graph, correction=correction, shape=shape)
     with bar("train graph: fit", len(clouds)) as b:
-        model.fit(clouds, truth, timestamps=rec.timestamps, viewpoint=viewpoint,
+        model.fit(clouds, truth, timestamps=rec.timestamps, viewpoint=viewpoint, views=views,
                   progress=updater(b), log=lambda line: b.set_description_str(f"train graph: {line}"))
-    model.save(output, training={"recording": str(train_path), "calibration": str(calib)})
+    training = {"recording": str(train_paths[0]), "calibration": str(calib[0])}
+    if len(runs) > 1:
+        training = {"recordings": [str(p) for p in train_paths],
+                    "calibrations": [str(c) for c in calib], "fused": True}
+    model.save(output, training=training)
     m = model.metrics_
     click.echo(f"{output}: trained on {m['frames']} frames; training MAE per angle "
                f"{m['train_mae_deg_raw']} deg raw, {m['train_mae_deg_corrected']} deg corrected")

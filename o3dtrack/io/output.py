@@ -17,11 +17,16 @@ COLUMNS = ("frame", "timestamp_s", "alpha0_deg", "alpha1_deg", "alpha2_deg", "x_
 class TrackWriter:
     """Append tracker rows to a CSV; every row is flushed at once, so an interruption loses none."""
 
-    def __init__(self, path, extra=()):
-        self.path, self.extra = path, tuple(extra)
+    def __init__(self, path, extra=(), *, cameras=False):
+        self.path, self.extra, self.cameras = path, tuple(extra), bool(cameras)
         self._file = open(path, "w", newline="")
-        self._file.write(",".join(COLUMNS + self.extra) + "\n")
+        self._file.write(",".join(self.columns) + "\n")
         self._file.flush()
+
+    @property
+    def columns(self):
+        """The SPEC columns, then ``cameras`` (several cameras fused), then the extra ones."""
+        return COLUMNS + (("cameras",) if self.cameras else ()) + self.extra
 
     def write(self, index, timestamp, result, *, status=None, values=()):
         """One row; ``status`` replaces the result's (an estimate stays in its columns), and
@@ -32,9 +37,8 @@ class TrackWriter:
     def row_dict(self, index, timestamp, result, *, status=None, values=()):
         """The row as a dict of its columns (numbers as numbers, empty as None)."""
         out = {}
-        for key, value in zip(COLUMNS + self.extra,
-                              self._values(index, timestamp, result, status, values)):
-            if key == "status":
+        for key, value in zip(self.columns, self._values(index, timestamp, result, status, values)):
+            if key in ("status", "cameras"):
                 out[key] = value
             else:
                 out[key] = None if value == "" else (int(value) if key == "frame" else float(value))
@@ -46,6 +50,8 @@ class TrackWriter:
         row = _values(index, timestamp, result)
         if status is not None:
             row[8] = status
+        if self.cameras:
+            row.append(result.cameras or "")
         return row + ["" if v is None or not np.isfinite(v) else f"{v:.3f}" for v in values]
 
     def close(self):
@@ -68,13 +74,13 @@ def _values(index, timestamp, result):
     return [str(index), f"{timestamp:.6f}", *values]
 
 
-def rewrite_track(path, rows, extra=()):
+def rewrite_track(path, rows, extra=(), *, cameras=False):
     """Replace a tracker CSV by ``rows`` (index, timestamp, result, or with the extra columns'
     values as a fourth item) at once: a new file renamed over the old, so an interruption
     leaves one or the other, whole."""
     path = Path(path)
     partial = path.with_name(path.name + ".partial")
-    with TrackWriter(partial, extra) as writer:
+    with TrackWriter(partial, extra, cameras=cameras) as writer:
         for index, timestamp, result, *values in rows:
             writer.write(index, timestamp, result, values=values[0] if values else ())
     os.replace(partial, path)

@@ -1,0 +1,267 @@
+"""Several calibrated cameras as one observer: their frames matched in time and their arm clouds
+merged in the robot frame, tracked as one cloud.
+
+- :class:`MatchedSources` walks the first source's frames and, for each, takes from every other
+  source its frame nearest in time within a tolerance (default: half the first source's frame
+  interval). A source that ends or has no frame near a time leaves the others running.
+- :func:`fuse_clouds` merges the clouds on a voxel grid at the coarsest camera's pixel spacing,
+  so that what two cameras both see counts once and the cost stays flat. In each voxel the
+  points are averaged with weights of one over each camera's depth variance there (a D435's
+  noise grows as Z^2), so the nearer camera counts more.
+- :class:`FusedTracker` tracks the merged cloud with one model. The graph fit learns which
+  surface samples can be seen from the positions of the cameras that contributed.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from o3dtrack.io.sources import BadFrame
+from o3dtrack.pipeline import TrackResult
+
+
+@dataclass
+class FusedItem:
+    """One time step: the first source's frame index and time, and each source's frame (a
+    Frame, a BadFrame, or None where it had none near the time)."""
+
+    index: int
+    timestamp: float
+    frames: list
+
+
+@dataclass
+class MatchReport:
+    """How the sources' frames were matched: per source after the first, the frames matched to
+    a time step and those left over (no step near them)."""
+
+    tolerance: float | None = None
+    matched: list = field(default_factory=list)
+    unmatched: list = field(default_factory=list)
+
+    def describe(self, names):
+        parts = [f"{name}: {m} frames matched, {u} unmatched"
+                 for name, m, u in zip(names[1:], self.matched, self.unmatched)]
+        tol = "" if self.tolerance is None else f" (within {1000 * self.tolerance:.0f} ms)"
+        return f"frames matched to {names[0]}'s{tol}: " + "; ".join(parts)
+
+
+class MatchedSources:
+    """The sources' frames matched to the first source's frame times (see the module).
+
+    Parameters
+    ----------
+    sources : list of o3dtrack.io.sources.Source
+    tolerance : float, seconds, optional
+        Default: half the first source's median frame interval, as measured from its first
+        frames.
+    """
+
+    def __init__(self, sources, tolerance=None):
+        self.sources = list(sources)
+        self.tolerance = tolerance
+        self.report = MatchReport(tolerance, [0] * (len(sources) - 1), [0] * (len(sources) - 1))
+        self.live = self.sources[0].live
+        self.length = self.sources[0].length
+        self.name = "+".join(s.name for s in self.sources)
+
+    @property
+    def ended(self):
+        reasons = [s.ended for s in self.sources if s.ended]
+        return "; ".join(reasons) or None
+
+    def __iter__(self):
+        others = [iter(s) for s in self.sources[1:]]
+        pending = [None] * len(others)   # the next frame of each other source, read ahead
+        done = [False] * len(others)
+        last, intervals = None, []
+        for item in self.sources[0]:
+            stamp = item.timestamp
+            if last is not None and np.isfinite(stamp) and np.isfinite(last):
+                intervals.append(stamp - last)
+            last = stamp if np.isfinite(stamp) else last
+            tolerance = self._tolerance(intervals)
+            frames = [item]
+            for k, it in enumerate(others):
+                frames.append(None)
+                if not np.isfinite(stamp):
+                    continue
+                best = None
+                while not done[k]:
+                    if pending[k] is None:
+                        try:
+                            pending[k] = next(it)
+                        except StopIteration:
+                            done[k] = True
+                            break
+                    candidate = pending[k]
+                    t = candidate.timestamp
+                    if np.isfinite(t) and t > stamp:
+                        # the first frame after the step: this step's if nearer than the one
+                        # before, else left for the next step
+                        if t <= stamp + tolerance and (best is None or
+                                                       t - stamp < stamp - best.timestamp):
+                            self.report.unmatched[k] += best is not None
+                            best, pending[k] = candidate, None
+                        break
+                    pending[k] = None
+                    if not np.isfinite(t) or t < stamp - tolerance:
+                        self.report.unmatched[k] += 1
+                    else:
+                        self.report.unmatched[k] += best is not None
+                        best = candidate
+                if best is not None:
+                    frames[-1] = best
+                    self.report.matched[k] += 1
+            yield FusedItem(item.index, stamp, frames)
+        for k, it in enumerate(others):  # what the other sources hold past the last step
+            self.report.unmatched[k] += (pending[k] is not None) + sum(1 for _ in it)
+
+    def _tolerance(self, intervals):
+        if self.tolerance is not None:
+            return self.tolerance
+        if not intervals:
+            return 0.05
+        self.report.tolerance = 0.5 * float(np.median(intervals[-50:]))
+        return self.report.tolerance
+
+    def close(self):
+        for s in self.sources:
+            s.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def match_times(primary, other, tolerance=None):
+    """For each time of ``primary`` (n,), the index of the nearest time of ``other`` within
+    ``tolerance`` (default: half the primary's median interval), or -1."""
+    primary, other = np.asarray(primary, float), np.asarray(other, float)
+    if tolerance is None:
+        tolerance = 0.5 * float(np.median(np.diff(primary))) if len(primary) > 1 else np.inf
+    if not len(other):
+        return np.full(len(primary), -1)
+    right = np.clip(np.searchsorted(other, primary), 1, len(other) - 1) if len(other) > 1 else \
+        np.zeros(len(primary), int)
+    left = np.maximum(right - 1, 0)
+    pick = np.where(np.abs(other[left] - primary) <= np.abs(other[right] - primary), left, right)
+    return np.where(np.abs(other[pick] - primary) <= tolerance, pick, -1)
+
+
+def fuse_clouds(clouds, cameras, focal):
+    """One cloud (m, 3), robot frame, of several cameras' arm clouds (see the module).
+
+    Parameters
+    ----------
+    clouds : list of ndarray (n_i, 3), robot frame
+    cameras : list of ndarray (4, 4)
+        Each cloud's cam2robot.
+    focal : list of float, pixels
+        Each camera's focal length.
+    """
+    from o3dtrack.calibrate import depth_noise
+
+    clouds = [np.asarray(c, float) for c in clouds]
+    if len(clouds) == 1:
+        return clouds[0]
+    depth = [(c - T[:3, 3]) @ T[:3, :3][:, 2] for c, T in zip(clouds, cameras)]
+    spacing = max(float(np.median(z)) / f for z, f in zip(depth, focal) if len(z))
+    weights = np.concatenate([1.0 / np.maximum(z, 0.1) ** 4 / depth_noise(1.0, f) ** 2
+                              for z, f in zip(depth, focal)])
+    points = np.concatenate(clouds)
+    cells = np.floor(points / spacing).astype(np.int64)
+    cells -= cells.min(axis=0)
+    span = cells.max(axis=0) + 1
+    key = (cells[:, 0] * span[1] + cells[:, 1]) * span[2] + cells[:, 2]
+    _, cell = np.unique(key, return_inverse=True)
+    total = np.bincount(cell, weights)
+    return np.stack([np.bincount(cell, weights * points[:, j]) / total for j in range(3)], axis=1)
+
+
+class FusedTracker:
+    """One model tracking the merged cloud of several calibrated cameras.
+
+    Parameters
+    ----------
+    model : a fitted GraphModel or CnnModel
+    cameras : list of o3dtrack.pipeline.Camera
+    """
+
+    def __init__(self, model, cameras, *, cnn_backend="native"):
+        from o3dtrack.pipeline import make_tracker
+
+        self.model, self.cameras, self.arm = model, list(cameras), model.arm
+        self.tracker = make_tracker(model, self.cameras[0], cnn_backend=cnn_backend)
+        self.names = [c.name for c in self.cameras]
+
+    def reset(self):
+        self.tracker.reset()
+
+    def track(self, item):
+        """The merged cloud of a time step (None when no camera had depth) and its estimate,
+        with the names of the cameras that contributed (``TrackResult.cameras``)."""
+        clouds, used = [], []
+        for camera, frame in zip(self.cameras, item.frames):
+            if frame is None or isinstance(frame, BadFrame) or not (frame.depth > 0).any():
+                continue
+            clouds.append((camera.cloud(frame), camera.cam2robot, float(frame.K[0, 0])))
+            used.append(camera)
+        if not clouds:
+            bad = item.frames[0] is not None and isinstance(item.frames[0], BadFrame)
+            return None, TrackResult("bad_frame" if bad else "no_depth", cameras="")
+        points = fuse_clouds(*zip(*clouds))
+        if hasattr(self.tracker, "fitter"):
+            self.tracker.fitter.viewpoint = np.array([c.cam2robot[:3, 3] for c in used])
+        result = self.tracker.estimate(points)
+        return points, replace(result, cameras="+".join(c.name for c in used))
+
+
+def bench_fusion(recordings, calibs, single_models, fused_model, arm, *, pointing_deg=5.0,
+                 log=None):
+    """Each camera tracked alone with its model, and all of them fused with ``fused_model``,
+    on the same run: Table 3's errors (offline smoothed), the same on the frames where the arm
+    points at each camera (B within ``pointing_deg`` of its azimuth), and ms per frame.
+
+    Returns
+    -------
+    list of dict
+        One per run ('left', ..., then the fused one): ``cameras``, ``errors``, ``pointing``
+        (per camera name: the errors on its frames), ``ms``.
+    """
+    import tempfile
+    from pathlib import Path
+
+    from o3dtrack.io.sources import FolderSource
+    from o3dtrack.metrics import result_errors
+    from o3dtrack.pipeline import Camera, make_tracker
+    from o3dtrack.tracking import track_source
+
+    log = log or (lambda line: None)
+    cameras = [Camera.load(c, arm) for c in calibs]
+    truth = np.radians(recordings[0].state_at()[0])
+    toward = {c.name: float(np.degrees(np.arctan2(c.cam2robot[1, 3], c.cam2robot[0, 3])) + 90)
+              for c in cameras}
+    pointing = {name: np.abs(np.degrees(truth[:, 0]) - b) < pointing_deg
+                for name, b in toward.items()}
+    runs = [(camera.name, [FolderSource(rec.path)], make_tracker(model, camera), model)
+            for rec, camera, model in zip(recordings, cameras, single_models)]
+    runs.append(("+".join(c.name for c in cameras), [FolderSource(r.path) for r in recordings],
+                 FusedTracker(fused_model, cameras), fused_model))
+    out = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for name, sources, tracker, model in runs:
+            log(f"tracking {name}")
+            source = sources[0] if len(sources) == 1 else MatchedSources(sources)
+            run = track_source(source, tracker, Path(tmp) / "t.csv", smoother=model.smoother_)
+            stamps = np.array([t for _, t in run.frames])
+            here = np.radians(recordings[0].state_at(stamps)[0])
+            out.append({"cameras": name, "errors": result_errors(run.final, here, arm),
+                        "pointing": {c: result_errors(run.final, here, arm, mask[:len(here)])
+                                     for c, mask in pointing.items()},
+                        "ms": 1000 * run.seconds / max(len(run.frames), 1)})
+    return out

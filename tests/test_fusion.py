@@ -1,0 +1,112 @@
+"""Several cameras as one observer: frames matched in time, clouds merged, one estimate."""
+
+import shutil
+
+import numpy as np
+import pytest
+
+from conftest import run_cli
+from o3dtrack.fusion import MatchedSources, fuse_clouds, match_times
+from o3dtrack.io.recording import Frame, Recording
+from o3dtrack.io.sources import Source
+
+
+def test_times_match_to_the_nearest_within_half_an_interval():
+    primary = np.arange(10) / 30.0
+    other = primary + 0.004
+    other = np.delete(other, 4)  # a dropped frame
+    other[6] += 0.017  # one 21 ms late: more than half an interval off, and the next is nearer
+    match = match_times(primary, other)
+    expected = [0, 1, 2, 3, -1, 4, 5, -1, 7, 8]
+    assert match.tolist() == expected
+
+
+class _Stamps(Source):
+    def __init__(self, name, stamps):
+        super().__init__(name)
+        self.stamps, self.length = stamps, len(stamps)
+
+    def __iter__(self):
+        empty = np.zeros((2, 2), np.uint16)
+        for i, t in enumerate(self.stamps):
+            yield Frame(i, float(t), np.zeros((2, 2, 3), np.uint8), empty, np.eye(3), 1000.0)
+
+
+def test_sources_are_matched_as_they_stream_and_the_left_overs_counted():
+    first = np.arange(12) / 30.0
+    second = np.concatenate([first[:5] + 0.003, first[5:8] + 0.001, [first[7] + 0.01]])
+    matched = MatchedSources([_Stamps("a", first), _Stamps("b", second)])
+    steps = list(matched)
+    assert [s.index for s in steps] == list(range(12))
+    got = [None if s.frames[1] is None else s.frames[1].index for s in steps]
+    # b's last frame is 10 ms after step 7, which has a nearer one (1 ms): left over
+    assert got == [0, 1, 2, 3, 4, 5, 6, 7, None, None, None, None]
+    assert matched.report.matched == [8] and matched.report.unmatched == [1]
+    assert matched.report.tolerance == pytest.approx(0.5 / 30.0)
+
+
+def test_fused_clouds_count_what_both_see_once_and_trust_the_nearer_camera(rng):
+    near, far = np.eye(4), np.eye(4)
+    far[2, 3] = -1.0  # one metre farther back along the same axis
+    surface = np.stack(np.meshgrid(np.arange(0, 0.1, 0.002), np.arange(0, 0.1, 0.002)),
+                       -1).reshape(-1, 2)
+    spacing = 2.0 / 384  # the coarser (far) camera's pixel spacing: the voxel
+    depth = 192.5 * spacing  # about 1 m, in the middle of a voxel
+    truth = np.column_stack([surface, np.full(len(surface), depth)])
+    seen_near = truth + [0, 0, 0.001]   # the near camera 1 mm off, the far one 2 mm the other way
+    seen_far = truth - [0, 0, 0.002]
+    fused = fuse_clouds([seen_near, seen_far], [near, far], [384.0, 384.0])
+    assert len(fused) < 0.5 * len(truth)
+    # weights 1/sigma^2 with sigma ~ Z^2: the near camera (Z = 1 m) counts 16 times the far (2 m)
+    expected = depth + (16 * 0.001 - 0.002) / 17
+    assert np.median(fused[:, 2]) == pytest.approx(expected, abs=2e-4)
+
+
+@pytest.fixture(scope="module")
+def right_calib(rig_runs, tmp_path_factory):
+    out = tmp_path_factory.mktemp("right") / "right.json"
+    run_cli("calibrate", rig_runs / "hold" / "right", "--background", rig_runs / "train" / "right",
+            "-o", out, "--frames", "6")
+    return out
+
+
+def test_two_cameras_track_as_one_and_a_camera_that_stops_leaves_the_other(rig_runs, left_model,
+                                                                           right_calib, tmp_path):
+    calib, model = left_model
+    test = rig_runs / "test"
+    out = tmp_path / "fused.csv"
+    _, _, stderr = run_cli("track", test / "left", test / "right", "--calib", calib, "--calib",
+                           right_calib, "--model", model, "-o", out)
+    assert "right: 12 frames matched, 0 unmatched" in stderr
+    lines = out.read_text().splitlines()
+    assert lines[0].split(",")[10] == "cameras"
+    rows = [line.split(",") for line in lines[1:]]
+    assert [r[10] for r in rows] == ["left+right"] * 12
+    truth, _ = Recording(test / "left").state_at()
+    angles = np.array([[float(v) for v in r[2:5]] for r in rows])
+    # frames 10 s apart from a model of a 40x-fast grid, as in the single-camera loop test
+    assert np.abs(angles - truth).mean() < 5.0
+
+    # the right camera's recording stops after 5 frames
+    cut = tmp_path / "right"
+    shutil.copytree(test / "right", cut)
+    stamps = (cut / "frames.csv").read_text().splitlines()
+    (cut / "frames.csv").write_text("\n".join(stamps[:6]) + "\n")
+    for folder in ("color", "depth", "masks"):
+        for f in sorted((cut / folder).iterdir())[5:]:
+            f.unlink()
+    run_cli("track", test / "left", cut, "--calib", calib, "--calib", right_calib, "--model",
+            model, "-o", out)
+    cameras = [line.split(",")[10] for line in out.read_text().splitlines()[1:]]
+    assert cameras == ["left+right"] * 5 + ["left"] * 7
+
+
+def test_one_calibration_per_source_and_no_camera_twice(rig_runs, left_model, tmp_path):
+    calib, model = left_model
+    test = rig_runs / "test"
+    code, _, stderr = run_cli("track", test / "left", test / "right", "--calib", calib,
+                              "--model", model, "-o", tmp_path / "x.csv", check=False)
+    assert code == 2 and "one --calib per source" in stderr
+    code, _, stderr = run_cli("track", test / "left", test / "left", "--calib", calib, "--calib",
+                              calib, "--model", model, "-o", tmp_path / "x.csv", check=False)
+    assert code == 2 and "the same camera" in stderr
