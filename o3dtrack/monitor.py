@@ -215,7 +215,7 @@ class Thresholds:
 def model_error_deg(model):
     """The model's own measured mean angle error (degrees) and where it was measured: the
     CNN's validation error, the graph model's corrected error over its training run."""
-    metrics = getattr(model, "metrics_", None) or {}
+    metrics = {**(getattr(model, "training_", None) or {}), **(getattr(model, "metrics_", None) or {})}
     for key, where in (("best_val_mae_deg", "validation"),
                        ("train_mae_deg_corrected", "training-run")):
         value = metrics.get(key)

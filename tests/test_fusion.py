@@ -110,3 +110,29 @@ def test_one_calibration_per_source_and_no_camera_twice(rig_runs, left_model, tm
     code, _, stderr = run_cli("track", test / "left", test / "left", "--calib", calib, "--calib",
                               calib, "--model", model, "-o", tmp_path / "x.csv", check=False)
     assert code == 2 and "the same camera" in stderr
+
+
+def test_a_cross_check_sees_a_camera_shifted_off_its_calibration(rig_runs, left_model,
+                                                                  right_calib, tmp_path, arm):
+    import json
+
+    from o3dtrack.fusion import cross_check
+    from o3dtrack.pipeline import Camera
+
+    calib, _ = left_model
+    recs = [Recording(rig_runs / "test" / name) for name in ("left", "right")]
+    cameras = [Camera.load(calib, arm), Camera.load(right_calib, arm)]
+    agreed = cross_check(recs, cameras, frames=6)
+    assert agreed.frames >= 4 and np.linalg.norm(agreed.offset_mm) < 3.0
+    # the right camera's calibration 5 mm off along x: its points move +5 mm
+    shifted = tmp_path / "right.json"
+    data = json.loads(right_calib.read_text())
+    data["cam2robot"][0][3] += 0.005
+    shifted.write_text(json.dumps(data))
+    shutil.copy(right_calib.with_name("right.background.npz"), tmp_path)
+    off = cross_check(recs, [cameras[0], Camera.load(shifted, arm)], frames=6)
+    assert off.offset_mm[0] < agreed.offset_mm[0] - 2.0
+    assert off.distance_mm > agreed.distance_mm
+    code, stdout, _ = run_cli("calibrate", "--check", calib, "--check", shifted,
+                              recs[0].path, recs[1].path)
+    assert "mm apart where both see it" in stdout

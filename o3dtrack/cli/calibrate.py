@@ -25,8 +25,12 @@ from o3dtrack.cli.options import arm_option, bar, output_option, pose_option, up
               help="A training recording of this camera (with robot_state.csv): refine the pose "
                    "over its frames, so that every frame's points of each link agree; 12 of its "
                    "frames also join the holds as poses of the first fit. Needs --background.")
+@click.option("--check", "checks", multiple=True, type=click.Path(dir_okay=False, path_type=Path),
+              help="Instead of calibrating, compare two calibrated cameras (give --check twice, "
+                   "and as RECORDINGS each camera's recording of the same run): how far apart "
+                   "their arm clouds are where both see the arm.")
 @arm_option
-def command(recordings, poses, background, output, frames, max_residual, refine_path, arm):
+def command(recordings, poses, background, output, frames, max_residual, refine_path, checks, arm):
     """Solve a camera's cam2robot from recordings of the arm held still in known poses.
 
     Hold the arm still in several poses (the arm file's reference poses, 45,60,30 90,60,30
@@ -40,6 +44,9 @@ def command(recordings, poses, background, output, frames, max_residual, refine_
     from o3dtrack.io.recording import Recording
     from o3dtrack.pipeline import calibrate_camera
 
+    if checks:
+        _check(checks, recordings, frames, arm)
+        return
     if poses and len(poses) != len(recordings):
         raise click.BadParameter(f"give one --pose per recording ({len(recordings)}), or none",
                                  param_hint="--pose")
@@ -72,6 +79,21 @@ def command(recordings, poses, background, output, frames, max_residual, refine_
                    f"{r['rounds_run']} rounds: the frames agree on each link's surface within "
                    f"{r['spread_mm']:.2f} mm (depth noise {r['depth_noise_mm']:.1f} mm)")
         _report(calib, recs[0], arm, "refined")
+
+
+def _check(calibs, recordings, frames, arm):
+    """``--check A.json --check B.json RA RB``: the two cameras' clouds against each other."""
+    from o3dtrack.fusion import cross_check
+    from o3dtrack.io.recording import Recording
+    from o3dtrack.pipeline import Camera
+
+    if len(calibs) != 2 or len(recordings) != 2:
+        raise click.BadParameter(f"give --check twice and two recordings, one per camera ("
+                                 f"{len(calibs)} calibrations, {len(recordings)} recordings)",
+                                 param_hint="--check")
+    cameras = [Camera.load(c, arm) for c in calibs]
+    result = cross_check([Recording(r) for r in recordings], cameras, frames=frames)
+    click.echo(result.describe(cameras[0].name, cameras[1].name))
 
 
 def _report(calib, recording, arm, label):
