@@ -139,6 +139,10 @@ class LiveRobot:
         self._lock = threading.Lock()
         self._write = write
         self.logger = StateLogger(robot, self._keep, rate_hz=rate_hz).start()
+        # the first frame should find a state: a robot that cannot give one fails here, in one line
+        if not self.logger.wait_for(lambda sample: True, robot.timeout + 1.0):
+            self.logger.stop()
+            raise MonitorError(f"{robot.name}: no state from the robot")
 
     def _keep(self, sample):
         with self._lock:

@@ -136,3 +136,10 @@ def test_a_cross_check_sees_a_camera_shifted_off_its_calibration(rig_runs, left_
     code, stdout, _ = run_cli("calibrate", "--check", calib, "--check", shifted,
                               recs[0].path, recs[1].path)
     assert "mm apart where both see it" in stdout
+
+
+def test_a_fused_training_needs_the_cameras_of_one_run(rig_runs, left_model, tmp_path):
+    calib, _ = left_model
+    code, _, stderr = run_cli("train", "cnn", "--train", rig_runs / "train" / "left", "--calib",
+                              calib, "-o", tmp_path / "m", "--fused", check=False)
+    assert code == 2 and "--fused needs two or more" in stderr

@@ -4,6 +4,7 @@ import sys
 from pathlib import Path
 
 import click
+import numpy as np
 
 from o3dtrack.cli.options import (
     arm_option,
@@ -35,6 +36,26 @@ def _runs(train_paths, calib_paths, arm, label):
     return runs
 
 
+def _fused(runs, poses, train_paths):
+    """The first run's frames with every other run's frame of the same moment: their clouds
+    fused (``o3dtrack.fusion``), one per frame of the first run."""
+    from o3dtrack.fusion import fuse_clouds, match_times
+
+    rec, clouds, _ = runs[0]
+    matches = [match_times(rec.timestamps, r.timestamps) for r, _, _ in runs[1:]]
+    for path, match in zip(train_paths[1:], matches):
+        click.echo(f"{path}: {int((match >= 0).sum())} of {len(rec)} frames of {train_paths[0]} "
+                   "matched in time", err=True)
+    focal = [float(r.K[0, 0]) for r, _, _ in runs]
+    fused = []
+    for i, cloud in enumerate(clouds):
+        parts = [(cloud, poses[0], focal[0])]
+        parts += [(runs[k + 1][1][m[i]], poses[k + 1], focal[k + 1])
+                  for k, m in enumerate(matches) if m[i] >= 0]
+        fused.append(fuse_clouds(*zip(*parts)).astype(np.float32))
+    return fused
+
+
 @command.command("graph")
 @click.option("--train", "train_paths", required=True, multiple=True,
               type=click.Path(path_type=Path),
@@ -63,7 +84,6 @@ def graph(train_paths, calib, output, n_kmeans, n_graph, correction, shape, arm)
     import numpy as np
 
     from o3dtrack.calibrate import Calibration
-    from o3dtrack.fusion import fuse_clouds, match_times
     from o3dtrack.models import GraphModel
 
     runs = _runs(train_paths, calib, arm, "train graph")
@@ -71,21 +91,10 @@ def graph(train_paths, calib, output, n_kmeans, n_graph, correction, shape, arm)
     rec, clouds, truth = runs[0]
     viewpoint, views = poses[0][:3, 3], None
     if len(runs) > 1:
-        matches = [match_times(rec.timestamps, r.timestamps) for r, _, _ in runs[1:]]
-        for path, match in zip(train_paths[1:], matches):
-            click.echo(f"{path}: {int((match >= 0).sum())} of {len(rec)} frames of "
-                       f"{train_paths[0]} matched in time", err=True)
-        focal = [float(r.K[0, 0]) for r, _, _ in runs]
-        fused = []
-        for i, cloud in enumerate(clouds):
-            parts = [(cloud, poses[0], focal[0])]
-            parts += [(runs[k + 1][1][m[i]], poses[k + 1], focal[k + 1])
-                      for k, m in enumerate(matches) if m[i] >= 0]
-            fused.append(fuse_clouds(*zip(*parts)))
         views = ([c for _, cs, _ in runs for c in cs], np.concatenate([t for _, _, t in runs]),
                  np.concatenate([np.tile(p[:3, 3], (len(cs), 1)) for p, (_, cs, _) in
                                  zip(poses, runs)]))
-        clouds, viewpoint = fused, np.array([p[:3, 3] for p in poses])
+        clouds, viewpoint = _fused(runs, poses, train_paths), np.array([p[:3, 3] for p in poses])
     model = GraphModel(arm, n_kmeans=n_kmeans, n_graph=n_graph, correction=correction, shape=shape)
     with bar("train graph: fit", len(clouds)) as b:
         model.fit(clouds, truth, timestamps=rec.timestamps, viewpoint=viewpoint, views=views,
@@ -133,9 +142,13 @@ def _epoch_bar():
 @click.option("--channels", default=None,
               help="Comma-separated widths of the stages, log2(16 / patch) + 3 of them.  "
                    "[default: 16,32,48,32 for patch 8; 16,32,64,96,32 for patch 4]")
+@click.option("--fused", is_flag=True,
+              help="The --train recordings are one run seen by the cameras of one rig: train on "
+                   "their clouds fused frame by frame (track with several sources), not on each "
+                   "camera's alone.")
 @arm_option
 def cnn(train_paths, calib, output, epochs, every, max_minutes, batch_size, lr, seed, patch,
-        channels, arm):
+        channels, fused, arm):
     """Train the sparse 3D CNN on 1 mm voxels of the arm cloud (80/20 split, early stopping).
 
     Ctrl-C stops training and keeps the best weights so far.
@@ -163,7 +176,15 @@ def cnn(train_paths, calib, output, epochs, every, max_minutes, batch_size, lr, 
         check_widths(config.channels, config.patch)
     except ValueError as exc:
         raise click.BadParameter(str(exc), param_hint="--channels") from None
+    if fused and len(train_paths) < 2:
+        raise click.BadParameter("--fused needs two or more --train recordings",
+                                 param_hint="--fused")
     runs = _runs(train_paths, calib, arm, "train cnn")
+    if fused:
+        from o3dtrack.calibrate import Calibration
+
+        poses = [Calibration.load(c).cam2robot for c in calib]
+        runs = [(runs[0][0], _fused(runs, poses, train_paths), runs[0][2])]
     picked = [(clouds, truth, training_frames(clouds, truth, every=every))
               for _, clouds, truth in runs]
     clouds = [c[i] for c, _, idx in picked for i in idx]
@@ -174,7 +195,8 @@ def cnn(train_paths, calib, output, epochs, every, max_minutes, batch_size, lr, 
             clouds, truth, run=(runs[0][1], runs[0][0].timestamps), progress=progress,
             log=lambda line: progress_bar.write(line, file=sys.stderr))
     model.save(output, training={"recordings": [str(p) for p in train_paths],
-                                 "calibrations": [str(p) for p in calib], "frames": len(clouds)})
+                                 "calibrations": [str(p) for p in calib], "frames": len(clouds),
+                                 "fused": fused})
     t = model.training_
     click.echo(f"{output}: {t['stopped']}; best epoch {t['best_epoch']}, validation MAE per "
                f"angle {t['best_val_mae_deg']} deg")
