@@ -143,3 +143,17 @@ def test_a_fused_training_needs_the_cameras_of_one_run(rig_runs, left_model, tmp
     code, _, stderr = run_cli("train", "cnn", "--train", rig_runs / "train" / "left", "--calib",
                               calib, "-o", tmp_path / "m", "--fused", check=False)
     assert code == 2 and "--fused needs two or more" in stderr
+
+
+def test_bench_fusion_scores_each_camera_and_the_fused_cloud(rig_runs, left_model, right_calib):
+    calib, model = left_model
+    test = rig_runs / "test"
+    _, stdout, _ = run_cli("bench", "fusion", "--test", test / "left", "--test", test / "right",
+                           "--calib", calib, "--calib", right_calib, "--model", model,
+                           "--model", model, "--fused", model)
+    rows = {line.split()[0]: line.split() for line in stdout.splitlines()
+            if line.split() and line.split()[0] in ("left", "right", "left+right")}
+    assert set(rows) == {"left", "right", "left+right"}
+    # frames 10 s apart from a model of a 40x-fast grid: a few degrees, finite
+    assert all(0 < float(r[1]) < 5.0 for r in rows.values())
+    assert "fused / better single camera" in stdout

@@ -232,7 +232,8 @@ def fusion(test_paths, calib, model, fused_path, arm):
             + [_pointing(r["pointing"][n]) for n in names] + [f"{r['ms']:.1f}"] for r in runs]
     best = min(runs[:-1], key=lambda r: r["errors"]["err_alpha_deg"])
     fused = runs[-1]["errors"]
-    click.echo(f"Fusion on {test_paths[0]} ... (one thread not pinned; tracking and reading)\n")
+    click.echo(f"Fusion on {', '.join(str(p) for p in test_paths)} (Kalman smoothed; ms per "
+               "frame include reading)\n")
     click.echo(_table(header, rows))
     click.echo(f"\nfused / better single camera ({best['cameras']}): err_alpha "
                f"{fused['err_alpha_deg'] / best['errors']['err_alpha_deg']:.2f}, err_pos "
