@@ -39,6 +39,7 @@ class FaultResult:
     due: float | None     # when it reached FAULT_DEG / FAULT_MM (None: it never did)
     alarm: float | None   # the first alarm at or after the start
     detail: str = ""
+    offset_deg: float | None = None  # a lost-steps fault's slip
 
     @property
     def delay(self):
@@ -150,7 +151,7 @@ def bench_monitor(recording, tracker, smoother, thresholds, *, faults=12, seed=0
                         stamps, results)
         alarm = first_alarm(checks, stamps, start)
         out["faults"].append(FaultResult("lost steps", start, start, alarm,
-                                         f"joint {joint} {offset:+.0f} deg"))
+                                         f"joint {joint} {offset:+.0f} deg", float(offset)))
 
     # collisions: the images stop at `start`, the log moves on
     for _ in range(faults):

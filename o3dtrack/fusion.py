@@ -74,8 +74,8 @@ class MatchedSources:
 
     def __iter__(self):
         others = [iter(s) for s in self.sources[1:]]
-        pending = [None] * len(others)   # the next frame of each other source, read ahead
-        done = [False] * len(others)
+        self._pending = [None] * len(others)   # the next frame of each other source, read ahead
+        self._done = [False] * len(others)
         last, intervals = None, []
         for item in self.sources[0]:
             stamp = item.timestamp
@@ -83,41 +83,43 @@ class MatchedSources:
                 intervals.append(stamp - last)
             last = stamp if np.isfinite(stamp) else last
             tolerance = self._tolerance(intervals)
-            frames = [item]
-            for k, it in enumerate(others):
-                frames.append(None)
-                if not np.isfinite(stamp):
-                    continue
-                best = None
-                while not done[k]:
-                    if pending[k] is None:
-                        try:
-                            pending[k] = next(it)
-                        except StopIteration:
-                            done[k] = True
-                            break
-                    candidate = pending[k]
-                    t = candidate.timestamp
-                    if np.isfinite(t) and t > stamp:
-                        # the first frame after the step: this step's if nearer than the one
-                        # before, else left for the next step
-                        if t <= stamp + tolerance and (best is None or
-                                                       t - stamp < stamp - best.timestamp):
-                            self.report.unmatched[k] += best is not None
-                            best, pending[k] = candidate, None
-                        break
-                    pending[k] = None
-                    if not np.isfinite(t) or t < stamp - tolerance:
-                        self.report.unmatched[k] += 1
-                    else:
-                        self.report.unmatched[k] += best is not None
-                        best = candidate
-                if best is not None:
-                    frames[-1] = best
-                    self.report.matched[k] += 1
+            frames = [item] + [self._nearest(k, it, stamp, tolerance) if np.isfinite(stamp)
+                               else None for k, it in enumerate(others)]
             yield FusedItem(item.index, stamp, frames)
-        for k, it in enumerate(others):  # what the other sources hold past the last step
-            self.report.unmatched[k] += (pending[k] is not None) + sum(1 for _ in it)
+        for k, (source, it) in enumerate(zip(self.sources[1:], others)):
+            # what the other sources hold past the last step (a camera goes on: not waited for)
+            self.report.unmatched[k] += (self._pending[k] is not None) + (
+                0 if source.live else sum(1 for _ in it))
+
+    def _nearest(self, k, frames, stamp, tolerance):
+        """Source ``k``'s frame nearest ``stamp`` within ``tolerance``, or None; the frames
+        before it are counted unmatched, and the first after it is kept for the next step
+        unless it is this step's."""
+        best = None
+        while not self._done[k]:
+            if self._pending[k] is None:
+                try:
+                    self._pending[k] = next(frames)
+                except StopIteration:
+                    self._done[k] = True
+                    break
+            candidate = self._pending[k]
+            t = candidate.timestamp
+            if np.isfinite(t) and t > stamp:
+                # the first frame after the step: this step's if nearer than the one before
+                if t <= stamp + tolerance and (best is None or t - stamp < stamp - best.timestamp):
+                    self.report.unmatched[k] += best is not None
+                    best, self._pending[k] = candidate, None
+                break
+            self._pending[k] = None
+            if not np.isfinite(t) or t < stamp - tolerance:
+                self.report.unmatched[k] += 1
+            else:
+                self.report.unmatched[k] += best is not None
+                best = candidate
+        if best is not None:
+            self.report.matched[k] += 1
+        return best
 
     def _tolerance(self, intervals):
         if self.tolerance is not None:
@@ -126,16 +128,6 @@ class MatchedSources:
             return 0.05
         self.report.tolerance = 0.5 * float(np.median(intervals[-50:]))
         return self.report.tolerance
-
-    def close(self):
-        for s in self.sources:
-            s.close()
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
 
 
 def match_times(primary, other, tolerance=None):

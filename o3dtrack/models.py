@@ -169,7 +169,8 @@ class GraphModel:
         from o3dtrack.shape import ArmShape
 
         plain = GraphFitter(self.arm, **self.config)
-        kept = [plain.link_points(np.asarray(c, float)) for c in clouds]
+        link_points = lambda cs: [plain.link_points(np.asarray(c, float)) for c in cs]  # noqa: E731
+        kept = link_points(clouds)
         self.viewpoint_ = np.asarray(viewpoint, float)
         if self.shape == "mesh":
             self.shape_ = ArmShape.from_meshes(self.arm)
@@ -177,9 +178,8 @@ class GraphModel:
             self.shape_ = ArmShape.learn(self.arm, kept, angles, viewpoint)
         else:
             view_clouds, view_angles, viewpoints = views
-            self.shape_ = ArmShape.learn(self.arm, [plain.link_points(np.asarray(c, float))
-                                                    for c in view_clouds],
-                                         view_angles, viewpoints)
+            self.shape_ = ArmShape.learn(self.arm, link_points(view_clouds), view_angles,
+                                         viewpoints)
         # the centres' distances from the graph at the true pose, with k-means warm-started
         # frame to frame as the tracker runs it, and how far the surface facing the camera is
         # from the points at the true pose

@@ -79,13 +79,9 @@ class RobotLog:
     @classmethod
     def from_csv(cls, path, **kwargs):
         """A robot_state.csv (SPEC)."""
-        from o3dtrack.io.recording import STATE_COLUMNS, _check_monotonic, _read_csv
+        from o3dtrack.io.recording import read_robot_log
 
-        rows = _read_csv(path, STATE_COLUMNS)
-        if len(rows) < 2:
-            raise MonitorError(f"{path}: needs at least two rows to interpolate")
-        _check_monotonic(path, rows[:, 0])
-        return cls(rows[:, 0], rows[:, 1:], name=str(path), **kwargs)
+        return cls(*read_robot_log(path), name=str(path), **kwargs)
 
     def at(self, timestamp, arrived=None):
         """The state (3,), degrees, at a frame time and its age (seconds since the log's last
@@ -103,10 +99,12 @@ class RobotLog:
             return None, age
         if k == len(self.times) - 1 or self.times[k + 1] - self.times[k] > self.silent_s:
             return self.angles[k].copy(), age
-        return np.array([np.interp(t, self.times, self.angles[:, j]) for j in range(3)]), 0.0
+        return _interpolate(t, self.times, self.angles), 0.0
 
-    def close(self):
-        pass
+
+def _interpolate(t, times, angles):
+    """The log's states (n, 3) linearly interpolated to time ``t``."""
+    return np.array([np.interp(t, times, angles[:, j]) for j in range(3)])
 
 
 def default_silence(interval):
@@ -125,11 +123,9 @@ class LiveRobot:
     ----------
     robot : o3dtrack.io.uarm.UArm
     rate_hz : float
-    write : callable(StateSample) or None
-        Also called with every sample (to keep a robot_state.csv).
     """
 
-    def __init__(self, robot, *, rate_hz=25.0, silent_s=None, write=None, clock=time.monotonic):
+    def __init__(self, robot, *, rate_hz=25.0, silent_s=None, clock=time.monotonic):
         from o3dtrack.io.uarm import StateLogger
 
         self.robot, self.clock, self.name = robot, clock, robot.name
@@ -137,7 +133,6 @@ class LiveRobot:
         self.silent_s = default_silence(self.interval) if silent_s is None else float(silent_s)
         self._samples = collections.deque(maxlen=max(8, int(4 * rate_hz)))
         self._lock = threading.Lock()
-        self._write = write
         self.logger = StateLogger(robot, self._keep, rate_hz=rate_hz).start()
         # the first frame should find a state: a robot that cannot give one fails here, in one line
         if not self.logger.wait_for(lambda sample: True, robot.timeout + 1.0):
@@ -147,8 +142,6 @@ class LiveRobot:
     def _keep(self, sample):
         with self._lock:
             self._samples.append(sample)
-        if self._write is not None:
-            self._write(sample)
 
     @property
     def error(self):
@@ -165,7 +158,7 @@ class LiveRobot:
         angles = np.array([s.angles_deg for s in samples])
         if t >= times[-1]:
             return angles[-1].copy(), t - times[-1]
-        return np.array([np.interp(t, times, angles[:, j]) for j in range(3)]), 0.0
+        return _interpolate(t, times, angles), 0.0
 
     def close(self):
         self.logger.stop()

@@ -183,8 +183,7 @@ def monitor_rows(name, result, thresholds):
              f"monitor {result['ms']:.3f} ms/frame"]]
     groups = {}
     for fault in result["faults"]:
-        key = fault.kind + ("" if fault.kind != "lost steps" else
-                            f" {abs(float(fault.detail.split()[2])):.0f} deg")
+        key = fault.kind + ("" if fault.offset_deg is None else f" {abs(fault.offset_deg):.0f} deg")
         groups.setdefault(key, []).append(fault)
     for key, group in groups.items():
         due = [f for f in group if f.due is not None]

@@ -273,13 +273,7 @@ class Recording:
 
     def _read_robot_state(self):
         path = self.path / "robot_state.csv"
-        if not path.exists():
-            return None
-        rows = _read_csv(path, STATE_COLUMNS)
-        if len(rows) < 2:
-            raise RecordingError(f"{path}: needs at least two rows to interpolate")
-        _check_monotonic(path, rows[:, 0])
-        return rows[:, 0], rows[:, 1:]
+        return read_robot_log(path) if path.exists() else None
 
     def _read_camera_pose(self):
         path = self.path / "camera_pose.json"
@@ -292,6 +286,15 @@ class Recording:
         if T.shape != (4, 4):
             raise RecordingError(f"{path}: expected (4, 4) cam2robot, got {T.shape}")
         return T
+
+
+def read_robot_log(path):
+    """A robot_state.csv (SPEC): times (n,), seconds, increasing, and angles (n, 3), degrees."""
+    rows = _read_csv(path, STATE_COLUMNS)
+    if len(rows) < 2:
+        raise RecordingError(f"{path}: needs at least two rows to interpolate")
+    _check_monotonic(path, rows[:, 0])
+    return rows[:, 0], rows[:, 1:]
 
 
 def _read_csv(path, columns):
