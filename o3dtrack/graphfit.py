@@ -5,8 +5,11 @@ nodes plus ``n_graph`` points spaced along each edge, posed by the three joint a
 kinematics, so every fit is a valid arm. Closeness is two-sided, as in the paper's Fig. 6: from
 each graph point to its nearest centre, and from each centre to the nearest link, each less that
 link's tube radius (the camera sees the surface, not the axis). The angles are found by robust
-least squares within the joint limits, warm-started from the previous frame; with no previous
-frame, or after a poor fit, a coarse search over the whole joint space starts it.
+least squares within the joint limits, warm-started from the previous frame (with a learned
+shape, where the previous frames' fits say the arm is going: the last pose moved on by the
+frame-to-frame changes averaged; a moving arm's next pose is nearer that than the last pose, so
+fewer steps are needed and fewer fits are left short of the minimum); with no previous frame, or
+after a poor fit, a coarse search over the whole joint space starts it.
 """
 
 from __future__ import annotations
@@ -15,9 +18,9 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.optimize import least_squares
 
-from o3dtrack.robot import KEY_POINTS, distance_to_segments, point_velocities
+from o3dtrack import kernels
+from o3dtrack.robot import KEY_POINTS, distance_to_segments
 
 #: The links as segments between key points (``o3dtrack.robot.KEY_POINTS``): the moving ones first,
 #: lower arm P1-P2, forearm P2-P3, and the end effector as it is built, forward from the wrist P3
@@ -28,6 +31,10 @@ SEGMENT_ENDS = np.array([[1, 2], [2, 3], [3, 4], [4, 5], [0, 1]])
 #: The SPEC edge whose tube radius each moving segment takes.
 SEGMENT_EDGE = np.array([1, 2, 3, 3])
 _MOVING = len(SEGMENT_EDGE)
+#: Cell edge (metres) of the grid that finds each surface sample's nearest cloud point: a few cells
+#: across the reach the search needs (four seen scales, about 4 cm); smaller cells leave far
+#: samples many rings to search, larger ones many points a cell. It sets the speed, not the result.
+CELL = 0.015
 
 
 def moving_segments(arm, angles):
@@ -61,20 +68,7 @@ def kmeans(points, centres, n_iter=5):
     A centre left without points (the arm moved away from it since the previous frame) restarts at
     a point of the cloud, so no centre stays where the arm no longer is.
     """
-    centres = np.array(centres, dtype=float)
-    sq = np.einsum("ij,ij->i", points, points)[:, None]
-    for _ in range(n_iter):
-        d = sq - 2 * points @ centres.T + np.einsum("ij,ij->i", centres, centres)[None]
-        label = np.argmin(d, axis=1)
-        counts = np.bincount(label, minlength=len(centres))
-        sums = np.stack([np.bincount(label, points[:, j], minlength=len(centres)) for j in range(3)],
-                        axis=1)
-        full = counts > 0
-        centres[full] = sums[full] / counts[full, None]
-        empty = np.flatnonzero(~full)
-        if empty.size:  # spread over the cloud, deterministically
-            centres[empty] = points[np.linspace(0, len(points) - 1, empty.size).astype(int)]
-    return centres
+    return kernels.kmeans(np.ascontiguousarray(points, float), np.array(centres, dtype=float), n_iter)
 
 
 class GraphFitter:
@@ -125,6 +119,7 @@ class GraphFitter:
                  kmeans_iter=3, max_points=1500, seed=0, shape=None, graph_radii=None,
                  fit_points=300, surface_samples=64, viewpoint=None, seen_scale=None):
         self.arm = arm
+        self._dims = kernels.arm_dimensions(arm)
         self.n_kmeans = n_kmeans
         self.n_graph = n_graph
         self.f_scale = f_scale
@@ -138,7 +133,11 @@ class GraphFitter:
             if viewpoint is None:
                 raise ValueError("a fitter with a learned shape needs the camera's position")
             self.viewpoint = np.asarray(viewpoint, float).reshape(-1, 3)
-            self._samples = shape.samples(surface_samples)
+            q, normals, which = shape.samples(surface_samples)
+            self._samples = (np.ascontiguousarray(q, float), np.ascontiguousarray(normals, float),
+                             which.astype(np.int64))
+            zone = arm.base_zone()
+            self._zone = np.zeros(3) if zone is None else np.asarray(zone, float)
             self._seen_weight = np.sqrt(self.n_kmeans / len(self._samples[0]))
         # graph points: each segment's end points and n_graph points along it
         n_seg = len(SEGMENT_EDGE)
@@ -174,7 +173,7 @@ class GraphFitter:
 
     def reset(self):
         """Forget the previous frame (the next fit starts from the coarse search)."""
-        self._previous = None
+        self._previous = self._velocity = None
         self._centres = None
 
     # ------------------------------------------------------------------ geometry
@@ -194,28 +193,20 @@ class GraphFitter:
         and the partner's choice (nearest centre, nearest link and where along it, nearest learned
         link surface) does not change to first order.
         """
-        key, dkey = self.arm.key_points(angles, jacobian=True)
-        graph = self._graph_weights @ key
-        dgraph = np.einsum("gk,kjp->gjp", self._graph_weights, dkey)
-        diff = graph[:, None, :] - centres[None]
-        d2 = np.einsum("gcj,gcj->gc", diff, diff)
-        nearest = d2.argmin(axis=1)
-        rel = diff[np.arange(len(graph)), nearest]
-        dist = np.sqrt(d2[np.arange(len(graph)), nearest])
-        to_cloud = dist - self._radius
-        unit = rel / np.maximum(dist, 1e-12)[:, None]
-        j_cloud = np.einsum("gj,gjp->gp", unit, dgraph)
+        key, dkey, frames, omega, offset = kernels.arm_motion(angles, self._dims)
         if self.shape is not None:
             # with the surface learned, the graph only guards against a link laid where the
             # cloud has nothing: a graph point counts once it is farther from every centre than
             # it ever was at the true pose in training (any pull short of that would bias it)
-            far = to_cloud > 0
-            to_cloud, j_cloud = np.where(far, to_cloud, 0.0), np.where(far[:, None], j_cloud, 0.0)
-            to_graph, j_graph, to_seen, j_seen = self._surface_terms(angles, key)
+            to_cloud, j_cloud = kernels.graph_terms(self._graph_weights, key, dkey, centres,
+                                                    self._radius, True)
+            to_graph, j_graph, to_seen, j_seen = self._surface_terms(frames, omega, offset)
             return self._with_limit(
                 angles, np.concatenate([to_cloud, self._seen_weight * to_seen]),
                 np.concatenate([j_cloud, self._seen_weight * j_seen]),
                 self._fit_weight * to_graph, self._fit_weight * j_graph)
+        to_cloud, j_cloud = kernels.graph_terms(self._graph_weights, key, dkey, centres,
+                                                self._radius, False)
 
         seg = key[SEGMENT_ENDS]  # (5, 2, 3)
         dseg = dkey[SEGMENT_ENDS]  # (5, 2, 3, 3)
@@ -228,7 +219,7 @@ class GraphFitter:
         j_graph = -np.einsum("cj,cjp->cp", unit, dclosest)
         return self._with_limit(angles, to_cloud, j_cloud, to_graph, j_graph)
 
-    def _surface_terms(self, angles, key):
+    def _surface_terms(self, frames, omega, offset):
         """Both sides of the closeness to the learned surface, with their Jacobians (n, 3):
 
         - each fit point's signed distance to its link's surface (the link it was nearest at
@@ -236,32 +227,25 @@ class GraphFitter:
         - from each surface sample facing the camera, the distance to the nearest point of the
           frame, so that a link cannot slide along its own points, which the first side allows.
         """
-        frames, omega, offset = self.arm.link_motion(angles, key)
-        points, link = self._fit_cloud, self._fit_link
-        d, grad = self.shape.link_distance(points, link, frames)
-        j_points = self.shape.angle_jacobian(points, link, grad, omega, offset)
-        s, seen = self._posed_samples(frames)
-        which = self._samples[2]
-        dist, nearest = self._tree.query(s)
-        unit = (s - self._tree_points[nearest]) / np.maximum(dist, 1e-12)[:, None]
-        j_seen = np.einsum("ni,nji->nj", unit, point_velocities(s, which, omega, offset))
-        if self.seen_scale is not None:  # c tanh(d / c): the gap itself near 0, flat far off
-            t = np.tanh(dist / self.seen_scale)
-            dist, j_seen = self.seen_scale * t, j_seen * (1 - t * t)[:, None]
-        return d, j_points, np.where(seen, dist, 0.0), np.where(seen[:, None], j_seen, 0.0)
+        d, j_points = kernels.fit_point_terms(*self.shape.grid_arrays(), self._fit_cloud,
+                                              self._fit_link, frames, omega, offset)
+        posed, seen = self._posed_samples(frames)
+        gap, j_seen = np.zeros(len(posed)), np.zeros((len(posed), 3))
+        if seen.any():
+            # past four scales a gap's pull has saturated (tanh(4) = 0.9993), so the search
+            # for a partner stops there
+            scale = -1.0 if self.seen_scale is None else self.seen_scale
+            dist, partner = self._cells.nearest(posed[seen], np.inf if scale < 0 else 4 * scale)
+            gap[seen], j_seen[seen] = kernels.seen_terms(posed[seen], self._samples[2][seen],
+                                                         partner, dist, omega, offset, scale)
+        return d, j_points, gap, j_seen
 
     def _posed_samples(self, frames):
         """The learned surface's samples posed by the link ``frames`` (robot frame), and which
         of them face a camera and can have points (those in the base zone cannot: its points
         are left out of every frame, :meth:`link_points`)."""
         q, normals, which = self._samples
-        R = frames[which, :3, :3]
-        s = np.einsum("nij,nj->ni", R, q) + frames[which, :3, 3]
-        normal = np.einsum("nij,nj->ni", R, normals)
-        facing = np.zeros(len(s), bool)
-        for viewpoint in self.viewpoint:
-            facing |= np.einsum("ni,ni->n", normal, viewpoint - s) > 0
-        return s, facing & ~self.arm.in_base_zone(s)
+        return kernels.posed_samples(q, normals, which, frames, self.viewpoint, self._zone)
 
     def _with_limit(self, angles, to_cloud, j_cloud, to_graph, j_graph):
         elbow = np.pi - angles[1] - angles[2]
@@ -271,16 +255,6 @@ class GraphFitter:
         j_limit[0, 1:] = 10.0 * (float(low > elbow) - float(elbow > high))
         return (np.concatenate([to_cloud, to_graph, [limit]]),
                 np.concatenate([j_cloud, j_graph, j_limit]))
-
-    def _residuals(self, angles, centres):
-        res, self._last = self._evaluate(angles, centres), angles.copy()
-        self._last_jac = res[1]
-        return res[0]
-
-    def _jacobian(self, angles, centres):
-        if self._last is None or not np.array_equal(angles, self._last):
-            return self._evaluate(angles, centres)[1]
-        return self._last_jac
 
     def _coarse_start(self, centres):
         """The grid states whose links lie closest to the centres (centres-to-links term)."""
@@ -322,15 +296,12 @@ class GraphFitter:
             init = self._centres
         return kmeans(points, init, self.kmeans_iter)
 
-    def _solve(self, start, centres, nfev):
+    def _solve(self, start, centres, max_iter):
         start = np.clip(start, self._bounds[0] + 1e-9, self._bounds[1] - 1e-9)
-        self._last = None
         if self.shape is not None:
             self._fit_link = self.shape.nearest_link(self._fit_cloud, self.arm.link_frames(start))
-        return least_squares(self._residuals, start, jac=self._jacobian, args=(centres,),
-                             bounds=self._bounds,
-                             loss="soft_l1", f_scale=self.f_scale, x_scale=0.05, max_nfev=nfev,
-                             xtol=1e-4, ftol=1e-4)  # 1e-4 rad is 0.006 deg: plenty
+        return robust_least_squares(lambda x: self._evaluate(x, centres), start, self._bounds,
+                                    self.f_scale, max_iter)
 
     def fit(self, points):
         """Fit one frame's arm cloud.
@@ -348,14 +319,11 @@ class GraphFitter:
 
     def set_points(self, points):
         """With a learned shape: the frame's points (:meth:`link_points`) the next fits score."""
-        from scipy.spatial import cKDTree
-
         points = np.asarray(points, float)
         pick = np.linspace(0, len(points) - 1, min(self.fit_points, len(points))).astype(int)
         self._fit_cloud = points[pick]
         spread = np.linspace(0, len(points) - 1, min(self.max_points, len(points))).astype(int)
-        self._tree_points = points[spread]
-        self._tree = cKDTree(self._tree_points)
+        self._cells = kernels.CellGrid(points[spread], CELL)
         # each side weighs as much as the centres' term of the plain fit
         self._fit_weight = np.sqrt(self.n_kmeans / len(pick))
 
@@ -366,7 +334,7 @@ class GraphFitter:
         s, seen = self._posed_samples(self.arm.link_frames(np.asarray(angles, float)))
         if not seen.any():
             return np.inf
-        return float(np.median(self._tree.query(s[seen])[0]))
+        return float(np.median(self._cells.nearest(s[seen])[0]))
 
     def fit_centres(self, centres, points=None):
         """Fit the graph to a frame's k-means centres (from :meth:`reduce`); with a learned
@@ -377,7 +345,8 @@ class GraphFitter:
             self.set_points(points)
         best, restarted, quality = None, False, None
         if self._previous is not None:
-            best = self._solve(self._previous, centres, 30)
+            start = self._previous if self._velocity is None else self._previous + self._velocity
+            best = self._solve(start, centres, 30)
             quality = self._quality(best)
         if best is None or quality > self.restart_residual:
             restarted = True
@@ -390,6 +359,16 @@ class GraphFitter:
                                           else sol.cost < best.cost)
                 if better:
                     best, quality = sol, sol_quality
+        # only with a learned shape does a fit's quality (the surface's gap) tell a fit that
+        # slid off the arm, which then restarts; the tubes' residual spread does not, and moving
+        # on a lost fit's start by its own changes carries it further off frame after frame
+        change = None if (restarted or self._previous is None or self.shape is None) \
+            else best.x - self._previous
+        if change is not None and self._velocity is not None:
+            # the frame-to-frame changes averaged, half weight to the newest: a fit jittering
+            # about a lost pose would otherwise throw each next start as far again
+            change = 0.5 * (change + self._velocity)
+        self._velocity = change
         self._previous, self._centres = best.x, centres
         return GraphFit(best.x.copy(), quality, centres, restarted)
 
@@ -397,6 +376,51 @@ class GraphFitter:
         """A solution's residual: with a learned shape its :meth:`surface_gap`, else the robust
         spread of its closeness residuals."""
         return self.surface_gap(sol.x) if self.shape is not None else _rms(sol.fun)
+
+
+@dataclass
+class Solution:
+    """A robust least-squares solution: ``x``, its ``cost`` (0.5 f² Σ ρ(r²/f²), soft L1) and its
+    residuals ``fun``."""
+
+    x: np.ndarray
+    cost: float
+    fun: np.ndarray
+
+
+def robust_least_squares(evaluate, start, bounds, f_scale, max_iter, *, xtol=1e-4, ftol=1e-4):
+    """Minimise the soft-L1 cost of ``evaluate(x) -> (residuals, jacobian)`` within box
+    ``bounds`` by Levenberg-Marquardt on the residuals reweighted by the loss's derivative.
+
+    With three unknowns a step is a 3x3 solve, so a general solver's bookkeeping (SciPy's
+    ``least_squares`` spent more time on it than on the residuals) is the cost to avoid. The
+    weights ρ'(z) = 1/sqrt(1 + z) make a fixed point meet the soft-L1 problem's own stationarity
+    condition. A step is clipped to the bounds; a step that raises the cost is retried with ten
+    times the damping. ``max_iter`` bounds the residual evaluations. The iteration stops once a
+    step moves the angles less than ``xtol`` (radians; 1e-4 is 0.006°) or lowers the cost by
+    less than ``ftol`` of it.
+    """
+    lower, upper = bounds
+    x = np.asarray(start, float)
+    r, jac = evaluate(x)
+    cost, hessian, gradient = kernels.soft_l1_normal(r, jac, f_scale)
+    damping, evaluations = 1e-3, 1
+    while evaluations < max_iter:
+        trial = np.clip(x + kernels.damped_step(hessian, gradient, damping), lower, upper)
+        r_trial, jac_trial = evaluate(trial)
+        evaluations += 1
+        cost_trial, h_trial, g_trial = kernels.soft_l1_normal(r_trial, jac_trial, f_scale)
+        if cost_trial > cost:
+            damping *= 10.0
+            if damping > 1e8:
+                break
+            continue
+        moved, gain = float(np.abs(trial - x).max()), cost - cost_trial
+        x, r, cost, hessian, gradient = trial, r_trial, cost_trial, h_trial, g_trial
+        damping = max(damping / 10.0, 1e-9)
+        if moved < xtol or gain <= ftol * cost:
+            break
+    return Solution(x, cost, r)
 
 
 def fit_run(fitter, clouds, *, progress=None):

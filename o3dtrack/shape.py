@@ -31,6 +31,7 @@ import json
 import numpy as np
 from scipy.spatial import cKDTree
 
+from o3dtrack import kernels
 from o3dtrack.errors import O3dTrackError
 from o3dtrack.robot import LINKS, distance_to_segments, point_velocities
 
@@ -105,16 +106,14 @@ class ArmShape:
     def __init__(self, arm, origins, shapes, grids, surfaces, normals, noise, frames, voxel=VOXEL):
         self.arm, self.voxel = arm, float(voxel)
         self.origins = np.asarray(origins, float)
-        self.shapes = np.asarray(shapes, int)
+        self.shapes = np.asarray(shapes, np.int64)
         self.grids = [np.asarray(g, np.float32) for g in grids]
         self.surfaces = [np.asarray(s, float) for s in surfaces]
         self.normals = [np.asarray(n, float) for n in normals]
         self.noise, self.frames = float(noise), int(frames)
         sizes = [g.size for g in self.grids]
-        self._flat = np.concatenate([g.ravel() for g in self.grids])
+        self._flat = np.concatenate([g.ravel() for g in self.grids]).astype(float)
         self._offset = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
-        self._strides = np.stack([self.shapes[:, 1] * self.shapes[:, 2], self.shapes[:, 2],
-                                  np.ones(len(LINKS), int)], axis=1)
 
     # ------------------------------------------------------------------ queries
     def local_distance(self, local, *, gradient=False):
@@ -140,38 +139,14 @@ class ArmShape:
     def _lookup(self, local, link, gradient):
         """Trilinear lookup of each point (n, 3) in the grid of its link (n,), link frame; past
         a grid's edge, the edge's value plus the distance to it."""
-        g = (local - self.origins[link]) / self.voxel
-        top = (self.shapes[link] - 1).astype(float)
-        inside = np.clip(g, 0, top - 1e-6)
-        outside = (g - inside) * self.voxel
-        i0 = np.floor(inside).astype(np.int64)
-        f = inside - i0
-        strides = self._strides[link]
-        base = self._offset[link] + np.einsum("nj,nj->n", i0, strides)
-        sx, sy, sz = strides[:, 0], strides[:, 1], strides[:, 2]
-        c = [self._flat[base + dx * sx + dy * sy + dz * sz]
-             for dx in (0, 1) for dy in (0, 1) for dz in (0, 1)]
-        fx, fy, fz = f[:, 0], f[:, 1], f[:, 2]
-        c00 = c[0] + (c[1] - c[0]) * fz
-        c01 = c[2] + (c[3] - c[2]) * fz
-        c10 = c[4] + (c[5] - c[4]) * fz
-        c11 = c[6] + (c[7] - c[6]) * fz
-        c0 = c00 + (c01 - c00) * fy
-        c1 = c10 + (c11 - c10) * fy
-        value = c0 + (c1 - c0) * fx
-        off = np.sqrt(np.einsum("nj,nj->n", outside, outside))
-        sign = np.where(value < 0, -1.0, 1.0)
-        distance = value + sign * off
-        if not gradient:
-            return distance
-        gx = (c1 - c0) / self.voxel
-        gy = ((c01 - c00) * (1 - fx) + (c11 - c10) * fx) / self.voxel
-        gz = (((c[1] - c[0]) * (1 - fy) + (c[3] - c[2]) * fy) * (1 - fx)
-              + ((c[5] - c[4]) * (1 - fy) + (c[7] - c[6]) * fy) * fx) / self.voxel
-        grad = np.stack([gx, gy, gz], axis=-1)
-        away = off > 0
-        grad[away] = (sign[:, None] * outside)[away] / off[away, None]
-        return distance, grad
+        distance, grad = kernels.lookup(*self.grid_arrays(), np.ascontiguousarray(local, float),
+                                        np.ascontiguousarray(link, np.int64))
+        return (distance, grad) if gradient else distance
+
+    def grid_arrays(self):
+        """The grids as :func:`o3dtrack.kernels.lookup` takes them: all values in one array, each
+        grid's first index, node counts, first node, voxel."""
+        return self._flat, self._offset, self.shapes, self.origins, self.voxel
 
     def nearest_link(self, points, frames):
         """The link (n,) whose learned surface is nearest each robot-frame point, the arm posed

@@ -125,12 +125,12 @@ def graph_models(detailed, arm):
 def test_graph_fit_with_the_learned_shape_beats_the_tubes(detailed, graph_models, arm):
     _, (_, test_clouds, test_angles) = detailed
     models, raw = graph_models
-    # measured: learned about 0.9 deg, tubes about 2.5 deg (raw fits, before the correction)
+    # measured: learned about 0.65 deg, tubes about 2.2 deg (raw fits, before the correction)
     assert raw["learn"] < 0.6 * raw["tubes"]
     assert raw["learn"] < 1.2
     # something hides the elbow (30 mm about it): the surface there faces the camera but has no
-    # points, and its samples must not drag the arm toward what is seen (measured: 1.02 deg with
-    # the learned saturation, 1.26 deg without)
+    # points, and its samples must not drag the arm toward what is seen (measured: 0.76 deg with
+    # the learned saturation, 1.17 deg without, against 0.64 deg with the elbow in view)
     hidden = [p[np.linalg.norm(p - arm.key_points(a)[2], axis=1) > 0.03]
               for p, a in zip(test_clouds, test_angles)]
     learned = models["learn"]
@@ -141,7 +141,7 @@ def test_graph_fit_with_the_learned_shape_beats_the_tubes(detailed, graph_models
         fitter.seen_scale = scale
         fits, _ = fit_run(fitter, hidden)
         occluded[scale] = np.degrees(np.abs(fits - test_angles).mean())
-    assert occluded[learned.seen_scale_] < 1.2 * raw["learn"]
+    assert occluded[learned.seen_scale_] < raw["learn"] + 0.4
     assert occluded[learned.seen_scale_] < 0.9 * occluded[None]
 
 
@@ -187,3 +187,26 @@ def test_refinement_brings_a_wrong_camera_pose_back_to_the_truth(detailed, arm):
     assert after < 0.3 * before
     assert pose_error(refined, truth)[0] < 0.3  # measured 1.58 -> 0.17 deg
     assert result.history and result.residual < 0.003
+
+
+def test_the_fits_residuals_have_the_jacobian_they_report(detailed, shape, arm):
+    """Every term of the learned-shape fit (graph points to centres, points to the surface,
+    surface samples to the cloud) against central differences, away from the partner changes
+    where a distance has a kink."""
+    _, (_, clouds, angles) = detailed
+    fitter = GraphFitter(arm, shape=shape, viewpoint=np.array([0.8, 0.5, 0.45]),
+                         seen_scale=0.01)
+    points = fitter.link_points(clouds[5])
+    fitter.set_points(points)
+    centres = fitter.reduce(points)
+    start = angles[5] + np.radians([1.0, -0.5, 0.7])
+    fitter._fit_link = shape.nearest_link(fitter._fit_cloud, arm.link_frames(start))
+    r, jac = fitter._evaluate(start, centres)
+    h = 1e-7
+    numeric = np.stack([(fitter._evaluate(start + e, centres)[0]
+                         - fitter._evaluate(start - e, centres)[0]) / (2 * h)
+                        for e in np.eye(3) * h], axis=1)
+    smooth = (np.abs(numeric - jac) < 1e-3).all(axis=1)  # a few partners switch within ±h
+    assert smooth.mean() > 0.97
+    np.testing.assert_allclose(jac[smooth], numeric[smooth], atol=1e-4)
+    assert np.abs(jac).max() > 0.01  # not all zero

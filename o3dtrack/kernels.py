@@ -1,0 +1,420 @@
+"""Compiled inner loops of the graph fit with a learned shape.
+
+Each of the fit's residual evaluations looks up a few hundred points in the learned distance grids
+and poses a few hundred surface samples. Written as NumPy array expressions, that took most of a
+millisecond, spent in some forty small temporary arrays rather than in arithmetic; compiled by
+Numba, one loop over the points does it. The compiled code is cached beside this file (or in
+Numba's user cache where that is read-only), so only the first run on a machine compiles.
+
+Conventions as in :mod:`o3dtrack.shape` and :mod:`o3dtrack.robot`: ``frames`` (4, 4, 4) link to
+robot; ``omega``, ``offset`` (4, 3, 3) [link, angle, xyz] as ``ArmModel.link_motion`` gives them,
+so that a point p fixed to link k moves with angle j at ``cross(omega[k, j], p) + offset[k, j]``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+
+@njit(cache=True, nogil=True)
+def _lookup_one(flat, start, nx, ny, nz, ox, oy, oz, voxel, px, py, pz, grad):
+    """Trilinear signed distance at (px, py, pz) in one grid (nodes nx, ny, nz from ``start`` in
+    ``flat``, first node at (ox, oy, oz)); past the grid's edge, the edge's value plus the
+    distance to it. Writes the gradient into ``grad`` (3,)."""
+    g = ((px - ox) / voxel, (py - oy) / voxel, (pz - oz) / voxel)
+    top = (nx - 1.0 - 1e-6, ny - 1.0 - 1e-6, nz - 1.0 - 1e-6)
+    inside = (min(max(g[0], 0.0), top[0]), min(max(g[1], 0.0), top[1]), min(max(g[2], 0.0), top[2]))
+    out = ((g[0] - inside[0]) * voxel, (g[1] - inside[1]) * voxel, (g[2] - inside[2]) * voxel)
+    ix, iy, iz = int(np.floor(inside[0])), int(np.floor(inside[1])), int(np.floor(inside[2]))
+    fx, fy, fz = inside[0] - ix, inside[1] - iy, inside[2] - iz
+    sx, sy = ny * nz, nz
+    b = start + ix * sx + iy * sy + iz
+    c000, c001 = flat[b], flat[b + 1]
+    c010, c011 = flat[b + sy], flat[b + sy + 1]
+    c100, c101 = flat[b + sx], flat[b + sx + 1]
+    c110, c111 = flat[b + sx + sy], flat[b + sx + sy + 1]
+    c00 = c000 + (c001 - c000) * fz
+    c01 = c010 + (c011 - c010) * fz
+    c10 = c100 + (c101 - c100) * fz
+    c11 = c110 + (c111 - c110) * fz
+    c0 = c00 + (c01 - c00) * fy
+    c1 = c10 + (c11 - c10) * fy
+    value = c0 + (c1 - c0) * fx
+    off = np.sqrt(out[0] * out[0] + out[1] * out[1] + out[2] * out[2])
+    sign = -1.0 if value < 0 else 1.0
+    if off > 0:
+        grad[0], grad[1], grad[2] = sign * out[0] / off, sign * out[1] / off, sign * out[2] / off
+    else:
+        grad[0] = (c1 - c0) / voxel
+        grad[1] = ((c01 - c00) * (1 - fx) + (c11 - c10) * fx) / voxel
+        grad[2] = (((c001 - c000) * (1 - fy) + (c011 - c010) * fy) * (1 - fx)
+                   + ((c101 - c100) * (1 - fy) + (c111 - c110) * fy) * fx) / voxel
+    return value + sign * off
+
+
+@njit(cache=True, nogil=True)
+def lookup(flat, starts, shapes, origins, voxel, local, link):
+    """Signed distance (n,) and its gradient (n, 3), link frame, of points ``local`` (n, 3) each
+    in the grid of its ``link`` (n,)."""
+    n = local.shape[0]
+    distance = np.empty(n)
+    grad = np.empty((n, 3))
+    for i in range(n):
+        k = link[i]
+        distance[i] = _lookup_one(flat, starts[k], shapes[k, 0], shapes[k, 1], shapes[k, 2],
+                                  origins[k, 0], origins[k, 1], origins[k, 2], voxel,
+                                  local[i, 0], local[i, 1], local[i, 2], grad[i])
+    return distance, grad
+
+
+@njit(cache=True, nogil=True)
+def fit_point_terms(flat, starts, shapes, origins, voxel, points, link, frames, omega, offset):
+    """Each robot-frame point's (n, 3) signed distance (n,) to the posed surface of its link (n,)
+    and the distance's derivative by the angles (n, 3): the link moving under a fixed point
+    moves its surface the other way."""
+    n = points.shape[0]
+    distance = np.empty(n)
+    jac = np.empty((n, 3))
+    gl = np.empty(3)
+    for i in range(n):
+        k = link[i]
+        rel0 = points[i, 0] - frames[k, 0, 3]
+        rel1 = points[i, 1] - frames[k, 1, 3]
+        rel2 = points[i, 2] - frames[k, 2, 3]
+        lx = frames[k, 0, 0] * rel0 + frames[k, 1, 0] * rel1 + frames[k, 2, 0] * rel2
+        ly = frames[k, 0, 1] * rel0 + frames[k, 1, 1] * rel1 + frames[k, 2, 1] * rel2
+        lz = frames[k, 0, 2] * rel0 + frames[k, 1, 2] * rel1 + frames[k, 2, 2] * rel2
+        distance[i] = _lookup_one(flat, starts[k], shapes[k, 0], shapes[k, 1], shapes[k, 2],
+                                  origins[k, 0], origins[k, 1], origins[k, 2], voxel, lx, ly, lz,
+                                  gl)
+        g0 = frames[k, 0, 0] * gl[0] + frames[k, 0, 1] * gl[1] + frames[k, 0, 2] * gl[2]
+        g1 = frames[k, 1, 0] * gl[0] + frames[k, 1, 1] * gl[1] + frames[k, 1, 2] * gl[2]
+        g2 = frames[k, 2, 0] * gl[0] + frames[k, 2, 1] * gl[1] + frames[k, 2, 2] * gl[2]
+        for j in range(3):
+            jac[i, j] = -(g0 * _velocity(omega, offset, k, j, 0, points[i])
+                          + g1 * _velocity(omega, offset, k, j, 1, points[i])
+                          + g2 * _velocity(omega, offset, k, j, 2, points[i]))
+    return distance, jac
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _velocity(omega, offset, k, j, axis, p):
+    """Component ``axis`` of cross(omega[k, j], p) + offset[k, j]."""
+    w = omega[k, j]
+    if axis == 0:
+        return w[1] * p[2] - w[2] * p[1] + offset[k, j, 0]
+    if axis == 1:
+        return w[2] * p[0] - w[0] * p[2] + offset[k, j, 1]
+    return w[0] * p[1] - w[1] * p[0] + offset[k, j, 2]
+
+
+@njit(cache=True, nogil=True)
+def posed_samples(samples, normals, which, frames, viewpoints, zone):
+    """The surface samples (m, 3) of links ``which`` (m,) posed by ``frames`` (robot frame), and
+    which of them face one of the ``viewpoints`` (v, 3) and lie outside the base zone
+    (``zone``: radius, bottom, top; a radius of 0 for none)."""
+    m = samples.shape[0]
+    posed = np.empty((m, 3))
+    seen = np.zeros(m, np.bool_)
+    for i in range(m):
+        k = which[i]
+        normal = np.empty(3)
+        for a in range(3):
+            posed[i, a] = (frames[k, a, 0] * samples[i, 0] + frames[k, a, 1] * samples[i, 1]
+                           + frames[k, a, 2] * samples[i, 2] + frames[k, a, 3])
+            normal[a] = (frames[k, a, 0] * normals[i, 0] + frames[k, a, 1] * normals[i, 1]
+                         + frames[k, a, 2] * normals[i, 2])
+        radius, bottom, top = zone[0], zone[1], zone[2]
+        if (radius > 0 and posed[i, 0] ** 2 + posed[i, 1] ** 2 < radius ** 2
+                and bottom < posed[i, 2] < top):
+            continue
+        for v in range(viewpoints.shape[0]):
+            facing = 0.0
+            for a in range(3):
+                facing += normal[a] * (viewpoints[v, a] - posed[i, a])
+            if facing > 0:
+                seen[i] = True
+                break
+    return posed, seen
+
+
+@njit(cache=True, nogil=True)
+def seen_terms(posed, which, partners, distance, omega, offset, scale):
+    """Each posed sample's (m, 3) gap to its nearest cloud point ``partners`` (m, 3) at
+    ``distance`` (m,), and the gap's derivative by the angles (m, 3); with ``scale`` > 0 the gap
+    saturates as scale * tanh(gap / scale)."""
+    m = posed.shape[0]
+    gap = np.empty(m)
+    jac = np.empty((m, 3))
+    for i in range(m):
+        k, d = which[i], distance[i]
+        inv = 1.0 / max(d, 1e-12)
+        u0 = (posed[i, 0] - partners[i, 0]) * inv
+        u1 = (posed[i, 1] - partners[i, 1]) * inv
+        u2 = (posed[i, 2] - partners[i, 2]) * inv
+        slope = 1.0
+        if scale > 0:
+            t = np.tanh(d / scale)
+            d, slope = scale * t, 1.0 - t * t
+        gap[i] = d
+        for j in range(3):
+            jac[i, j] = slope * (u0 * _velocity(omega, offset, k, j, 0, posed[i])
+                                 + u1 * _velocity(omega, offset, k, j, 1, posed[i])
+                                 + u2 * _velocity(omega, offset, k, j, 2, posed[i]))
+    return gap, jac
+
+
+@njit(cache=True, nogil=True)
+def graph_terms(weights, key, dkey, centres, radius, hinge):
+    """Each graph point's (``weights`` (g, 6) of the key points ``key`` (6, 3), their Jacobian
+    ``dkey`` (6, 3, 3)) distance to its nearest centre less its ``radius`` (g,), and the derivative
+    by the angles (g, 3). With ``hinge`` only the part beyond the radius counts."""
+    g, c = weights.shape[0], centres.shape[0]
+    out = np.empty(g)
+    jac = np.zeros((g, 3))
+    for i in range(g):
+        p = np.zeros(3)
+        for k in range(key.shape[0]):
+            for a in range(3):
+                p[a] += weights[i, k] * key[k, a]
+        best, pick = np.inf, 0
+        for j in range(c):
+            d2 = ((p[0] - centres[j, 0]) ** 2 + (p[1] - centres[j, 1]) ** 2
+                  + (p[2] - centres[j, 2]) ** 2)
+            if d2 < best:
+                best, pick = d2, j
+        dist = np.sqrt(best)
+        out[i] = dist - radius[i]
+        if hinge and out[i] <= 0:
+            out[i] = 0.0
+            continue
+        inv = 1.0 / max(dist, 1e-12)
+        for a in range(3):
+            u = (p[a] - centres[pick, a]) * inv
+            for k in range(key.shape[0]):
+                w = weights[i, k]
+                if w != 0:
+                    for q in range(3):
+                        jac[i, q] += u * w * dkey[k, a, q]
+    return out, jac
+
+
+def arm_dimensions(arm):
+    """An ``ArmModel``'s lengths as :func:`arm_motion` takes them (metres)."""
+    return np.array([arm.shoulder_offset, arm.shoulder_height, arm.lower_arm, arm.forearm,
+                     arm.effector_forward, arm.effector_down], float)
+
+
+@njit(cache=True, nogil=True)
+def arm_motion(angles, dims):
+    """One state's kinematics at once: ``ArmModel.key_points`` (6, 3) with their Jacobian
+    (6, 3, 3), and ``ArmModel.link_motion``'s frames (4, 4, 4), omega and offset (4, 3, 3);
+    ``dims`` from :func:`arm_dimensions`."""
+    so, sh, lower, fore, forward, down = dims[0], dims[1], dims[2], dims[3], dims[4], dims[5]
+    theta = angles[0] - np.pi / 2
+    u = np.array([np.cos(theta), np.sin(theta), 0.0])
+    v = np.array([-u[1], u[0], 0.0])
+    z = np.array([0.0, 0.0, 1.0])
+    cl, sl, cr, sr = np.cos(angles[1]), np.sin(angles[1]), np.cos(angles[2]), np.sin(angles[2])
+    key = np.zeros((6, 3))
+    key[1] = so * u + sh * z
+    key[2] = key[1] + lower * (cl * u + sl * z)
+    key[3] = key[2] + fore * (cr * u - sr * z)
+    key[4] = key[3] + forward * u
+    key[5] = key[4] - down * z
+    dkey = np.zeros((6, 3, 3))
+    for k in range(6):
+        along = key[k, 0] * u[0] + key[k, 1] * u[1]
+        dkey[k, :, 0] = along * v
+        if k >= 2:
+            dkey[k, :, 1] = lower * (-sl * u + cl * z)
+        if k >= 3:
+            dkey[k, :, 2] = fore * (-sr * u - cr * z)
+    frames = np.zeros((4, 4, 4))
+    xs = (u, cl * u + sl * z, cr * u - sr * z, u)
+    ups = (z, cl * z - sl * u, cr * z + sr * u, z)
+    for k in range(4):
+        frames[k, :3, 0], frames[k, :3, 1], frames[k, :3, 2] = xs[k], v, ups[k]
+        frames[k, :3, 3] = key[k]
+        frames[k, 3, 3] = 1.0
+    omega, offset = np.zeros((4, 3, 3)), np.zeros((4, 3, 3))
+    omega[:, 0, 2] = 1.0
+    omega[1, 1] = -v
+    offset[1, 1] = _v_cross(v, key[1])
+    offset[2, 1] = offset[3, 1] = -_v_cross(v, key[2] - key[1])
+    omega[2, 2] = v
+    offset[2, 2] = -_v_cross(v, key[2])
+    offset[3, 2] = _v_cross(v, key[3] - key[2])
+    return key, dkey, frames, omega, offset
+
+
+@njit(cache=True, nogil=True)
+def _v_cross(v, p):
+    """cross(v, p) for a horizontal v."""
+    return np.array([v[1] * p[2], -v[0] * p[2], v[0] * p[1] - v[1] * p[0]])
+
+
+class CellGrid:
+    """Nearest-neighbour queries among a frame's points by a uniform grid of cells.
+
+    The fit asks, every evaluation, for the cloud point nearest each of a few hundred posed surface
+    samples, and only up to a reach (beyond it a sample's pull has saturated). Binning the points
+    in cells about the reach's size and searching rings of cells outward answers that exactly, in
+    a fraction of what a KD-tree's build and queries cost at these sizes.
+
+    Parameters
+    ----------
+    points : ndarray, shape (n, 3)
+    cell : float
+        Cell edge, metres; raised where the points span more than 64 cells, which keeps the grid
+        small whatever the cloud holds.
+    """
+
+    def __init__(self, points, cell=0.01):
+        points = np.ascontiguousarray(points, float)
+        if len(points) == 0:
+            raise ValueError("a cell grid needs at least one point")
+        span = float((points.max(axis=0) - points.min(axis=0)).max())
+        self.cell = max(float(cell), span / 63.0)
+        self.origin, self.dims, self.points, self.starts = _cell_grid(points, self.cell)
+
+    def nearest(self, queries, reach=np.inf):
+        """Distance (m,) and nearest point (m, 3) for each query (m, 3). A query with no point
+        within ``reach`` gets ``reach`` and itself as its partner (no direction to pull)."""
+        return _nearest(self.origin, self.dims, self.cell, self.points, self.starts,
+                        np.ascontiguousarray(queries, float), float(reach))
+
+
+@njit(cache=True, nogil=True)
+def _cell_grid(points, cell):
+    n = points.shape[0]
+    origin = np.empty(3)
+    dims = np.empty(3, np.int64)
+    for a in range(3):
+        origin[a] = points[:, a].min()
+        dims[a] = int(np.floor((points[:, a].max() - origin[a]) / cell)) + 1
+    ids = np.empty(n, np.int64)
+    for i in range(n):
+        ix = int(np.floor((points[i, 0] - origin[0]) / cell))
+        iy = int(np.floor((points[i, 1] - origin[1]) / cell))
+        iz = int(np.floor((points[i, 2] - origin[2]) / cell))
+        ids[i] = (ix * dims[1] + iy) * dims[2] + iz
+    order = np.argsort(ids)
+    starts = np.zeros(dims[0] * dims[1] * dims[2] + 1, np.int64)
+    for i in range(n):
+        starts[ids[i] + 1] += 1
+    for c in range(1, starts.shape[0]):
+        starts[c] += starts[c - 1]
+    return origin, dims, points[order], starts
+
+
+@njit(cache=True, nogil=True)
+def _nearest(origin, dims, cell, points, starts, queries, reach):
+    m = queries.shape[0]
+    distance = np.empty(m)
+    partner = np.empty((m, 3))
+    for q in range(m):
+        c = np.empty(3, np.int64)
+        for a in range(3):
+            c[a] = int(np.floor((queries[q, a] - origin[a]) / cell))
+        # the farthest ring that still holds cells of the grid
+        last = 0
+        for a in range(3):
+            last = max(last, c[a], dims[a] - 1 - c[a])
+        best, pick, r = np.inf, -1, 0
+        while r <= last:
+            lo0, hi0 = max(c[0] - r, 0), min(c[0] + r, dims[0] - 1)
+            lo1, hi1 = max(c[1] - r, 0), min(c[1] + r, dims[1] - 1)
+            lo2, hi2 = max(c[2] - r, 0), min(c[2] + r, dims[2] - 1)
+            for x in range(lo0, hi0 + 1):
+                for y in range(lo1, hi1 + 1):
+                    for z in range(lo2, hi2 + 1):
+                        if max(abs(x - c[0]), abs(y - c[1]), abs(z - c[2])) != r:
+                            continue  # inside the ring: searched already
+                        cid = (x * dims[1] + y) * dims[2] + z
+                        for i in range(starts[cid], starts[cid + 1]):
+                            d2 = ((points[i, 0] - queries[q, 0]) ** 2
+                                  + (points[i, 1] - queries[q, 1]) ** 2
+                                  + (points[i, 2] - queries[q, 2]) ** 2)
+                            if d2 < best:
+                                best, pick = d2, i
+            # any point beyond ring r is at least r cells away from the query
+            if best <= (r * cell) ** 2 or r * cell > reach:
+                break
+            r += 1
+        d = np.sqrt(best)
+        if pick < 0 or d > reach:
+            distance[q] = reach
+            partner[q] = queries[q]
+        else:
+            distance[q] = d
+            partner[q] = points[pick]
+    return distance, partner
+
+
+@njit(cache=True, nogil=True)
+def kmeans(points, centres, n_iter):
+    """Lloyd's k-means of ``points`` (n, 3) from ``centres`` (k, 3), updated in place; a centre
+    left without points restarts at a point of the cloud, spread over it deterministically."""
+    n, k = points.shape[0], centres.shape[0]
+    label = np.empty(n, np.int64)
+    for _ in range(n_iter):
+        for i in range(n):
+            best, pick = np.inf, 0
+            for j in range(k):
+                d2 = ((points[i, 0] - centres[j, 0]) ** 2 + (points[i, 1] - centres[j, 1]) ** 2
+                      + (points[i, 2] - centres[j, 2]) ** 2)
+                if d2 < best:
+                    best, pick = d2, j
+            label[i] = pick
+        sums = np.zeros((k, 3))
+        counts = np.zeros(k, np.int64)
+        for i in range(n):
+            counts[label[i]] += 1
+            for a in range(3):
+                sums[label[i], a] += points[i, a]
+        empty = 0
+        for j in range(k):
+            if counts[j] == 0:
+                empty += 1
+        e = 0
+        for j in range(k):
+            if counts[j] > 0:
+                for a in range(3):
+                    centres[j, a] = sums[j, a] / counts[j]
+            else:
+                # as np.linspace(0, n - 1, empty).astype(int)
+                at = 0 if empty == 1 else int(e * (n - 1) / (empty - 1))
+                centres[j] = points[at]
+                e += 1
+    return centres
+
+
+@njit(cache=True, nogil=True)
+def soft_l1_normal(residuals, jac, f_scale):
+    """The soft-L1 cost 0.5 f² Σ ρ(r²/f²) of residuals (m,) with their Jacobian (m, 3), and the
+    reweighted normal equations: J^T W J (3, 3) and J^T W r (3,), W = ρ'(r²/f²)."""
+    cost = 0.0
+    hessian = np.zeros((3, 3))
+    gradient = np.zeros(3)
+    for i in range(residuals.shape[0]):
+        z1 = 1.0 + (residuals[i] / f_scale) ** 2
+        root = np.sqrt(z1)
+        cost += root - 1.0
+        w = 1.0 / root
+        for a in range(3):
+            wa = w * jac[i, a]
+            gradient[a] += wa * residuals[i]
+            for b in range(3):
+                hessian[a, b] += wa * jac[i, b]
+    return f_scale ** 2 * cost, hessian, gradient
+
+
+@njit(cache=True, nogil=True)
+def damped_step(hessian, gradient, damping):
+    """The Levenberg-Marquardt step (3,): (H + damping diag(H)) step = -gradient."""
+    a = hessian.copy()
+    for i in range(3):
+        a[i, i] += damping * hessian[i, i] + 1e-12
+    return np.linalg.solve(a, -gradient)

@@ -1,0 +1,56 @@
+"""The fit's compiled inner loops against what they compute: the kinematics, nearest points, and
+the robust least-squares minimum."""
+
+import numpy as np
+from scipy.optimize import least_squares
+from scipy.spatial import cKDTree
+
+from o3dtrack import kernels
+from o3dtrack.graphfit import robust_least_squares
+
+
+def test_arm_motion_is_the_arm_models_kinematics(arm, rng):
+    dims = kernels.arm_dimensions(arm)
+    for angles in rng.uniform(arm.limits[:, 0], arm.limits[:, 1], (20, 3)):
+        key, dkey = arm.key_points(angles, jacobian=True)
+        frames, omega, offset = arm.link_motion(angles, key)
+        for want, got in zip((key, dkey, frames, omega, offset), kernels.arm_motion(angles, dims)):
+            np.testing.assert_allclose(got, want, atol=1e-12)
+
+
+def test_cell_grid_finds_the_nearest_point_within_its_reach(rng):
+    for spread in ([0.2, 0.05, 0.1], [0.01, 0.01, 0.01], [2.0, 0.1, 0.1]):  # the last: 64 cells
+        points = rng.normal(size=(1500, 3)) * spread
+        queries = rng.normal(size=(300, 3)) * 0.15
+        truth, index = cKDTree(points).query(queries)
+        grid = kernels.CellGrid(points, 0.015)
+        distance, partner = grid.nearest(queries)
+        np.testing.assert_allclose(distance, truth, atol=1e-12)
+        np.testing.assert_allclose(partner, points[index], atol=1e-12)
+        distance, partner = grid.nearest(queries, 0.03)
+        near = truth <= 0.03
+        np.testing.assert_allclose(distance[near], truth[near], atol=1e-12)
+        assert np.all(distance[~near] == 0.03)
+        np.testing.assert_array_equal(partner[~near], queries[~near])
+
+
+def test_robust_least_squares_reaches_scipys_soft_l1_minimum(rng):
+    """A plane z = a x + b y + c through points with a fifth of gross outliers: the same minimum
+    as SciPy's soft-L1 solver, and far nearer the true plane than plain least squares."""
+    truth = np.array([0.3, -0.2, 0.05])
+    xy = rng.uniform(-0.2, 0.2, (400, 2))
+    z = xy @ truth[:2] + truth[2] + rng.normal(0, 0.002, 400)
+    z[::5] += rng.uniform(0.02, 0.1, 80)
+    design = np.column_stack([xy, np.ones(len(xy))])
+
+    def evaluate(p):
+        return design @ p - z, design
+
+    bounds = (np.full(3, -1.0), np.full(3, 1.0))
+    ours = robust_least_squares(evaluate, np.zeros(3), bounds, 0.004, 100, xtol=1e-10, ftol=1e-12)
+    scipy = least_squares(lambda p: evaluate(p)[0], np.zeros(3), jac=lambda p: design,
+                          bounds=bounds, loss="soft_l1", f_scale=0.004, xtol=1e-12, ftol=1e-12)
+    np.testing.assert_allclose(ours.x, scipy.x, atol=1e-6)
+    np.testing.assert_allclose(ours.cost, scipy.cost, rtol=1e-6)
+    plain = np.linalg.lstsq(design, z, rcond=None)[0]
+    assert np.abs(ours.x - truth).max() < 0.3 * np.abs(plain - truth).max()
