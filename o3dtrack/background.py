@@ -25,18 +25,15 @@ class BackgroundModelError(O3dTrackError, ValueError):
     """A background model file is unreadable, or frames do not fit the model."""
 
 
-def _grey(color, size):
-    grey = cv2.cvtColor(color, cv2.COLOR_RGB2GRAY)
-    return cv2.resize(grey, size, interpolation=cv2.INTER_AREA)
-
-
 def _training_frames(frames, max_frames):
     """Up to ``max_frames`` frames spread evenly over a Recording (or any sequence of frames)."""
     n = len(frames)
     if n == 0:
         raise BackgroundModelError("no frames to fit the background on")
     index = evenly_spaced(n, max_frames)
-    return (frames[i] if not hasattr(frames, "frame") else frames.frame(i) for i in index), len(index)
+    # the subtractors need the grey level and the depth, not the colour
+    return ((frames[i] if not hasattr(frames, "frame") else frames.frame(i, mask=False, color=False))
+            for i in index), len(index)
 
 
 def two_means(x, valid=None, n_iter=12):
@@ -238,7 +235,7 @@ class KMeansBackground:
                 greys = np.empty((count, self._small[1], self._small[0]), np.float32)
                 depths = np.empty_like(greys) if self.use_depth else None
             self._check_frame(frame)
-            greys[t] = _grey(frame.color, self._small)
+            greys[t] = frame.grey_image(self._small)
             if self.use_depth:
                 depths[t] = cv2.resize(frame.depth, self._small, interpolation=cv2.INTER_NEAREST) \
                     / np.float32(frame.depth_scale)
@@ -317,7 +314,7 @@ class KMeansBackground:
         self._fitted()
         self._check_frame(frame)
         h, w = self.shape_
-        grey = _grey(frame.color, self._small).astype(np.float32)
+        grey = frame.grey_image(self._small).astype(np.float32)
         if self.compensate_gain:
             ratio = (grey[::4, ::4] / np.maximum(self.grey_centre_[::4, ::4], 1.0)).ravel()
             half = ratio.size // 2  # the (upper) median, a quarter of np.median's time
@@ -403,13 +400,13 @@ class MOG2Background:
             self.shape_ = frame.depth.shape
             h, w = self.shape_
             self._small = (max(1, round(w * self.scale)), max(1, round(h * self.scale)))
-            self.model_.apply(_grey(frame.color, self._small))
+            self.model_.apply(frame.grey_image(self._small))
         return self
 
     def predict(self, frame):
         check_fitted(self, "model_", how="fit()")
         h, w = self.shape_
-        moving = self.model_.apply(_grey(frame.color, self._small), learningRate=0)
+        moving = self.model_.apply(frame.grey_image(self._small), learningRate=0)
         return cv2.resize(moving, (w, h), interpolation=cv2.INTER_NEAREST) > 0
 
     def apply(self, frame):

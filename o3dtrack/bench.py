@@ -180,6 +180,86 @@ def correction_table(arm, train, test, *, config=None, kinds=("huber", "sgd", "m
                                            f"{use_test.sum()} frames")
 
 
+def baseline_table(arm, train, test, viewpoint, *, progress=None):
+    """o3dtrack's graph tracker against the paper's own method (``o3dtrack.baseline``), trained
+    and tested on the same clouds, one thread.
+
+    Parameters
+    ----------
+    train, test : (clouds, truth)
+        Consecutive frames of the training and the test run, robot frame, radians.
+    viewpoint : ndarray, shape (3,)
+        The camera's position (o3dtrack learns the arm's surface from the side it saw).
+    progress : callable(label, done, total) or None
+
+    Returns
+    -------
+    str
+        Per method: ms per frame of k-means and of the fit, the raw and the corrected per-angle
+        MAE and the tool's error on the test run; then the speed-up and the error ratio.
+    """
+    from o3dtrack.baseline import PaperGraphFitter, paper_run
+    from o3dtrack.correction import CORRECTIONS
+    from o3dtrack.models import GraphModel
+
+    def step(label, total):
+        return None if progress is None else (lambda done: progress(label, done, total))
+
+    (train_clouds, train_truth), (test_clouds, test_truth) = train, test
+    scores = {}
+    model = GraphModel(arm).fit(train_clouds, train_truth, viewpoint=viewpoint,
+                                progress=step("o3dtrack: training run", len(train_clouds)))
+    raw, ms = _timed_run(model.fitter(), test_clouds)
+    scores["o3dtrack (learned shape)"] = raw, model.correction_, ms
+
+    paper = PaperGraphFitter(arm)
+    fits, _ = paper_run(paper, train_clouds, progress=step("paper: training run", len(train_clouds)))
+    use = np.isfinite(fits).all(axis=1) & np.isfinite(train_truth).all(axis=1)
+    correction = CORRECTIONS["huber"]().fit(fits[use], train_truth[use])
+    raw, seconds = paper_run(paper, test_clouds, progress=step("paper: test run", len(test_clouds)))
+    timed = seconds[seconds.sum(axis=1) > 0] * 1000
+    scores["paper (KMeans 40, free nodes, Powell)"] = raw, correction, timed.mean(axis=0)
+
+    rows, totals, errors = [], {}, {}
+    for name, (raw, correct, ms) in scores.items():
+        use = np.isfinite(raw).all(axis=1) & np.isfinite(test_truth).all(axis=1)
+        corrected = correct.predict(raw[use])
+        mae_raw = np.degrees(np.abs(raw[use] - test_truth[use]).mean(axis=0))
+        mae = np.degrees(np.abs(corrected - test_truth[use]).mean(axis=0))
+        tool = 1000 * np.linalg.norm(arm.tool_from_angles(corrected)
+                                     - arm.tool_from_angles(test_truth[use]), axis=1).mean()
+        totals[name], errors[name] = ms.sum(), (mae.mean(), tool)
+        rows.append([name, f"{ms[0]:.2f}", f"{ms[1]:.2f}", f"{ms.sum():.2f}",
+                     f"{mae_raw.mean():.2f}", *(f"{m:.2f}" for m in mae), f"{mae.mean():.2f}",
+                     f"{tool:.1f}"])
+    ours, theirs = list(scores)
+    table = _table(["graph method", "k-means ms", "fit ms", "ms/frame", "raw MAE",
+                    "MAE B", "MAE L", "MAE R", "MAE mean", "tool mm"], rows)
+    return (f"{table}\n\nspeed-up {totals[theirs] / totals[ours]:.1f}x; corrected error "
+            f"{errors[ours][0] / errors[theirs][0]:.2f} of the paper's in angle, "
+            f"{errors[ours][1] / errors[theirs][1]:.2f} in tool position\n"
+            f"trained on {len(train_clouds)} frames, tested on {len(test_clouds)} frames; "
+            "MAE in degrees, corrected unless marked raw")
+
+
+def _timed_run(fitter, clouds):
+    """The raw fits (n, 3) of consecutive clouds as the tracker runs them, and the mean ms per
+    frame of k-means and of the fit (2,)."""
+    fitter.reset()
+    angles, ms = np.full((len(clouds), 3), np.nan), []
+    for i, points in enumerate(clouds):
+        t0 = time.perf_counter()
+        kept = fitter.link_points(points)
+        if len(kept) < 2 * fitter.n_kmeans:
+            fitter.reset()
+            continue
+        centres = fitter.reduce(kept)
+        t1 = time.perf_counter()
+        angles[i] = fitter.fit_centres(centres, kept).angles
+        ms.append((t1 - t0, time.perf_counter() - t1))
+    return angles, 1000 * np.mean(ms, axis=0)
+
+
 def stage_table(recording, trackers, *, frames=200):
     """The paper's Table 4: mean ms per frame of each stage, one thread, for each model.
 
@@ -197,22 +277,24 @@ def stage_table(recording, trackers, *, frames=200):
     n = min(frames, len(recording))
     stages = ["frame read", "background", "point cloud", "k-means", "graph fit", "correction",
               "CNN", "Kalman (online)"]
-    columns = {}
+    columns, beside = {}, {}
     for name, tracker in trackers.items():
         times = {s: [] for s in stages}
         smoother = tracker.model.smoother_
         online = smoother.online() if smoother is not None else None
         camera = tracker.camera
+        # untimed: lazy imports and compiled code load once
+        tracker.track(recording.frame(0, mask=False, color=False))
         tracker.reset()
 
-        def timed(stage, fn, *args, times=times):
+        def timed(stage, fn, *args, times=times, **kwargs):
             t0 = time.perf_counter()
-            out = fn(*args)
+            out = fn(*args, **kwargs)
             times[stage].append(1000 * (time.perf_counter() - t0))
             return out
 
         for i in range(n):
-            frame = timed("frame read", recording.frame, i)
+            frame = timed("frame read", recording.frame, i, mask=False, color=False)
             mask = timed("background", camera.mask.predict, frame)
             points = timed("point cloud", arm_cloud, frame, mask, camera.cam2robot)
             result = None
@@ -232,14 +314,89 @@ def stage_table(recording, trackers, *, frames=200):
             if online is not None and result is not None and result.status == "ok":
                 timed("Kalman (online)", online.update, result.angles, frame.timestamp)
         columns[name] = {s: (np.mean(v) if v else None) for s, v in times.items()}
+        beside[name] = _with_reader(recording, tracker, smoother, n)
     names = list(trackers)
     rows = [[s, *(f"{columns[m][s]:.2f}" if columns[m][s] is not None else "-" for m in names)]
             for s in stages]
     totals = {m: sum(v for v in columns[m].values() if v is not None) for m in names}
     rows.append(["total", *(f"{totals[m]:.2f}" for m in names)])
     rows.append(["FPS", *(f"{1000 / totals[m]:.1f}" for m in names)])
+    rows.append(["with a reader thread: ms per frame", *(f"{beside[m]:.2f}" for m in names)])
+    rows.append(["with a reader thread: FPS", *(f"{1000 / beside[m]:.1f}" for m in names)])
     return (_table(["stage (ms per frame, one thread)", *names], rows)
-            + f"\n\n{n} frames of {recording.path}")
+            + f"\n\n{n} frames of {recording.path}; with a reader thread: the same frames "
+              "read ahead on a second thread\n(`track` on a recording), wall-clock time of "
+              "the whole loop")
+
+
+def _with_reader(recording, tracker, smoother, n):
+    """Wall-clock ms per frame of tracking ``n`` frames as ``track`` reads a recording: the
+    frames decoded ahead on a reader thread, the estimate and the online filter on this one."""
+    from o3dtrack.io.sources import BadFrame, FolderSource
+
+    online = smoother.online() if smoother is not None else None
+    tracker.reset()
+    count, t0 = 0, time.perf_counter()
+    for frame in FolderSource(recording.path):
+        if count == n:
+            break
+        count += 1
+        if isinstance(frame, BadFrame):
+            continue
+        _, result = tracker.track(frame)
+        if online is not None and result.status == "ok":
+            online.update(result.angles, frame.timestamp)
+    return 1000 * (time.perf_counter() - t0) / max(count, 1)
+
+
+def live_table(recording, trackers, *, fps=90.0, seconds=60.0, frames=150, core=None):
+    """Each tracker fed frames at a live camera's pace (``PacedSource``), on one core.
+
+    Parameters
+    ----------
+    recording : o3dtrack.io.Recording
+        Its first ``frames`` frames are decoded up front (colour included, as a camera delivers
+        them) and played forward and backward.
+    trackers : dict of str to tracker
+    fps, seconds : float
+    core : int or None
+        The CPU to pin this process to (Linux): one core for the camera's clock, the tracker and
+        all; None keeps the current affinity.
+
+    Returns
+    -------
+    str
+        Per tracker: frames offered, tracked, dropped, and the time from a frame's arrival to
+        the tracker being ready for the next (median, 99th percentile, worst).
+    """
+    import os
+    import tempfile
+    from pathlib import Path
+
+    from o3dtrack.io.sources import PacedSource
+    from o3dtrack.tracking import track_source
+
+    if core is not None:
+        os.sched_setaffinity(0, {core})
+    decoded = [recording.frame(i, mask=False) for i in range(min(frames, len(recording)))]
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for name, tracker in trackers.items():
+            tracker.track(decoded[0])  # untimed: lazy imports and compiled code load once
+            source = PacedSource(decoded, fps, seconds)
+            run = track_source(source, tracker, Path(tmp) / "track.csv",
+                               smoother=tracker.model.smoother_, smooth="online")
+            busy = 1000 * np.array(source.busy_s)
+            rows.append([name, str(source.offered), str(len(run.frames)), str(source.dropped),
+                         f"{np.median(busy):.2f}", f"{np.percentile(busy, 99):.2f}",
+                         f"{busy.max():.2f}"])
+    where = f"core {core}" if core is not None else f"{len(os.sched_getaffinity(0))} cores"
+    return (_table(["model", "offered", "tracked", "dropped", "ms median", "ms p99", "ms worst"],
+                   rows)
+            + f"\n\n{fps:g} FPS for {seconds:g} s on {where}: the first {len(decoded)} frames of "
+              f"{recording.path} ({decoded[0].depth.shape[1]}x{decoded[0].depth.shape[0]}), "
+              "forward and back;\nms: from a frame's arrival to the tracker ready for the next "
+              f"(the camera's interval is {1000 / fps:.1f} ms)")
 
 
 def _dense_twin(net, grid_shape):

@@ -165,7 +165,7 @@ def still_view(recording, angles, *, frames=30, background=None, indices=None):
     index = indices[evenly_spaced(len(indices), frames)]
     depths, votes = [], None
     for i in index:
-        frame = recording.frame(i)
+        frame = recording.frame(i, mask=False, color=False)
         depths.append(frame.depth)
         if background is not None:
             m = background.predict(frame).astype(np.uint16)
@@ -522,7 +522,7 @@ def moving_views(recording, arm, background, count=12):
         raise CalibrationError(f"{recording.path}: no frame within its robot_state.csv")
     views = []
     for i in known[evenly_spaced(len(known), count)]:
-        frame = recording.frame(int(i), mask=False)
+        frame = recording.frame(int(i), mask=False, color=False)
         views.append(View(frame.depth, background.predict(frame),
                           arm.check_angles(np.radians(angles[i])), recording.K,
                           recording.depth_scale, 1, held=False))

@@ -175,6 +175,50 @@ def fuse_clouds(clouds, cameras, focal):
     return np.stack([np.bincount(cell, weights * points[:, j]) / total for j in range(3)], axis=1)
 
 
+def fused_run(runs, poses):
+    """A training run seen by several cameras as the fused tracker sees it.
+
+    Parameters
+    ----------
+    runs : list of (Recording, clouds, angles)
+        Each camera's recording of the same run and its arm clouds (robot frame).
+    poses : list of ndarray (4, 4)
+        Each camera's cam2robot.
+
+    Returns
+    -------
+    fused : list of ndarray (m_i, 3), float32
+        One cloud per frame of the first run: its cloud and every other camera's cloud of the same
+        moment (:func:`match_times`), fused.
+    matched : list of int
+        For each other camera, how many of the first run's frames it had a frame for.
+    """
+    rec, clouds, _ = runs[0]
+    matches = [match_times(rec.timestamps, r.timestamps) for r, _, _ in runs[1:]]
+    focal = [float(r.K[0, 0]) for r, _, _ in runs]
+    fused = []
+    for i, cloud in enumerate(clouds):
+        parts = [(cloud, poses[0], focal[0])]
+        parts += [(runs[k + 1][1][m[i]], poses[k + 1], focal[k + 1])
+                  for k, m in enumerate(matches) if m[i] >= 0]
+        fused.append(fuse_clouds(*zip(*parts)).astype(np.float32))
+    return fused, [int((m >= 0).sum()) for m in matches]
+
+
+def fit_fused_graph(model, runs, poses, **fit_options):
+    """Fit a GraphModel for several cameras' clouds fused: the shape learned from each camera's
+    own clouds, the graph and its correction on the fused ones (:func:`fused_run`).
+    ``fit_options`` go to ``GraphModel.fit`` (progress, log). Returns the model and the
+    matched-frame counts."""
+    fused, matched = fused_run(runs, poses)
+    rec, _, truth = runs[0]
+    views = ([c for _, cs, _ in runs for c in cs], np.concatenate([t for _, _, t in runs]),
+             np.concatenate([np.tile(p[:3, 3], (len(cs), 1)) for p, (_, cs, _) in zip(poses, runs)]))
+    model.fit(fused, truth, timestamps=rec.timestamps, viewpoint=np.array([p[:3, 3] for p in poses]),
+              views=views, **fit_options)
+    return model, matched
+
+
 class FusedTracker:
     """One model tracking the merged cloud of several calibrated cameras.
 
@@ -307,8 +351,8 @@ def cross_check(recordings, cameras, *, frames=30):
     index = [index[k] for k in evenly_spaced(len(index), frames)] if index else []
     gaps, offsets, spacings, used = [], [], [], 0
     for i in index:
-        a = cameras[0].cloud(first.frame(int(i), mask=False))
-        b = cameras[1].cloud(second.frame(int(match[i]), mask=False))
+        a = cameras[0].cloud(first.frame(int(i), mask=False, color=False))
+        b = cameras[1].cloud(second.frame(int(match[i]), mask=False, color=False))
         if len(a) < 20 or len(b) < 20:
             continue
         tree_a, tree_b = cKDTree(a), cKDTree(b)

@@ -2,9 +2,9 @@
 
 Each pair (arm variant, rig) is simulated and run as a user would: hold the reference poses,
 calibrate each camera with the background subtractor and refine it over the training run, train a
-graph model per camera on the learned shape and one on the arm file's tubes (and, on some pairs,
-one CNN for both cameras), track the squares test run and score it against the robot log. The
-trackers never see a variant's surface.
+graph model per camera on the learned shape and one on the arm file's tubes, one on both cameras'
+clouds fused (and, on some pairs, one CNN for both cameras), track the squares test run and score
+it against the robot log. The trackers never see a variant's surface.
 
 The pairs' seeds (:data:`HELD_OUT`) were used for nothing else: tuning used the detailed arm on the
 default rig, the random arms and rigs of seeds 1-3 and the detailed arm on random rigs 4 and 2
@@ -71,6 +71,7 @@ def pair_name(pair):
 def run_pair(out, pair, arm, plan, *, cnn=False, log=print, progress=None):
     """Simulate one pair and run the chain on it; returns a PairResult."""
     from o3dtrack.calibrate import CalibrationError, pose_error, workspace_error
+    from o3dtrack.fusion import FusedTracker, MatchedSources, fit_fused_graph
     from o3dtrack.io.recording import Recording
     from o3dtrack.io.sources import FolderSource
     from o3dtrack.metrics import result_errors
@@ -133,16 +134,24 @@ def run_pair(out, pair, arm, plan, *, cnn=False, log=print, progress=None):
         for kind, shape in shapes:
             models[kind, cam] = GraphModel(arm, shape=shape).fit(
                 clouds, truth, timestamps=rec.timestamps, viewpoint=cameras[cam].cam2robot[:3, 3])
+    if len(runs) > 1:  # the rig's cameras as one observer
+        fused = [runs[cam] for cam in CAMERAS if cam in runs]
+        models["fused", "+".join(runs)] = fit_fused_graph(
+            GraphModel(arm), fused, [cameras[cam].cam2robot for cam in runs])[0]
     if cnn and runs:
         models.update(_train_cnn(arm, runs, plan))
     for (kind, cam), model in models.items():
-        tracker = make_tracker(model, cameras[cam])
-        source = FolderSource(out / "test" / cam)
+        names = cam.split("+")
+        sources = [FolderSource(out / "test" / c) for c in names]
+        if len(names) > 1:
+            tracker, source = FusedTracker(model, [cameras[c] for c in names]), MatchedSources(sources)
+        else:
+            tracker, source = make_tracker(model, cameras[cam]), sources[0]
         (out / "tracks").mkdir(parents=True, exist_ok=True)
-        with source:
-            run = track_source(source, tracker, out / "tracks" / f"{kind}-{cam}.csv",
-                               smoother=model.smoother_, smooth="offline")
-        truth = np.radians(source.recording.state_at()[0])
+        run = track_source(source, tracker, out / "tracks" / f"{kind}-{cam}.csv",
+                           smoother=model.smoother_, smooth="offline")
+        stamps = np.array([t for _, t in run.frames])
+        truth = np.radians(Recording(out / "test" / names[0]).state_at(stamps)[0])
         result.tracking[kind, cam] = result_errors(run.final, truth, arm)
         m = result.tracking[kind, cam]
         log(f"   {kind} {cam}: {m['err_alpha_deg']:.2f} deg / {m['err_pos_mm']:.1f} mm")
@@ -203,10 +212,11 @@ def summary_rows(results):
 
 
 #: The trackers scored: the graph fit on the learned shape, on the arm file's tubes, the CNN,
-#: and on a URDF arm's meshes as they are.
-KINDS = ("graph", "tubes", "cnn", "mesh")
+#: on a URDF arm's meshes as they are, and the learned-shape graph fit on both cameras' clouds
+#: fused (one track for the pair).
+KINDS = ("graph", "tubes", "cnn", "mesh", "fused")
 HEADER = ["arm / rig", "cameras calibrated", "calibration worst (deg / mm mean)",
-          "graph (deg / mm)", "graph on tubes", "CNN", "graph on meshes"]
+          "graph (deg / mm)", "graph on tubes", "CNN", "graph on meshes", "graph, fused"]
 
 
 def urdf_pairs(pairs):

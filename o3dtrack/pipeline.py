@@ -201,7 +201,7 @@ def clouds_from_recording(recording, camera, *, progress=None):
     truth, _ = recording.state_at()
     clouds = []
     for i in range(len(recording)):
-        clouds.append(camera.cloud(recording.frame(i, mask=False)).astype(np.float32))
+        clouds.append(camera.cloud(recording.frame(i, mask=False, color=False)).astype(np.float32))
         if progress is not None:
             progress(i + 1)
     return clouds, np.radians(truth)
@@ -314,10 +314,10 @@ def refine_calibration(calib_path, recording, arm, *, output=None, frames=REFINE
     plain = GraphFitter(arm)
     clouds = []
     for k, i in enumerate(index):
-        clouds.append(plain.link_points(camera.cloud(recording.frame(i, mask=False))))
+        clouds.append(plain.link_points(camera.cloud(recording.frame(i, mask=False, color=False))))
         if progress is not None:
             progress(k + 1, len(index))
-    first = recording.frame(int(index[0]), mask=False)
+    first = recording.frame(int(index[0]), mask=False, color=False)
     table = table_points(arm_cloud(first, first.depth > 0, camera.cam2robot, flying=False), arm)
     if log is not None:
         log(f"refining over {len(index)} frames of {recording.path} ...")

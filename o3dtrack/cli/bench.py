@@ -6,7 +6,7 @@ from pathlib import Path
 import click
 import numpy as np
 
-from o3dtrack.cli.options import arm_option, calib_option, clouds_with_bar, model_option
+from o3dtrack.cli.options import arm_option, bar, calib_option, clouds_with_bar, model_option
 
 
 def _tracker(model_path, camera, arm):
@@ -14,6 +14,18 @@ def _tracker(model_path, camera, arm):
     from o3dtrack.pipeline import make_tracker
 
     return make_tracker(load_model(model_path, arm), camera)
+
+
+def _trackers(models, calib, arm):
+    """One tracker per model directory for the camera of ``calib``, named by kind and folder."""
+    from o3dtrack.pipeline import Camera
+
+    camera = Camera.load(calib, arm)
+    trackers = {}
+    for path in models:
+        tracker = _tracker(path, camera, arm)
+        trackers[f"{tracker.model.kind}: {path.name}"] = tracker
+    return trackers
 
 
 @click.group("bench", invoke_without_command=True)
@@ -40,15 +52,9 @@ def command(ctx, test_path, calib, model, frames, arm):
         return
     from o3dtrack.bench import one_thread, stage_table
     from o3dtrack.io.recording import Recording
-    from o3dtrack.pipeline import Camera
 
     one_thread()
-    camera = Camera.load(calib, arm)
-    trackers = {}
-    for path in model:
-        tracker = _tracker(path, camera, arm)
-        trackers[f"{tracker.model.kind}: {path.name}"] = tracker
-    click.echo(stage_table(Recording(test_path), trackers, frames=frames))
+    click.echo(stage_table(Recording(test_path), _trackers(model, calib, arm), frames=frames))
 
 
 @command.command("background")
@@ -93,10 +99,17 @@ def background(train, test, every, calib, arm):
 @calib_option()
 @click.option("--sweep-frames", type=click.IntRange(min=10), default=300, show_default=True,
               help="Table 2 uses the first N test frames.")
+@click.option("--baseline", type=click.Choice(["paper"]), default=None,
+              help="Also compare o3dtrack's graph tracker (learned shape) with the paper's own "
+                   "method (KMeans, free nodes, Powell), trained and tested on the same clouds.")
 @arm_option
-def graph(train_path, test_path, calib, sweep_frames, arm):
+def graph(train_path, test_path, calib, sweep_frames, baseline, arm):
     """The graph tracker's tables: Table 2 (N_kmeans x N_graph: ms per frame and raw MAE, one
-    thread) and the correction regressors (Fig. 7: Huber/Nyström, SGD, MLP) on the test run."""
+    thread) and the correction regressors (Fig. 7: Huber/Nyström, SGD, MLP) on the test run.
+
+    With --baseline paper, then: o3dtrack's tracker against the paper's method on the same
+    clouds, speed and accuracy side by side (the paper's Powell fit takes some 50 ms a frame,
+    so the training run takes minutes)."""
     from o3dtrack.bench import correction_table, graph_sweep_table, one_thread
     from o3dtrack.io.recording import Recording
     from o3dtrack.pipeline import Camera
@@ -110,6 +123,26 @@ def graph(train_path, test_path, calib, sweep_frames, arm):
     click.echo(graph_sweep_table(arm, test_clouds[:n], test_truth[:n]))
     click.echo(f"\nCorrection regressors (Fig. 7): fit on {train_path}, scored on {test_path}\n")
     click.echo(correction_table(arm, train, test))
+    if baseline == "paper":
+        from o3dtrack.bench import baseline_table
+
+        bars = {}
+
+        def progress(label, done, total):  # a bar for each step
+            if label not in bars:
+                for other in bars.values():
+                    other.close()
+                bars[label] = bar(f"bench graph: {label}", total)
+            bars[label].update(done - bars[label].n)
+
+        try:
+            table = baseline_table(arm, train, test, camera.cam2robot[:3, 3], progress=progress)
+        finally:
+            for b in bars.values():
+                b.close()
+        click.echo(f"\no3dtrack against the paper's graph method: trained on {train_path}, "
+                   f"tested on {test_path}\n")
+        click.echo(table)
 
 
 @command.command("cnn")
@@ -134,6 +167,32 @@ def cnn(test_path, calib, model, frames, arm):
     rec = Recording(test_path)
     clouds = [camera.cloud(rec.frame(i)) for i in range(min(frames, len(rec)))]
     click.echo(cnn_table(fitted.net_, fitted.coder_, [c for c in clouds if len(c) >= MIN_ARM_POINTS]))
+
+
+@command.command("live")
+@click.option("--test", "test_path", required=True, type=click.Path(path_type=Path),
+              help="Recording whose frames play as a live camera's.")
+@calib_option()
+@model_option(multiple=True, help="A model directory; repeat to compare models.")
+@click.option("--fps", type=click.FloatRange(min=1), default=90.0, show_default=True)
+@click.option("--seconds", type=click.FloatRange(min=1), default=60.0, show_default=True)
+@click.option("--core", type=click.IntRange(min=0), default=0, show_default=True,
+              help="The CPU the whole benchmark runs on.")
+@arm_option
+def live(test_path, calib, model, fps, seconds, core, arm):
+    """A live camera's pace on one core: frames offered at --fps for --seconds, each tracker
+    keeping up or dropping frames, as a camera's one-frame queue does."""
+    import os
+
+    from o3dtrack.bench import live_table, one_thread
+    from o3dtrack.io.recording import Recording
+
+    if core not in os.sched_getaffinity(0):
+        raise click.BadParameter(f"CPU {core} is not available to this process "
+                                 f"(available: {sorted(os.sched_getaffinity(0))})", param_hint="--core")
+    one_thread()
+    trackers = _trackers(model, calib, arm)
+    click.echo(live_table(Recording(test_path), trackers, fps=fps, seconds=seconds, core=core))
 
 
 @command.command("monitor")
@@ -273,8 +332,9 @@ def generalise(out, pairs, grid_frames, test_frames, cnn_pairs, cnn_minutes, cal
 
     For each pair (a detailed or random arm variant, a random or the default rig; seeds kept
     out of all tuning): simulate the hold, grid and squares runs into OUT/<pair>, calibrate both
-    cameras with --background and --refine, train a graph model per camera (and the CNN on the
-    first --cnn-pairs pairs), track the test run and score it. Prints one row per pair and the
+    cameras with --background and --refine, train a graph model per camera and one on both
+    cameras' clouds fused (and the CNN on the first --cnn-pairs pairs), track the test run and
+    score it. Prints one row per pair and the
     means. With the defaults it takes about an hour on two cores. With --arm a URDF, that arm
     (its own meshes) stands on each pair's rig, and its meshes are fitted as they are too.
     """

@@ -46,11 +46,13 @@ from o3dtrack.cli.options import arm_option, bar, pose_option, updater
                    "(0.7-1.4 m, any azimuth, 0.2-0.8 m high, tilt and roll) from --rig-seed.")
 @click.option("--rig-seed", type=int, default=0, show_default=True,
               help="Seeds --rig random; keep it the same for runs of one rig.")
+@click.option("--size", type=click.Choice(["640x480", "848x480", "1280x720"]), default="640x480",
+              show_default=True, help="The depth image's size, as one of the D435's depth modes.")
 @arm_option
 @click.option("--overwrite", is_flag=True,
               help="Replace recordings already in OUT (folders with an intrinsic.json only).")
 def command(out, kind, poses, frames, speed, fps, noise, cameras, clutter, seed, scene_seed,
-            arm_variant, variant_seed, rig, rig_seed, arm, overwrite):
+            arm_variant, variant_seed, rig, rig_seed, size, arm, overwrite):
     """Simulate the arm seen by two D435-like cameras; write OUT/left and OUT/right.
 
     Each is an Open3D frame folder (SPEC.md) with robot_state.csv logged at 5 Hz, the true
@@ -71,7 +73,7 @@ def command(out, kind, poses, frames, speed, fps, noise, cameras, clutter, seed,
                               speed=speed, fps=fps, noise=noise, cameras=names, clutter=clutter,
                               seed=seed, scene_seed=scene_seed, arm_variant=arm_variant,
                               variant_seed=variant_seed, rig=rig, rig_seed=rig_seed,
-                              overwrite=overwrite,
+                              size=tuple(int(v) for v in size.split("x")), overwrite=overwrite,
                               progress=progress)
     finally:
         for b in bars:

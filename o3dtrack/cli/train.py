@@ -4,7 +4,6 @@ import sys
 from pathlib import Path
 
 import click
-import numpy as np
 
 from o3dtrack.cli.options import (
     arm_option,
@@ -36,24 +35,10 @@ def _runs(train_paths, calib_paths, arm, label):
     return runs
 
 
-def _fused(runs, poses, train_paths):
-    """The first run's frames with every other run's frame of the same moment: their clouds
-    fused (``o3dtrack.fusion``), one per frame of the first run."""
-    from o3dtrack.fusion import fuse_clouds, match_times
-
-    rec, clouds, _ = runs[0]
-    matches = [match_times(rec.timestamps, r.timestamps) for r, _, _ in runs[1:]]
-    for path, match in zip(train_paths[1:], matches):
-        click.echo(f"{path}: {int((match >= 0).sum())} of {len(rec)} frames of {train_paths[0]} "
-                   "matched in time", err=True)
-    focal = [float(r.K[0, 0]) for r, _, _ in runs]
-    fused = []
-    for i, cloud in enumerate(clouds):
-        parts = [(cloud, poses[0], focal[0])]
-        parts += [(runs[k + 1][1][m[i]], poses[k + 1], focal[k + 1])
-                  for k, m in enumerate(matches) if m[i] >= 0]
-        fused.append(fuse_clouds(*zip(*parts)).astype(np.float32))
-    return fused
+def _report_matches(train_paths, matched, frames):
+    for path, count in zip(train_paths[1:], matched):
+        click.echo(f"{path}: {count} of {frames} frames of {train_paths[0]} matched in time",
+                   err=True)
 
 
 @command.command("graph")
@@ -81,24 +66,24 @@ def graph(train_paths, calib, output, n_kmeans, n_graph, correction, shape, arm)
     With several --train recordings (one per camera of a rig, the same run), the shape is
     learned from each camera's clouds and the graph fitted to their clouds fused frame by frame.
     """
-    import numpy as np
-
     from o3dtrack.calibrate import Calibration
+    from o3dtrack.fusion import fit_fused_graph
     from o3dtrack.models import GraphModel
 
     runs = _runs(train_paths, calib, arm, "train graph")
     poses = [Calibration.load(c).cam2robot for c in calib]
     rec, clouds, truth = runs[0]
-    viewpoint, views = poses[0][:3, 3], None
-    if len(runs) > 1:
-        views = ([c for _, cs, _ in runs for c in cs], np.concatenate([t for _, _, t in runs]),
-                 np.concatenate([np.tile(p[:3, 3], (len(cs), 1)) for p, (_, cs, _) in
-                                 zip(poses, runs)]))
-        clouds, viewpoint = _fused(runs, poses, train_paths), np.array([p[:3, 3] for p in poses])
     model = GraphModel(arm, n_kmeans=n_kmeans, n_graph=n_graph, correction=correction, shape=shape)
     with bar("train graph: fit", len(clouds)) as b:
-        model.fit(clouds, truth, timestamps=rec.timestamps, viewpoint=viewpoint, views=views,
-                  progress=updater(b), log=lambda line: b.set_description_str(f"train graph: {line}"))
+        options = dict(progress=updater(b),
+                       log=lambda line: b.set_description_str(f"train graph: {line}"))
+        if len(runs) > 1:
+            _, matched = fit_fused_graph(model, runs, poses, **options)
+        else:
+            model.fit(clouds, truth, timestamps=rec.timestamps, viewpoint=poses[0][:3, 3],
+                      **options)
+    if len(runs) > 1:
+        _report_matches(train_paths, matched, len(rec))
     training = {"recording": str(train_paths[0]), "calibration": str(calib[0])}
     if len(runs) > 1:
         training = {"recordings": [str(p) for p in train_paths],
@@ -182,9 +167,12 @@ def cnn(train_paths, calib, output, epochs, every, max_minutes, batch_size, lr, 
     runs = _runs(train_paths, calib, arm, "train cnn")
     if fused:
         from o3dtrack.calibrate import Calibration
+        from o3dtrack.fusion import fused_run
 
         poses = [Calibration.load(c).cam2robot for c in calib]
-        runs = [(runs[0][0], _fused(runs, poses, train_paths), runs[0][2])]
+        fused, matched = fused_run(runs, poses)
+        _report_matches(train_paths, matched, len(runs[0][0]))
+        runs = [(runs[0][0], fused, runs[0][2])]
     picked = [(clouds, truth, training_frames(clouds, truth, every=every))
               for _, clouds, truth in runs]
     clouds = [c[i] for c, _, idx in picked for i in idx]

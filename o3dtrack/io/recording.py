@@ -76,22 +76,37 @@ class Frame:
     ----------
     index : int
     timestamp : float, seconds
-    color : ndarray, shape (h, w, 3), uint8 RGB
+    color : ndarray, shape (h, w, 3), uint8 RGB, or None
+        None where the frame was read for tracking only (``Recording.frame(color=False)``).
     depth : ndarray, shape (h, w), uint16, ``depth_scale`` units per metre
     K : ndarray, shape (3, 3), pixels
         The intrinsic matrix.
     depth_scale : float
     mask : ndarray, shape (h, w), uint8, or None
         Simulator ground truth: 255 moving arm, 128 static base, 0 elsewhere.
+    grey : ndarray, shape (ceil(h / 2), ceil(w / 2)), uint8, or None
+        The grey level at half size, decoded straight from the colour file where the frame was
+        read without its colour (the background subtractor needs no more).
     """
 
     index: int
     timestamp: float
-    color: np.ndarray
+    color: np.ndarray | None
     depth: np.ndarray
     K: np.ndarray
     depth_scale: float
     mask: np.ndarray | None = None
+    grey: np.ndarray | None = None
+
+    def grey_image(self, size):
+        """The grey level (uint8) at ``size`` (width, height), area-averaged: from the half-size
+        grey read with the frame where it has one (as it is, when that is the size asked for),
+        else from the colour image."""
+        size = tuple(int(v) for v in size)
+        grey = self.grey if self.grey is not None else cv2.cvtColor(self.color, cv2.COLOR_RGB2GRAY)
+        if grey.shape[::-1] == size:
+            return grey
+        return cv2.resize(grey, size, interpolation=cv2.INTER_AREA)
 
     @property
     def rgbd(self):
@@ -169,9 +184,14 @@ class Recording:
         return lines
 
     # ------------------------------------------------------------------ frames
-    def frame(self, index, *, mask=True):
+    def frame(self, index, *, mask=True, color=True):
         """Read frame ``index`` as a :class:`Frame`, with its ground-truth mask where the
         recording has one and ``mask`` is True (tracking never needs it).
+
+        With ``color`` False the colour image is not decoded: the frame carries its grey level
+        at half size instead (``Frame.grey``), which the JPEG decoder gives straight from a
+        quarter of the coefficients, in a third of the full decode's time. Tracking needs no
+        more.
 
         Raises
         ------
@@ -180,21 +200,29 @@ class Recording:
         """
         if not 0 <= index < len(self):
             raise IndexError(f"frame {index} out of range 0..{len(self) - 1}")
-        color = self._read_image(self.color_files[index], cv2.IMREAD_COLOR, np.uint8, 3)
+        rgb = grey = truth = None
+        if color:
+            rgb = cv2.cvtColor(self._read_image(self.color_files[index], cv2.IMREAD_COLOR,
+                                                np.uint8, 3), cv2.COLOR_BGR2RGB)
+        else:
+            grey = self._read_image(self.color_files[index], cv2.IMREAD_REDUCED_GRAYSCALE_2,
+                                    np.uint8, None, reduced=2)
         depth = self._read_image(self.depth_files[index], cv2.IMREAD_UNCHANGED, np.uint16, None)
-        truth = None
         if mask and self.mask_files is not None:
             truth = self._read_image(self.mask_files[index], cv2.IMREAD_UNCHANGED, np.uint8, None)
-        return Frame(index=index, timestamp=float(self.timestamps[index]),
-                     color=cv2.cvtColor(color, cv2.COLOR_BGR2RGB), depth=depth,
-                     K=self.K, depth_scale=self.depth_scale, mask=truth)
+        return Frame(index=index, timestamp=float(self.timestamps[index]), color=rgb,
+                     depth=depth, K=self.K, depth_scale=self.depth_scale, mask=truth, grey=grey)
 
-    def _read_image(self, path, flags, dtype, channels):
+    def _read_image(self, path, flags, dtype, channels, reduced=1):
         image = cv2.imread(str(path), flags)
         if image is None:
             raise RecordingError(f"{path}: unreadable image")
-        if image.shape[:2] != (self.height, self.width):
-            raise RecordingError(f"{path}: image is {image.shape[1]}x{image.shape[0]}, "
+        # a reduced decode rounds up (JPEG) or down (other formats)
+        sizes = {(-(-self.height // reduced), -(-self.width // reduced)),
+                 (self.height // reduced, self.width // reduced)}
+        if image.shape[:2] not in sizes:
+            got = f"{image.shape[1]}x{image.shape[0]}" + (f" at 1/{reduced} size" if reduced > 1 else "")
+            raise RecordingError(f"{path}: image is {got}, "
                                  f"expected {self.width}x{self.height} (intrinsic.json)")
         if image.dtype != dtype or (channels is None and image.ndim != 2):
             raise RecordingError(f"{path}: expected a single-channel {np.dtype(dtype).name} image, "

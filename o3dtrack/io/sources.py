@@ -69,20 +69,169 @@ class Source:
 
 
 class FolderSource(Source):
-    """An Open3D frame folder (o3dtrack's recording format)."""
+    """An Open3D frame folder (o3dtrack's recording format).
 
-    def __init__(self, path):
+    Parameters
+    ----------
+    path : str or Path
+    read_ahead : int
+        Frames decoded ahead on a reader thread (0: read on the caller's thread). The image
+        decoders release the GIL, so on a second core reading overlaps the tracking.
+    """
+
+    def __init__(self, path, *, read_ahead=8):
         super().__init__(str(path))
         self.recording = Recording(path)
         self.length = len(self.recording)
+        self.read_ahead = read_ahead
 
     def __iter__(self):
+        frames = self._frames()
+        return read_ahead(frames, self.read_ahead) if self.read_ahead > 0 else frames
+
+    def _frames(self):
         rec = self.recording
         for i in range(len(rec)):
             try:
-                yield rec.frame(i, mask=False)
+                yield rec.frame(i, mask=False, color=False)
             except RecordingError as exc:
                 yield BadFrame(i, float(rec.timestamps[i]), str(exc))
+
+
+class _Raised:
+    def __init__(self, exc):
+        self.exc = exc
+
+
+_END = object()
+
+
+def read_ahead(items, depth):
+    """Iterate ``items`` (a generator) on a reader thread, at most ``depth`` items ahead, in
+    order. An exception in the reader is raised here, where the item it stopped at would have
+    come. Stopping early (``close``, ``break``) stops the reader at its next item."""
+    import queue
+    import threading
+
+    buffer = queue.Queue(maxsize=depth)
+    stopped = threading.Event()
+
+    def put(item):
+        while not stopped.is_set():
+            try:
+                buffer.put(item, timeout=0.05)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def read():
+        try:
+            for item in items:
+                if not put(item):
+                    return
+        except BaseException as exc:  # noqa: B036 - handed to the consumer, raised there
+            put(_Raised(exc))
+        finally:
+            items.close()
+            put(_END)
+
+    reader = threading.Thread(target=read, name="o3dtrack-reader", daemon=True)
+    reader.start()
+    try:
+        while True:
+            item = buffer.get()
+            if item is _END:
+                return
+            if isinstance(item, _Raised):
+                raise item.exc
+            yield item
+    finally:
+        stopped.set()
+        reader.join(timeout=1.0)
+
+
+class PacedSource(Source):
+    """Frames delivered at a camera's pace, as a live camera with a one-frame queue delivers them:
+    a benchmark's stand-in for a D435 at up to 90 FPS.
+
+    A clock thread offers frame k at ``start + k / fps``. The consumer gets the newest frame
+    offered; a frame still waiting when the next one comes is dropped, as a camera's frame queue
+    of one drops it. The frames play forward then backward (the motion stays continuous) for
+    ``seconds``.
+
+    Parameters
+    ----------
+    frames : list of Frame
+        Decoded frames, colour included, as a camera gives them.
+    fps : float
+    seconds : float
+
+    Attributes
+    ----------
+    offered, dropped : int
+        Frames the clock offered, and those overwritten before they were taken.
+    busy_s : list of float
+        For each frame taken, the seconds from its offer until the consumer came back for the
+        next: its wait, plus the time the tracker spent on it.
+    """
+
+    live = True
+
+    def __init__(self, frames, fps, seconds):
+        super().__init__(f"paced:{fps:g}fps")
+        if not frames:
+            raise SourceError("a paced source needs at least one frame")
+        self.frames, self.fps, self.seconds = list(frames), float(fps), float(seconds)
+        self.length = int(self.fps * self.seconds)
+        self.offered = self.dropped = 0
+        self.busy_s = []
+
+    def _frame(self, k):
+        n = len(self.frames)
+        cycle = max(2 * n - 2, 1)
+        i = k % cycle
+        return self.frames[i if i < n else cycle - i]
+
+    def __iter__(self):
+        import threading
+        import time
+
+        slot, ready, done = [None], threading.Condition(), threading.Event()
+        start = time.perf_counter() + 0.05
+
+        def clock():
+            for k in range(self.length):
+                delay = start + k / self.fps - time.perf_counter()
+                if delay > 0 and done.wait(delay):
+                    return
+                with ready:
+                    if slot[0] is not None:
+                        self.dropped += 1
+                    slot[0] = (k, start + k / self.fps)
+                    self.offered += 1
+                    ready.notify()
+            with ready:
+                done.set()
+                ready.notify()
+
+        thread = threading.Thread(target=clock, name="o3dtrack-paced", daemon=True)
+        thread.start()
+        try:
+            while True:
+                with ready:
+                    while slot[0] is None and not done.is_set():
+                        ready.wait()
+                    if slot[0] is None:
+                        return
+                    (k, offered_at), slot[0] = slot[0], None
+                frame = self._frame(k)
+                yield Frame(k, offered_at - start, frame.color, frame.depth, frame.K,
+                            frame.depth_scale)
+                self.busy_s.append(time.perf_counter() - offered_at)
+        finally:
+            done.set()
+            thread.join(timeout=1.0)
 
 
 class BagSource(Source):

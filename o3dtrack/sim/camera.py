@@ -16,6 +16,9 @@ import open3d as o3d
 from scipy.special import ndtri
 
 D435_WIDTH, D435_HEIGHT, D435_FX = 640, 480, 384.0
+#: The D435's depth modes simulated, (width, height) -> focal length in pixels: 640x480 is the
+#: sensor binned to a 4:3 window, the others its 1280x720 full field (fx 640) scaled.
+D435_MODES = {(640, 480): D435_FX, (848, 480): 424.0, (1280, 720): 640.0}
 D435_BASELINE = 0.050       # metres
 D435_SUBPIXEL = 0.08        # pixels RMS
 D435_MAX_DISPARITY = 126.0  # pixels: sets the minimum range

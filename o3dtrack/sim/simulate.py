@@ -12,7 +12,7 @@ import numpy as np
 from o3dtrack.errors import RecordingError
 from o3dtrack.io.recording import RecordingWriter
 from o3dtrack.sim import trajectory as trajectories
-from o3dtrack.sim.camera import DepthCamera, NoiseModel, look_at
+from o3dtrack.sim.camera import D435_HEIGHT, D435_MODES, D435_WIDTH, DepthCamera, NoiseModel, d435_K, look_at
 from o3dtrack.sim.render import Renderer
 from o3dtrack.sim.scene import ArmSurface, static_scene
 from o3dtrack.sim.variants import RIGS, arm_parts, random_rig
@@ -158,7 +158,7 @@ def simulate(out, trajectory, *, frames=None, fps=6.0, cameras=None, noise=None,
 def simulate_run(out, kind, arm, *, pose_deg=None, frames=None, speed=1.0, fps=6.0,
                  noise="d435", cameras=("left", "right"), clutter=6, seed=0, scene_seed=0,
                  arm_variant="default", variant_seed=0, rig="default", rig_seed=0,
-                 overwrite=False, progress=None):
+                 size=(D435_WIDTH, D435_HEIGHT), overwrite=False, progress=None):
     """Simulate one named run of the default rig: ``simulate --trajectory KIND``.
 
     Parameters
@@ -181,6 +181,8 @@ def simulate_run(out, kind, arm, *, pose_deg=None, frames=None, speed=1.0, fps=6
         arm from a URDF has its own meshes and only 'default'.
     rig : {'default', 'random'}
         The paper's two cameras, or two placed at random (seeded by ``rig_seed``).
+    size : (int, int)
+        The depth image's width and height: one of ``o3dtrack.sim.camera.D435_MODES``.
     overwrite : bool
         Replace recordings already there (folders with an intrinsic.json only).
     progress : callable(done, total) or None
@@ -189,8 +191,14 @@ def simulate_run(out, kind, arm, *, pose_deg=None, frames=None, speed=1.0, fps=6
     -------
     SimulationReport
     """
+    size = tuple(int(v) for v in size)
+    if size not in D435_MODES:
+        raise RecordingError(f"no D435 depth mode of {size[0]}x{size[1]} (simulated: "
+                             + ", ".join(f"{w}x{h}" for w, h in D435_MODES) + ")")
     surface = ArmSurface(arm, arm_parts(arm, arm_variant, variant_seed))
-    rig = {c.name: c for c in make_rig(rig, rig_seed)}
+    rig = {c.name: c if size == (c.width, c.height) else
+           DepthCamera(c.name, c.cam2robot, d435_K(*size, fx=D435_MODES[size]), *size, c.baseline)
+           for c in make_rig(rig, rig_seed)}
     unknown = [n for n in cameras if n not in rig]
     if unknown or not cameras:
         raise RecordingError(f"unknown camera {', '.join(unknown) or '(none)'}: the rig has "

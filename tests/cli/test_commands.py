@@ -239,6 +239,15 @@ def test_train_cnn_and_track_with_it(rig_runs, left_model, arm, tmp_path):
     table = {line.split()[0]: line.split()[1:] for line in out.splitlines() if line.strip()}
     assert "graph:" in out and "cnn:" in out and len(table["FPS"]) == 2
     assert all(float(v) > 0 for v in table["FPS"])
+    reader = [line.split()[-2:] for line in out.splitlines() if "with a reader thread: FPS" in line]
+    assert len(reader) == 1 and all(float(v) > 0 for v in reader[0])
+    _, out, _ = run_cli("bench", "live", "--test", rig_runs / "test" / "left", "--calib", calib,
+                        "--model", left_model[1], "--model", model, "--fps", 20, "--seconds", 1)
+    rows = {line.split()[0] + line.split()[1]: line.split()[2:] for line in out.splitlines()
+            if line.startswith(("graph:", "cnn:"))}
+    assert len(rows) == 2
+    for offered, tracked, dropped, *_ in rows.values():
+        assert int(offered) == 20 and int(tracked) + int(dropped) == 20 and int(tracked) > 0
     # a model directory with weights of another shape is refused in one line
     manifest["network"]["channels"] = [8, 8, 8, 8]
     (model / "manifest.json").write_text(json.dumps(manifest))
@@ -250,11 +259,18 @@ def test_train_cnn_and_track_with_it(rig_runs, left_model, arm, tmp_path):
 def test_bench_graph_prints_table_2_and_the_corrections(rig_runs, left_model):
     calib, _ = left_model
     _, out, _ = run_cli("bench", "graph", "--train", rig_runs / "train" / "left", "--test",
-                        rig_runs / "test" / "left", "--calib", calib, "--sweep-frames", 10)
+                        rig_runs / "test" / "left", "--calib", calib, "--sweep-frames", 10,
+                        "--baseline", "paper")
     rows = [line.split() for line in out.splitlines() if line.strip()]
     sweep = [r for r in rows if len(r) == 8 and r[0] in ("20", "40", "60")]
     assert len(sweep) == 12 and all(float(r[-1]) < 20 for r in sweep if r[0] == "40")
     assert any(r[0] == "huber" for r in rows)
+    # the paper's method beside this one, on the same clouds: both timed and scored
+    ours = next(r for r in rows if r[:2] == ["o3dtrack", "(learned"])
+    paper = next(r for r in rows if r[:2] == ["paper", "(KMeans"])
+    assert float(ours[-7]) > 0 and float(paper[-7]) > 0  # ms per frame
+    assert float(ours[-2]) < 5.0  # corrected MAE, degrees
+    assert "speed-up" in out
 
 
 def test_bench_background_scores_the_masks(rig_runs, left_model):
@@ -288,3 +304,4 @@ def test_bench_generalise_runs_the_chain_on_another_arm(tmp_path):
     rotation, workspace = (float(v) for v in row.split()[4:7:2])
     assert rotation < 2.0 and workspace < 10.0
     assert "graph: mean over 1 pairs" in out and "refined" in err
+    assert "fused: mean over 1 pairs" in out and "fused left+right:" in err

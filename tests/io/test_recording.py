@@ -147,3 +147,81 @@ def test_writer_refuses_non_empty_folder_and_bad_frames(tmp_path, rng):
         with pytest.raises(ValueError, match="timestamps must increase"):
             w.write_frame(np.zeros((H, W, 3), np.uint8), np.zeros((H, W), np.uint16), 1.0)
     assert len(Recording(tmp_path / "new")) == 1
+
+
+def test_a_frame_read_for_tracking_carries_its_grey_at_half_size(tmp_path, rng):
+    """Read without its colour, a frame has the grey level decoded at half size from the JPEG:
+    what the colour image gives, converted and area-averaged, to within JPEG's rounding."""
+    write_recording(tmp_path / "rec", rng)
+    rec = Recording(tmp_path / "rec")
+    full, grey_only = rec.frame(2), rec.frame(2, mask=False, color=False)
+    assert grey_only.color is None and grey_only.mask is None
+    np.testing.assert_array_equal(grey_only.depth, full.depth)
+    assert grey_only.grey.shape == (H // 2, W // 2)
+    from_colour = full.grey_image((W // 2, H // 2))
+    assert grey_only.grey_image((W // 2, H // 2)) is grey_only.grey
+    assert np.abs(grey_only.grey.astype(int) - from_colour).mean() < 1.5
+    quarter = grey_only.grey_image((W // 4, H // 4))
+    assert quarter.shape == (H // 4, W // 4)
+    assert np.abs(quarter.astype(int) - full.grey_image((W // 4, H // 4))).mean() < 1.5
+
+
+def test_frames_read_ahead_come_in_order_and_stop_with_the_reader(rig_runs):
+    from o3dtrack.io.sources import FolderSource, read_ahead
+
+    ahead = [f.index for f in FolderSource(rig_runs / "test" / "left")]
+    plain = [f.index for f in FolderSource(rig_runs / "test" / "left", read_ahead=0)]
+    assert ahead == plain == list(range(12))
+
+    def failing():
+        yield 1
+        yield 2
+        raise RecordingError("disk gone")
+
+    got = []
+    with pytest.raises(RecordingError, match="disk gone"):
+        for item in read_ahead(failing(), 1):
+            got.append(item)
+    assert got == [1, 2]
+
+    stopped = []
+
+    def endless():
+        try:
+            i = 0
+            while True:
+                yield i
+                i += 1
+        finally:
+            stopped.append(True)
+
+    stream = read_ahead(endless(), 2)
+    assert [next(stream) for _ in range(5)] == [0, 1, 2, 3, 4]
+    stream.close()  # the consumer stops early: so does the reader
+    assert stopped == [True]
+
+
+def test_a_paced_source_drops_what_a_slow_consumer_cannot_take(tmp_path, rng):
+    """Frames at a camera's pace into a one-frame queue: a consumer that keeps up takes them all,
+    one that needs 2.5 frame intervals a frame sees most of them dropped, and the motion plays
+    forward then back."""
+    import time
+
+    from o3dtrack.io.sources import PacedSource
+
+    write_recording(tmp_path / "rec", rng)
+    frames = list(Recording(tmp_path / "rec"))
+    assert [PacedSource(frames, 10, 1)._frame(k).index for k in range(10)] == [0, 1, 2, 3, 4, 3,
+                                                                             2, 1, 0, 1]
+    fast = PacedSource(frames, 40, 1.0)
+    taken = [f.index for f in fast]
+    assert fast.offered == 40 and taken == sorted(taken)
+    assert fast.dropped <= 2 and len(taken) + fast.dropped == 40
+    slow = PacedSource(frames, 40, 1.0)
+    count = 0
+    for _ in slow:
+        time.sleep(2.5 / 40)
+        count += 1
+    assert slow.offered == 40 and count + slow.dropped == 40
+    assert 8 <= count <= 20
+    assert min(slow.busy_s) >= 2.5 / 40

@@ -120,3 +120,24 @@ def test_same_seed_same_files(tmp_path, arm):
                  cameras=default_rig()[:1])
     assert _digest(tmp_path / "a") == _digest(tmp_path / "b")
     assert _digest(tmp_path / "a") != _digest(tmp_path / "c")
+
+
+def test_the_d435s_wide_mode_sees_the_same_arm(tmp_path, arm):
+    """848x480 with its own focal length: the same true pose, and the arm's mask as wide as the
+    focal lengths say (the same arm, 424/384 as many pixels across)."""
+    from o3dtrack.errors import RecordingError
+    from o3dtrack.sim.simulate import simulate_run
+
+    for size in ((640, 480), (848, 480)):
+        simulate_run(tmp_path / f"{size[0]}", "hold", arm, frames=1, cameras=("left",),
+                     noise="none", size=size)
+    narrow, wide = (Recording(tmp_path / f"{w}" / "left") for w in (640, 848))
+    assert (wide.width, wide.height) == (848, 480) and wide.K[0, 0] == pytest.approx(424.0)
+    np.testing.assert_allclose(wide.cam2robot, narrow.cam2robot)
+    spans = []
+    for rec in (narrow, wide):
+        cols = np.flatnonzero((rec.frame(0).mask == 255).any(axis=0))
+        spans.append(cols.max() - cols.min())
+    assert spans[1] / spans[0] == pytest.approx(424.0 / 384.0, rel=0.05)
+    with pytest.raises(RecordingError, match="no D435 depth mode of 800x600"):
+        simulate_run(tmp_path / "bad", "hold", arm, frames=1, cameras=("left",), size=(800, 600))
