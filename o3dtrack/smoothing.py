@@ -203,11 +203,15 @@ class OnlineFilter:
         return self._mean[:3].copy()
 
     def _update(self, angles):
-        H = self._H
-        S = H @ self._cov @ H.T + self._R
+        H, R = self._H, self._R
+        S = H @ self._cov @ H.T + R
         K = np.linalg.solve(S, H @ self._cov).T
         self._mean = self._mean + K @ (angles - H @ self._mean)
-        self._cov = self._cov - K @ H @ self._cov
+        # Joseph's form keeps the covariance symmetric and positive definite over any number of
+        # frames; the short form P - K H P loses that to rounding within a few thousand frames at
+        # 90 FPS, until S cannot be solved
+        A = np.eye(len(self._mean)) - K @ H
+        self._cov = A @ self._cov @ A.T + K @ R @ K.T
 
 
 def _masked(angles):

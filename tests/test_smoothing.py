@@ -75,3 +75,18 @@ def test_stretches_of_one_or_two_frames_pass_through(rng):
     few = measured[1:4]
     stamps = np.array([0.0, 10.0, 10.2])  # a lone frame, then a stretch of two
     np.testing.assert_allclose(model.smooth(few, stamps), few)
+
+
+def test_the_online_filter_holds_over_a_long_run_at_a_cameras_top_rate(rng):
+    """Fitted at 6 FPS, run at 90 FPS for 20000 frames (3.7 minutes, a few frames dropped): the
+    covariance stays positive definite and the filter keeps to the motion, within the noise."""
+    _, measured = _run(rng, n=900, noise=0.003)
+    model = KalmanSmoother(dt=1 / 6).fit(measured)
+    online = model.online()
+    t, errors = 0.0, []
+    for _ in range(20000):
+        t += (1 + (rng.random() < 0.05)) / 90
+        truth = np.array([1.5, 0.9, 0.5]) + 0.3 * np.sin(0.5 * t)
+        errors.append(np.abs(online.update(truth + rng.normal(0, 0.003, 3), t) - truth).max())
+    assert np.linalg.eigvalsh(online._cov).min() > 0
+    assert np.mean(errors[-1000:]) < 0.003
