@@ -135,9 +135,8 @@ def run_pair(out, pair, arm, plan, *, cnn=False, log=print, progress=None):
             models[kind, cam] = GraphModel(arm, shape=shape).fit(
                 clouds, truth, timestamps=rec.timestamps, viewpoint=cameras[cam].cam2robot[:3, 3])
     if len(runs) > 1:  # the rig's cameras as one observer
-        fused = [runs[cam] for cam in CAMERAS if cam in runs]
         models["fused", "+".join(runs)] = fit_fused_graph(
-            GraphModel(arm), fused, [cameras[cam].cam2robot for cam in runs])[0]
+            GraphModel(arm), list(runs.values()), [cameras[cam].cam2robot for cam in runs])[0]
     if cnn and runs:
         models.update(_train_cnn(arm, runs, plan))
     for (kind, cam), model in models.items():

@@ -348,19 +348,6 @@ class ArmModel:
         return angles
 
 
-def point_velocities(points, link, omega, offset):
-    """How points fixed to links move with each angle: (n, 3 angles, 3), metres per radian.
-
-    ``points`` (n, 3) robot frame, ``link`` (n,) the link each is fixed to, ``omega`` and
-    ``offset`` from :meth:`ArmModel.link_motion`.
-    """
-    a, b = np.broadcast_arrays(omega[link], points[:, None])
-    cross = np.stack([a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1],
-                      a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
-                      a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]], axis=-1)
-    return cross + offset[link]
-
-
 def distance_to_segments(points, segments):
     """Distance from each point to the nearest of some segments, which one, and where along it.
 

@@ -33,7 +33,7 @@ from scipy.spatial import cKDTree
 
 from o3dtrack import kernels
 from o3dtrack.errors import O3dTrackError
-from o3dtrack.robot import LINKS, distance_to_segments, point_velocities
+from o3dtrack.robot import LINKS, distance_to_segments
 
 VOXEL = 0.002
 #: Grid margin around a link's surface: a point farther than this is scored by the distance to the
@@ -183,18 +183,13 @@ class ArmShape:
         """
         frames, omega, offset = self.arm.link_motion(angles)
         link = self.nearest_link(points, frames)
-        d, grad = self.link_distance(points, link, frames)
         if not jacobian:
-            return d, link
-        return d, link, self.angle_jacobian(points, link, grad, omega, offset)
-
-    @staticmethod
-    def angle_jacobian(points, link, grad, omega, offset):
-        """The derivative (n, 3) by the angles of the distances of fixed points to the surfaces
-        of their links, from the distances' gradients (n, 3) by the points (robot frame) and
-        ``ArmModel.link_motion``: moving a link moves its surface under a fixed point the
-        other way."""
-        return -np.einsum("ni,nji->nj", grad, point_velocities(points, link, omega, offset))
+            return self.link_distance(points, link, frames)[0], link
+        # the graph fit's own kernel: moving a link moves its surface under a fixed point the
+        # other way
+        d, jac = kernels.fit_point_terms(*self.grid_arrays(), np.ascontiguousarray(points, float),
+                                         link, frames, omega, offset)
+        return d, link, jac
 
     def point_gradient(self, points, angles):
         """Signed distance of robot-frame points (n, 3) to the arm at ``angles``, and its
