@@ -17,7 +17,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from o3dtrack.errors import O3dTrackError, check_fitted
+from o3dtrack.errors import NPZ_ERRORS, O3dTrackError, check_fitted
 from o3dtrack.io.recording import evenly_spaced
 
 
@@ -367,7 +367,7 @@ class KMeansBackground:
                 for key in data.files:
                     if key != "meta":
                         setattr(model, key, data[key])
-        except (OSError, ValueError, KeyError) as exc:
+        except NPZ_ERRORS as exc:
             raise BackgroundModelError(f"{path}: cannot read background model ({exc})") from None
         model.shape_ = tuple(meta["shape"])
         model._small = tuple(meta["small"])

@@ -366,8 +366,9 @@ def live_table(recording, trackers, *, fps=90.0, seconds=60.0, frames=150, core=
     Returns
     -------
     str
-        Per tracker: frames offered, tracked, dropped, and the time from a frame's arrival to
-        the tracker being ready for the next (median, 99th percentile, worst).
+        Per tracker: frames offered, tracked, dropped (and of those, dropped in host stalls), the
+        time from a frame's arrival to the tracker being ready for the next (median, 99th
+        percentile, worst), and the clock thread's own worst lateness.
     """
     import os
     import tempfile
@@ -388,15 +389,89 @@ def live_table(recording, trackers, *, fps=90.0, seconds=60.0, frames=150, core=
                                smoother=tracker.model.smoother_, smooth="online")
             busy = 1000 * np.array(source.busy_s)
             rows.append([name, str(source.offered), str(len(run.frames)), str(source.dropped),
-                         f"{np.median(busy):.2f}", f"{np.percentile(busy, 99):.2f}",
-                         f"{busy.max():.2f}"])
+                         str(source.dropped_late), f"{np.median(busy):.2f}",
+                         f"{np.percentile(busy, 99):.2f}", f"{busy.max():.2f}",
+                         f"{1000 * source.clock_late_s:.1f}"])
     where = f"core {core}" if core is not None else f"{len(os.sched_getaffinity(0))} cores"
-    return (_table(["model", "offered", "tracked", "dropped", "ms median", "ms p99", "ms worst"],
-                   rows)
+    return (_table(["model", "offered", "tracked", "dropped", "in host stalls", "ms median",
+                    "ms p99", "ms worst", "clock late, ms"], rows)
             + f"\n\n{fps:g} FPS for {seconds:g} s on {where}: the first {len(decoded)} frames of "
               f"{recording.path} ({decoded[0].depth.shape[1]}x{decoded[0].depth.shape[0]}), "
               "forward and back;\nms: from a frame's arrival to the tracker ready for the next "
-              f"(the camera's interval is {1000 / fps:.1f} ms)")
+              f"(the camera's interval is {1000 / fps:.1f} ms);\nin host stalls: frames dropped "
+              "while the clock thread itself woke more than an interval late (the host stalled "
+              "every thread)")
+
+
+def rss_mb():
+    """This process's resident memory, MB (Linux /proc), or NaN where it cannot be read."""
+    import os
+
+    try:
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2 ** 20
+    except (OSError, ValueError, IndexError):
+        return float("nan")
+
+
+def soak_table(recording, trackers, *, frames=100_000, every=10_000, window=1000, log=None):
+    """Each tracker through ``track`` for ``frames`` frames of a recording looped
+    (``LoopSource``), filtered online, its CSV written as a live run's is.
+
+    Parameters
+    ----------
+    recording : o3dtrack.io.Recording
+        Its first 150 frames are decoded up front and played forward and back.
+    trackers : dict of str to tracker
+    every : int
+        A line of RSS and ms/frame every this many frames (to ``log`` as it comes).
+    window : int
+        The frames whose time is compared, first against last.
+
+    Returns
+    -------
+    str
+        Per tracker: RSS after the first block (warm-up) and at the end, its growth, and
+        ms/frame over the first and the last ``window`` frames, their ratio.
+    """
+    import tempfile
+    from pathlib import Path
+
+    from o3dtrack.io.sources import LoopSource
+    from o3dtrack.tracking import track_source
+
+    log = log or (lambda line: None)
+    decoded = [recording.frame(i, mask=False, color=False) for i in range(min(150, len(recording)))]
+    window = max(1, min(window, frames // 2))
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for name, tracker in trackers.items():
+            stamps, blocks = np.zeros(frames + 1), []
+            start = [time.perf_counter()]
+
+            def progress(done, _rate, stamps=stamps, blocks=blocks, name=name, start=start):
+                stamps[done] = time.perf_counter() - start[0]
+                if done % every == 0 or done == frames:
+                    last = blocks[-1][0] if blocks else 0
+                    ms = 1000 * (stamps[done] - stamps[last]) / max(done - last, 1)
+                    blocks.append((done, rss_mb(), ms))
+                    log(f"{name}: {done} frames, RSS {blocks[-1][1]:.0f} MB, {ms:.2f} ms/frame")
+
+            start[0] = time.perf_counter()
+            track_source(LoopSource(decoded, frames), tracker, Path(tmp) / "soak.csv",
+                         smoother=tracker.model.smoother_, smooth="online", progress=progress,
+                         keep=False)
+            first = 1000 * stamps[window] / window
+            last = 1000 * (stamps[frames] - stamps[frames - window]) / window
+            warm = blocks[0][1]
+            rows.append([name, str(frames), f"{warm:.0f}", f"{blocks[-1][1]:.0f}",
+                         f"{blocks[-1][1] - warm:+.0f}", f"{first:.2f}", f"{last:.2f}",
+                         f"{last / first:.2f}"])
+    return (_table(["model", "frames", "RSS MB after warm-up", "RSS MB at the end", "growth MB",
+                    f"ms/frame first {window}", f"ms/frame last {window}", "last / first"], rows)
+            + f"\n\nwarm-up: the first {min(every, frames)} frames; the frames are the first "
+              f"{len(decoded)} of {recording.path}, forward and back; every frame tracked, "
+              "filtered online and written, one thread")
 
 
 def _dense_twin(net, grid_shape):

@@ -559,7 +559,7 @@ def calibrate_recordings(recordings, arm, *, poses_deg=None, background=None, fr
     for k, rec in enumerate(recordings):
         if poses_deg is not None:
             held = [(None, np.asarray(poses_deg[k], dtype=float))]
-        elif rec.robot_state is not None:
+        elif rec.robot_state is not None or rec.robot_log_error is not None:
             held = still_segments(rec)
             if not held:
                 raise CalibrationError(f"{rec.path}: robot_state.csv never shows the arm still")

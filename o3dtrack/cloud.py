@@ -17,6 +17,8 @@ def check_transform(T):
     T = np.asarray(T, dtype=float)
     if T.shape != (4, 4):
         raise ValueError(f"Expected (4, 4) transform, got {T.shape}")
+    if not np.isfinite(T).all():
+        raise ValueError("Expected finite numbers in the transform, got NaN or infinity")
     R = T[:3, :3]
     if not np.allclose(R.T @ R, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
         raise ValueError("Expected a rotation (orthogonal, det +1) in the transform")

@@ -24,7 +24,7 @@ from sklearn.kernel_approximation import Nystroem
 from sklearn.linear_model import HuberRegressor, SGDRegressor
 from sklearn.neural_network import MLPRegressor
 
-from o3dtrack.errors import O3dTrackError, check_fitted
+from o3dtrack.errors import NPZ_ERRORS, O3dTrackError, check_fitted
 
 
 class CorrectionError(O3dTrackError, ValueError):
@@ -217,7 +217,7 @@ def load_correction(path):
             if cls is None:
                 raise ValueError(f"unknown kind {meta.get('kind')!r}")
             return cls._from_file(data, meta)
-    except (OSError, ValueError, KeyError, TypeError) as exc:
+    except NPZ_ERRORS as exc:
         raise CorrectionError(f"{path}: cannot read correction model ({exc})") from None
 
 

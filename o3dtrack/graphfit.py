@@ -37,6 +37,12 @@ _MOVING = len(SEGMENT_EDGE)
 CELL = 0.015
 
 
+#: Iterations each coarse-search start gets before the best of them (and the warm fit) goes on to
+#: the full solve: the starts differ by whole basins, which a few steps already tell apart, and
+#: three full solves made a restart cost two camera frames.
+SCREEN_ITER = 12
+
+
 def moving_segments(arm, angles):
     """Segment end points (..., 4, 2, 3), metres, of the moving links at ``angles`` (..., 3)."""
     return arm.key_points(angles)[..., SEGMENT_ENDS[:_MOVING], :]
@@ -162,13 +168,14 @@ class GraphFitter:
         self._centre_radius = np.concatenate([self._segment_radius, arm.link_radii[:1]])
         lower, upper = arm.limits[:, 0], arm.limits[:, 1]
         self._bounds = (lower, upper)
+        self._elbow = (float(arm.elbow_limits[0]), float(arm.elbow_limits[1]))
         grid = np.stack(np.meshgrid(np.radians(np.arange(0, 181, 6.0)),
                                     np.linspace(lower[1], upper[1], 12),
                                     np.linspace(lower[2], upper[2], 11), indexing="ij"), -1)
         grid = grid.reshape(-1, 3)
         grid = np.clip(grid, lower, upper)
         self._grid = grid[arm.within_limits(grid)]
-        self._grid_segments = arm.key_points(self._grid)[:, SEGMENT_ENDS]
+        self._grid_segments = np.ascontiguousarray(arm.key_points(self._grid)[:, SEGMENT_ENDS])
         self.reset()
 
     def reset(self):
@@ -193,18 +200,20 @@ class GraphFitter:
         and the partner's choice (nearest centre, nearest link and where along it, nearest learned
         link surface) does not change to first order.
         """
-        key, dkey, frames, omega, offset = kernels.arm_motion(angles, self._dims)
         if self.shape is not None:
-            # with the surface learned, the graph only guards against a link laid where the
-            # cloud has nothing: a graph point counts once it is farther from every centre than
-            # it ever was at the true pose in training (any pull short of that would bias it)
-            to_cloud, j_cloud = kernels.graph_terms(self._graph_weights, key, dkey, centres,
-                                                    self._radius, True)
-            to_graph, j_graph, to_seen, j_seen = self._surface_terms(frames, omega, offset)
-            return self._with_limit(
-                angles, np.concatenate([to_cloud, self._seen_weight * to_seen]),
-                np.concatenate([j_cloud, self._seen_weight * j_seen]),
-                self._fit_weight * to_graph, self._fit_weight * j_graph)
+            # the graph guards against a link laid where the cloud has nothing: a graph point
+            # counts once it is farther from every centre than it ever was at the true pose in
+            # training (any pull short of that would bias it); the points and the surface
+            # samples score the arm's learned surface against the cloud, both ways (a link
+            # could slide along its own points under the points' side alone)
+            cells = self._cells
+            return kernels.learned_residuals(
+                angles, self._dims, self._graph_weights, centres, self._radius,
+                self.shape.grid_arrays(), self._fit_cloud, self._fit_link, self._samples,
+                (cells.origin, cells.dims, cells.cell, cells.points, cells.starts),
+                self.viewpoint, self._zone, -1.0 if self.seen_scale is None else self.seen_scale,
+                self._seen_weight, self._fit_weight, self._elbow)
+        key, dkey, frames, omega, offset = kernels.arm_motion(angles, self._dims)
         to_cloud, j_cloud = kernels.graph_terms(self._graph_weights, key, dkey, centres,
                                                 self._radius, False)
 
@@ -218,27 +227,6 @@ class GraphFitter:
         dclosest = (1 - t)[:, None, None] * dseg[which, 0] + t[:, None, None] * dseg[which, 1]
         j_graph = -np.einsum("cj,cjp->cp", unit, dclosest)
         return self._with_limit(angles, to_cloud, j_cloud, to_graph, j_graph)
-
-    def _surface_terms(self, frames, omega, offset):
-        """Both sides of the closeness to the learned surface, with their Jacobians (n, 3):
-
-        - each fit point's signed distance to its link's surface (the link it was nearest at
-          the solve's start; the choice does not change to first order);
-        - from each surface sample facing the camera, the distance to the nearest point of the
-          frame, so that a link cannot slide along its own points, which the first side allows.
-        """
-        d, j_points = kernels.fit_point_terms(*self.shape.grid_arrays(), self._fit_cloud,
-                                              self._fit_link, frames, omega, offset)
-        posed, seen = self._posed_samples(frames)
-        gap, j_seen = np.zeros(len(posed)), np.zeros((len(posed), 3))
-        if seen.any():
-            # past four scales a gap's pull has saturated (tanh(4) = 0.9993), so the search
-            # for a partner stops there
-            scale = -1.0 if self.seen_scale is None else self.seen_scale
-            dist, partner = self._cells.nearest(posed[seen], np.inf if scale < 0 else 4 * scale)
-            gap[seen], j_seen[seen] = kernels.seen_terms(posed[seen], self._samples[2][seen],
-                                                         partner, dist, omega, offset, scale)
-        return d, j_points, gap, j_seen
 
     def _posed_samples(self, frames):
         """The learned surface's samples posed by the link ``frames`` (robot frame), and which
@@ -258,9 +246,8 @@ class GraphFitter:
 
     def _coarse_start(self, centres):
         """The grid states whose links lie closest to the centres (centres-to-links term)."""
-        dist, which, _ = distance_to_segments(centres, self._grid_segments)
-        cost = np.minimum(np.abs(dist - self._centre_radius[which]), 0.05).mean(axis=1)
-        return self._grid[np.argsort(cost)[:3]]
+        return self._grid[kernels.coarse_best(np.ascontiguousarray(centres, float),
+                                              self._grid_segments, self._centre_radius, 0.05, 3)]
 
     # ------------------------------------------------------------------ fit
     def link_points(self, points):
@@ -350,8 +337,9 @@ class GraphFitter:
             quality = self._quality(best)
         if best is None or quality > self.restart_residual:
             restarted = True
+            warm = best
             for start in self._coarse_start(centres):
-                sol = self._solve(start, centres, 60)
+                sol = self._solve(start, centres, SCREEN_ITER)
                 sol_quality = self._quality(sol)
                 # with a learned shape the candidates are judged by the surface's gap to the
                 # cloud, which tells a link slid along its points (the cost barely does)
@@ -359,6 +347,9 @@ class GraphFitter:
                                           else sol.cost < best.cost)
                 if better:
                     best, quality = sol, sol_quality
+            if best is not warm:
+                best = self._solve(best.x, centres, 60 - SCREEN_ITER)
+                quality = self._quality(best)
         # only with a learned shape does a fit's quality (the surface's gap) tell a fit that
         # slid off the arm, which then restarts; the tubes' residual spread does not, and moving
         # on a lost fit's start by its own changes carries it further off frame after frame

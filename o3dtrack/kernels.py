@@ -392,6 +392,95 @@ def kmeans(points, centres, n_iter):
 
 
 @njit(cache=True, nogil=True)
+def learned_residuals(angles, dims, weights, centres, radius, grids, fit_cloud, fit_link,
+                      samples, cells, viewpoints, zone, scale, seen_weight, fit_weight, elbow):
+    """All of a learned-shape fit's residuals at ``angles`` and their Jacobian, in one call (the
+    fit evaluates them some fifty times a frame, and each Python step between the kernels cost
+    as much as a kernel): the graph points' hinge beyond their ``radius`` of the ``centres``
+    (:func:`graph_terms`), the surface samples' saturated gaps to the cloud (:func:`seen_terms`,
+    weighed by ``seen_weight``), the fit points' signed distances to their links' surfaces
+    (:func:`fit_point_terms`, weighed by ``fit_weight``), and the elbow's limit.
+
+    ``grids`` is the shape's (flat, starts, shapes, origins, voxel); ``samples`` its (points,
+    normals, links); ``cells`` a :class:`CellGrid`'s (origin, dims, cell, points, starts);
+    ``elbow`` (low, high), radians; ``scale`` < 0: the gaps do not saturate.
+    """
+    key, dkey, frames, omega, offset = arm_motion(angles, dims)
+    to_graph, j_graph = graph_terms(weights, key, dkey, centres, radius, True)
+    posed, seen = posed_samples(samples[0], samples[1], samples[2], frames, viewpoints, zone)
+    m = posed.shape[0]
+    gap, j_gap = np.zeros(m), np.zeros((m, 3))
+    picked = np.flatnonzero(seen)
+    if picked.shape[0] > 0:
+        # past four scales a gap's pull has saturated (tanh(4) = 0.9993): the search for a
+        # partner stops there
+        reach = np.inf if scale < 0 else 4.0 * scale
+        queries = posed[picked]
+        distance, partner = _nearest(cells[0], cells[1], cells[2], cells[3], cells[4], queries,
+                                     reach)
+        g, jg = seen_terms(queries, samples[2][picked], partner, distance, omega, offset, scale)
+        for k in range(picked.shape[0]):
+            gap[picked[k]] = g[k]
+            j_gap[picked[k]] = jg[k]
+    d, j_points = fit_point_terms(grids[0], grids[1], grids[2], grids[3], grids[4], fit_cloud,
+                                  fit_link, frames, omega, offset)
+    a, b, c = to_graph.shape[0], m, d.shape[0]
+    residuals = np.empty(a + b + c + 1)
+    jac = np.zeros((a + b + c + 1, 3))
+    residuals[:a], jac[:a] = to_graph, j_graph
+    residuals[a:a + b], jac[a:a + b] = seen_weight * gap, seen_weight * j_gap
+    residuals[a + b:a + b + c] = fit_weight * d
+    jac[a + b:a + b + c] = fit_weight * j_points
+    bend = np.pi - angles[1] - angles[2]
+    residuals[-1] = 10.0 * (max(elbow[0] - bend, 0.0) + max(bend - elbow[1], 0.0))
+    slope = 10.0 if elbow[0] > bend else (-10.0 if bend > elbow[1] else 0.0)
+    jac[-1, 1], jac[-1, 2] = slope, slope
+    return residuals, jac
+
+
+@njit(cache=True, nogil=True)
+def coarse_best(centres, segments, radii, cap, k):
+    """The ``k`` states of a grid that score best in the coarse search, best first (k,).
+
+    A state's score is the mean over the centres (n, 3) of the gap between a centre's distance to
+    its nearest segment and that segment's radius, each gap capped at ``cap``; ``segments``
+    (g, s, 2, 3) are each state's segments' ends, ``radii`` (s,) their radii. Ties go to the
+    first segment and to the earlier state (a stable sort's order). A state is dropped as soon as
+    its running sum passes the k-th best whole sum, which most states of a grid over the joint
+    space do within a few centres.
+    """
+    g, s, n = segments.shape[0], segments.shape[1], centres.shape[0]
+    best = np.full(k, np.inf)
+    index = np.zeros(k, np.int64)
+    for state in range(g):
+        total = 0.0
+        for i in range(n):
+            nearest, pick = np.inf, 0
+            for j in range(s):
+                ax, ay, az = segments[state, j, 0, 0], segments[state, j, 0, 1], \
+                    segments[state, j, 0, 2]
+                bx, by, bz = segments[state, j, 1, 0] - ax, segments[state, j, 1, 1] - ay, \
+                    segments[state, j, 1, 2] - az
+                rx, ry, rz = centres[i, 0] - ax, centres[i, 1] - ay, centres[i, 2] - az
+                t = min(max((rx * bx + ry * by + rz * bz) / (bx * bx + by * by + bz * bz), 0.0),
+                        1.0)
+                dx, dy, dz = rx - t * bx, ry - t * by, rz - t * bz
+                d = np.sqrt(dx * dx + dy * dy + dz * dz)
+                if d < nearest:
+                    nearest, pick = d, j
+            total += min(abs(nearest - radii[pick]), cap)
+            if total > best[k - 1]:
+                break
+        if total < best[k - 1]:
+            at = k - 1
+            while at > 0 and total < best[at - 1]:
+                best[at], index[at] = best[at - 1], index[at - 1]
+                at -= 1
+            best[at], index[at] = total, state
+    return index[np.isfinite(best)]
+
+
+@njit(cache=True, nogil=True)
 def soft_l1_normal(residuals, jac, f_scale):
     """The soft-L1 cost 0.5 f² Σ ρ(r²/f²) of residuals (m,) with their Jacobian (m, 3), and the
     reweighted normal equations: J^T W J (3, 3) and J^T W r (3,), W = ρ'(r²/f²)."""

@@ -44,11 +44,23 @@ def tool_mm_from_deg(arm, angles_deg):
 
 def truth_at(recording, stamps, arm):
     """The robot log of ``recording`` at ``stamps`` (n,) seconds: angles (n, 3) degrees and the
-    tool (n, 3) mm, NaN outside the log."""
+    tool (n, 3) mm; NaN outside the log, in its gaps, and where it puts the arm outside its
+    joint limits (such a row is not the arm's state)."""
+    truth_deg = unscored(recording, stamps, arm)[0]
+    return truth_deg, tool_mm_from_deg(arm, truth_deg)
+
+
+def unscored(recording, stamps, arm):
+    """The log's angles at ``stamps`` (as :func:`truth_at`), and the counts of times it cannot
+    score: in gaps of the log, and outside the arm's joint limits."""
     from o3dtrack.io.recording import Recording
 
-    truth_deg, _ = Recording(recording).state_at(stamps)
-    return truth_deg, tool_mm_from_deg(arm, truth_deg)
+    rec = Recording(recording)
+    truth_deg, _ = rec.state_at(stamps)
+    known = np.isfinite(truth_deg).all(axis=1)
+    outside = known & ~arm.within_limits(np.radians(np.nan_to_num(truth_deg)))
+    truth_deg[outside] = np.nan
+    return truth_deg, int(rec.in_log_gaps(stamps).sum()), int(outside.sum())
 
 
 def evaluate_track(track_csv, recording, arm):

@@ -57,7 +57,30 @@ def read_manifest(path):
     if manifest["kind"] not in KINDS:
         raise ModelError(f"{path}: unknown model kind {manifest['kind']!r} (expected "
                          f"{' or '.join(KINDS)})")
+    made = str(manifest.get("o3dtrack_version", "0"))
+    if _release(made) > _release(__version__):
+        # a later release may store what this one cannot read, and would read it wrongly
+        raise ModelError(f"{path}: made by o3dtrack {made}, newer than this o3dtrack "
+                         f"{__version__}; upgrade o3dtrack to use it")
     return manifest
+
+
+def _release(version):
+    """(major, minor) of a version string; a patch release keeps the files' format."""
+    numbers = []
+    for part in version.split(".")[:2]:
+        digits = "".join(c for c in part if c.isdigit()) if part[:1].isdigit() else ""
+        numbers.append(int(digits) if digits else 0)
+    return tuple(numbers + [0] * (2 - len(numbers)))
+
+
+def _begin_save(path):
+    """The model directory, made, its old manifest gone: the manifest, written last, is what
+    makes a folder a model, so a save stopped halfway leaves none (not one with mixed files)."""
+    path = Path(path)
+    path.mkdir(parents=True, exist_ok=True)
+    (path / MANIFEST).unlink(missing_ok=True)
+    return path
 
 
 def _write_manifest(path, kind, **fields):
@@ -265,8 +288,7 @@ class GraphModel:
     def save(self, path, *, training=None):
         """Write the model directory; ``training`` (dict) is stored in the manifest."""
         check_fitted(self, "correction_")
-        path = Path(path)
-        path.mkdir(parents=True, exist_ok=True)
+        path = _begin_save(path)
         self.correction_.save(path / CORRECTION)
         if self.smoother_ is not None:
             self.smoother_.save(path / SMOOTHER)
@@ -306,6 +328,8 @@ class GraphModel:
                     model.seen_scale_ = float(config["seen_scale_mm"]) / 1000
         except (KeyError, TypeError, ValueError) as exc:
             raise ModelError(f"{path}/{MANIFEST}: malformed graph configuration ({exc})") from None
+        if not (path / CORRECTION).exists():
+            raise ModelError(f"{path}: no {CORRECTION}{_other_kind(path, WEIGHTS, 'CNN')}")
         model.correction_ = load_correction(path / CORRECTION)
         model.smoother_ = _load_smoother(path)
         model.metrics_ = manifest.get("training", {})
@@ -383,8 +407,7 @@ class CnnModel:
         from safetensors.torch import save_file
 
         check_fitted(self, "net_")
-        path = Path(path)
-        path.mkdir(parents=True, exist_ok=True)
+        path = _begin_save(path)
         save_file({k: v.contiguous() for k, v in self.net_.state_dict().items()},
                   str(path / WEIGHTS))
         if self.smoother_ is not None:
@@ -406,6 +429,8 @@ class CnnModel:
         from o3dtrack.cnn.network import ArmNet, CloudCoder
 
         path, manifest = _manifest_of(path, cls.kind, manifest)
+        if not (path / WEIGHTS).exists():
+            raise ModelError(f"{path}: no {WEIGHTS}{_other_kind(path, CORRECTION, 'graph')}")
         model = cls(arm)
         try:
             model.coder_ = coder = CloudCoder.from_dict(manifest["input"])
@@ -413,16 +438,29 @@ class CnnModel:
             # directories written before the patch was configurable hold the 4-voxel network
             net = ArmNet(coder.grid.size, network["channels"], patch=network.get("patch", 4))
             net.load_state_dict(load_file(str(path / WEIGHTS)), strict=True)
-        except FileNotFoundError:
-            raise ModelError(f"{path}: no {WEIGHTS}") from None
-        except (KeyError, RuntimeError, ValueError, SafetensorError) as exc:
-            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-            raise ModelError(f"{path}: weights do not match the network ({first})") from None
+        except SafetensorError as exc:
+            raise ModelError(f"{path / WEIGHTS}: unreadable, damaged or cut short "
+                             f"({_first_line(exc)})") from None
+        except (KeyError, RuntimeError, ValueError) as exc:
+            raise ModelError(f"{path}: weights do not match the network ({_first_line(exc)})") \
+                from None
         model.net_ = net.eval()
         model.smoother_ = _load_smoother(path)
         model.training_ = {k: manifest.get(k) for k in ("history", "best_epoch",
                                                          "best_val_mae_deg", "stopped")}
         return model
+
+
+def _first_line(exc):
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
+
+
+def _other_kind(path, name, kind):
+    """What to add to a missing file's message where the folder holds another kind's files."""
+    if (Path(path) / name).exists():
+        return f"; it holds a {kind} model's {name}, so its {MANIFEST} is not its own"
+    return ""
 
 
 def load_model(path, arm):

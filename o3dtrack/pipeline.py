@@ -8,7 +8,7 @@ model's kind.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -42,6 +42,9 @@ class Camera:
     name: str
     cam2robot: np.ndarray
     mask: object
+    #: The calibration's intrinsic.json dictionary (None: frames are not checked against it).
+    intrinsic: dict | None = field(default=None, compare=False, repr=False)
+    path: str | None = field(default=None, compare=False, repr=False)
 
     @classmethod
     def load(cls, calib_path, arm, *, require_mask=True):
@@ -59,11 +62,33 @@ class Camera:
         elif require_mask:
             raise CalibrationError(f"{calib_path}: no background subtractor beside it; calibrate "
                                    "with --background TRAINING_RECORDING first")
-        return cls(calib.camera, calib.cam2robot, mask)
+        return cls(calib.camera, calib.cam2robot, mask, calib.intrinsic, str(calib_path))
+
+    def check(self, frame):
+        """Raise CalibrationError unless the frame comes from the calibrated camera and mode: its
+        size and intrinsics are the calibration's (another camera's cam2robot would put its cloud
+        in the wrong place, without a sign in the fit)."""
+        if self.intrinsic is None:
+            return
+        from o3dtrack.calibrate import CalibrationError
+        from o3dtrack.io.recording import K_from_intrinsic
+
+        height, width = frame.depth.shape
+        size = (int(self.intrinsic.get("width", width)), int(self.intrinsic.get("height", height)))
+        K = K_from_intrinsic(self.intrinsic)
+        said = (K[0, 0], K[1, 1], K[0, 2], K[1, 2])
+        got = (frame.K[0, 0], frame.K[1, 1], frame.K[0, 2], frame.K[1, 2])
+        if size != (width, height) or not np.allclose(got, said, rtol=1e-3, atol=0.05):
+            raise CalibrationError(
+                f"{self.path}: calibrated for another camera or mode ({size[0]}x{size[1]}, "
+                f"fx={said[0]:.1f} fy={said[1]:.1f} cx={said[2]:.1f} cy={said[3]:.1f}); frame "
+                f"{frame.index} is {width}x{height}, fx={got[0]:.1f} fy={got[1]:.1f} "
+                f"cx={got[2]:.1f} cy={got[3]:.1f}")
 
     def cloud(self, frame):
         """The frame's arm cloud (n, 3), metres, robot frame; every valid pixel's point (no
         flying-pixel filter) for a camera without an arm mask."""
+        self.check(frame)
         if self.mask is None:
             return arm_cloud(frame, frame.depth > 0, self.cam2robot, flying=False)
         return arm_cloud(frame, self.mask.predict(frame), self.cam2robot)

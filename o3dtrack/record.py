@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from o3dtrack.errors import JointLimitError, O3dTrackError, RecordingError
+from o3dtrack.errors import JointLimitError, O3dTrackError, RecordingError, Terminated
 from o3dtrack.io.recording import RecordingWriter
 from o3dtrack.io.uarm import RobotError, StateLogger
 
@@ -460,8 +460,8 @@ def record_run(out, camera_specs, robot_spec, arm, kind, *, names=None, poses_de
                         progress(k + 1, len(targets), recorder.state_deg(), recorder.report)
                     if recorder.clock() >= end:
                         break
-        except KeyboardInterrupt:
-            recorder.report.ended = "interrupted"
+        except KeyboardInterrupt as exc:
+            recorder.report.ended = "terminated" if isinstance(exc, Terminated) else "interrupted"
             recorder.halt()
         except (RecordingError, RobotError) as exc:
             recorder.report.ended = str(exc)

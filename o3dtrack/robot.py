@@ -132,6 +132,17 @@ class ArmModel:
             raise ConfigError(f"{path}: links_mm.radius needs {len(EDGES)} numbers, one per edge")
         if poses.ndim != 2 or poses.shape[1] != 3:
             raise ConfigError(f"{path}: calibration.reference_poses_deg must be [B, L, R] triples")
+        numbers = [*dims.values(), *limits.ravel(), *elbow, *radii, *poses.ravel()]
+        if not np.isfinite(numbers).all():
+            raise ConfigError(f"{path}: every number must be finite")
+        for name in ("lower_arm", "forearm"):  # the links: the others are offsets, any sign
+            if dims[name] <= 0:
+                raise ConfigError(f"{path}: dimensions_mm.{name} = {dims[name] * 1000:g} (a link's "
+                                  "length must be positive)")
+        if (radii <= 0).any():
+            raise ConfigError(f"{path}: links_mm.radius must be positive")
+        if (limits[:, 0] >= limits[:, 1]).any() or elbow[0] >= elbow[1]:
+            raise ConfigError(f"{path}: each limit must be [low, high] with low < high")
         return cls(**dims, limits=limits, elbow_limits=elbow, link_radii=radii,
                    reference_poses=poses, **base, surface=surface,
                    name=str(data.get("name", path.stem)))

@@ -32,7 +32,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from o3dtrack import kernels
-from o3dtrack.errors import O3dTrackError
+from o3dtrack.errors import NPZ_ERRORS, O3dTrackError
 from o3dtrack.robot import LINKS, distance_to_segments
 
 VOXEL = 0.002
@@ -336,7 +336,7 @@ class ArmShape:
                            meta["voxel"])
         except FileNotFoundError:
             raise ShapeError(f"{path}: shape file not found") from None
-        except (OSError, ValueError, KeyError) as exc:
+        except NPZ_ERRORS as exc:
             raise ShapeError(f"{path}: unreadable shape file ({exc})") from None
 
 

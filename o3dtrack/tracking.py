@@ -4,17 +4,20 @@
 and flushed as its frame is done, so an interruption loses none; a frame that cannot be read, has
 no depth or no arm is a row with that status and the stream goes on. With offline smoothing the
 rows are written filtered (online) as they come, and the file is replaced at the end, atomically,
-by the smoothed run.
+by the smoothed run. An interrupted run is taken up from its file's whole rows (``resume``).
 """
 
 from __future__ import annotations
 
+import gc
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from o3dtrack.io.output import TrackWriter, rewrite_track
+from o3dtrack.io.output import TrackWriter, resume_point, rewrite_track, track_columns
+from o3dtrack.io.recording import check_depth_scale
 from o3dtrack.fusion import FusedTracker
 from o3dtrack.io.sources import BadFrame
 from o3dtrack.monitor import Monitor
@@ -53,6 +56,63 @@ def smoothing_mode(smooth, smoother, live):
     return smooth
 
 
+@contextmanager
+def _frozen_heap(enabled):
+    """What is alive before a live stream left out of Python's cyclic collections during it. A
+    full collection walks every object alive, the libraries' included (torch and numba hold
+    hundreds of thousands): 150-200 ms with every thread stopped, a dozen camera frames dropped.
+    What exists before the stream is not its garbage."""
+    if not enabled:
+        yield
+        return
+    gc.collect()
+    gc.freeze()
+    try:
+        yield
+    finally:
+        gc.unfreeze()
+
+
+def _resume(run, source, output, columns, arm, online, keep, monitor):
+    """Take up what an interrupted ``output`` holds (``io.output.resume_point``): its rows
+    counted and, where kept, in ``run``; the online filter run over their angles; the source
+    started after their last frame. Returns the Resumed rows (None: no file, start afresh)."""
+    if source.live:
+        raise ValueError("only a recorded source can be resumed: a live camera's frames are gone")
+    if monitor is not None:
+        raise ValueError("a monitored run cannot be resumed: its verdicts need the frames before")
+    resumed = resume_point(output, columns, arm)
+    if resumed is None or resumed.offset == 0:
+        return None
+    for index, stamp, result, _ in resumed.rows:
+        if online is not None:
+            online.update(result.angles if result.status == "ok" else None,
+                          stamp if np.isfinite(stamp) else None)
+        run.counts[result.status] = run.counts.get(result.status, 0) + 1
+        run.rows += 1
+        if keep:
+            run.frames.append((index, stamp))
+            run.raw.append(result)
+            run.online.append(result)
+    if hasattr(source, "start_at"):
+        source.start_at(resumed.last_frame + 1)
+    return resumed
+
+
+def _check_scales(item, source, unchecked):
+    """Each camera's first frame with depth through ``check_depth_scale``; ``unchecked`` holds
+    the positions of the cameras (of a fused item's frames) not checked yet."""
+    if not unchecked:
+        return
+    frames = getattr(item, "frames", [item])
+    names = [s.name for s in getattr(source, "sources", [source])]
+    for k in list(unchecked):
+        frame = frames[k] if k < len(frames) else None
+        if getattr(frame, "depth", None) is not None and (frame.depth > 0).any():
+            check_depth_scale(frame, names[k])
+            unchecked.discard(k)
+
+
 @dataclass
 class TrackRun:
     """What :func:`track_source` did.
@@ -75,6 +135,15 @@ class TrackRun:
     ended : str or None
         Why the source stopped before its end (a truncated file), or None.
     seconds : float
+    rows : int
+        Rows written.
+    complete : bool
+        Resumed, the output held every frame already: nothing was done.
+    counts : dict of str to int
+        Rows per status, in order of first appearance.
+
+    Without ``keep`` (:func:`track_source`) the lists stay empty, but for what offline smoothing
+    needs at the end: a run of days holds no more than its counts.
     """
 
     frames: list = field(default_factory=list)
@@ -86,25 +155,18 @@ class TrackRun:
     mode: str = "none"
     ended: str | None = None
     seconds: float = 0.0
-
-    @property
-    def counts(self):
-        """Rows per status, in order of first appearance."""
-        counts = {}
-        verdicts = [c.status for c in self.checks] or [None] * len(self.final)
-        for result, verdict in zip(self.final, verdicts):
-            status = verdict or result.status
-            counts[status] = counts.get(status, 0) + 1
-        return counts
+    rows: int = 0
+    counts: dict = field(default_factory=dict)
+    complete: bool = False
 
     @property
     def fps(self):
-        return len(self.frames) / max(self.seconds, 1e-9)
+        return self.rows / max(self.seconds, 1e-9)
 
 
 def track_source(source, tracker, output, *, smoother=None, smooth="auto", max_frames=None,
                  monitor=None, on_row=None, on_event=None, on_frame=None, on_bad_frame=None,
-                 progress=None, stop=None):
+                 progress=None, stop=None, keep=True, resume=False):
     """Track every frame of ``source`` and write the SPEC CSV.
 
     Parameters
@@ -133,6 +195,13 @@ def track_source(source, tracker, output, *, smoother=None, smooth="auto", max_f
         After each frame.
     stop : callable(TrackRun) -> bool, optional
         Asked after each frame; True ends the run there (e.g. at the first alarm).
+    keep : bool
+        Keep every frame's results in the returned run (False: only what offline smoothing
+        needs, for runs that go on for days).
+    resume : bool
+        Go on from the whole rows ``output`` already holds (a run that was stopped): its frames
+        are not tracked again, the filter takes up their angles, and the new rows follow them.
+        For recorded sources, without a monitor.
 
     Returns
     -------
@@ -149,16 +218,29 @@ def track_source(source, tracker, output, *, smoother=None, smooth="auto", max_f
         monitor.reset()
     started = time.perf_counter()
     fused = isinstance(tracker, FusedTracker)
-    with TrackWriter(output, () if monitor is None else monitor.columns, cameras=fused) as writer:
-        for n, item in enumerate(source):
+    unchecked = set(range(len(getattr(source, "sources", [source]))))
+    extra = () if monitor is None else monitor.columns
+    resumed = _resume(run, source, output, track_columns(extra, cameras=fused), arm, online,
+                      keep or mode == "offline", monitor) if resume else None
+    if resumed is not None and source.length is not None and \
+            resumed.last_frame >= source.length - 1:
+        run.complete = True
+        run.seconds = time.perf_counter() - started
+        return run
+    after = -1 if resumed is None else resumed.last_frame
+    with _frozen_heap(source.live), TrackWriter(
+            output, extra, cameras=fused,
+            append_at=None if not resumed else resumed.offset) as writer:
+        for n, item in enumerate(item for item in source if item.index > after):
             arrived = time.monotonic()
             if max_frames is not None and n >= max_frames:
                 break
             if isinstance(item, BadFrame):
                 if on_bad_frame is not None:
                     on_bad_frame(item)
-                points, raw = None, TrackResult("bad_frame")
+                points, raw = None, TrackResult(item.status)
             else:
+                _check_scales(item, source, unchecked)
                 points, raw = tracker.track(item)
                 if isinstance(monitor, Monitor):
                     raw = monitor.screen(raw, points)
@@ -169,15 +251,21 @@ def track_source(source, tracker, output, *, smoother=None, smooth="auto", max_f
             if monitor is not None:
                 check = monitor.check(item.index, stamp, result, arrived)
                 row = {"status": check.status, "values": check.values}
-                run.checks.append(check)
+                if keep or mode == "offline":
+                    run.checks.append(check)
                 if check.event is not None:
                     run.events.append(check.event)
                     if on_event is not None:
                         on_event(check.event)
             writer.write(item.index, stamp, result, **row)
-            run.frames.append((item.index, stamp))
-            run.raw.append(raw)
-            run.online.append(result)
+            status = row.get("status") or result.status
+            run.counts[status] = run.counts.get(status, 0) + 1
+            run.rows += 1
+            if keep or mode == "offline":
+                run.frames.append((item.index, stamp))
+                run.raw.append(raw)
+            if keep:
+                run.online.append(result)
             if on_row is not None:
                 on_row(writer.row_dict(item.index, stamp, result, **row))
             if on_frame is not None:

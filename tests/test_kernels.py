@@ -6,7 +6,8 @@ from scipy.optimize import least_squares
 from scipy.spatial import cKDTree
 
 from o3dtrack import kernels
-from o3dtrack.graphfit import robust_least_squares
+from o3dtrack.graphfit import SEGMENT_ENDS, robust_least_squares
+from o3dtrack.robot import distance_to_segments
 
 
 def test_arm_motion_is_the_arm_models_kinematics(arm, rng):
@@ -32,6 +33,27 @@ def test_cell_grid_finds_the_nearest_point_within_its_reach(rng):
         np.testing.assert_allclose(distance[near], truth[near], atol=1e-12)
         assert np.all(distance[~near] == 0.03)
         np.testing.assert_array_equal(partner[~near], queries[~near])
+
+
+def test_coarse_best_are_the_grid_states_nearest_the_centres(arm, rng):
+    """The compiled, pruned coarse search picks the same states, in the same order, as scoring
+    every state of the grid in NumPy; and centres taken from a grid state's own links find it."""
+    states = rng.uniform(arm.limits[:, 0], arm.limits[:, 1], (400, 3))
+    states = states[arm.within_limits(states)]
+    segments = np.ascontiguousarray(arm.key_points(states)[:, SEGMENT_ENDS])
+    for truth, radii in ((7, np.zeros(segments.shape[1])),
+                         (123, rng.uniform(0.005, 0.03, segments.shape[1]))):
+        a, b = segments[truth, :, 0], segments[truth, :, 1]
+        t = rng.uniform(0, 1, (40, 1))
+        link = rng.integers(0, len(a), 40)
+        centres = a[link] + t * (b[link] - a[link]) + rng.normal(0, 0.002, (40, 3))
+        dist, which, _ = distance_to_segments(centres, segments)
+        cost = np.minimum(np.abs(dist - radii[which]), 0.05).mean(axis=1)
+        want = np.argsort(cost, kind="stable")[:3]
+        got = kernels.coarse_best(centres, segments, radii, 0.05, 3)
+        np.testing.assert_array_equal(got, want)
+        if not radii.any():  # centres on a state's own pin lines
+            assert got[0] == truth
 
 
 def test_robust_least_squares_reaches_scipys_soft_l1_minimum(rng):

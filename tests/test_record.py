@@ -161,7 +161,10 @@ def test_a_db3_plays_as_a_live_camera_through_the_realsense_sdk(recorded, arm, t
     np.testing.assert_array_equal(played.frame(3).depth, source.frame(3).depth)
 
 
-def test_ctrl_c_stops_the_arm_then_the_recording_and_keeps_it(tmp_path):
+@pytest.mark.parametrize("sig, code, said", [("SIGINT", 130, "interrupted"),
+                                              ("SIGTERM", 143, "terminated")],
+                         ids=["Ctrl-C", "SIGTERM"])
+def test_ctrl_c_stops_the_arm_then_the_recording_and_keeps_it(tmp_path, sig, code, said):
     import signal
     import subprocess
     import sys
@@ -176,10 +179,10 @@ def test_ctrl_c_stops_the_arm_then_the_recording_and_keeps_it(tmp_path):
     while time.monotonic() < deadline and (not (folder / "frames.csv").exists()
                                            or _rows(folder) < 12):
         time.sleep(0.2)
-    process.send_signal(signal.SIGINT)
+    process.send_signal(getattr(signal, sig))
     out, err = process.communicate(timeout=30)
-    assert process.returncode == 130, err
-    assert "interrupted; what was recorded is kept" in err and "Traceback" not in err
+    assert process.returncode == code, err
+    assert f"{said}; what was recorded is kept" in err and "Traceback" not in err
     frames = int(out.split("left: ")[1].split()[0])
     assert frames >= 12 and _rows(folder) == frames == len(Recording(folder))
     states = np.loadtxt(folder / "robot_state.csv", delimiter=",", skiprows=1)

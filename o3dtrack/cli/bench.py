@@ -169,11 +169,22 @@ def cnn(test_path, calib, model, frames, arm):
     click.echo(cnn_table(fitted.net_, fitted.coder_, [c for c in clouds if len(c) >= MIN_ARM_POINTS]))
 
 
+def _played(help):
+    """The options of a benchmark that plays a recording's frames to some models: --test (with
+    ``help``), --calib, --model (repeatable)."""
+    def decorate(function):
+        for option in reversed([
+                click.option("--test", "test_path", required=True,
+                             type=click.Path(path_type=Path), help=help),
+                calib_option(),
+                model_option(multiple=True, help="A model directory; repeat to compare models.")]):
+            function = option(function)
+        return function
+    return decorate
+
+
 @command.command("live")
-@click.option("--test", "test_path", required=True, type=click.Path(path_type=Path),
-              help="Recording whose frames play as a live camera's.")
-@calib_option()
-@model_option(multiple=True, help="A model directory; repeat to compare models.")
+@_played("Recording whose frames play as a live camera's.")
 @click.option("--fps", type=click.FloatRange(min=1), default=90.0, show_default=True)
 @click.option("--seconds", type=click.FloatRange(min=1), default=60.0, show_default=True)
 @click.option("--core", type=click.IntRange(min=0), default=0, show_default=True,
@@ -193,6 +204,25 @@ def live(test_path, calib, model, fps, seconds, core, arm):
     one_thread()
     trackers = _trackers(model, calib, arm)
     click.echo(live_table(Recording(test_path), trackers, fps=fps, seconds=seconds, core=core))
+
+
+@command.command("soak")
+@_played("Recording whose frames are looped for as long as asked.")
+@click.option("--frames", type=click.IntRange(min=100), default=100_000, show_default=True)
+@click.option("--every", type=click.IntRange(min=1), default=10_000, show_default=True,
+              help="Print RSS and ms/frame every N frames.")
+@arm_option
+def soak(test_path, calib, model, frames, every, arm):
+    """A long run: each model tracks --frames frames of a looped recording through the tracking
+    loop (CSV written, filtered online), with its memory and time per frame every --every
+    frames; then the growth after warm-up and the drift of the time per frame."""
+    from o3dtrack.bench import one_thread, soak_table
+    from o3dtrack.io.recording import Recording
+
+    one_thread()
+    trackers = _trackers(model, calib, arm)
+    click.echo(soak_table(Recording(test_path), trackers, frames=frames, every=every,
+                          log=lambda line: click.echo(line, err=True)))
 
 
 @command.command("monitor")

@@ -21,6 +21,8 @@ def command(recordings, calib, index, output, all_points, arm):
 
     With two or more cameras it prints how far each cloud lies from the others.
     """
+    from dataclasses import replace
+
     import numpy as np
 
     from o3dtrack.cloud import mean_distance, write_cloud
@@ -34,7 +36,7 @@ def command(recordings, calib, index, output, all_points, arm):
         if index >= len(rec):
             raise click.BadParameter(f"{path} has {len(rec)} frames", param_hint="--frame")
         if all_points:
-            camera = Camera(camera.name, camera.cam2robot, None)
+            camera = replace(camera, mask=None)
         clouds.append(camera.cloud(rec.frame(index)))
         note = " (no background model: all points)" if camera.mask is None and not all_points \
             else ""

@@ -1,7 +1,8 @@
 """The command group, and the one place where errors become a line on stderr and an exit status:
 an ``O3dTrackError`` (bad input) one line and status 1, a missing dependency one line naming what
-to install and status 1, Ctrl-C status 130, anything else (a bug) one line and status 2
-(``O3DTRACK_DEBUG=1`` shows its traceback). What a command had written stays on disk."""
+to install and status 1, Ctrl-C status 130, SIGTERM status 143, anything else (a bug) one line
+and status 2 (``O3DTRACK_DEBUG=1`` shows its traceback). What a command had written stays on
+disk."""
 
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ import os
 import click
 
 from o3dtrack import __version__
-from o3dtrack.errors import O3dTrackError
+from o3dtrack.errors import O3dTrackError, Terminated
 
 _SYSTEM_LIBRARIES = {"libusb-1.0": "libusb-1.0-0", "libEGL": "libegl1 libegl-mesa0",
                      "libGL": "libgl1 libgl1-mesa-dri"}
@@ -30,6 +31,29 @@ def missing_dependency(exc):
     return f"{exc} (a dependency is missing; see the README's set-up command)"
 
 
+def _terminate(signum, frame):
+    raise Terminated()
+
+
+def _stopped(interrupt):
+    if isinstance(interrupt, Terminated):
+        return "o3dtrack: terminated (SIGTERM)", 143
+    return "o3dtrack: interrupted", 130
+
+
+def _interruption(exc):
+    """The Ctrl-C or SIGTERM behind an error, or None. A signal that lands while compiled code
+    (Numba's dispatcher, a C extension) calls back into Python surfaces as that code's
+    SystemError, with the interrupt as its cause."""
+    seen = set()
+    while exc is not None and id(exc) not in seen:
+        if isinstance(exc, KeyboardInterrupt):
+            return exc
+        seen.add(id(exc))
+        exc = exc.__cause__ or exc.__context__
+    return None
+
+
 class O3dTrackGroup(click.Group):
     """A click group that maps the library's errors to one line and an exit status."""
 
@@ -40,15 +64,20 @@ class O3dTrackGroup(click.Group):
             raise
         except O3dTrackError as exc:
             message, status = f"o3dtrack: error: {exc}", 1
-        except KeyboardInterrupt:
-            message, status = "o3dtrack: interrupted", 130
+        except KeyboardInterrupt as exc:
+            message, status = _stopped(exc)
         except ImportError as exc:
             message, status = f"o3dtrack: error: {missing_dependency(exc)}", 1
         except Exception as exc:
-            if os.environ.get("O3DTRACK_DEBUG"):
+            stop = _interruption(exc)
+            if stop is not None:
+                message, status = _stopped(stop)
+            elif os.environ.get("O3DTRACK_DEBUG"):
                 raise
-            message, status = (f"o3dtrack: internal error: {type(exc).__name__}: {exc} (rerun "
-                               "with O3DTRACK_DEBUG=1 for the traceback, and please report it)", 2)
+            else:
+                message, status = (f"o3dtrack: internal error: {type(exc).__name__}: {exc} "
+                                   "(rerun with O3DTRACK_DEBUG=1 for the traceback, and please "
+                                   "report it)", 2)
         click.echo(message, err=True)
         ctx.exit(status)
 
@@ -88,4 +117,7 @@ _register()
 
 def main():
     """Entry point of the ``o3dtrack`` script."""
+    import signal
+
+    signal.signal(signal.SIGTERM, _terminate)
     cli(prog_name="o3dtrack")

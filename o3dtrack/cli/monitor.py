@@ -68,7 +68,7 @@ def command(sources, calib, model, output, json_lines, max_frames, size, fps, cn
         run = run_tracking(stack, sources, fitted, tracker, output, smooth=smooth,
                            json_lines=json_lines, max_frames=max_frames, size=size, fps=fps,
                            monitor=watch, on_event=on_event, stop=stop)
-    summarise(run, output, err=json_lines)
+    summarise(run, output, err=json_lines, sources=sources)
     alarms = [e for e in run.events if e["event"] == "diverged"]
     click.echo(f"monitor: {len(alarms)} alarm(s), "
                f"{sum(e['event'] == 'blind' for e in run.events)} blind, "

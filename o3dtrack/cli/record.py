@@ -86,7 +86,7 @@ def command(out, cameras, names, robot, kind, poses, hold_seconds, duration, fps
     if report.ended is not None:
         click.echo(f"o3dtrack: record stopped: {report.ended}; what was recorded is kept",
                    err=True)
-        raise SystemExit(130 if report.ended == "interrupted" else 1)
+        raise SystemExit({"interrupted": 130, "terminated": 143}.get(report.ended, 1))
 
 
 @click.command("virtual-arm")

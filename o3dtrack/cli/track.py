@@ -57,7 +57,8 @@ def load_tracker(model, calibs, arm, cnn_backend, smooth):
 
 
 def run_tracking(stack, sources, fitted, tracker, output, *, smooth, json_lines, max_frames, size,
-                 fps, monitor=None, snapshots=None, every=30, on_event=None, stop=None):
+                 fps, monitor=None, snapshots=None, every=30, on_event=None, stop=None,
+                 resume=False):
     """Open the sources (several: matched in time, ``o3dtrack.fusion.MatchedSources``) and
     track them into ``output`` (``o3dtrack.tracking.track_source``), with a progress bar (a
     rate line for a live camera) and bad frames told on stderr."""
@@ -87,20 +88,31 @@ def run_tracking(stack, sources, fitted, tracker, output, *, smooth, json_lines,
         monitor=monitor, on_row=(lambda row: click.echo(json.dumps(row))) if json_lines else None,
         on_event=on_event, on_frame=writer,
         on_bad_frame=lambda bad: click.echo(f"o3dtrack: frame {bad.index}: {bad.reason}", err=True),
-        progress=progress, stop=stop)
+        progress=progress, stop=stop, keep=False, resume=resume)
     if len(opened) > 1:
         progress_bar.close()
         click.echo(f"o3dtrack: {src.report.describe(tracker.names)}", err=True)
     return run
 
 
-def summarise(run, output, *, err):
-    """The run's last lines: why it ended early, if it did, and its rows per status."""
+def summarise(run, output, *, err, sources=()):
+    """The run's last lines: why it ended early, if it did, and its rows per status. A source
+    that gave no frame at all is an error (a .bag with no depth stream opens and yields
+    nothing), not an empty file without a word."""
+    if not run.rows:
+        from o3dtrack.errors import RecordingError
+
+        why = f" ({run.ended})" if run.ended else ""
+        raise RecordingError(f"{' + '.join(map(str, sources)) or 'the source'}: no frame in it"
+                             f"{why}; {output} holds only its header")
+    if run.complete:
+        click.echo(f"o3dtrack: nothing to resume: {output} holds every frame already", err=True)
+        return
     if run.ended:
-        click.echo(f"o3dtrack: {run.ended}; the {len(run.frames)} rows before it are in {output}",
+        click.echo(f"o3dtrack: {run.ended}; the {run.rows} rows before it are in {output}",
                    err=True)
     summary = ", ".join(f"{k} {v}" for k, v in run.counts.items())
-    click.echo(f"{output}: {len(run.frames)} frames ({summary}), {run.fps:.1f} FPS, smoothing "
+    click.echo(f"{output}: {run.rows} frames ({summary}), {run.fps:.1f} FPS, smoothing "
                f"{run.mode}", err=err)
 
 
@@ -118,8 +130,12 @@ def summarise(run, output, *, err):
               help="Log the robot's reported state beside each row (robot_alpha0_deg ...): a "
                    "robot_state.csv on the frames' clock, or the uArm's serial port, polled as "
                    "the frames come. `o3dtrack monitor` also judges the difference.")
+@click.option("--resume", is_flag=True,
+              help="Go on from the rows an interrupted run left in the output CSV (a recording "
+                   "only): its frames are not tracked again, the new rows follow its last whole "
+                   "one.")
 def command(sources, calib, model, output, json_lines, max_frames, size, fps, cnn_backend, rate,
-            arm, smooth, snapshots, every, robot):
+            arm, smooth, snapshots, every, robot, resume):
     """Track the arm in SOURCE and write the SPEC CSV.
 
     SOURCE is a recording folder, a RealSense .bag (ROS1) or .db3 (ROS2) file, or
@@ -136,11 +152,18 @@ def command(sources, calib, model, output, json_lines, max_frames, size, fps, cn
     from o3dtrack.monitor import RobotColumns, open_robot
 
     check_pairs(sources, calib, "source")
+    if resume and any(str(s).startswith("realsense") for s in sources):
+        raise click.BadParameter("a live camera's frames cannot be tracked again: resume a "
+                                 "recording", param_hint="--resume")
+    if resume and robot is not None:
+        raise click.BadParameter("the robot's columns of the frames before are gone with the "
+                                 "robot's past state: resume without --robot",
+                                 param_hint="--resume")
     fitted, tracker = load_tracker(model, calib, arm, cnn_backend, smooth)
     with ExitStack() as stack:
         columns = None if robot is None else RobotColumns(open_robot(robot, rate_hz=rate,
                                                                      stack=stack))
         run = run_tracking(stack, sources, fitted, tracker, output, smooth=smooth,
                            json_lines=json_lines, max_frames=max_frames, size=size, fps=fps,
-                           monitor=columns, snapshots=snapshots, every=every)
-    summarise(run, output, err=json_lines)
+                           monitor=columns, snapshots=snapshots, every=every, resume=resume)
+    summarise(run, output, err=json_lines, sources=sources)

@@ -22,7 +22,10 @@ def command():
 
 
 def _runs(train_paths, calib_paths, arm, label):
-    """(recording, clouds, angles) of each training recording, through its camera."""
+    """(recording, clouds, angles) of each training recording, through its camera; angles NaN
+    where the log cannot be trusted (outside the joint limits, or in a gap of the log)."""
+    import numpy as np
+
     from o3dtrack.io.recording import Recording
     from o3dtrack.pipeline import Camera
 
@@ -31,7 +34,19 @@ def _runs(train_paths, calib_paths, arm, label):
     runs = []
     for path, camera in zip(train_paths, cameras):
         rec = Recording(path)
-        runs.append((rec, *clouds_with_bar(rec, camera, label)))
+        clouds, angles = clouds_with_bar(rec, camera, label)
+        logged = np.isfinite(angles).all(axis=1)
+        outside = logged & ~arm.within_limits(np.nan_to_num(angles))
+        if outside.any():
+            # a log that says the arm was where it cannot be would teach the model a wrong pose
+            angles[outside] = np.nan
+            click.echo(f"{path / 'robot_state.csv'}: {int(outside.sum())} frames' states lie "
+                       "outside the arm's joint limits; not trained on", err=True)
+        gaps = int(rec.in_log_gaps().sum())
+        if gaps:
+            click.echo(f"{path / 'robot_state.csv'}: {gaps} frames fall in gaps of the log "
+                       f"(over {rec.log_gap_s():.2f} s without a row); not trained on", err=True)
+        runs.append((rec, clouds, angles))
     return runs
 
 

@@ -142,15 +142,19 @@ class Recording:
         self.color_files = self._image_files("color")
         self.depth_files = self._image_files("depth")
         if len(self.color_files) != len(self.depth_files):
-            raise RecordingError(f"{self.path}: {len(self.color_files)} colour images but "
-                                 f"{len(self.depth_files)} depth images")
+            self.color_files, self.depth_files = self._numbered_pairs()
         mask_dir = self.path / "masks"
         self.mask_files = self._image_files("masks") if mask_dir.is_dir() else None
         if self.mask_files is not None and len(self.mask_files) != len(self.depth_files):
             raise RecordingError(f"{mask_dir}: {len(self.mask_files)} masks for "
                                  f"{len(self.depth_files)} frames")
         self.timestamps = self._read_timestamps()
-        self.robot_state = self._read_robot_state()
+        # tracking needs no robot log: a bad one is raised where the log is used
+        self.robot_log_error = None
+        try:
+            self.robot_state = self._read_robot_state()
+        except RecordingError as exc:
+            self.robot_state, self.robot_log_error = None, exc
         self.cam2robot = self._read_camera_pose()
 
     def __len__(self):
@@ -179,6 +183,8 @@ class Recording:
             _, inside = self.state_at()
             lines.append(f"  robot log: {len(log_t)} rows, {log_t[0]:.3f}..{log_t[-1]:.3f} s; "
                          f"{int((~inside).sum())} frames outside its span")
+        elif self.robot_log_error is not None:
+            lines.append(f"  robot log: unusable ({self.robot_log_error})")
         lines.append(f"  camera pose: {'yes' if self.cam2robot is not None else 'no'}; "
                      f"masks: {'yes' if self.mask_files is not None else 'no'}")
         return lines
@@ -216,7 +222,7 @@ class Recording:
     def _read_image(self, path, flags, dtype, channels, reduced=1):
         image = cv2.imread(str(path), flags)
         if image is None:
-            raise RecordingError(f"{path}: unreadable image")
+            raise RecordingError(f"{path}: {'unreadable image' if path.exists() else 'missing'}")
         # a reduced decode rounds up (JPEG) or down (other formats)
         sizes = {(-(-self.height // reduced), -(-self.width // reduced)),
                  (self.height // reduced, self.width // reduced)}
@@ -241,24 +247,44 @@ class Recording:
         Returns
         -------
         angles : ndarray, shape (n, 3), degrees
-            NaN where a time lies outside the log's span (never extrapolated).
+            NaN where a time lies outside the log's span (never extrapolated), or in a gap of
+            the log (:meth:`in_log_gaps`: a straight line across a gap is a guess).
         inside : ndarray, shape (n,), bool
-            True where the time lies within the log's span.
+            True where the time lies within the log's span and in no gap.
 
         Raises
         ------
         RecordingError
             If the recording has no robot_state.csv.
         """
+        if self.robot_log_error is not None:
+            raise self.robot_log_error
         if self.robot_state is None:
             raise RecordingError(f"{self.path / 'robot_state.csv'}: no robot log in this recording")
         t = self.timestamps if timestamps is None else np.asarray(timestamps, dtype=float)
         log_t, log_angles = self.robot_state
-        inside = (t >= log_t[0]) & (t <= log_t[-1])
+        inside = (t >= log_t[0]) & (t <= log_t[-1]) & ~self.in_log_gaps(t)
         angles = np.full((len(t), 3), np.nan)
         for j in range(3):
             angles[inside, j] = np.interp(t[inside], log_t, log_angles[:, j])
         return angles, inside
+
+    def log_gap_s(self):
+        """The longest time between two rows of the robot log that is interpolated across: five
+        times the log's median interval (a log that stops for longer has lost rows)."""
+        log_t = self.robot_state[0]
+        return 5.0 * float(np.median(np.diff(log_t)))
+
+    def in_log_gaps(self, timestamps=None):
+        """True where a time (default: the frames') falls between two log rows further apart
+        than :meth:`log_gap_s`; all False without a robot log."""
+        t = self.timestamps if timestamps is None else np.asarray(timestamps, dtype=float)
+        if self.robot_state is None:
+            return np.zeros(len(t), bool)
+        log_t = self.robot_state[0]
+        after = np.clip(np.searchsorted(log_t, t, side="right"), 1, len(log_t) - 1)
+        gap = log_t[after] - log_t[after - 1]
+        return (t > log_t[0]) & (t < log_t[-1]) & (gap > self.log_gap_s())
 
     # ------------------------------------------------------------------ file parsing
     def _read_intrinsic(self):
@@ -273,10 +299,47 @@ class Recording:
         if missing:
             raise RecordingError(f"{path}: missing keys {', '.join(missing)}")
         try:
-            K_from_intrinsic(intrinsic)
+            K = K_from_intrinsic(intrinsic)
+            width, height = int(intrinsic["width"]), int(intrinsic["height"])
+            depth_scale = float(intrinsic.get("depth_scale", 1000.0))
         except (TypeError, ValueError) as exc:
             raise RecordingError(f"{path}: {exc}") from None
+        if width <= 0 or height <= 0:
+            raise RecordingError(f"{path}: image size {width}x{height}")
+        if not (np.isfinite(K).all() and K[0, 0] > 0 and K[1, 1] > 0):
+            raise RecordingError(f"{path}: focal lengths fx={K[0, 0]:g}, fy={K[1, 1]:g} (they must "
+                                 "be positive pixels)")
+        if not (np.isfinite(depth_scale) and depth_scale > 0):
+            raise RecordingError(f"{path}: depth_scale {depth_scale:g} (units per metre, positive)")
         return intrinsic
+
+    def _numbered_pairs(self):
+        """Colour and depth files by frame number where a folder lacks some: a missing file
+        (None) is then that frame's read error, not the recording's. Only files named by their
+        frame number (00012.png), counting from 0, can be paired so; others are refused."""
+        def numbered(files):
+            stems = [p.stem for p in files]
+            if not all(s.isdigit() for s in stems):
+                return None
+            return {int(s): p for s, p in zip(stems, files)}
+
+        color, depth = numbered(self.color_files), numbered(self.depth_files)
+        if not color or not depth:
+            raise RecordingError(f"{self.path}: {len(self.color_files)} colour images but "
+                                 f"{len(self.depth_files)} depth images")
+        count = max([*color, *depth]) + 1
+        frames = self.path / "frames.csv"
+        if frames.exists():
+            count = max(count, len(_read_csv(frames, FRAMES_COLUMNS)))
+
+        def named(files, folder):
+            # a missing frame's file is named as its neighbours are, so its error names it
+            first = next(iter(files.values()))
+            width, suffix = len(first.stem), first.suffix
+            return [files.get(i, self.path / folder / f"{i:0{width}d}{suffix}")
+                    for i in range(count)]
+
+        return named(color, "color"), named(depth, "depth")
 
     def _image_files(self, folder):
         directory = self.path / folder
@@ -314,6 +377,31 @@ class Recording:
         if T.shape != (4, 4):
             raise RecordingError(f"{path}: expected (4, 4) cam2robot, got {T.shape}")
         return T
+
+
+#: Depths a D435 measures, metres (it reads nothing nearer than about 0.1 m, and its error grows
+#: with the square of the distance past a few metres).
+SENSOR_RANGE_M = (0.1, 10.0)
+
+
+def check_depth_scale(frame, where):
+    """Raise RecordingError where a frame's depth cannot be in metres at its ``depth_scale``: the
+    median valid depth a factor of ten or more outside :data:`SENSOR_RANGE_M` (a recording
+    written in millimetres with depth_scale 1, or in metres as uint16). ``where`` names the
+    source in the message."""
+    valid = frame.depth[frame.depth > 0]
+    if not len(valid):
+        return
+    median = float(np.median(valid)) / frame.depth_scale
+    near, far = SENSOR_RANGE_M
+    if near / 10 <= median <= far * 10:
+        return
+    exponent = max(3, 3 * abs(round(np.log10(median) / 3)))  # from 1 m, in steps of 1000
+    which = "large" if median < near else "small"
+    raise RecordingError(
+        f"{where}: frame {frame.index}'s median depth is {median:.4g} m at depth_scale "
+        f"{frame.depth_scale:g}, but a depth camera sees {near:g}-{far:g} m: depth_scale looks "
+        f"{10 ** exponent:g} times too {which} (or the depth was stored in other units)")
 
 
 def read_robot_log(path):

@@ -24,11 +24,13 @@ class SourceError(RecordingError):
 
 @dataclass
 class BadFrame:
-    """A frame of the stream that could not be read: its place and why."""
+    """A frame of the stream that could not be read, or a camera's silence: its place, why, and
+    the row status it gets (``no_frame``: a live camera gave nothing for a while)."""
 
     index: int
     timestamp: float
     reason: str
+    status: str = "bad_frame"
 
 
 class Source:
@@ -84,6 +86,11 @@ class FolderSource(Source):
         self.recording = Recording(path)
         self.length = len(self.recording)
         self.read_ahead = read_ahead
+        self.start = 0
+
+    def start_at(self, index):
+        """Begin the stream at frame ``index`` (a resumed run): the frames before are not read."""
+        self.start = int(index)
 
     def __iter__(self):
         frames = self._frames()
@@ -91,7 +98,7 @@ class FolderSource(Source):
 
     def _frames(self):
         rec = self.recording
-        for i in range(len(rec)):
+        for i in range(self.start, len(rec)):
             try:
                 yield rec.frame(i, mask=False, color=False)
             except RecordingError as exc:
@@ -171,6 +178,11 @@ class PacedSource(Source):
     ----------
     offered, dropped : int
         Frames the clock offered, and those overwritten before they were taken.
+    clock_late_s : float
+        The most the clock thread itself woke after a frame was due. Past a frame interval the
+        host stalled everything (a VM's stolen time), the clock then offers the missed frames at
+        once, and those it overwrites are counted in ``dropped_late`` too.
+    dropped_late : int
     busy_s : list of float
         For each frame taken, the seconds from its offer until the consumer came back for the
         next: its wait, plus the time the tracker spent on it.
@@ -184,14 +196,12 @@ class PacedSource(Source):
             raise SourceError("a paced source needs at least one frame")
         self.frames, self.fps, self.seconds = list(frames), float(fps), float(seconds)
         self.length = int(self.fps * self.seconds)
-        self.offered = self.dropped = 0
+        self.offered = self.dropped = self.dropped_late = 0
+        self.clock_late_s = 0.0
         self.busy_s = []
 
     def _frame(self, k):
-        n = len(self.frames)
-        cycle = max(2 * n - 2, 1)
-        i = k % cycle
-        return self.frames[i if i < n else cycle - i]
+        return bounced(self.frames, k)
 
     def __iter__(self):
         import threading
@@ -205,9 +215,12 @@ class PacedSource(Source):
                 delay = start + k / self.fps - time.perf_counter()
                 if delay > 0 and done.wait(delay):
                     return
+                late = time.perf_counter() - (start + k / self.fps)
+                self.clock_late_s = max(self.clock_late_s, late)
                 with ready:
                     if slot[0] is not None:
                         self.dropped += 1
+                        self.dropped_late += late > 1 / self.fps
                     slot[0] = (k, start + k / self.fps)
                     self.offered += 1
                     ready.notify()
@@ -232,6 +245,42 @@ class PacedSource(Source):
         finally:
             done.set()
             thread.join(timeout=1.0)
+
+
+def bounced(frames, k):
+    """The k-th frame of ``frames`` played forward, then backward, over and over (the motion
+    stays continuous at the turns)."""
+    n = len(frames)
+    cycle = max(2 * n - 2, 1)
+    i = k % cycle
+    return frames[i if i < n else cycle - i]
+
+
+class LoopSource(Source):
+    """A recording's frames played forward and backward, over and over, for ``count`` frames as
+    fast as they are taken: a stream as long as asked, for soak runs. Each frame gets its own
+    index and a time at ``fps``.
+
+    Parameters
+    ----------
+    frames : list of Frame
+    count : int
+    fps : float
+    """
+
+    live = True  # a stream without an end of its own, filtered online
+
+    def __init__(self, frames, count, fps=30.0):
+        super().__init__(f"loop:{count}")
+        if not frames:
+            raise SourceError("a looped source needs at least one frame")
+        self.frames, self.length, self.fps = list(frames), int(count), float(fps)
+
+    def __iter__(self):
+        for k in range(self.length):
+            frame = bounced(self.frames, k)
+            yield Frame(k, k / self.fps, frame.color, frame.depth, frame.K, frame.depth_scale,
+                        grey=frame.grey)
 
 
 class BagSource(Source):
@@ -282,6 +331,12 @@ class _PipelineSource(Source):
     """Frames from a pyrealsense2 pipeline (a played-back file or a camera), colour aligned to depth."""
 
     timeout_ms = 2000
+    #: A live camera silent this long gets a ``no_frame`` row, and the stream waits on.
+    silence_ms = 1000
+
+    def _connected(self):
+        """Whether the camera is still attached (a file always is)."""
+        return True
 
     def _start(self, config):
         rs = self._rs
@@ -311,18 +366,32 @@ class _PipelineSource(Source):
         """The stream's frames; with ``rewound`` (a playback sent back to its start after it
         began), a frameset whose timestamp does not pass the last one was read before the
         rewind and is skipped."""
+        import time
+
         rs = self._rs
-        i, last = 0, -np.inf
+        i, last, heard = 0, -np.inf, time.monotonic()
+        wait = self.silence_ms if self.live else self.timeout_ms
         while True:
             try:
-                ok, frames = self._pipeline.try_wait_for_frames(self.timeout_ms)
+                ok, frames = self._pipeline.try_wait_for_frames(wait)
             except RuntimeError as exc:
                 self.ended = f"{self.name}: stream ended ({exc})"
                 return
+            if not ok and self.live and not stop():
+                # a camera that stalls may come back; one that is unplugged will not
+                if not self._connected():
+                    self.ended = f"{self.name}: camera disconnected"
+                    return
+                silent = time.monotonic() - heard
+                stamp = last + silent if np.isfinite(last) else float("nan")
+                yield BadFrame(i, stamp, f"no frame for {silent:.1f} s", status="no_frame")
+                i += 1
+                continue
             if not ok:
                 if not stop():
                     self.ended = f"{self.name}: no frame for {self.timeout_ms / 1000:g} s"
                 return
+            heard = time.monotonic()
             try:
                 frames = self._align.process(frames) if self._align is not None else frames
                 depth = frames.get_depth_frame()
@@ -423,6 +492,15 @@ class RealSenseSource(_PipelineSource):
         config.enable_stream(rs.stream.depth, width, height, rs.format.z16, fps)
         config.enable_stream(rs.stream.color, width, height, rs.format.rgb8, fps)
         self._start(config)
+        self._serial = self._profile.get_device().get_info(rs.camera_info.serial_number)
+
+    def _connected(self):
+        rs = self._rs
+        try:
+            return self._serial in [d.get_info(rs.camera_info.serial_number)
+                                    for d in rs.context().query_devices()]
+        except RuntimeError:
+            return False
 
     def __iter__(self):
         return self._frames(lambda: False)

@@ -17,7 +17,8 @@ from conftest import run_cli
 
 COMMANDS = (["simulate"], ["info"], ["calibrate"], ["cloud"], ["train"], ["train", "graph"],
             ["train", "cnn"], ["track"], ["snapshot"], ["plot"], ["evaluate"], ["bench"],
-            ["bench", "background"], ["bench", "graph"], ["bench", "cnn"], ["demo"])
+            ["bench", "background"], ["bench", "graph"], ["bench", "cnn"], ["bench", "live"],
+            ["bench", "soak"], ["demo"])
 
 
 @pytest.mark.parametrize("command", COMMANDS, ids=" ".join)

@@ -119,8 +119,10 @@ def test_csv_missing_columns(tmp_path, rng):
     write_recording(tmp_path / "rec", rng)
     state = tmp_path / "rec" / "robot_state.csv"
     state.write_text("timestamp_s,alpha0_deg,alpha1_deg\n0,1,2\n1,2,3\n")
+    # tracking needs no robot log, so a bad one is an error only where the log is used
+    rec = Recording(tmp_path / "rec")
     with pytest.raises(RecordingError, match=r"robot_state\.csv: missing columns alpha2_deg"):
-        Recording(tmp_path / "rec")
+        rec.state_at()
 
 
 def test_bad_intrinsic_json(tmp_path, rng):
@@ -225,3 +227,21 @@ def test_a_paced_source_drops_what_a_slow_consumer_cannot_take(tmp_path, rng):
     assert slow.offered == 40 and count + slow.dropped == 40
     assert 8 <= count <= 20
     assert min(slow.busy_s) >= 2.5 / 40
+    # the consumer's slowness is its own, not a host stall: the clock kept its time
+    assert slow.dropped_late <= 2 and slow.clock_late_s < 0.02
+
+
+def test_a_looped_source_plays_as_long_as_asked(tmp_path, rng):
+    """A soak run's stream: as many frames as asked, each its own index and time, the
+    recording's frames forward then back."""
+    from o3dtrack.io.sources import LoopSource
+
+    write_recording(tmp_path / "rec", rng)
+    frames = list(Recording(tmp_path / "rec"))
+    played = list(LoopSource(frames, 23, fps=10))
+    assert [f.index for f in played] == list(range(23))
+    np.testing.assert_allclose([f.timestamp for f in played], np.arange(23) / 10)
+    n = len(frames)
+    order = list(range(n)) + list(range(n - 2, 0, -1))
+    for k, f in enumerate(played):
+        np.testing.assert_array_equal(f.depth, frames[order[k % len(order)]].depth)
