@@ -64,13 +64,16 @@ def unscored(recording, stamps, arm):
 
 
 def evaluate_track(track_csv, recording, arm):
-    """Table 3 metrics (:func:`tracking_errors`) of a tracker CSV against a recording's log."""
+    """Table 3 metrics (:func:`tracking_errors`) of a tracker CSV against a recording's log, and
+    ``log_gaps``, ``log_outside``: the rows the log cannot score (:func:`unscored`)."""
     from o3dtrack.io.output import read_track
 
     _, stamps, angles, tool, ok = read_track(track_csv)
-    truth_deg, truth_tool = truth_at(recording, stamps, arm)
-    return tracking_errors(angles, truth_deg, tool, truth_tool,
-                           ok & np.isfinite(truth_deg).all(axis=1))
+    truth_deg, gaps, outside = unscored(recording, stamps, arm)
+    out = tracking_errors(angles, truth_deg, tool, tool_mm_from_deg(arm, truth_deg),
+                          ok & np.isfinite(truth_deg).all(axis=1))
+    out.update(log_gaps=gaps, log_outside=outside)
+    return out
 
 
 def result_errors(results, truth, arm, select=None):

@@ -15,6 +15,16 @@ import numpy as np
 from o3dtrack.cloud import MIN_ARM_POINTS, arm_cloud
 
 
+def camera_mode(intrinsic):
+    """(width, height, fx, fy, cx, cy) of an intrinsic.json dictionary (width and height None
+    where it lacks them), what :meth:`Camera.check` compares each frame with."""
+    from o3dtrack.io.recording import K_from_intrinsic
+
+    K = K_from_intrinsic(intrinsic)
+    size = [int(intrinsic[k]) if k in intrinsic else None for k in ("width", "height")]
+    return (*size, K[0, 0], K[1, 1], K[0, 2], K[1, 2])
+
+
 @dataclass
 class TrackResult:
     """One frame's estimate: angles (3,) radians, tool (3,) metres, or a status other than 'ok';
@@ -42,8 +52,8 @@ class Camera:
     name: str
     cam2robot: np.ndarray
     mask: object
-    #: The calibration's intrinsic.json dictionary (None: frames are not checked against it).
-    intrinsic: dict | None = field(default=None, compare=False, repr=False)
+    #: The calibrated camera's mode: width, height, fx, fy, cx, cy (None: frames are not checked).
+    mode: tuple | None = field(default=None, compare=False, repr=False)
     path: str | None = field(default=None, compare=False, repr=False)
 
     @classmethod
@@ -62,23 +72,23 @@ class Camera:
         elif require_mask:
             raise CalibrationError(f"{calib_path}: no background subtractor beside it; calibrate "
                                    "with --background TRAINING_RECORDING first")
-        return cls(calib.camera, calib.cam2robot, mask, calib.intrinsic, str(calib_path))
+        return cls(calib.camera, calib.cam2robot, mask, camera_mode(calib.intrinsic),
+                   str(calib_path))
 
     def check(self, frame):
         """Raise CalibrationError unless the frame comes from the calibrated camera and mode: its
         size and intrinsics are the calibration's (another camera's cam2robot would put its cloud
         in the wrong place, without a sign in the fit)."""
-        if self.intrinsic is None:
+        if self.mode is None:
             return
-        from o3dtrack.calibrate import CalibrationError
-        from o3dtrack.io.recording import K_from_intrinsic
-
         height, width = frame.depth.shape
-        size = (int(self.intrinsic.get("width", width)), int(self.intrinsic.get("height", height)))
-        K = K_from_intrinsic(self.intrinsic)
-        said = (K[0, 0], K[1, 1], K[0, 2], K[1, 2])
+        size, said = self.mode[:2], self.mode[2:]
         got = (frame.K[0, 0], frame.K[1, 1], frame.K[0, 2], frame.K[1, 2])
-        if size != (width, height) or not np.allclose(got, said, rtol=1e-3, atol=0.05):
+        if size[0] not in (None, width) or size[1] not in (None, height) or \
+                not np.allclose(got, said, rtol=1e-3, atol=0.05):
+            from o3dtrack.calibrate import CalibrationError
+
+            size = (size[0] or width, size[1] or height)
             raise CalibrationError(
                 f"{self.path}: calibrated for another camera or mode ({size[0]}x{size[1]}, "
                 f"fx={said[0]:.1f} fy={said[1]:.1f} cx={said[2]:.1f} cy={said[3]:.1f}); frame "

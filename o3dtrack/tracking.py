@@ -73,10 +73,11 @@ def _frozen_heap(enabled):
         gc.unfreeze()
 
 
-def _resume(run, source, output, columns, arm, online, keep, monitor):
+def _resume(run, source, output, columns, arm, online, hold, keep, monitor):
     """Take up what an interrupted ``output`` holds (``io.output.resume_point``): its rows
-    counted and, where kept, in ``run``; the online filter run over their angles; the source
-    started after their last frame. Returns the Resumed rows (None: no file, start afresh)."""
+    counted and in ``run`` as a run's own are (``hold``: the frames and raw results, ``keep``:
+    the written ones too); the online filter run over their angles; the source started after
+    their last frame. Returns the Resumed rows (None: no file, start afresh)."""
     if source.live:
         raise ValueError("only a recorded source can be resumed: a live camera's frames are gone")
     if monitor is not None:
@@ -90,9 +91,10 @@ def _resume(run, source, output, columns, arm, online, keep, monitor):
                           stamp if np.isfinite(stamp) else None)
         run.counts[result.status] = run.counts.get(result.status, 0) + 1
         run.rows += 1
-        if keep:
+        if hold:
             run.frames.append((index, stamp))
             run.raw.append(result)
+        if keep:
             run.online.append(result)
     if hasattr(source, "start_at"):
         source.start_at(resumed.last_frame + 1)
@@ -220,8 +222,10 @@ def track_source(source, tracker, output, *, smoother=None, smooth="auto", max_f
     fused = isinstance(tracker, FusedTracker)
     unchecked = set(range(len(getattr(source, "sources", [source]))))
     extra = () if monitor is None else monitor.columns
+    # what offline smoothing needs at the end is held whatever ``keep`` says
+    hold = keep or mode == "offline"
     resumed = _resume(run, source, output, track_columns(extra, cameras=fused), arm, online,
-                      keep or mode == "offline", monitor) if resume else None
+                      hold, keep, monitor) if resume else None
     if resumed is not None and source.length is not None and \
             resumed.last_frame >= source.length - 1:
         run.complete = True
@@ -251,7 +255,7 @@ def track_source(source, tracker, output, *, smoother=None, smooth="auto", max_f
             if monitor is not None:
                 check = monitor.check(item.index, stamp, result, arrived)
                 row = {"status": check.status, "values": check.values}
-                if keep or mode == "offline":
+                if hold:
                     run.checks.append(check)
                 if check.event is not None:
                     run.events.append(check.event)
@@ -261,7 +265,7 @@ def track_source(source, tracker, output, *, smoother=None, smooth="auto", max_f
             status = row.get("status") or result.status
             run.counts[status] = run.counts.get(status, 0) + 1
             run.rows += 1
-            if keep or mode == "offline":
+            if hold:
                 run.frames.append((item.index, stamp))
                 run.raw.append(raw)
             if keep:

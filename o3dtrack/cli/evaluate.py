@@ -14,18 +14,16 @@ from o3dtrack.cli.options import arm_option
 @arm_option
 def command(track_csv, truth, arm):
     """Compare a tracker CSV with the robot log: the paper's Table 3 metrics."""
-    from o3dtrack.io.output import read_track
-    from o3dtrack.metrics import evaluate_track, unscored
+    from o3dtrack.metrics import evaluate_track
 
     m = evaluate_track(track_csv, truth, arm)
-    _, gaps, outside = unscored(truth, read_track(track_csv)[1], arm)
     log = truth / "robot_state.csv"
-    if gaps:
-        click.echo(f"{log}: {gaps} frames fall in gaps of the log; not scored (counted as "
-                   "misses)", err=True)
-    if outside:
-        click.echo(f"{log}: {outside} frames' states lie outside the arm's joint limits; not scored "
-                   "(counted as misses)", err=True)
+    if m["log_gaps"]:
+        click.echo(f"{log}: {m['log_gaps']} frames fall in gaps of the log; not scored (counted "
+                   "as misses)", err=True)
+    if m["log_outside"]:
+        click.echo(f"{log}: {m['log_outside']} frames' states lie outside the arm's joint limits; "
+                   "not scored (counted as misses)", err=True)
     click.echo(f"{'frames':<16}{m['frames']:>10}   misses (status not ok) {m['misses']}")
     for j in range(3):
         click.echo(f"{f'MAE alpha{j}':<16}{m[f'mae_alpha{j}_deg']:>10.2f} deg")

@@ -315,8 +315,9 @@ class Recording:
 
     def _numbered_pairs(self):
         """Colour and depth files by frame number where a folder lacks some: a missing file
-        (None) is then that frame's read error, not the recording's. Only files named by their
-        frame number (00012.png), counting from 0, can be paired so; others are refused."""
+        (named as its neighbours are) is then that frame's read error, not the recording's. Only
+        files named by their frame number (00012.png), counting from 0, can be paired so; others
+        are refused."""
         def numbered(files):
             stems = [p.stem for p in files]
             if not all(s.isdigit() for s in stems):
