@@ -3,8 +3,11 @@
 The CLI turns any :class:`O3dTrackError` into a one-line message and a non-zero exit.
 """
 
+import signal
+import threading
 import zipfile
 import zlib
+from contextlib import contextmanager
 
 
 class O3dTrackError(Exception):
@@ -37,6 +40,54 @@ class Terminated(KeyboardInterrupt):
     """SIGTERM, raised where the program is, as Ctrl-C is (the command line installs it): the same
     clean-up runs (a tracker's rows stay, a recording is closed), so a service manager's stop
     loses nothing."""
+
+
+@contextmanager
+def signals_held():
+    """Hold Ctrl-C and SIGTERM until the block ends, then act on the first as it would have.
+
+    For native work on other threads that writes into arrays the main thread owns: scipy's
+    parallel KD-tree query joins its threads from Python, so a signal raised in that join lets
+    the main thread free the arrays while the threads still write into them (a segfault). Off
+    the main thread, where handlers cannot be set, the block runs as it is.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    caught = []
+    held = (signal.SIGINT, signal.SIGTERM)
+    previous = {s: signal.signal(s, lambda signum, frame: caught.append(signum)) for s in held}
+    try:
+        yield
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+        if caught:
+            handler = previous[caught[0]]
+            if callable(handler):
+                handler(caught[0], None)
+            elif handler == signal.SIG_DFL:
+                signal.raise_signal(caught[0])
+
+
+def stopped(interrupt):
+    """The line a command ends with on Ctrl-C or SIGTERM, and its exit status."""
+    if isinstance(interrupt, Terminated):
+        return "o3dtrack: terminated (SIGTERM)", 143
+    return "o3dtrack: interrupted", 130
+
+
+def interruption(exc):
+    """The Ctrl-C or SIGTERM behind an error, or None. A signal that lands while compiled code
+    (Numba's dispatcher, a C extension) calls back into Python surfaces as that code's
+    SystemError, with the interrupt as its cause."""
+    seen = set()
+    while exc is not None and id(exc) not in seen:
+        if isinstance(exc, KeyboardInterrupt):
+            return exc
+        seen.add(id(exc))
+        exc = exc.__cause__ or exc.__context__
+    return None
 
 
 class OutputError(O3dTrackError, OSError):

@@ -15,7 +15,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from o3dtrack.errors import JointLimitError, O3dTrackError, RecordingError, Terminated
+from o3dtrack.errors import (
+    JointLimitError,
+    O3dTrackError,
+    RecordingError,
+    Terminated,
+    interruption,
+)
 from o3dtrack.io.recording import RecordingWriter
 from o3dtrack.io.uarm import RobotError, StateLogger
 
@@ -110,7 +116,7 @@ class LiveCamera:
     its frames arrive; a gap in the device's own timestamps longer than 1.5 frames counts the
     frames missing as dropped.
 
-    With ``paced``, a recorded file played back (``Db3Source``, which reads as fast as it can)
+    With ``paced``, a recorded file played back (``PlaybackSource``, which reads as fast as it can)
     becomes a live camera: each frame is held back until its own time since the first frame
     has passed on the host clock, and is timed then.
     """
@@ -386,14 +392,14 @@ def open_camera(spec, *, virtual=None, arm=None, fps=6.0, seed=0, clutter=6):
 
         serial = text.partition(":")[2] or None
         return LiveCamera(RealSenseSource(serial, fps=int(fps)), fps, name=serial or "realsense")
-    if text.lower().endswith(".db3"):  # a recorded camera played back as a live one
+    if text.lower().endswith((".db3", ".bag")):  # a recorded camera played back as a live one
         from pathlib import Path
 
-        from o3dtrack.io.sources import Db3Source
+        from o3dtrack.io.sources import PlaybackSource
 
-        return LiveCamera(Db3Source(text), fps, name=Path(text).stem, paced=True)
-    raise RecordingError(f"unknown camera {text!r}: expected realsense[:SERIAL], FILE.db3 or "
-                         "sim:left|right")
+        return LiveCamera(PlaybackSource(text), fps, name=Path(text).stem, paced=True)
+    raise RecordingError(f"unknown camera {text!r}: expected realsense[:SERIAL], FILE.db3, "
+                         "FILE.bag or sim:left|right")
 
 
 def record_run(out, camera_specs, robot_spec, arm, kind, *, names=None, poses_deg=None, hold_s=5.0,
@@ -460,11 +466,16 @@ def record_run(out, camera_specs, robot_spec, arm, kind, *, names=None, poses_de
                         progress(k + 1, len(targets), recorder.state_deg(), recorder.report)
                     if recorder.clock() >= end:
                         break
-        except KeyboardInterrupt as exc:
-            recorder.report.ended = "terminated" if isinstance(exc, Terminated) else "interrupted"
-            recorder.halt()
         except (RecordingError, RobotError) as exc:
             recorder.report.ended = str(exc)
+            recorder.halt()
+        except BaseException as exc:
+            # Ctrl-C or SIGTERM; one that lands in compiled code (the renderer) comes as that
+            # code's error, with the signal as its cause
+            stop = interruption(exc)
+            if stop is None:
+                raise
+            recorder.report.ended = "terminated" if isinstance(stop, Terminated) else "interrupted"
             recorder.halt()
         finally:
             recorder.close()

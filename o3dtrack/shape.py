@@ -32,7 +32,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from o3dtrack import kernels
-from o3dtrack.errors import NPZ_ERRORS, O3dTrackError
+from o3dtrack.errors import NPZ_ERRORS, O3dTrackError, signals_held
 from o3dtrack.robot import LINKS, distance_to_segments
 
 VOXEL = 0.002
@@ -359,7 +359,8 @@ def _distance_grid(surface, normal, voxel):
     n = np.ceil((hi - lo) / voxel).astype(int) + 1
     axes = [lo[j] + voxel * np.arange(n[j]) for j in range(3)]
     nodes = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
-    _, nearest = cKDTree(surface).query(nodes, workers=-1)
+    with signals_held():  # its threads write into the result (see signals_held)
+        _, nearest = cKDTree(surface).query(nodes, workers=-1)
     rel = nodes - surface[nearest]
     across = np.einsum("nj,nj->n", rel, normal[nearest])
     lateral = np.sqrt(np.maximum(np.einsum("nj,nj->n", rel, rel) - across ** 2, 0))
@@ -427,7 +428,8 @@ def _thin_surface(points, views, voxel):
         strong = counts >= 1
     centroids, counts, seen = centroids[strong], counts[strong].astype(float), seen[strong]
     k = min(2 * NEIGHBOURS, len(centroids))
-    dist, idx = cKDTree(centroids).query(centroids, k=k, workers=-1)
+    with signals_held():
+        dist, idx = cKDTree(centroids).query(centroids, k=k, workers=-1)
     w = counts[idx]
     rel = centroids[idx] - centroids[:, None]
     noise = 2 * voxel

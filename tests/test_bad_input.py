@@ -416,32 +416,174 @@ def test_db3_cut_at_random_offsets(rig_runs, left_model, tmp_path):
     assert outcomes  # every cut ended in one of the two
 
 
-@pytest.mark.parametrize("sig, code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)],
-                         ids=["Ctrl-C", "SIGTERM"])
-def test_a_signal_mid_run_keeps_every_row(rig_runs, left_model, tmp_path, sig, code):
-    """Ctrl-C or SIGTERM while ``track`` runs: its own exit status, one line, and every row
-    written so far whole (snapshots of every frame slow the run so that it is caught midway)."""
+def _resized(frame, depth_size, colour_size):
+    """The frame as a camera of another mode at the same viewpoint would give it: depth
+    resampled to ``depth_size`` (intrinsics scaled), colour to ``colour_size``."""
+    from o3dtrack.io.recording import Frame
+
+    (wd, hd), (wc, hc) = depth_size, colour_size
+    h, w = frame.depth.shape
+    K = frame.K * np.array([[wd / w], [hd / h], [1.0]])
+    return Frame(frame.index, frame.timestamp, cv2.resize(frame.color, (wc, hc)),
+                 cv2.resize(frame.depth, (wd, hd), interpolation=cv2.INTER_NEAREST), K,
+                 frame.depth_scale)
+
+
+def _recorded(rig_runs, path, depth_size=(640, 480), colour_size=(640, 480), **options):
+    pytest.importorskip("pyrealsense2")
+    from o3dtrack.io.recording import Recording
+    from o3dtrack.io.sources import write_db3
+
+    frames = [_resized(f, depth_size, colour_size) for f in Recording(rig_runs / "test" / "left")]
+    write_db3(path, frames, fps=30, **options)
+    return path
+
+
+def test_a_recording_without_depth_is_one_line(rig_runs, left_model, tmp_path):
+    """A RealSense file that holds colour and no depth (real sample bags do): refused, naming
+    what it holds, before an empty CSV is written."""
     calib, model = left_model
-    out = tmp_path / "out.csv"
-    process = subprocess.Popen(
-        [sys.executable, "-m", "o3dtrack", "track", str(rig_runs / "train" / "left"), "--calib",
-         str(calib), "--model", str(model), "-o", str(out), "--smooth", "none",
-         "--snapshots", str(tmp_path / "snap"), "--every", "1"],
-        stderr=subprocess.PIPE, text=True)
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline and process.poll() is None:
-        if out.exists() and len(out.read_text().splitlines()) > 3:
-            break
-        time.sleep(0.02)
-    process.send_signal(sig)
+    path = _recorded(rig_runs, tmp_path / "colour.db3", streams=("color",))
+    code, _, err = run_cli("track", path, "--calib", calib, "--model", model, "-o",
+                           tmp_path / "out.csv", check=False)
+    assert code == 1 and err.strip().splitlines() == [
+        f"o3dtrack: error: {path}: holds no Z16 depth stream (color 640x480 rgb8); o3dtrack "
+        "tracks from depth"]
+    assert not (tmp_path / "out.csv").exists()
+
+
+def test_a_1280x720_recording_is_read_at_its_depth_size(rig_runs, left_model, tmp_path):
+    """What real D435 files hold: 1280x720 depth beside 1920x1080 colour. Its frames come at
+    the depth's size with colour aligned to it, and a calibration made at 640x480 is refused
+    in one line naming both modes."""
+    from o3dtrack.io.sources import open_source
+
+    calib, model = left_model
+    path = _recorded(rig_runs, tmp_path / "hd.db3", (1280, 720), (1920, 1080))
+    with open_source(path) as source:
+        frames = list(source)
+    assert len(frames) == 12 and all(f.depth.shape == (720, 1280) for f in frames)
+    assert frames[0].color.shape == (720, 1280, 3)
+    np.testing.assert_allclose(frames[0].K[0, 0], 2 * 384.0, rtol=1e-4)
+    code, _, err = run_cli("track", path, "--calib", calib, "--model", model, "-o",
+                           tmp_path / "out.csv", check=False)
+    lines = [line for line in err.splitlines() if line.startswith("o3dtrack:")]
+    assert code == 1 and len(lines) == 1, err
+    assert "calibrated for another camera or mode (640x480" in lines[0]
+    assert "frame 0 is 1280x720, fx=768.0" in lines[0]
+
+
+def test_colour_of_another_size_is_aligned_to_depth(rig_runs, left_model, tmp_path):
+    """Colour recorded at twice the depth's size is reprojected onto the depth: where there is
+    depth it is the colour of the same run recorded at the depth's size, and the tracker's
+    error against the robot log is what it is on that run."""
+    from o3dtrack.io.sources import open_source
+
+    calib, model = left_model
+    same = _recorded(rig_runs, tmp_path / "same.db3")
+    other = _recorded(rig_runs, tmp_path / "other.db3", colour_size=(1280, 960))
+    with open_source(same) as a, open_source(other) as b:
+        pairs = list(zip(a, b))
+    assert len(pairs) == 12
+    for x, y in pairs:
+        seen = x.depth > 0
+        assert y.color.shape == x.color.shape
+        # 1.3 of 255 here; colour 4 pixels off would be 2.4
+        assert np.abs(y.color[seen].astype(int) - x.color[seen]).mean() < 2.0
+    errors = []
+    for path in (same, other):
+        out = path.with_suffix(".csv")
+        run_cli("track", path, "--calib", calib, "--model", model, "-o", out, "--smooth", "none")
+        _, text, _ = run_cli("evaluate", out, "--truth", rig_runs / "test" / "left")
+        errors.append(float(text.split("err_alpha")[1].split()[0]))
+    assert errors[1] < errors[0] + 1.0, errors  # degrees
+
+
+def test_a_bag_open3d_cannot_pair_says_so(tmp_path, monkeypatch):
+    """Open3D's bag reader opens some real bags and yields nothing (colour that is not RGB8,
+    streams at two frame rates): the source says so and names the reader that reads more."""
+    o3d = pytest.importorskip("open3d")
+    from types import SimpleNamespace
+
+    from o3dtrack.io.sources import BagSource
+
+    class Unpaired:
+        metadata = SimpleNamespace(intrinsics=SimpleNamespace(intrinsic_matrix=np.eye(3)),
+                                   depth_scale=1000.0, fps=30.0, stream_length_usec=2_000_000)
+
+        def open(self, path):
+            return True
+
+        def is_eof(self):
+            return True
+
+        def close(self):
+            pass
+
+    monkeypatch.setattr(o3d.t.io, "RSBagReader", Unpaired)
+    path = tmp_path / "sample.bag"
+    path.write_bytes(b"#ROSBAG V2.0\n")
+    source = BagSource(path)
+    assert list(source) == []
+    assert source.ended.startswith(f"{path}: Open3D's bag reader found no colour and depth "
+                                   "frame pair in it")
+    assert "pip install 'o3dtrack[camera]'" in source.ended
+
+
+SIGNALS = [(signal.SIGINT, 130, "o3dtrack: interrupted"),
+           (signal.SIGTERM, 143, "o3dtrack: terminated (SIGTERM)")]
+
+
+def _rows_in(path):
+    return len(path.read_text().splitlines()) - 1 if path.exists() else 0
+
+
+def _signal_when(process, ready, sig, timeout=120):
+    """Send ``sig`` to ``process`` once ``ready()`` holds (or it has ended); (status, stderr)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline and process.poll() is None and not ready():
+        time.sleep(0.01)
+    if process.poll() is None:
+        process.send_signal(sig)
     _, err = process.communicate(timeout=60)
-    assert process.returncode == code, err
-    assert [line for line in err.splitlines() if line.startswith("o3dtrack:")][-1] in (
-        "o3dtrack: interrupted", "o3dtrack: terminated (SIGTERM)")
-    text = out.read_text()
-    assert text.endswith("\n")
-    rows = list(csv.DictReader(text.splitlines()))
-    assert len(rows) >= 3 and [int(r["frame"]) for r in rows] == list(range(len(rows)))
+    return process.returncode, err
+
+
+# when the signal is sent: while Python starts and the commands load, while the model loads,
+# mid-run, and as the last frame is written (then the offline smoothing rewrites the file)
+TRACK_POINTS = {
+    "starting": lambda started, out, frames: time.monotonic() - started > 0.3,
+    "loading": lambda started, out, frames: time.monotonic() - started > 1.5,
+    "tracking": lambda started, out, frames: _rows_in(out) > 3,
+    "finishing": lambda started, out, frames: _rows_in(out) >= frames - 1,
+}
+
+
+@pytest.mark.parametrize("point", TRACK_POINTS)
+@pytest.mark.parametrize("sig, code, said", SIGNALS, ids=["Ctrl-C", "SIGTERM"])
+def test_a_signal_at_any_point_of_track_keeps_every_row(rig_runs, left_model, tmp_path, sig,
+                                                        code, said, point):
+    """Ctrl-C or SIGTERM at any point of ``track``: its own exit status and one line, never a
+    traceback, and the output either absent or whole rows, every frame from the first once (a
+    signal that comes as the run ends may find it done: status 0 and the smoothed file)."""
+    run = rig_runs / "train" / "left"
+    frames = len(list((run / "depth").glob("*.png")))
+    out = tmp_path / "out.csv"
+    started = time.monotonic()
+    process = _track_process(rig_runs, left_model, out)
+    status, err = _signal_when(process, lambda: TRACK_POINTS[point](started, out, frames), sig)
+    assert "Traceback" not in err, err
+    assert status == code or (point == "finishing" and status == 0), err
+    if status == code:
+        assert [line for line in err.splitlines() if line.startswith("o3dtrack:")][-1] == said
+    if point in ("starting", "loading"):
+        assert _rows_in(out) == 0, "the signal came after the first row: move the point earlier"
+    if out.exists():
+        text = out.read_text()
+        assert text.endswith("\n")
+        rows = list(csv.DictReader(text.splitlines()))
+        assert [int(r["frame"]) for r in rows] == list(range(len(rows)))
+        assert len(rows) >= {"tracking": 3, "finishing": frames - 1}.get(point, 0)
 
 
 def test_soak_holds_its_memory(rig_runs, left_model, arm, tmp_path):
@@ -607,19 +749,51 @@ def test_a_live_camera_that_stalls_then_is_unplugged(rig_runs, left_model, arm, 
     assert np.all(np.diff(stamps) > 0)  # the silent rows' times run on between the frames
 
 
-def test_sigterm_during_train_leaves_no_half_model(rig_runs, left_model, tmp_path):
-    """SIGTERM while ``train graph`` works: status 143, one line, and no model directory that
-    looks whole (the manifest, which makes a folder a model, is written last)."""
+def test_a_signal_waits_for_native_threads_that_write_into_python_arrays():
+    """Inside ``signals_held`` a signal is held until the block ends, then raised as it would
+    have been (a parallel KD-tree query's threads otherwise outlive their arrays: a segfault)."""
+    from o3dtrack.errors import Terminated, signals_held
+
+    def terminate(signum, frame):
+        raise Terminated()
+
+    previous = signal.signal(signal.SIGTERM, terminate)
+    done = []
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            with signals_held():
+                os.kill(os.getpid(), signal.SIGINT)
+                time.sleep(0.05)
+                done.append("int")
+        with pytest.raises(Terminated):
+            with signals_held():
+                os.kill(os.getpid(), signal.SIGTERM)
+                time.sleep(0.05)
+                done.append("term")
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    assert done == ["int", "term"]
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
+@pytest.mark.parametrize("after_s", [0.3, 6.0], ids=["starting", "fitting"])
+@pytest.mark.parametrize("sig, code, said", SIGNALS, ids=["Ctrl-C", "SIGTERM"])
+def test_a_signal_during_train_leaves_no_half_model(rig_runs, left_model, tmp_path, sig, code,
+                                                    said, after_s):
+    """Ctrl-C or SIGTERM while ``train graph`` starts or works: its status, one line, and no
+    model directory that looks whole (the manifest, which makes a folder a model, is written
+    last)."""
     calib, _ = left_model
     out = tmp_path / "graph"
     process = subprocess.Popen(
         [sys.executable, "-m", "o3dtrack", "train", "graph", "--train",
          str(rig_runs / "train" / "left"), "--calib", str(calib), "-o", str(out)],
         stderr=subprocess.PIPE, text=True)
-    time.sleep(6.0)  # past the imports, into the clouds and the fits (the whole takes longer)
+    # 6 s is past the imports, into the clouds and the fits (the whole takes longer)
+    time.sleep(after_s)
     assert process.poll() is None, "train ended before it could be stopped"
-    process.send_signal(signal.SIGTERM)
+    process.send_signal(sig)
     _, err = process.communicate(timeout=60)
-    assert process.returncode == 143, err
-    assert err.strip().splitlines()[-1].endswith("o3dtrack: terminated (SIGTERM)")
+    assert process.returncode == code, err
+    assert "Traceback" not in err and err.strip().splitlines()[-1].endswith(said)
     assert not (out / "manifest.json").exists()

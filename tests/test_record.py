@@ -113,6 +113,31 @@ def test_a_full_disk_ends_the_run_and_keeps_what_was_written(arm, tmp_path, monk
     assert len(Recording(tmp_path / "left")) == 5
 
 
+def test_a_signal_inside_compiled_code_still_halts_the_arm(arm, tmp_path, monkeypatch):
+    """Ctrl-C that lands in compiled code reaches Python as that code's SystemError: the run
+    must still take it for Ctrl-C (the arm halted, the recording kept), not for a crash."""
+    from o3dtrack.record import Recorder
+
+    real, halted = Recorder.dwell, []
+
+    def dwell(self, seconds):
+        real(self, seconds)
+        try:
+            raise KeyboardInterrupt
+        except KeyboardInterrupt as exc:
+            raise SystemError("<built-in function render> returned a result with an exception "
+                              "set") from exc
+
+    monkeypatch.setattr(Recorder, "dwell", dwell)
+    monkeypatch.setattr(Recorder, "halt", lambda self: halted.append(self.state_deg()))
+    virtual = VirtualArm(arm, start_deg=np.degrees(arm.reference_poses[0]))
+    report = record_run(tmp_path, ["sim:left"], virtual, arm, "hold", hold_s=1.0)
+    assert report.ended == "interrupted" and len(halted) == 1
+    np.testing.assert_allclose(halted[0], np.degrees(arm.reference_poses[0]), atol=1.0)
+    frames = report.cameras["left"].frames
+    assert frames >= 3 and _rows(tmp_path / "left") == frames == len(Recording(tmp_path / "left"))
+
+
 class _Unplugged:
     """A RealSense source whose camera goes away after a few frames, as the SDK reports it."""
 
@@ -187,6 +212,29 @@ def test_ctrl_c_stops_the_arm_then_the_recording_and_keeps_it(tmp_path, sig, cod
     assert frames >= 12 and _rows(folder) == frames == len(Recording(folder))
     states = np.loadtxt(folder / "robot_state.csv", delimiter=",", skiprows=1)
     assert len(states) > 2 * frames  # 25 Hz against 6 FPS
+
+
+@pytest.mark.parametrize("sig, code, said", [("SIGINT", 130, "o3dtrack: interrupted"),
+                                              ("SIGTERM", 143, "o3dtrack: terminated (SIGTERM)")],
+                         ids=["Ctrl-C", "SIGTERM"])
+def test_a_signal_as_record_starts_is_one_line(tmp_path, sig, code, said):
+    """While the commands load, before a camera or the robot is open: the status and one
+    line, no traceback, and no recording folder left half made."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    process = subprocess.Popen(
+        [sys.executable, "-m", "o3dtrack", "record", str(tmp_path / "rec"), "--camera",
+         "sim:left", "--robot", "virtual", "--trajectory", "grid"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    time.sleep(0.3)
+    process.send_signal(getattr(signal, sig))
+    _, err = process.communicate(timeout=30)
+    assert process.returncode == code and "Traceback" not in err, err
+    assert err.strip().splitlines()[-1] == said
+    assert not (tmp_path / "rec" / "left" / "frames.csv").exists()
 
 
 def test_two_cameras_record_into_their_named_folders_on_one_clock(tmp_path):

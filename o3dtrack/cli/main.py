@@ -11,7 +11,7 @@ import os
 import click
 
 from o3dtrack import __version__
-from o3dtrack.errors import O3dTrackError, Terminated
+from o3dtrack.errors import O3dTrackError, interruption, stopped
 
 _SYSTEM_LIBRARIES = {"libusb-1.0": "libusb-1.0-0", "libEGL": "libegl1 libegl-mesa0",
                      "libGL": "libgl1 libgl1-mesa-dri"}
@@ -31,29 +31,6 @@ def missing_dependency(exc):
     return f"{exc} (a dependency is missing; see the README's set-up command)"
 
 
-def _terminate(signum, frame):
-    raise Terminated()
-
-
-def _stopped(interrupt):
-    if isinstance(interrupt, Terminated):
-        return "o3dtrack: terminated (SIGTERM)", 143
-    return "o3dtrack: interrupted", 130
-
-
-def _interruption(exc):
-    """The Ctrl-C or SIGTERM behind an error, or None. A signal that lands while compiled code
-    (Numba's dispatcher, a C extension) calls back into Python surfaces as that code's
-    SystemError, with the interrupt as its cause."""
-    seen = set()
-    while exc is not None and id(exc) not in seen:
-        if isinstance(exc, KeyboardInterrupt):
-            return exc
-        seen.add(id(exc))
-        exc = exc.__cause__ or exc.__context__
-    return None
-
-
 class O3dTrackGroup(click.Group):
     """A click group that maps the library's errors to one line and an exit status."""
 
@@ -62,16 +39,18 @@ class O3dTrackGroup(click.Group):
             return super().invoke(ctx)
         except (click.exceptions.Exit, click.ClickException, click.exceptions.Abort):
             raise
-        except O3dTrackError as exc:
-            message, status = f"o3dtrack: error: {exc}", 1
         except KeyboardInterrupt as exc:
-            message, status = _stopped(exc)
-        except ImportError as exc:
-            message, status = f"o3dtrack: error: {missing_dependency(exc)}", 1
+            message, status = stopped(exc)
         except Exception as exc:
-            stop = _interruption(exc)
+            # a signal can also come back as another error: an extension module's import
+            # fails with it, compiled code returns it as its SystemError
+            stop = interruption(exc)
             if stop is not None:
-                message, status = _stopped(stop)
+                message, status = stopped(stop)
+            elif isinstance(exc, O3dTrackError):
+                message, status = f"o3dtrack: error: {exc}", 1
+            elif isinstance(exc, ImportError):
+                message, status = f"o3dtrack: error: {missing_dependency(exc)}", 1
             elif os.environ.get("O3DTRACK_DEBUG"):
                 raise
             else:
@@ -113,11 +92,3 @@ def _register():
 
 
 _register()
-
-
-def main():
-    """Entry point of the ``o3dtrack`` script."""
-    import signal
-
-    signal.signal(signal.SIGTERM, _terminate)
-    cli(prog_name="o3dtrack")

@@ -12,6 +12,7 @@ import datetime
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from o3dtrack.errors import RecordingError
@@ -284,7 +285,10 @@ class LoopSource(Source):
 
 
 class BagSource(Source):
-    """A ROS1 .bag recorded by a RealSense, read with ``open3d.t.io.RSBagReader``."""
+    """A ROS1 .bag recorded by a RealSense, read with ``open3d.t.io.RSBagReader``: the reader
+    used where pyrealsense2 is not installed. It aligns depth to colour (the frames get the
+    colour camera's size and intrinsics) and reads only RGB8/BGR8 colour with Z16 depth at one
+    frame rate; a bag it cannot pair yields nothing, which is said."""
 
     def __init__(self, path):
         import open3d as o3d
@@ -306,6 +310,11 @@ class BagSource(Source):
         while True:
             try:
                 if self._reader.is_eof():
+                    if i == 0:
+                        self.ended = (f"{self.name}: Open3D's bag reader found no colour and depth "
+                                      "frame pair in it (it needs RGB8/BGR8 colour and Z16 depth "
+                                      "at one frame rate); pyrealsense2 reads more bags: pip "
+                                      "install 'o3dtrack[camera]'")
                     return
                 image = self._reader.next_frame()
                 stamp = self._reader.get_timestamp() * 1e-6
@@ -331,6 +340,7 @@ class _PipelineSource(Source):
     """Frames from a pyrealsense2 pipeline (a played-back file or a camera), colour aligned to depth."""
 
     timeout_ms = 2000
+    _refused = "cannot start"
     #: A live camera silent this long gets a ``no_frame`` row, and the stream waits on.
     silence_ms = 1000
 
@@ -344,16 +354,29 @@ class _PipelineSource(Source):
         try:
             profile = self._pipeline.start(config)
         except RuntimeError as exc:
-            raise SourceError(f"{self.name}: cannot start ({exc})") from None
+            raise SourceError(f"{self.name}: {self._refused} ({exc})") from None
         self._profile = profile
-        depth = profile.get_stream(rs.stream.depth).as_video_stream_profile()
+        streams = [s.as_video_stream_profile() for s in profile.get_streams()
+                   if s.is_video_stream_profile()]
+        depth = [s for s in streams if s.stream_type() == rs.stream.depth]
+        if not depth or depth[0].format() != rs.format.z16:
+            self.close()
+            held = ", ".join(_describe(s) for s in streams) or "no image stream"
+            raise SourceError(f"{self.name}: holds no Z16 depth stream ({held}); o3dtrack "
+                              "tracks from depth")
+        depth = depth[0]
         k = depth.get_intrinsics()
         self._K = np.array([[k.fx, 0, k.ppx], [0, k.fy, k.ppy], [0, 0, 1]], dtype=float)
         scale = 1.0 / profile.get_device().first_depth_sensor().get_depth_scale()
         # the SDK stores the depth unit as float32: 1 mm comes back as 999.99995 per metre
         self._depth_scale = float(round(scale)) if abs(scale - round(scale)) < 1e-4 * scale else scale
-        color = [s for s in profile.get_streams() if s.stream_type() == rs.stream.color]
+        color = [s for s in streams if s.stream_type() == rs.stream.color]
         self._has_color = bool(color)
+        if color and str(color[0].format()) not in _COLOUR_TO_RGB:
+            self.close()
+            known = ", ".join(sorted(f.removeprefix("format.") for f in _COLOUR_TO_RGB))
+            raise SourceError(f"{self.name}: colour in {_describe(color[0]).split()[-1]} cannot "
+                              f"be read (read: {known})")
         # colour is reprojected onto depth unless it already is (same size and intrinsics)
         self._align = None
         if color:
@@ -368,7 +391,6 @@ class _PipelineSource(Source):
         rewind and is skipped."""
         import time
 
-        rs = self._rs
         i, last, heard = 0, -np.inf, time.monotonic()
         wait = self.silence_ms if self.live else self.timeout_ms
         while True:
@@ -398,9 +420,8 @@ class _PipelineSource(Source):
                 color = frames.get_color_frame() if self._has_color else None
                 depth_image = np.asanyarray(depth.get_data()).copy()
                 if color:
-                    color_image = np.asanyarray(color.get_data())[..., :3].copy()
-                    if color.get_profile().format() == rs.format.bgr8:
-                        color_image = color_image[..., ::-1].copy()
+                    color_image = _rgb(np.asanyarray(color.get_data()),
+                                       str(color.get_profile().format()))
                 else:
                     color_image = np.zeros(depth_image.shape + (3,), np.uint8)
                 stamp = frames.get_timestamp() / 1000.0
@@ -421,6 +442,31 @@ class _PipelineSource(Source):
             pass
 
 
+#: The colour formats read, and how each becomes RGB (by name: pyrealsense2 loads lazily).
+_COLOUR_TO_RGB = {
+    "format.rgb8": lambda a: a,
+    "format.bgr8": lambda a: a[..., ::-1],
+    "format.rgba8": lambda a: a[..., :3],
+    "format.bgra8": lambda a: a[..., 2::-1],
+    "format.yuyv": lambda a: cv2.cvtColor(a.reshape(a.shape[0], -1, 2), cv2.COLOR_YUV2RGB_YUYV),
+}
+
+
+def _rgb(image, fmt):
+    return np.ascontiguousarray(_COLOUR_TO_RGB[fmt](image))
+
+
+def _describe(stream):
+    fmt = str(stream.format()).removeprefix("format.")
+    return f"{stream.stream_name().lower()} {stream.width()}x{stream.height()} {fmt}"
+
+
+def _has_pyrealsense():
+    import importlib.util
+
+    return importlib.util.find_spec("pyrealsense2") is not None
+
+
 def _pyrealsense():
     try:
         import pyrealsense2 as rs
@@ -430,8 +476,12 @@ def _pyrealsense():
     return rs
 
 
-class Db3Source(_PipelineSource):
-    """A ROS2 .db3 (or .bag) file played back through pyrealsense2, as fast as it can be read."""
+class PlaybackSource(_PipelineSource):
+    """A RealSense recording played back through pyrealsense2, as fast as it can be read: a
+    ROS2 .db3, or a ROS1 .bag. Depth keeps its own size and intrinsics and colour is aligned to
+    it, as from a live camera, whatever size the colour was recorded at."""
+
+    _refused = "not a readable RealSense recording"
 
     def __init__(self, path):
         super().__init__(str(path))
@@ -517,9 +567,10 @@ def open_source(spec, *, width=640, height=480, fps=30):
         return FolderSource(path)
     suffix = path.suffix.lower()
     if suffix == ".bag":
-        return BagSource(path)
+        # the SDK reads more bags than Open3D's reader, and keeps depth at its own size
+        return PlaybackSource(path) if _has_pyrealsense() else BagSource(path)
     if suffix == ".db3":
-        return Db3Source(path)
+        return PlaybackSource(path)
     if not path.exists():
         raise SourceError(f"{path}: not found (expected a recording folder, a .bag, a .db3 or "
                           "realsense[:SERIAL])")
@@ -527,59 +578,70 @@ def open_source(spec, *, width=640, height=480, fps=30):
                       "realsense[:SERIAL])")
 
 
-def write_db3(path, frames, fps=30):
+def write_db3(path, frames, fps=30, *, streams=("depth", "color")):
     """Record frames into a RealSense .db3 through pyrealsense2's software device and recorder.
 
-    What a D435 would have recorded: a z16 depth stream and an rgb8 colour stream of the same
-    size and intrinsics (colour already aligned to depth). Used to make test files that the
-    real SDK plays back.
+    What a D435 would have recorded: a z16 depth stream and an rgb8 colour stream. Colour of the
+    depth's size shares its intrinsics (already aligned); colour of another size (a frame's
+    ``color`` resized, as a 1920x1080 colour stream beside 1280x720 depth) gets them scaled, at
+    the same viewpoint. Used to make test files that the real SDK plays back.
 
     Parameters
     ----------
     path : str or Path, ending in .db3
     frames : iterable of Frame
     fps : int
+    streams : the streams to record, of "depth" and "color"
     """
     import time
 
     rs = _pyrealsense()
     frames = iter(frames)
     first = next(frames)
+    kinds = {"depth": ("Depth", rs.stream.depth, rs.format.z16, 2, first.depth.shape),
+             "color": ("Color", rs.stream.color, rs.format.rgb8, 3, first.color.shape[:2])}
     h, w = first.depth.shape
-    K = first.K
-    intrinsics = rs.intrinsics()
-    intrinsics.width, intrinsics.height = w, h
-    intrinsics.fx, intrinsics.fy, intrinsics.ppx, intrinsics.ppy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
-    intrinsics.model, intrinsics.coeffs = rs.distortion.none, [0.0] * 5
     device = rs.software_device()
-    sensors, profiles = [], []
-    for uid, (name, kind, fmt, bpp) in enumerate([("Depth", rs.stream.depth, rs.format.z16, 2),
-                                                   ("Color", rs.stream.color, rs.format.rgb8, 3)]):
+    sensors, profiles, bpps = [], [], []
+    for uid, (name, kind, fmt, bpp, (hs, ws)) in enumerate(kinds[s] for s in streams):
+        K = first.K * np.array([[ws / w], [hs / h], [1.0]])
+        intrinsics = rs.intrinsics()
+        intrinsics.width, intrinsics.height = ws, hs
+        intrinsics.fx, intrinsics.fy = K[0, 0], K[1, 1]
+        intrinsics.ppx, intrinsics.ppy = K[0, 2], K[1, 2]
+        intrinsics.model, intrinsics.coeffs = rs.distortion.none, [0.0] * 5
         stream = rs.video_stream()
         stream.type, stream.index, stream.uid = kind, 0, uid
-        stream.width, stream.height, stream.fps, stream.bpp, stream.fmt = w, h, fps, bpp, fmt
+        stream.width, stream.height, stream.fps, stream.bpp, stream.fmt = ws, hs, fps, bpp, fmt
         stream.intrinsics = intrinsics
         sensor = device.add_sensor(name)
         profiles.append(sensor.add_video_stream(stream))
         sensors.append(sensor)
-    units = 1.0 / first.depth_scale
-    sensors[0].add_read_only_option(rs.option.depth_units, units)
+        bpps.append(bpp)
+        if kind == rs.stream.depth:
+            sensor.add_read_only_option(rs.option.depth_units, 1.0 / first.depth_scale)
+    if len(profiles) == 2:  # one viewpoint: what aligning colour to depth needs to know
+        same = rs.extrinsics()
+        same.rotation, same.translation = [1.0, 0, 0, 0, 1.0, 0, 0, 0, 1.0], [0.0, 0.0, 0.0]
+        profiles[0].register_extrinsics_to(profiles[1], same)
     recorder = rs.recorder(str(path), device)
     for sensor, profile in zip(sensors, profiles):
         sensor.open(profile)
         sensor.start(lambda f: None)
     keep = []  # the SDK reads the pixels after on_video_frame returns
     for frame in [first, *frames]:
-        images = (np.ascontiguousarray(frame.depth, np.uint16), np.ascontiguousarray(frame.color))
-        for sensor, profile, image, bpp in zip(sensors, profiles, images, (2, 3)):
+        images = {"depth": np.ascontiguousarray(frame.depth, np.uint16),
+                  "color": np.ascontiguousarray(frame.color)}
+        for sensor, profile, name, bpp in zip(sensors, profiles, streams, bpps):
+            image = images[name]
             out = rs.software_video_frame()
-            out.pixels, out.stride, out.bpp = image, w * bpp, bpp
+            out.pixels, out.stride, out.bpp = image, image.shape[1] * bpp, bpp
             out.timestamp = frame.timestamp * 1000.0
             out.domain = rs.timestamp_domain.hardware_clock
             out.frame_number = frame.index
             out.profile = profile.as_video_stream_profile()
-            if bpp == 2:
-                out.depth_units = units
+            if name == "depth":
+                out.depth_units = 1.0 / first.depth_scale
             sensor.on_video_frame(out)
             keep.append(image)
         time.sleep(0.005)  # the recorder writes on its own thread; a busy machine lost a frame at 2 ms
