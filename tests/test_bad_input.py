@@ -665,9 +665,17 @@ def _fake_frameset(frame):
     from types import SimpleNamespace as NS
 
     depth = NS(get_data=lambda: frame.depth)
-    color = NS(get_data=lambda: frame.color, get_profile=lambda: NS(format=lambda: "rgb8"))
+    color = NS(get_data=lambda: frame.color, get_profile=lambda: NS(format=lambda: "format.rgb8"))
     return NS(get_depth_frame=lambda: depth, get_color_frame=lambda: color,
               get_timestamp=lambda: frame.timestamp * 1000)
+
+
+def _depth_only(frameset):
+    """The frameset a syncer gives when depth (90 FPS) comes without colour (60 FPS)."""
+    from types import SimpleNamespace as NS
+
+    return NS(get_depth_frame=frameset.get_depth_frame, get_color_frame=lambda: None,
+              get_timestamp=frameset.get_timestamp)
 
 
 class _FakePipeline:
@@ -683,6 +691,9 @@ class _FakePipeline:
             if kind == "frame":
                 self.script.pop(0)
                 return True, _fake_frameset(value)
+            if kind == "depth only":
+                self.script.pop(0)
+                return True, _depth_only(_fake_frameset(value))
             if kind == "stall" and value <= 0:
                 self.script.pop(0)
                 continue
@@ -701,30 +712,19 @@ class _FakePipeline:
         pass
 
 
-def test_a_live_camera_that_stalls_then_is_unplugged(rig_runs, left_model, arm, tmp_path):
-    """A camera that gives 4 frames, stalls for 3 s, gives 4 more and is unplugged: the stall is
-    rows marked no_frame (one for each half second of silence) and the run goes on; the unplug
-    ends the run cleanly, every row in the file."""
-    from types import SimpleNamespace as NS
-
-    from o3dtrack.io.recording import Recording
+def _fake_camera(script, first):
+    """A live camera (the SDK's source code) over a pipeline that plays ``script``."""
     from o3dtrack.io.sources import _PipelineSource
-    from o3dtrack.models import load_model
-    from o3dtrack.pipeline import Camera, make_tracker
-    from o3dtrack.tracking import track_source
-
-    frames = list(Recording(rig_runs / "test" / "left"))
 
     class FakeCamera(_PipelineSource):
         live = True
         silence_ms = 500
 
-        def __init__(self, script):
+        def __init__(self):
             super().__init__("fake-camera")
-            self._rs = NS(format=NS(bgr8="bgr8"))
             self._pipeline = _FakePipeline(script, self)
             self._align, self._has_color = None, True
-            self._K, self._depth_scale = frames[0].K, frames[0].depth_scale
+            self._K, self._depth_scale = first.K, first.depth_scale
             self.plugged = True
 
         def _connected(self):
@@ -733,11 +733,58 @@ def test_a_live_camera_that_stalls_then_is_unplugged(rig_runs, left_model, arm, 
         def __iter__(self):
             return self._frames(lambda: False)
 
+    return FakeCamera()
+
+
+def test_depth_faster_than_colour_reuses_the_last_colour(rig_runs):
+    """Depth at 90 FPS beside colour at 60: a frameset without colour carries the last colour
+    frame (never black, which the background subtractor would take for the arm)."""
+    from o3dtrack.io.recording import Recording
+
+    frames = list(Recording(rig_runs / "test" / "left"))[:6]
+    script = [("frame" if k % 3 != 1 else "depth only", f) for k, f in enumerate(frames)]
+    got = list(_fake_camera(script + [("unplug", None)], frames[0]))
+    assert [f.index for f in got] == list(range(6))
+    for k, frame in enumerate(got):
+        np.testing.assert_array_equal(frame.depth, frames[k].depth)
+        np.testing.assert_array_equal(frame.color, frames[k - 1 if k % 3 == 1 else k].color)
+
+
+def test_the_colour_mode_asked_of_a_camera():
+    """The grey level is used at half the depth's size: a D435's smallest colour mode at least
+    that large, at the depth's rate, else the fastest below it (its colour tops out at 60)."""
+    from o3dtrack.io.sources import colour_mode
+
+    d435 = [(w, h, r) for w, h, rates in [
+        (320, 180, (6, 30, 60)), (320, 240, (6, 30, 60)), (424, 240, (6, 15, 30, 60)),
+        (640, 360, (6, 15, 30, 60)), (640, 480, (6, 15, 30, 60)), (848, 480, (6, 15, 30, 60)),
+        (960, 540, (6, 15, 30, 60)), (1280, 720, (6, 15, 30)), (1920, 1080, (6, 15, 30))]
+        for r in rates]
+    assert colour_mode((848, 480), 90, d435) == (424, 240, 60)
+    assert colour_mode((640, 480), 30, d435) == (320, 240, 30)
+    assert colour_mode((640, 480), 90, d435) == (320, 240, 60)
+    assert colour_mode((640, 480), 15, d435) == (640, 480, 15)  # 320x240 has no 15 FPS
+    assert colour_mode((1280, 720), 30, d435) == (640, 360, 30)
+    assert colour_mode((640, 480), 30, [(1920, 1080, 30)]) == (1920, 1080, 30)
+    assert colour_mode((640, 480), 30, []) is None
+
+
+def test_a_live_camera_that_stalls_then_is_unplugged(rig_runs, left_model, arm, tmp_path):
+    """A camera that gives 4 frames, stalls for 3 s, gives 4 more and is unplugged: the stall is
+    rows marked no_frame (one for each half second of silence) and the run goes on; the unplug
+    ends the run cleanly, every row in the file."""
+
+    from o3dtrack.io.recording import Recording
+    from o3dtrack.models import load_model
+    from o3dtrack.pipeline import Camera, make_tracker
+    from o3dtrack.tracking import track_source
+
+    frames = list(Recording(rig_runs / "test" / "left"))
     script = ([("frame", f) for f in frames[:4]] + [("stall", 3.0)]
               + [("frame", f) for f in frames[4:8]] + [("unplug", None)])
     calib, model = left_model
     fitted = load_model(model, arm)
-    source = FakeCamera(script)
+    source = _fake_camera(script, frames[0])
     run = track_source(source, make_tracker(fitted, Camera.load(calib, arm)), tmp_path / "o.csv",
                        smoother=fitted.smoother_)
     rows = statuses(tmp_path / "o.csv")

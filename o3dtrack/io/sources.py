@@ -391,7 +391,7 @@ class _PipelineSource(Source):
         rewind and is skipped."""
         import time
 
-        i, last, heard = 0, -np.inf, time.monotonic()
+        i, last, heard, last_color = 0, -np.inf, time.monotonic(), None
         wait = self.silence_ms if self.live else self.timeout_ms
         while True:
             try:
@@ -422,6 +422,11 @@ class _PipelineSource(Source):
                 if color:
                     color_image = _rgb(np.asanyarray(color.get_data()),
                                        str(color.get_profile().format()))
+                    last_color = color_image
+                elif last_color is not None:
+                    # depth faster than colour (90 against 60 FPS): the last colour stands in,
+                    # the background barely changes in a frame
+                    color_image = last_color
                 else:
                     color_image = np.zeros(depth_image.shape + (3,), np.uint8)
                 stamp = frames.get_timestamp() / 1000.0
@@ -510,8 +515,32 @@ class PlaybackSource(_PipelineSource):
         return self._frames(stopped, rewound=True)
 
 
+def colour_mode(depth_size, fps, modes):
+    """The colour mode (width, height, fps) to ask of a camera beside depth at ``depth_size``
+    and ``fps``, from the camera's RGB8 ``modes``, or None where it has none.
+
+    Tracking uses colour only as the background subtractor's grey level at half the depth's
+    size, so the smallest mode at least that large is enough (less to carry over USB and to
+    align). The depth's frame rate is preferred, else the fastest below it: a D435's colour
+    runs at most 60 FPS beside depth at 90, and a frame that comes without its colour reuses
+    the last. Among those, the mode whose shape is nearest the depth's.
+    """
+    width, height = depth_size
+    large = [m for m in modes if 2 * m[0] >= width and 2 * m[1] >= height] or list(modes)
+    if not large:
+        return None
+
+    def rank(mode):
+        w, h, rate = mode
+        pace = (0, 0) if rate == fps else (1, -rate) if rate < fps else (2, rate)
+        return pace, abs(w / h - width / height), w * h
+
+    return min(large, key=rank)
+
+
 class RealSenseSource(_PipelineSource):
-    """A live RealSense camera: depth (z16) and colour (rgb8) at the same size, colour aligned to depth.
+    """A live RealSense camera: depth (z16) at the size asked, colour (rgb8) at the smallest
+    mode that serves tracking (:func:`colour_mode`), aligned to depth.
 
     Parameters
     ----------
@@ -540,7 +569,10 @@ class RealSenseSource(_PipelineSource):
         if serial:
             config.enable_device(serial)
         config.enable_stream(rs.stream.depth, width, height, rs.format.z16, fps)
-        config.enable_stream(rs.stream.color, width, height, rs.format.rgb8, fps)
+        device = devices[serials.index(serial) if serial else 0]
+        colour = colour_mode((width, height), fps, _colour_modes(rs, device))
+        if colour is not None:
+            config.enable_stream(rs.stream.color, colour[0], colour[1], rs.format.rgb8, colour[2])
         self._start(config)
         self._serial = self._profile.get_device().get_info(rs.camera_info.serial_number)
 
@@ -554,6 +586,17 @@ class RealSenseSource(_PipelineSource):
 
     def __iter__(self):
         return self._frames(lambda: False)
+
+
+def _colour_modes(rs, device):
+    """The RGB8 colour modes (width, height, fps) a RealSense device offers."""
+    modes = set()
+    for sensor in device.query_sensors():
+        for profile in sensor.get_stream_profiles():
+            if profile.stream_type() == rs.stream.color and profile.format() == rs.format.rgb8:
+                video = profile.as_video_stream_profile()
+                modes.add((video.width(), video.height(), profile.fps()))
+    return sorted(modes)
 
 
 def open_source(spec, *, width=640, height=480, fps=30):
