@@ -42,32 +42,57 @@ class Terminated(KeyboardInterrupt):
     loses nothing."""
 
 
+class SignalHold:
+    """Ctrl-C and SIGTERM held from :meth:`hold` to :meth:`release`, then acted on (the first
+    of them) as they would have been. Holds nest; only the main thread, where handlers can be
+    set, holds (elsewhere both calls do nothing)."""
+
+    _held = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self):
+        self._depth, self._caught, self._previous = 0, [], {}
+
+    def hold(self):
+        if threading.current_thread() is not threading.main_thread():
+            return
+        if self._depth == 0:
+            self._caught = []
+            self._previous = {s: signal.signal(s, self._catch) for s in self._held}
+        self._depth += 1
+
+    def release(self):
+        if threading.current_thread() is not threading.main_thread() or self._depth == 0:
+            return
+        self._depth -= 1
+        if self._depth:
+            return
+        for s, handler in self._previous.items():
+            signal.signal(s, handler)
+        if self._caught:
+            handler = self._previous[self._caught[0]]
+            if callable(handler):
+                handler(self._caught[0], None)
+            elif handler == signal.SIG_DFL:
+                signal.raise_signal(self._caught[0])
+
+    def _catch(self, signum, frame):
+        self._caught.append(signum)
+
+
 @contextmanager
 def signals_held():
     """Hold Ctrl-C and SIGTERM until the block ends, then act on the first as it would have.
 
     For native work on other threads that writes into arrays the main thread owns: scipy's
     parallel KD-tree query joins its threads from Python, so a signal raised in that join lets
-    the main thread free the arrays while the threads still write into them (a segfault). Off
-    the main thread, where handlers cannot be set, the block runs as it is.
+    the main thread free the arrays while the threads still write into them (a segfault).
     """
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    caught = []
-    held = (signal.SIGINT, signal.SIGTERM)
-    previous = {s: signal.signal(s, lambda signum, frame: caught.append(signum)) for s in held}
+    hold = SignalHold()
+    hold.hold()
     try:
         yield
     finally:
-        for s, handler in previous.items():
-            signal.signal(s, handler)
-        if caught:
-            handler = previous[caught[0]]
-            if callable(handler):
-                handler(caught[0], None)
-            elif handler == signal.SIG_DFL:
-                signal.raise_signal(caught[0])
+        hold.release()
 
 
 def stopped(interrupt):

@@ -15,6 +15,28 @@ from __future__ import annotations
 
 import numpy as np
 from numba import njit
+from numba.core import event
+
+from o3dtrack.errors import SignalHold
+
+
+class _HeldWhileCompiling(event.Listener):
+    """Ctrl-C or SIGTERM while Numba compiles is held until it is done. LLVM calls back into
+    Python as it compiles (to cache the object code), and an interrupt raised in that ctypes
+    callback is swallowed: the signal was lost, or the process crashed. Held, it stops the
+    command as soon as the compiler lets go (a first run on a machine compiles for seconds)."""
+
+    def __init__(self):
+        self._hold = SignalHold()
+
+    def on_start(self, event):
+        self._hold.hold()
+
+    def on_end(self, event):
+        self._hold.release()
+
+
+event.register("numba:compiler_lock", _HeldWhileCompiling())
 
 
 @njit(cache=True, nogil=True)

@@ -823,6 +823,25 @@ def test_a_signal_waits_for_native_threads_that_write_into_python_arrays():
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
 
 
+def test_a_signal_while_numba_compiles_waits_for_the_compiler():
+    """LLVM calls back into Python while Numba compiles, and an interrupt raised in that
+    callback is swallowed (a lost Ctrl-C, or a crash): the kernels hold the signal while the
+    compiler lock is held, and raise it once the lock is let go."""
+    from numba.core import event
+
+    import o3dtrack.kernels  # noqa: F401  (registers the hold)
+
+    event.start_event("numba:compiler_lock")
+    event.start_event("numba:compiler_lock")  # the lock is re-entered as functions compile
+    os.kill(os.getpid(), signal.SIGINT)
+    time.sleep(0.05)
+    event.end_event("numba:compiler_lock")
+    time.sleep(0.05)
+    with pytest.raises(KeyboardInterrupt):
+        event.end_event("numba:compiler_lock")
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
 @pytest.mark.parametrize("after_s", [0.3, 6.0], ids=["starting", "fitting"])
 @pytest.mark.parametrize("sig, code, said", SIGNALS, ids=["Ctrl-C", "SIGTERM"])
 def test_a_signal_during_train_leaves_no_half_model(rig_runs, left_model, tmp_path, sig, code,
