@@ -48,7 +48,7 @@ class Plan:
     grid_frames: int = 1500
     test_frames: int = 400
     cnn_pairs: int = 2
-    cnn_minutes: float = 4.0
+    cnn_minutes: float = 12.0
     cnn_epochs: int = 30
     calibration_only: bool = False  # stop each pair after its cameras are calibrated
 

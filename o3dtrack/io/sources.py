@@ -458,7 +458,8 @@ _COLOUR_TO_RGB = {
 
 
 def _rgb(image, fmt):
-    return np.ascontiguousarray(_COLOUR_TO_RGB[fmt](image))
+    # a copy: the SDK reuses the frame's buffer once the frame is let go
+    return np.array(_COLOUR_TO_RGB[fmt](image), order="C", copy=True)
 
 
 def _describe(stream):
