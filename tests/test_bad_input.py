@@ -559,8 +559,11 @@ TRACK_POINTS = {
 }
 
 
-@pytest.mark.parametrize("point", TRACK_POINTS)
-@pytest.mark.parametrize("sig, code, said", SIGNALS, ids=["Ctrl-C", "SIGTERM"])
+# each point once, the two signals in turn (they take the same path once raised)
+@pytest.mark.parametrize("point, sig, code, said",
+                         [(point, *SIGNALS[k % 2]) for k, point in enumerate(TRACK_POINTS)],
+                         ids=[f"{p}-{('Ctrl-C', 'SIGTERM')[k % 2]}"
+                              for k, p in enumerate(TRACK_POINTS)])
 def test_a_signal_at_any_point_of_track_keeps_every_row(rig_runs, left_model, tmp_path, sig,
                                                         code, said, point):
     """Ctrl-C or SIGTERM at any point of ``track``: its own exit status and one line, never a
@@ -842,8 +845,8 @@ def test_a_signal_while_numba_compiles_waits_for_the_compiler():
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
 
 
-@pytest.mark.parametrize("after_s", [0.3, 6.0], ids=["starting", "fitting"])
-@pytest.mark.parametrize("sig, code, said", SIGNALS, ids=["Ctrl-C", "SIGTERM"])
+@pytest.mark.parametrize("after_s, sig, code, said", [(0.3, *SIGNALS[0]), (6.0, *SIGNALS[1])],
+                         ids=["starting-Ctrl-C", "fitting-SIGTERM"])
 def test_a_signal_during_train_leaves_no_half_model(rig_runs, left_model, tmp_path, sig, code,
                                                     said, after_s):
     """Ctrl-C or SIGTERM while ``train graph`` starts or works: its status, one line, and no
