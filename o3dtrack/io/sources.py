@@ -372,11 +372,10 @@ class _PipelineSource(Source):
         self._depth_scale = float(round(scale)) if abs(scale - round(scale)) < 1e-4 * scale else scale
         color = [s for s in streams if s.stream_type() == rs.stream.color]
         self._has_color = bool(color)
-        if color and str(color[0].format()) not in _COLOUR_TO_RGB:
+        if color and _format_name(color[0].format()) not in _COLOUR_TO_RGB:
             self.close()
-            known = ", ".join(sorted(f.removeprefix("format.") for f in _COLOUR_TO_RGB))
-            raise SourceError(f"{self.name}: colour in {_describe(color[0]).split()[-1]} cannot "
-                              f"be read (read: {known})")
+            raise SourceError(f"{self.name}: colour in {_format_name(color[0].format())} cannot "
+                              f"be read (read: {', '.join(sorted(_COLOUR_TO_RGB))})")
         # colour is reprojected onto depth unless it already is (same size and intrinsics)
         self._align = None
         if color:
@@ -421,7 +420,7 @@ class _PipelineSource(Source):
                 depth_image = np.asanyarray(depth.get_data()).copy()
                 if color:
                     color_image = _rgb(np.asanyarray(color.get_data()),
-                                       str(color.get_profile().format()))
+                                       _format_name(color.get_profile().format()))
                     last_color = color_image
                 elif last_color is not None:
                     # depth faster than colour (90 against 60 FPS): the last colour stands in,
@@ -449,12 +448,17 @@ class _PipelineSource(Source):
 
 #: The colour formats read, and how each becomes RGB (by name: pyrealsense2 loads lazily).
 _COLOUR_TO_RGB = {
-    "format.rgb8": lambda a: a,
-    "format.bgr8": lambda a: a[..., ::-1],
-    "format.rgba8": lambda a: a[..., :3],
-    "format.bgra8": lambda a: a[..., 2::-1],
-    "format.yuyv": lambda a: cv2.cvtColor(a.reshape(a.shape[0], -1, 2), cv2.COLOR_YUV2RGB_YUYV),
+    "rgb8": lambda a: a,
+    "bgr8": lambda a: a[..., ::-1],
+    "rgba8": lambda a: a[..., :3],
+    "bgra8": lambda a: a[..., 2::-1],
+    "yuyv": lambda a: cv2.cvtColor(a.reshape(a.shape[0], -1, 2), cv2.COLOR_YUV2RGB_YUYV),
 }
+
+
+def _format_name(fmt):
+    """An SDK format's name: rs.format.rgb8 -> 'rgb8'."""
+    return str(fmt).removeprefix("format.")
 
 
 def _rgb(image, fmt):
@@ -463,8 +467,8 @@ def _rgb(image, fmt):
 
 
 def _describe(stream):
-    fmt = str(stream.format()).removeprefix("format.")
-    return f"{stream.stream_name().lower()} {stream.width()}x{stream.height()} {fmt}"
+    return (f"{stream.stream_name().lower()} {stream.width()}x{stream.height()} "
+            f"{_format_name(stream.format())}")
 
 
 def _has_pyrealsense():
@@ -645,6 +649,7 @@ def write_db3(path, frames, fps=30, *, streams=("depth", "color")):
     kinds = {"depth": ("Depth", rs.stream.depth, rs.format.z16, 2, first.depth.shape),
              "color": ("Color", rs.stream.color, rs.format.rgb8, 3, first.color.shape[:2])}
     h, w = first.depth.shape
+    units = 1.0 / first.depth_scale
     device = rs.software_device()
     sensors, profiles, bpps = [], [], []
     for uid, (name, kind, fmt, bpp, (hs, ws)) in enumerate(kinds[s] for s in streams):
@@ -663,7 +668,7 @@ def write_db3(path, frames, fps=30, *, streams=("depth", "color")):
         sensors.append(sensor)
         bpps.append(bpp)
         if kind == rs.stream.depth:
-            sensor.add_read_only_option(rs.option.depth_units, 1.0 / first.depth_scale)
+            sensor.add_read_only_option(rs.option.depth_units, units)
     if len(profiles) == 2:  # one viewpoint: what aligning colour to depth needs to know
         same = rs.extrinsics()
         same.rotation, same.translation = [1.0, 0, 0, 0, 1.0, 0, 0, 0, 1.0], [0.0, 0.0, 0.0]
@@ -685,7 +690,7 @@ def write_db3(path, frames, fps=30, *, streams=("depth", "color")):
             out.frame_number = frame.index
             out.profile = profile.as_video_stream_profile()
             if name == "depth":
-                out.depth_units = 1.0 / first.depth_scale
+                out.depth_units = units
             sensor.on_video_frame(out)
             keep.append(image)
         time.sleep(0.005)  # the recorder writes on its own thread; a busy machine lost a frame at 2 ms
