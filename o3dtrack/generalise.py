@@ -3,8 +3,8 @@
 Each pair (arm variant, rig) is simulated and run as a user would: hold the reference poses,
 calibrate each camera with the background subtractor and refine it over the training run, train a
 graph model per camera on the learned shape and one on the arm file's tubes, one on both cameras'
-clouds fused (and, on some pairs, one CNN for both cameras), track the squares test run and score
-it against the robot log. The trackers never see a variant's surface.
+clouds fused (and, on some pairs, one CNN on both cameras' clouds and one on their clouds fused),
+track the squares test run and score it against the robot log. The trackers never see a variant's surface.
 
 The pairs' seeds (:data:`HELD_OUT`) were used for nothing else: tuning used the detailed arm on the
 default rig, the random arms and rigs of seeds 1-3 and the detailed arm on random rigs 4 and 2
@@ -138,7 +138,7 @@ def run_pair(out, pair, arm, plan, *, cnn=False, log=print, progress=None):
         models["fused", "+".join(runs)] = fit_fused_graph(
             GraphModel(arm), list(runs.values()), [cameras[cam].cam2robot for cam in runs])[0]
     if cnn and runs:
-        models.update(_train_cnn(arm, runs, plan))
+        models.update(_train_cnn(arm, runs, plan, [cameras[cam].cam2robot for cam in runs], log))
     for (kind, cam), model in models.items():
         names = cam.split("+")
         sources = [FolderSource(out / "test" / c) for c in names]
@@ -158,21 +158,32 @@ def run_pair(out, pair, arm, plan, *, cnn=False, log=print, progress=None):
     return result
 
 
-def _train_cnn(arm, runs, plan):
+def _train_cnn(arm, runs, plan, poses, log):
+    """One CNN on both cameras' own clouds (scored on each camera) and, with two or more
+    cameras, one on their clouds fused frame by frame (``train cnn --fused``)."""
     from o3dtrack.cnn.train import TrainConfig
+    from o3dtrack.fusion import fused_run
     from o3dtrack.models import CnnModel
     from o3dtrack.pipeline import training_frames
 
-    clouds, truth = [], []
-    for _, c, t in runs.values():
-        use = training_frames(c, t)
-        clouds += [c[i] for i in use]
-        truth.append(t[use])
-    config = TrainConfig(epochs=plan.cnn_epochs, max_minutes=plan.cnn_minutes)
-    rec, run_clouds, _ = next(iter(runs.values()))
-    model = CnnModel(arm, config=config).fit(clouds, np.concatenate(truth),
-                                             run=(run_clouds, rec.timestamps))
-    return {("cnn", cam): model for cam in runs}
+    def fit(sets, name):
+        picked = [(c, t, training_frames(c, t)) for c, t in sets]
+        model = CnnModel(arm, config=TrainConfig(epochs=plan.cnn_epochs,
+                                                 max_minutes=plan.cnn_minutes)).fit(
+            [c[i] for c, _, use in picked for i in use],
+            np.concatenate([t[use] for _, t, use in picked]), run=(sets[0][0], rec.timestamps))
+        t = model.training_
+        log(f"   {name}: {t['stopped']} in {t['history'][-1]['minutes']:.1f} min, best epoch "
+            f"{t['best_epoch']}, validation {np.mean(t['best_val_mae_deg']):.2f} deg")
+        return model
+
+    rec, _, runs_truth = next(iter(runs.values()))
+    model = fit([(c, t) for _, c, t in runs.values()], "cnn")
+    models = {("cnn", cam): model for cam in runs}
+    if len(runs) > 1:  # as the fused tracker sees the run
+        fused, _ = fused_run(list(runs.values()), poses)
+        models["cnn-fused", "+".join(runs)] = fit([(fused, runs_truth)], "cnn-fused")
+    return models
 
 
 def summary_rows(results):
@@ -211,11 +222,12 @@ def summary_rows(results):
 
 
 #: The trackers scored: the graph fit on the learned shape, on the arm file's tubes, the CNN,
-#: on a URDF arm's meshes as they are, and the learned-shape graph fit on both cameras' clouds
-#: fused (one track for the pair).
-KINDS = ("graph", "tubes", "cnn", "mesh", "fused")
+#: on a URDF arm's meshes as they are, and the learned-shape graph fit and a CNN trained on both
+#: cameras' clouds fused (one track for the pair).
+KINDS = ("graph", "tubes", "cnn", "mesh", "fused", "cnn-fused")
 HEADER = ["arm / rig", "cameras calibrated", "calibration worst (deg / mm mean)",
-          "graph (deg / mm)", "graph on tubes", "CNN", "graph on meshes", "graph, fused"]
+          "graph (deg / mm)", "graph on tubes", "CNN", "graph on meshes", "graph, fused",
+          "CNN, fused"]
 
 
 def urdf_pairs(pairs):

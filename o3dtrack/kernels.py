@@ -529,3 +529,66 @@ def damped_step(hessian, gradient, damping):
     for i in range(3):
         a[i, i] += damping * hessian[i, i] + 1e-12
     return np.linalg.solve(a, -gradient)
+
+
+@njit(cache=True, nogil=True)
+def nearest_segment(points, starts, ends):
+    """For each point (n, 3): the distance to the nearest of the segments ``starts``-``ends``
+    (s, 3), which one (the first of equals), and where along it, 0 to 1.
+    :func:`o3dtrack.robot.distance_to_segments` for one state, without its (n, s, 3)
+    temporaries."""
+    n, s = points.shape[0], starts.shape[0]
+    distance, along = np.empty(n), np.empty(n)
+    which = np.empty(n, np.int64)
+    ab = ends - starts
+    length2 = np.empty(s)
+    for k in range(s):
+        length2[k] = ab[k, 0] * ab[k, 0] + ab[k, 1] * ab[k, 1] + ab[k, 2] * ab[k, 2]
+    for i in range(n):
+        best, best_k, best_t = np.inf, 0, 0.0
+        for k in range(s):
+            r0 = points[i, 0] - starts[k, 0]
+            r1 = points[i, 1] - starts[k, 1]
+            r2 = points[i, 2] - starts[k, 2]
+            t = min(max((r0 * ab[k, 0] + r1 * ab[k, 1] + r2 * ab[k, 2]) / length2[k], 0.0), 1.0)
+            e0, e1, e2 = r0 - t * ab[k, 0], r1 - t * ab[k, 1], r2 - t * ab[k, 2]
+            d = np.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
+            if d < best:
+                best, best_k, best_t = d, k, t
+        distance[i], which[i], along[i] = best, best_k, best_t
+    return distance, which, along
+
+
+@njit(cache=True, nogil=True)
+def ray_columns(local, ray, centre, normal, idx, found, min_incidence, half_length):
+    """Of each point's candidate columns (``idx`` (n, k), ``found`` where the KD-tree had one),
+    the one whose axis the point's ray passes nearest: its index (n,), that squared lateral
+    distance (n,; inf where no candidate is met at a steep enough angle within the column's
+    length) and where the ray meets its surface (n, 3; the point itself where none is met).
+    The inner pass of :func:`o3dtrack.refine._column_rows`."""
+    n, k = idx.shape
+    best_col = np.empty(n, np.int64)
+    best_lat = np.empty(n)
+    near = np.empty((n, 3))
+    for i in range(n):
+        lat_i, col_i = np.inf, idx[i, 0] if found[i, 0] else 0
+        h0, h1, h2 = local[i, 0], local[i, 1], local[i, 2]
+        for j in range(k):
+            if not found[i, j]:
+                continue
+            c = idx[i, j]
+            r0, r1, r2 = local[i, 0] - centre[c, 0], local[i, 1] - centre[c, 1], \
+                local[i, 2] - centre[c, 2]
+            height = r0 * normal[c, 0] + r1 * normal[c, 1] + r2 * normal[c, 2]
+            cos = ray[i, 0] * normal[c, 0] + ray[i, 1] * normal[c, 1] + ray[i, 2] * normal[c, 2]
+            if not (cos > min_incidence and abs(height) < half_length):
+                continue
+            s = height / cos
+            e0, e1, e2 = r0 - s * ray[i, 0], r1 - s * ray[i, 1], r2 - s * ray[i, 2]
+            lateral = e0 * e0 + e1 * e1 + e2 * e2
+            if lateral < lat_i:
+                lat_i, col_i = lateral, c
+                h0, h1, h2 = centre[c, 0] + e0, centre[c, 1] + e1, centre[c, 2] + e2
+        best_col[i], best_lat[i] = col_i, lat_i
+        near[i, 0], near[i, 1], near[i, 2] = h0, h1, h2
+    return best_col, best_lat, near

@@ -32,6 +32,7 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from o3dtrack.errors import O3dTrackError
+from o3dtrack.kernels import ray_columns
 from o3dtrack.shape import ArmShape, usable_frames
 
 
@@ -147,22 +148,12 @@ def _column_rows(columns, cell, sets, frames, link, viewpoint, C):
             near = local
             for _ in range(2):
                 dist, idx = tree.query(near, k=CANDIDATES, distance_upper_bound=COLUMN_LENGTH + cell)
-                found = np.isfinite(dist)
-                idx = np.where(found, idx, 0)
-                rel = local[:, None] - centre[idx]
-                height = np.einsum("nkj,nkj->nk", rel, normal[idx])
-                cos = np.einsum("nj,nkj->nk", ray, normal[idx])
-                ok = found & (cos > MIN_INCIDENCE) & (np.abs(height) < COLUMN_LENGTH)
-                hit = rel - (height / np.where(ok, cos, 1.0))[..., None] * ray[:, None]  # on the plane
-                lateral = np.where(ok, np.einsum("nkj,nkj->nk", hit, hit), np.inf)
-                best = lateral.argmin(axis=1)
-                at = np.arange(len(local))
-                met = np.isfinite(lateral[at, best])
-                near = np.where(met[:, None], centre[idx[at, best]] + hit[at, best], local)
-            take = lateral[at, best] < (0.75 * cell) ** 2
+                best, lateral, near = ray_columns(local, ray, centre, normal, idx,
+                                                  np.isfinite(dist), MIN_INCIDENCE, COLUMN_LENGTH)
+            take = lateral < (0.75 * cell) ** 2
             if not take.any():
                 continue
-            column = idx[at, best][take]
+            column = best[take]
             n = normal[column]
             ids.append(offsets[k] + column)
             heights.append(np.einsum("nj,nj->n", n, local[take]))

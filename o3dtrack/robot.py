@@ -374,6 +374,12 @@ def distance_to_segments(points, segments):
     which : ndarray, shape (..., n), int
     along : ndarray, shape (..., n), in [0, 1]: 0 at the segment's start, 1 at its end
     """
+    if segments.ndim == 3 and np.ndim(points) == 2 and len(segments):  # one state: compiled
+        from o3dtrack.kernels import nearest_segment
+
+        return nearest_segment(np.ascontiguousarray(points, float),
+                               np.ascontiguousarray(segments[:, 0], float),
+                               np.ascontiguousarray(segments[:, 1], float))
     a, b = segments[..., 0, :], segments[..., 1, :]
     ab = b - a
     rel = points[..., :, None, :] - a[..., None, :, :]  # (..., n, s, 3)

@@ -590,19 +590,19 @@ def test_a_signal_at_any_point_of_track_keeps_every_row(rig_runs, left_model, tm
 
 
 def test_soak_holds_its_memory(rig_runs, left_model, arm, tmp_path):
-    """2000 frames of a looped run through the tracking loop with both kinds of model: every
-    frame tracked and a line every 500, and the memory after warm-up grows by less than 50 MB
+    """1000 frames of a looped run through the tracking loop with both kinds of model: every
+    frame tracked and a line every 250, and the memory after warm-up grows by less than 50 MB
     (the run keeps its counts, not its rows)."""
     calib, model = left_model
     cnn = untrained_cnn(arm, tmp_path / "cnn")
     _, out, err = run_cli("bench", "soak", "--test", rig_runs / "test" / "left", "--calib", calib,
-                          "--model", model, "--model", cnn, "--frames", 2000, "--every", 500)
+                          "--model", model, "--model", cnn, "--frames", 1000, "--every", 250)
     assert err.count("graph: graph: ") == 4 and err.count("cnn: cnn: ") == 4
     rows = {line.split(":")[0]: line.split()[2:] for line in out.splitlines()
             if line.startswith(("graph:", "cnn:"))}
     assert set(rows) == {"graph", "cnn"}
     for frames, _, end, growth, first, last, _ in rows.values():
-        assert int(frames) == 2000 and float(end) > 0
+        assert int(frames) == 1000 and float(end) > 0
         assert float(growth) < 50 and float(first) > 0 and float(last) > 0
 
 

@@ -76,3 +76,46 @@ def test_robust_least_squares_reaches_scipys_soft_l1_minimum(rng):
     np.testing.assert_allclose(ours.cost, scipy.cost, rtol=1e-6)
     plain = np.linalg.lstsq(design, z, rcond=None)[0]
     assert np.abs(ours.x - truth).max() < 0.3 * np.abs(plain - truth).max()
+
+
+def test_nearest_segment_is_the_batched_distance_and_the_closest_sample(rng):
+    """One state's compiled path against the NumPy path of a batch of one, and against points
+    sampled densely along the segments."""
+    for n, s in ((500, 4), (50, 1), (1, 7)):
+        points = rng.normal(size=(n, 3)) * 0.1
+        segments = rng.normal(size=(s, 2, 3)) * 0.1
+        got = distance_to_segments(points, segments)
+        want = [x[0] for x in distance_to_segments(points, segments[None])]
+        np.testing.assert_allclose(got[0], want[0], atol=1e-15)
+        np.testing.assert_array_equal(got[1], want[1])
+        np.testing.assert_allclose(got[2], want[2], atol=1e-12)
+        t = np.linspace(0, 1, 2001)
+        dense = (segments[:, None, 0] + t[:, None] * (segments[:, None, 1] - segments[:, None, 0]))
+        sampled = cKDTree(dense.reshape(-1, 3)).query(points)[0]
+        assert np.all(got[0] <= sampled + 1e-12) and np.all(got[0] > sampled - 2e-4)
+
+
+def test_ray_columns_picks_the_column_under_where_the_ray_meets_the_surface(rng):
+    """Columns on the plane z = 0 (normals +z) every 2 mm; each point is a surface point moved
+    along a slanted ray by depth noise. The column found is the one nearest the hit, not the
+    one nearest the noisy point, after the second pass started from the first pass's hit."""
+    grid = np.arange(-0.05, 0.0501, 0.002)
+    centre = np.stack(np.meshgrid(grid, grid, [0.0], indexing="ij"), -1).reshape(-1, 3)
+    normal = np.tile([0.0, 0.0, 1.0], (len(centre), 1))
+    tree = cKDTree(centre)
+    hit = np.column_stack([rng.uniform(-0.04, 0.04, (300, 2)), np.zeros(300)])
+    ray = rng.normal(size=(300, 3)) * [0.5, 0.5, 0.0] + [0, 0, 1.0]
+    ray /= np.linalg.norm(ray, axis=1, keepdims=True)  # towards the camera, > 0.3 to the normal
+    points = hit + rng.uniform(-0.008, 0.008, (300, 1)) * ray
+    near = points
+    for _ in range(2):
+        dist, idx = tree.query(near, k=16, distance_upper_bound=0.014)
+        column, lateral, near = kernels.ray_columns(points, ray, centre, normal, idx,
+                                                    np.isfinite(dist), 0.3, 0.01)
+    np.testing.assert_array_equal(column, tree.query(hit)[1])
+    np.testing.assert_allclose(near, hit, atol=1e-12)
+    np.testing.assert_allclose(lateral, np.sum((hit - centre[column]) ** 2, axis=1), atol=1e-15)
+    # a ray along the surface meets no column
+    _, lateral, near = kernels.ray_columns(points[:1], np.array([[1.0, 0, 0]]), centre, normal,
+                                           idx[:1], np.isfinite(dist[:1]), 0.3, 0.01)
+    assert np.isinf(lateral[0]) and np.array_equal(near, points[:1])

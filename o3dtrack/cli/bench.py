@@ -344,11 +344,10 @@ def _pointing(errors):
 @click.option("--test-frames", type=click.IntRange(min=50), default=400, show_default=True,
               help="Frames of each squares test run (its start).")
 @click.option("--cnn-pairs", type=click.IntRange(min=0), default=2, show_default=True,
-              help="Train and score the CNN on the first N pairs.")
+              help="Train and score the CNNs (both cameras', and fused) on the first N pairs.")
 @click.option("--cnn-minutes", type=click.FloatRange(min=0, min_open=True), default=12.0,
               show_default=True,
-              help="CNN training time per pair (12 lets its 30 epochs finish on two cores; in 4 "
-                   "the schedule is cut to about a third of them).")
+              help="The most training time of each CNN (its 30 epochs are cut to what fits).")
 @click.option("--skip", type=click.IntRange(min=0), default=0, show_default=True,
               help="Leave out the first N pairs (to finish a run that stopped).")
 @click.option("--calibration-only", is_flag=True,
@@ -365,8 +364,8 @@ def generalise(out, pairs, grid_frames, test_frames, cnn_pairs, cnn_minutes, cal
     For each pair (a detailed or random arm variant, a random or the default rig; seeds kept
     out of all tuning): simulate the hold, grid and squares runs into OUT/<pair>, calibrate both
     cameras with --background and --refine, train a graph model per camera and one on both
-    cameras' clouds fused (and the CNN on the first --cnn-pairs pairs), track the test run and
-    score it. Prints one row per pair and the
+    cameras' clouds fused (and, on the first --cnn-pairs pairs, a CNN on both cameras' clouds
+    and one on their clouds fused), track the test run and score it. Prints one row per pair and the
     means. With the defaults it takes about 75 minutes on two cores. With --arm a URDF, that arm
     (its own meshes) stands on each pair's rig, and its meshes are fitted as they are too.
     """
