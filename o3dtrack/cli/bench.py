@@ -366,7 +366,7 @@ def generalise(out, pairs, grid_frames, test_frames, cnn_pairs, cnn_minutes, cal
     cameras with --background and --refine, train a graph model per camera and one on both
     cameras' clouds fused (and, on the first --cnn-pairs pairs, a CNN on both cameras' clouds
     and one on their clouds fused), track the test run and score it. Prints one row per pair and the
-    means. With the defaults it takes about 75 minutes on two cores. With --arm a URDF, that arm
+    means. With the defaults it takes about an hour on two cores. With --arm a URDF, that arm
     (its own meshes) stands on each pair's rig, and its meshes are fitted as they are too.
     """
     from o3dtrack.bench import _table
