@@ -4,6 +4,7 @@ The CLI turns any :class:`O3dTrackError` into a one-line message and a non-zero 
 """
 
 import signal
+import sys
 import threading
 import zipfile
 import zlib
@@ -93,6 +94,59 @@ def signals_held():
         yield
     finally:
         hold.release()
+
+
+class _HeldLoader:
+    """A module loader that makes and runs its module with Ctrl-C and SIGTERM held."""
+
+    def __init__(self, loader):
+        self._loader = loader
+
+    def __getattr__(self, name):
+        return getattr(self._loader, name)
+
+    def create_module(self, spec):
+        with signals_held():
+            return self._loader.create_module(spec)
+
+    def exec_module(self, module):
+        with signals_held():
+            self._loader.exec_module(module)
+
+
+class HeldImports:
+    """An import hook under which the packages named, and their submodules, import with Ctrl-C
+    and SIGTERM held, the signal acted on once the import is done.
+
+    For compiled dependencies: an interrupt raised inside a pybind11 module's initialisation
+    leaves it half made ("initialization failed"), and its teardown at exit then changes the
+    process's status or kills it with the signal, whatever the command said."""
+
+    def __init__(self, packages):
+        self.packages = frozenset(packages)
+
+    def install(self):
+        if self not in sys.meta_path:
+            sys.meta_path.insert(0, self)
+        return self
+
+    def remove(self):
+        if self in sys.meta_path:
+            sys.meta_path.remove(self)
+
+    def find_spec(self, name, path=None, target=None):
+        if name.partition(".")[0] not in self.packages:
+            return None
+        for finder in sys.meta_path:
+            find = getattr(finder, "find_spec", None)
+            if finder is self or find is None:
+                continue
+            spec = find(name, path, target)
+            if spec is not None:
+                if spec.loader is not None:
+                    spec.loader = _HeldLoader(spec.loader)
+                return spec
+        return None
 
 
 def stopped(interrupt):

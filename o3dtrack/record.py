@@ -21,6 +21,7 @@ from o3dtrack.errors import (
     RecordingError,
     Terminated,
     interruption,
+    signals_held,
 )
 from o3dtrack.io.recording import RecordingWriter
 from o3dtrack.io.uarm import RobotError, StateLogger
@@ -199,24 +200,33 @@ class Recorder:
 
     # ------------------------------------------------------------------ set up, tear down
     def start(self):
-        for camera in self.cameras:
-            if isinstance(camera, LiveCamera):
-                camera.first_frame()
-            folder = self.out / camera.name
-            writer = RecordingWriter(folder, camera.K, camera.width, camera.height,
-                                     depth_scale=camera.depth_scale, fps=camera.fps,
-                                     device_name=camera.device_name,
-                                     serial_number=camera.serial_number, background=True)
-            if camera.cam2robot is not None:
-                writer.write_camera_pose(camera.cam2robot)
-            self.writers[camera.name], self._locks[camera.name] = writer, threading.Lock()
-        self.t0 = self.clock()
-        self.logger = StateLogger(self.robot, self._write_state, rate_hz=self.rate_hz).start()
-        for camera in self.cameras:
-            thread = threading.Thread(target=self._capture, args=(camera,), daemon=True,
-                                      name=f"camera-{camera.name}")
-            thread.start()
-            self._threads.append(thread)
+        """Open a writer per camera and start the robot log and the capture threads; what
+        started is stopped and closed again if the start is cut short (a signal, an error)."""
+        try:
+            for camera in self.cameras:
+                if isinstance(camera, LiveCamera):
+                    camera.first_frame()
+                folder = self.out / camera.name
+                writer = RecordingWriter(folder, camera.K, camera.width, camera.height,
+                                         depth_scale=camera.depth_scale, fps=camera.fps,
+                                         device_name=camera.device_name,
+                                         serial_number=camera.serial_number, background=True)
+                if camera.cam2robot is not None:
+                    writer.write_camera_pose(camera.cam2robot)
+                self.writers[camera.name], self._locks[camera.name] = writer, threading.Lock()
+            self.t0 = self.clock()
+            # a signal inside Thread.start leaves a thread running that close() does not know of
+            with signals_held():
+                self.logger = StateLogger(self.robot, self._write_state,
+                                          rate_hz=self.rate_hz).start()
+                for camera in self.cameras:
+                    thread = threading.Thread(target=self._capture, args=(camera,), daemon=True,
+                                              name=f"camera-{camera.name}")
+                    thread.start()
+                    self._threads.append(thread)
+        except BaseException:
+            self.close()
+            raise
         return self
 
     def close(self):

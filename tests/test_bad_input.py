@@ -845,6 +845,60 @@ def test_a_signal_while_numba_compiles_waits_for_the_compiler():
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
 
 
+def test_a_signal_inside_a_compiled_dependency_import_waits_for_the_import(tmp_path, monkeypatch):
+    """An interrupt raised inside a pybind11 module's initialisation leaves it half made, and its
+    teardown then changes the exit status: under the command line's import hook the package
+    imports to its end, and the interrupt is raised after."""
+    from o3dtrack.errors import HeldImports
+
+    package = tmp_path / "slowdep"
+    package.mkdir()
+    (package / "__init__.py").write_text(
+        "import os, signal, sys, time\n"
+        "os.kill(os.getpid(), signal.SIGINT)\n"
+        "time.sleep(0.05)\n"
+        "from slowdep import part\n"
+        "open(os.environ['SLOWDEP_DONE'], 'w').close()\n")
+    (package / "part.py").write_text("")
+    monkeypatch.syspath_prepend(str(tmp_path))
+
+    def imported(done):
+        monkeypatch.setenv("SLOWDEP_DONE", str(done))
+        with pytest.raises(KeyboardInterrupt):
+            import slowdep  # noqa: F401
+        for name in ("slowdep", "slowdep.part"):
+            sys.modules.pop(name, None)
+        return done.exists()
+
+    assert not imported(tmp_path / "bare")  # without the hook the import stops half way
+    hook = HeldImports(["slowdep"]).install()
+    try:
+        assert imported(tmp_path / "held")
+    finally:
+        hook.remove()
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
+def test_python_m_keeps_its_status_after_an_exec_saw_ctrl_c(tmp_path):
+    """CPython marks a process as killed by Ctrl-C once a KeyboardInterrupt has left a string
+    run by exec() (SciPy's imports run that way), even if it was caught, and ``python -m`` then
+    ends by SIGINT whatever status the command gave."""
+    (tmp_path / "execkeyint.py").write_text(
+        "import runpy, sys\n"
+        "import o3dtrack.sim.simulate\n"  # imports that run exec() would clear the mark
+        "try:\n"
+        "    exec('raise KeyboardInterrupt')\n"
+        "except KeyboardInterrupt:\n"
+        "    pass\n"
+        "sys.argv = ['o3dtrack', '--version']\n"
+        "runpy.run_module('o3dtrack', run_name='__main__', alter_sys=True)\n")
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(tmp_path), *sys.path]))
+    done = subprocess.run([sys.executable, "-m", "execkeyint"], env=env, capture_output=True,
+                          text=True, timeout=60)
+    assert done.returncode == 0, (done.returncode, done.stderr)
+    assert "o3dtrack" in done.stdout
+
+
 @pytest.mark.parametrize("after_s, sig, code, said", [(0.3, *SIGNALS[0]), (6.0, *SIGNALS[1])],
                          ids=["starting-Ctrl-C", "fitting-SIGTERM"])
 def test_a_signal_during_train_leaves_no_half_model(rig_runs, left_model, tmp_path, sig, code,

@@ -138,6 +138,33 @@ def test_a_signal_inside_compiled_code_still_halts_the_arm(arm, tmp_path, monkey
     assert frames >= 3 and _rows(tmp_path / "left") == frames == len(Recording(tmp_path / "left"))
 
 
+def test_a_start_cut_short_stops_what_it_started_and_closes_the_files(arm, tmp_path,
+                                                                      monkeypatch):
+    """A signal or an error while the second camera's thread starts: the robot log and the
+    first camera stop, and the recordings already opened are closed whole."""
+    import threading
+    import time
+
+    real = threading.Thread.start
+
+    def start(self):
+        real(self)
+        if self.name == "camera-b":
+            time.sleep(0.5)  # the robot log and camera a have written by now
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(threading.Thread, "start", start)
+    virtual = VirtualArm(arm, start_deg=np.degrees(arm.reference_poses[0]))
+    with pytest.raises(KeyboardInterrupt):
+        record_run(tmp_path, ["sim:left", "sim:right"], virtual, arm, "hold", hold_s=1.0,
+                   names=["a", "b"])
+    running = [t.name for t in threading.enumerate()
+               if t.name.startswith("camera-") or t.name == "robot-state"]
+    assert running == []
+    frames = _rows(tmp_path / "a")
+    assert frames >= 1 and len(Recording(tmp_path / "a")) == frames
+
+
 class _Unplugged:
     """A RealSense source whose camera goes away after a few frames, as the SDK reports it."""
 

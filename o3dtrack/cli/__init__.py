@@ -4,15 +4,19 @@ options several commands share in :mod:`.options`.
 
 :func:`main` is kept light: it takes over SIGTERM before the commands (and what they import)
 load, so that Ctrl-C or SIGTERM at any point of a run, its start included, ends in one line and
-its exit status.
+its exit status. It also holds those signals while a compiled dependency imports, which an
+interrupt would leave half made.
 """
 
 import signal
 import sys
 
-from o3dtrack.errors import Terminated, stopped
+from o3dtrack.errors import HeldImports, Terminated, stopped
 
 __all__ = ["cli", "main"]
+
+#: The compiled dependencies whose import a signal must not cut short (see :class:`HeldImports`).
+COMPILED = ("open3d", "pyrealsense2", "torch", "spconv", "cumm")
 
 
 def _terminate(signum, frame):
@@ -22,6 +26,7 @@ def _terminate(signum, frame):
 def main():
     """Entry point of the ``o3dtrack`` script."""
     signal.signal(signal.SIGTERM, _terminate)
+    HeldImports(COMPILED).install()
     status = None
     try:
         from o3dtrack.cli.main import cli
