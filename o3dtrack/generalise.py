@@ -164,14 +164,12 @@ def _train_cnn(arm, runs, plan, poses, log):
     from o3dtrack.cnn.train import TrainConfig
     from o3dtrack.fusion import fused_run
     from o3dtrack.models import CnnModel
-    from o3dtrack.pipeline import training_frames
+    from o3dtrack.pipeline import training_set
 
     def fit(sets, name):
-        picked = [(c, t, training_frames(c, t)) for c, t in sets]
         model = CnnModel(arm, config=TrainConfig(epochs=plan.cnn_epochs,
                                                  max_minutes=plan.cnn_minutes)).fit(
-            [c[i] for c, _, use in picked for i in use],
-            np.concatenate([t[use] for _, t, use in picked]), run=(sets[0][0], rec.timestamps))
+            *training_set(sets), run=(sets[0][0], rec.timestamps))
         t = model.training_
         log(f"   {name}: {t['stopped']} in {t['history'][-1]['minutes']:.1f} min, best epoch "
             f"{t['best_epoch']}, validation {np.mean(t['best_val_mae_deg']):.2f} deg")

@@ -249,6 +249,17 @@ def training_frames(clouds, angles, *, every=1):
     return np.flatnonzero(np.isfinite(angles).all(axis=1) & has_arm)[::every]
 
 
+def training_set(runs, *, every=1):
+    """The CNN's training set from several runs, each (clouds, angles): the clouds of the
+    :func:`training_frames` of every run, in order, and their angles (n, 3)."""
+    clouds, angles = [], []
+    for run_clouds, run_angles in runs:
+        use = training_frames(run_clouds, run_angles, every=every)
+        clouds += [run_clouds[i] for i in use]
+        angles.append(np.asarray(run_angles)[use])
+    return clouds, np.concatenate(angles) if angles else np.empty((0, 3))
+
+
 def calibrate_camera(recordings, arm, output, *, background=None, poses_deg=None, frames=30,
                      max_residual=None, training=None, log=None):
     """Calibrate one camera and write its calibration file, with its background subtractor

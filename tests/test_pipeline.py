@@ -9,7 +9,7 @@ from o3dtrack.io import Recording
 from o3dtrack.io.output import read_track
 from o3dtrack.io.sources import BadFrame, Source
 from o3dtrack.models import GraphModel, ModelError, load_model
-from o3dtrack.pipeline import Camera, TrackResult, make_tracker, training_frames
+from o3dtrack.pipeline import Camera, TrackResult, make_tracker, training_frames, training_set
 from o3dtrack.tracking import smoothing_mode, track_source
 
 
@@ -25,6 +25,17 @@ def test_training_frames_are_those_the_trackers_accept(rng):
     angles[3] = np.nan
     assert training_frames(clouds, angles).tolist() == [1, 2, 4]
     assert training_frames(clouds, angles, every=2).tolist() == [1, 4]
+
+
+def test_a_training_set_joins_the_accepted_frames_of_each_run(rng):
+    runs = []
+    for k in range(2):
+        clouds = [np.full((n, 3), 10.0 * k + i) for i, n in enumerate((MIN_ARM_POINTS - 1, 500, 500))]
+        angles = np.arange(9, dtype=float).reshape(3, 3) + 100 * k
+        runs.append((clouds, angles))
+    clouds, angles = training_set(runs)
+    assert [c[0, 0] for c in clouds] == [1, 2, 11, 12]  # the short cloud of each run left out
+    np.testing.assert_array_equal(angles, np.vstack([runs[0][1][1:], runs[1][1][1:]]))
 
 
 def test_an_unfitted_model_says_so(arm, tmp_path):

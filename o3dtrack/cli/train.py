@@ -153,12 +153,10 @@ def cnn(train_paths, calib, output, epochs, every, max_minutes, batch_size, lr, 
 
     Ctrl-C stops training and keeps the best weights so far.
     """
-    import numpy as np
-
     from o3dtrack.cnn.network import WIDTHS, check_widths
     from o3dtrack.cnn.train import TrainConfig
     from o3dtrack.models import CnnModel
-    from o3dtrack.pipeline import training_frames
+    from o3dtrack.pipeline import training_set
 
     network = {}
     if patch is not None:
@@ -188,10 +186,7 @@ def cnn(train_paths, calib, output, epochs, every, max_minutes, batch_size, lr, 
         fused, matched = fused_run(runs, poses)
         _report_matches(train_paths, matched, len(runs[0][0]))
         runs = [(runs[0][0], fused, runs[0][2])]
-    picked = [(clouds, truth, training_frames(clouds, truth, every=every))
-              for _, clouds, truth in runs]
-    clouds = [c[i] for c, _, idx in picked for i in idx]
-    truth = np.concatenate([t[idx] for _, t, idx in picked])
+    clouds, truth = training_set([(clouds, truth) for _, clouds, truth in runs], every=every)
     progress_bar, progress = _epoch_bar()
     with progress_bar:
         model = CnnModel(arm, config=config).fit(
