@@ -9,7 +9,10 @@ merged in the robot frame, tracked as one cloud.
   points are averaged with weights of one over each camera's depth variance there (a D435's
   noise grows as Z^2), so the nearer camera counts more.
 - :class:`FusedTracker` tracks the merged cloud with one model. The graph fit learns which
-  surface samples can be seen from the positions of the cameras that contributed.
+  surface samples can be seen from the positions of the cameras that contributed. A fused graph
+  model also holds one model per camera; each camera's own cloud is tracked with its own, and
+  the estimates are combined with the fused one (:func:`combine_estimates`). The fits' errors
+  differ from one another more than they agree: on two tuning pairs their correlation was 0.1-0.5.
 """
 
 from __future__ import annotations
@@ -205,17 +208,69 @@ def fused_run(runs, poses):
     return fused, [int((m >= 0).sum()) for m in matches]
 
 
-def fit_fused_graph(model, runs, poses, **fit_options):
+#: an estimate this many of its own spreads from the median of a moment's estimates is left out
+#: of their combination: about 3 standard deviations, which a fit that is merely noisy seldom
+#: reaches and a lost one does
+OUTLIER_SPREADS = 3.0
+
+
+def combine_estimates(estimates, spreads):
+    """One estimate of several of the same moment, angle by angle: the mean of those within
+    ``OUTLIER_SPREADS`` of their own spread from the median, each weighted by one over its
+    spread squared (all of them where none is within).
+
+    Parameters
+    ----------
+    estimates : ndarray, shape (k, 3)
+    spreads : ndarray, shape (k, 3)
+        Each estimate's typical error per angle (``GraphModel.spread``).
+    """
+    estimates, spreads = np.asarray(estimates, float), np.asarray(spreads, float)
+    keep = np.abs(estimates - np.median(estimates, axis=0)) <= OUTLIER_SPREADS * spreads
+    keep |= ~keep.any(axis=0)
+    weights = keep / spreads ** 2
+    return (weights * estimates).sum(axis=0) / weights.sum(axis=0)
+
+
+def fit_fused_graph(model, runs, poses, *, members=None, **fit_options):
     """Fit a GraphModel for several cameras' clouds fused: the shape learned from each camera's
-    own clouds, the graph and its correction on the fused ones (:func:`fused_run`).
-    ``fit_options`` go to ``GraphModel.fit`` (progress, log). Returns the model and the
-    matched-frame counts."""
+    own clouds, the graph and its correction on the fused ones (:func:`fused_run`), and a model
+    per camera on its own clouds (``members``, fitted here unless given, each as ``train graph``
+    fits one camera). The Kalman smoother is fitted on the combined estimates of the training
+    run, as the fused tracker makes them. ``fit_options`` go to ``GraphModel.fit`` (progress,
+    log). Returns the model and the matched-frame counts."""
+    from o3dtrack.models import GraphModel, fit_smoother
+
     fused, matched = fused_run(runs, poses)
     rec, _, truth = runs[0]
     views = ([c for _, cs, _ in runs for c in cs], np.concatenate([t for _, _, t in runs]),
              np.concatenate([np.tile(p[:3, 3], (len(cs), 1)) for p, (_, cs, _) in zip(poses, runs)]))
     model.fit(fused, truth, timestamps=rec.timestamps, viewpoint=np.array([p[:3, 3] for p in poses]),
               views=views, **fit_options)
+    if members is None:
+        log = fit_options.get("log") or (lambda line: None)
+        members = []
+        for k, ((r, clouds, angles), pose) in enumerate(zip(runs, poses)):
+            log(f"camera {k + 1} of {len(runs)}'s own model")
+            members.append(GraphModel(model.arm, n_kmeans=model.n_kmeans, n_graph=model.n_graph,
+                                      correction=model.correction, shape=model.shape).fit(
+                clouds, angles, timestamps=r.timestamps, viewpoint=pose[:3, 3],
+                progress=fit_options.get("progress")))
+    model.members_ = list(members)
+    predicted = [model.train_predicted_] + [m.train_predicted_ for m in members]
+    frames = [np.arange(len(fused))] + [np.arange(len(fused))] + \
+        [match_times(rec.timestamps, r.timestamps) for r, _, _ in runs[1:]]
+    spreads = [model.spread] + [m.spread for m in members]
+    combined = np.full((len(fused), 3), np.nan)
+    for i in range(len(fused)):
+        here = [(p[f[i]], s) for p, f, s in zip(predicted, frames, spreads)
+                if f[i] >= 0 and np.isfinite(p[f[i]]).all()]
+        if here:
+            combined[i] = combine_estimates(*zip(*here))
+    model.smoother_ = fit_smoother(combined, rec.timestamps)
+    use = np.isfinite(combined).all(axis=1) & np.isfinite(truth).all(axis=1)
+    model.metrics_["train_mae_deg_combined"] = np.degrees(
+        np.abs(combined[use] - truth[use]).mean(axis=0)).round(3).tolist()
     return model, matched
 
 
@@ -234,9 +289,15 @@ class FusedTracker:
         self.model, self.cameras, self.arm = model, list(cameras), model.arm
         self.tracker = make_tracker(model, self.cameras[0], cnn_backend=cnn_backend)
         self.names = [c.name for c in self.cameras]
+        members = getattr(model, "members_", None) or []
+        # each camera's own model, where the fused model has one per camera, of these cameras
+        self.members = [make_tracker(m, c) for m, c in zip(members, self.cameras)] \
+            if len(members) == len(self.cameras) else []
 
     def reset(self):
         self.tracker.reset()
+        for member in self.members:
+            member.reset()
 
     def track(self, item):
         """The merged cloud of a time step (None when no camera had depth) and its estimate,
@@ -254,7 +315,23 @@ class FusedTracker:
         if hasattr(self.tracker, "fitter"):
             self.tracker.fitter.viewpoint = np.array([c.cam2robot[:3, 3] for c in used])
         result = self.tracker.estimate(points)
+        if self.members:
+            result = self._combined(result, [cloud for cloud, _, _ in clouds], used)
         return points, replace(result, cameras="+".join(c.name for c in used))
+
+    def _combined(self, fused, clouds, used):
+        """The fused estimate combined with each contributing camera's own."""
+        own = dict(zip((c.name for c in used), clouds))
+        results = [(fused, self.model.spread)]
+        for camera, member in zip(self.cameras, self.members):
+            if camera.name not in own:
+                member.reset()  # its warm start is of a frame long gone
+                continue
+            results.append((member.estimate(own[camera.name]), member.model.spread))
+        ok = [(r.angles, spread) for r, spread in results if r.status == "ok"]
+        if not ok:
+            return fused
+        return TrackResult.from_angles(combine_estimates(*zip(*ok)), self.arm, fused.residual)
 
 
 def bench_fusion(recordings, calibs, single_models, fused_model, arm, *, pointing_deg=5.0,

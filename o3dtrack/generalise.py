@@ -136,7 +136,8 @@ def run_pair(out, pair, arm, plan, *, cnn=False, log=print, progress=None):
                 clouds, truth, timestamps=rec.timestamps, viewpoint=cameras[cam].cam2robot[:3, 3])
     if len(runs) > 1:  # the rig's cameras as one observer
         models["fused", "+".join(runs)] = fit_fused_graph(
-            GraphModel(arm), list(runs.values()), [cameras[cam].cam2robot for cam in runs])[0]
+            GraphModel(arm), list(runs.values()), [cameras[cam].cam2robot for cam in runs],
+            members=[models["graph", cam] for cam in runs])[0]
     if cnn and runs:
         models.update(_train_cnn(arm, runs, plan, [cameras[cam].cam2robot for cam in runs], log))
     for (kind, cam), model in models.items():

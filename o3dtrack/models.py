@@ -27,6 +27,8 @@ MANIFEST = "manifest.json"
 SMOOTHER = "kalman.json"
 CORRECTION = "correction.npz"
 SHAPE = "shape.npz"
+#: the folder of a fused model's per-camera models (see ``GraphModel.members_``)
+MEMBERS = "members"
 WEIGHTS = "weights.safetensors"
 KINDS = ("graph", "cnn")
 #: Consecutive training frames the smoother's EM sees: enough for the three angles' noise and
@@ -123,6 +125,12 @@ def _mae_deg(predicted, truth):
     return np.degrees(np.abs(predicted - truth).mean(axis=0)).round(3).tolist()
 
 
+def _spread_deg(error):
+    """1.4826 x the median absolute error per angle, degrees: the spread of the errors that a
+    fit lost now and then does not inflate."""
+    return np.degrees(1.4826 * np.median(np.abs(error), axis=0)).round(4).tolist()
+
+
 class GraphModel:
     """The graph tracker's model: the graph fit's parameters and its learnt correction.
 
@@ -149,7 +157,12 @@ class GraphModel:
     smoother_ : KalmanSmoother or None
         Fitted on the corrected training fits, when ``fit`` had the frame times.
     metrics_ : dict
-        Training frames and MAE per angle (degrees), raw and corrected.
+        Training frames and MAE per angle (degrees), raw and corrected, and the corrected
+        errors' robust spread.
+    members_ : list of GraphModel or None
+        A model of fused clouds: one model per camera, in the cameras' order, each fitted on
+        that camera's own clouds; the fused tracker combines their estimates with its own
+        (:func:`o3dtrack.fusion.combine_estimates`).
     """
 
     kind = "graph"
@@ -166,7 +179,7 @@ class GraphModel:
         self.arm, self.n_kmeans, self.n_graph, self.correction = arm, n_kmeans, n_graph, correction
         self.shape = shape
         self.shape_, self.graph_radii_, self.viewpoint_ = None, None, None
-        self.seen_scale_ = None
+        self.seen_scale_, self.members_ = None, None
 
     @property
     def config(self):
@@ -268,17 +281,27 @@ class GraphModel:
             raise ModelError(f"only {use.sum()} training frames with an arm and a robot state; "
                              f"need at least {MIN_TRAINING_FRAMES} to train")
         self.correction_ = CORRECTIONS[self.correction]().fit(raw[use], angles[use])
+        fitted = np.isfinite(raw).all(axis=1)
+        self.train_predicted_ = np.full_like(raw, np.nan)
+        self.train_predicted_[fitted] = self.correction_.predict(raw[fitted])
         self.smoother_ = None
         if timestamps is not None:
-            fitted = np.isfinite(raw).all(axis=1)
-            predicted = np.full_like(raw, np.nan)
-            predicted[fitted] = self.correction_.predict(raw[fitted])
-            self.smoother_ = fit_smoother(predicted, timestamps)
+            self.smoother_ = fit_smoother(self.train_predicted_, timestamps)
+        error = self.train_predicted_[use] - angles[use]
         self.metrics_ = {"frames": int(use.sum()), "correction": self.correction,
                          "train_mae_deg_raw": _mae_deg(raw[use], angles[use]),
                          "train_mae_deg_corrected":
-                             _mae_deg(self.correction_.predict(raw[use]), angles[use])}
+                             _mae_deg(self.train_predicted_[use], angles[use]),
+                         "train_spread_deg": _spread_deg(error)}
+        self.members_ = None
         return self
+
+    @property
+    def spread(self):
+        """The corrected fit's typical error per angle (3,), radians: the robust spread of its
+        errors over the training run (None for a model saved without it)."""
+        spread = self.metrics_.get("train_spread_deg")
+        return None if spread is None else np.radians(np.asarray(spread, float))
 
     def correct(self, angles):
         """Corrected angles (3,), radians, of one raw fit."""
@@ -304,6 +327,10 @@ class GraphModel:
                 config.update(seen_scale_mm=round(self.seen_scale_ * 1000, 3))
         elif (path / SHAPE).exists():
             (path / SHAPE).unlink()
+        if self.members_:
+            config["members"] = [f"{MEMBERS}/{k}" for k in range(len(self.members_))]
+            for k, member in enumerate(self.members_):
+                member.save(path / MEMBERS / str(k))
         _write_manifest(path, self.kind, config=config,
                         training={**(training or {}), **self.metrics_})
         return path
@@ -333,6 +360,7 @@ class GraphModel:
         model.correction_ = load_correction(path / CORRECTION)
         model.smoother_ = _load_smoother(path)
         model.metrics_ = manifest.get("training", {})
+        model.members_ = [cls.load(path / member, arm) for member in config.get("members", [])]
         return model
 
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from conftest import run_cli
-from o3dtrack.fusion import MatchedSources, fuse_clouds, match_times
+from o3dtrack.fusion import MatchedSources, combine_estimates, fuse_clouds, match_times
 from o3dtrack.io.recording import Frame, Recording
 from o3dtrack.io.sources import Source
 
@@ -99,6 +99,46 @@ def test_two_cameras_track_as_one_and_a_camera_that_stops_leaves_the_other(rig_r
             model, "-o", out)
     cameras = [line.split(",")[10] for line in out.read_text().splitlines()[1:]]
     assert cameras == ["left+right"] * 5 + ["left"] * 7
+
+
+def test_estimates_combine_by_their_spreads_and_a_lost_one_is_left_out():
+    spreads = np.array([[1.0, 1.0, 1.0], [2.0, 2.0, 2.0], [1.0, 1.0, 1.0]])
+    estimates = np.array([[10.0, 0.0, 5.0], [12.0, 0.0, 5.0], [10.5, 30.0, 5.0]])
+    combined = combine_estimates(estimates, spreads)
+    # angle 0: all three within 3 spreads of the median (10.5): weights 1, 1/4, 1
+    assert combined[0] == pytest.approx((10.0 + 12.0 / 4 + 10.5) / 2.25)
+    # angle 1: the third is 30 spreads off the median (0): the other two, weighted
+    assert combined[1] == pytest.approx(0.0)
+    assert combined[2] == pytest.approx(5.0)
+    # two that disagree beyond their spreads: both kept, weighted
+    assert combine_estimates([[0.0] * 3, [10.0] * 3], [[1.0] * 3, [1.0] * 3]) == \
+        pytest.approx([5.0] * 3)
+
+
+def test_a_fused_graph_model_keeps_a_model_per_camera_and_combines_them(rig_runs, left_model,
+                                                                        right_calib, tmp_path,
+                                                                        arm):
+    from o3dtrack.models import load_model
+
+    calib, _ = left_model
+    train, test = rig_runs / "train", rig_runs / "test"
+    model_dir = tmp_path / "fused"
+    run_cli("train", "graph", "--train", train / "left", "--train", train / "right", "--calib",
+            calib, "--calib", right_calib, "-o", model_dir)
+    model = load_model(model_dir, arm)
+    assert len(model.members_) == 2 and model.spread is not None
+    assert all(m.spread is not None and not m.members_ for m in model.members_)
+    # each camera's model learned from that camera alone
+    assert not np.allclose(model.members_[0].viewpoint_, model.members_[1].viewpoint_)
+    out = tmp_path / "fused.csv"
+    run_cli("track", test / "left", test / "right", "--calib", calib, "--calib", right_calib,
+            "--model", model_dir, "-o", out)
+    rows = [line.split(",") for line in out.read_text().splitlines()[1:]]
+    assert [r[10] for r in rows] == ["left+right"] * 12
+    truth, _ = Recording(test / "left").state_at()
+    angles = np.array([[float(v) for v in r[2:5]] for r in rows])
+    # frames 10 s apart from a model of a 40x-fast grid, as in the single-camera loop test
+    assert np.abs(angles - truth).mean() < 5.0
 
 
 def test_one_calibration_per_source_and_no_camera_twice(rig_runs, left_model, tmp_path):
