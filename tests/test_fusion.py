@@ -123,8 +123,9 @@ def test_a_fused_graph_model_keeps_a_model_per_camera_and_combines_them(rig_runs
     calib, _ = left_model
     train, test = rig_runs / "train", rig_runs / "test"
     model_dir = tmp_path / "fused"
-    run_cli("train", "graph", "--train", train / "left", "--train", train / "right", "--calib",
-            calib, "--calib", right_calib, "-o", model_dir)
+    _, stdout, _ = run_cli("train", "graph", "--train", train / "left", "--train", train / "right",
+                           "--calib", calib, "--calib", right_calib, "-o", model_dir)
+    assert "with a model per camera (members/0-1)" in stdout
     model = load_model(model_dir, arm)
     assert len(model.members_) == 2 and model.spread is not None
     assert all(m.spread is not None and not m.members_ for m in model.members_)

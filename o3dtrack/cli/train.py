@@ -83,7 +83,7 @@ def graph(train_paths, calib, output, n_kmeans, n_graph, correction, shape, arm)
     """
     from o3dtrack.calibrate import Calibration
     from o3dtrack.fusion import fit_fused_graph
-    from o3dtrack.models import GraphModel
+    from o3dtrack.models import MEMBERS, GraphModel
 
     runs = _runs(train_paths, calib, arm, "train graph")
     poses = [Calibration.load(c).cam2robot for c in calib]
@@ -107,6 +107,9 @@ def graph(train_paths, calib, output, n_kmeans, n_graph, correction, shape, arm)
     m = model.metrics_
     click.echo(f"{output}: trained on {m['frames']} frames; training MAE per angle "
                f"{m['train_mae_deg_raw']} deg raw, {m['train_mae_deg_corrected']} deg corrected")
+    if model.members_:
+        click.echo(f"with a model per camera ({MEMBERS}/0-{len(model.members_) - 1}); the "
+                   f"estimates combined: {m['train_mae_deg_combined']} deg")
 
 
 def _epoch_bar():
