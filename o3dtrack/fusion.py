@@ -228,8 +228,19 @@ def combine_estimates(estimates, spreads):
     estimates, spreads = np.asarray(estimates, float), np.asarray(spreads, float)
     keep = np.abs(estimates - np.median(estimates, axis=0)) <= OUTLIER_SPREADS * spreads
     keep |= ~keep.any(axis=0)
-    weights = keep / spreads ** 2
+    weights = keep / np.maximum(spreads, 1e-9) ** 2  # a spread of 0: a floor, not a division by 0
     return (weights * estimates).sum(axis=0) / weights.sum(axis=0)
+
+
+def _nearest_assignment(positions, targets):
+    """For each position, a different target index, nearest pairs first."""
+    distance = np.linalg.norm(np.asarray(positions)[:, None] - np.asarray(targets)[None], axis=2)
+    order = np.full(len(positions), -1)
+    for flat in np.argsort(distance, axis=None):
+        i, k = np.unravel_index(flat, distance.shape)
+        if order[i] < 0 and k not in order:
+            order[i] = k
+    return order
 
 
 def fit_fused_graph(model, runs, poses, *, members=None, **fit_options):
@@ -290,9 +301,13 @@ class FusedTracker:
         self.tracker = make_tracker(model, self.cameras[0], cnn_backend=cnn_backend)
         self.names = [c.name for c in self.cameras]
         members = getattr(model, "members_", None) or []
-        # each camera's own model, where the fused model has one per camera, of these cameras
-        self.members = [make_tracker(m, c) for m, c in zip(members, self.cameras)] \
-            if len(members) == len(self.cameras) else []
+        # each camera's own model, where the fused model has one per camera: the one trained
+        # from nearest where the camera stands, so that the sources may come in any order
+        self.members = []
+        if len(members) == len(self.cameras):
+            trained_at = np.array([m.viewpoint_ for m in members])
+            order = _nearest_assignment([c.cam2robot[:3, 3] for c in self.cameras], trained_at)
+            self.members = [make_tracker(members[k], c) for k, c in zip(order, self.cameras)]
 
     def reset(self):
         self.tracker.reset()

@@ -140,6 +140,12 @@ def test_a_fused_graph_model_keeps_a_model_per_camera_and_combines_them(rig_runs
     angles = np.array([[float(v) for v in r[2:5]] for r in rows])
     # frames 10 s apart from a model of a 40x-fast grid, as in the single-camera loop test
     assert np.abs(angles - truth).mean() < 5.0
+    # the sources in the other order: each camera still gets the model trained from it
+    from o3dtrack.fusion import FusedTracker
+    from o3dtrack.pipeline import Camera
+
+    swapped = FusedTracker(model, [Camera.load(right_calib, arm), Camera.load(calib, arm)])
+    assert [t.model for t in swapped.members] == model.members_[::-1]
 
 
 def test_one_calibration_per_source_and_no_camera_twice(rig_runs, left_model, tmp_path):
