@@ -562,16 +562,17 @@ def nearest_segment(points, starts, ends):
 @njit(cache=True, nogil=True)
 def ray_columns(local, ray, centre, normal, idx, found, min_incidence, half_length):
     """Of each point's candidate columns (``idx`` (n, k), ``found`` where the KD-tree had one),
-    the one whose axis the point's ray passes nearest: its index (n,), that squared lateral
-    distance (n,; inf where no candidate is met at a steep enough angle within the column's
-    length) and where the ray meets its surface (n, 3; the point itself where none is met).
+    the one whose axis the point's ray passes nearest: its index (n,; 0 where none is met),
+    that squared lateral distance (n,; inf where no candidate is met at a steep enough angle
+    within the column's length) and where the ray meets its surface (n, 3; the point itself
+    where none is met).
     The inner pass of :func:`o3dtrack.refine._column_rows`."""
     n, k = idx.shape
     best_col = np.empty(n, np.int64)
     best_lat = np.empty(n)
     near = np.empty((n, 3))
     for i in range(n):
-        lat_i, col_i = np.inf, idx[i, 0] if found[i, 0] else 0
+        lat_i, col_i = np.inf, 0
         h0, h1, h2 = local[i, 0], local[i, 1], local[i, 2]
         for j in range(k):
             if not found[i, j]:
