@@ -160,9 +160,12 @@ class GraphModel:
         Training frames and MAE per angle (degrees), raw and corrected, and the corrected
         errors' robust spread.
     members_ : list of GraphModel or None
-        A model of fused clouds: one model per camera, in the cameras' order, each fitted on
-        that camera's own clouds; the fused tracker combines their estimates with its own
-        (:func:`o3dtrack.fusion.combine_estimates`).
+        A model of fused clouds: one model per training camera, each fitted on that camera's
+        own clouds; the fused tracker gives each camera the one trained nearest where it stands
+        and combines their estimates with its own (:func:`o3dtrack.fusion.combine_estimates`).
+    train_predicted_ : ndarray, shape (n, 3), radians
+        After ``fit``: the corrected fit of each training frame (NaN where none), which the
+        smoother and a fused model's combination are fitted on (not saved).
     """
 
     kind = "graph"
