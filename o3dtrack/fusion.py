@@ -268,20 +268,55 @@ def fit_fused_graph(model, runs, poses, *, members=None, **fit_options):
                 clouds, angles, timestamps=r.timestamps, viewpoint=pose[:3, 3],
                 progress=fit_options.get("progress")))
     model.members_ = list(members)
-    predicted = [model.train_predicted_] + [m.train_predicted_ for m in members]
-    frames = [np.arange(len(fused))] + [np.arange(len(fused))] + \
-        [match_times(rec.timestamps, r.timestamps) for r, _, _ in runs[1:]]
-    spreads = [model.spread] + [m.spread for m in members]
-    combined = np.full((len(fused), 3), np.nan)
-    for i in range(len(fused)):
-        here = [(p[f[i]], s) for p, f, s in zip(predicted, frames, spreads)
-                if f[i] >= 0 and np.isfinite(p[f[i]]).all()]
-        if here:
-            combined[i] = combine_estimates(*zip(*here))
+    combined = _combined_run(runs, model, model.train_predicted_,
+                             [m.train_predicted_ for m in members])
     model.smoother_ = fit_smoother(combined, rec.timestamps)
     use = np.isfinite(combined).all(axis=1) & np.isfinite(truth).all(axis=1)
     model.metrics_["train_mae_deg_combined"] = np.degrees(
         np.abs(combined[use] - truth[use]).mean(axis=0)).round(3).tolist()
+    return model, matched
+
+
+def _combined_run(runs, model, fused_predicted, own_predicted):
+    """The fused tracker's estimates of a training run's frames (those of its first camera):
+    the fused model's (``fused_predicted``, (n, 3)) combined with each camera's member's
+    estimates of that camera's own frames (``own_predicted``, one (n_k, 3) per camera in the
+    order of ``runs``), NaN where none was made."""
+    rec = runs[0][0]
+    n = len(fused_predicted)
+    frames = [np.arange(n), np.arange(n)] + \
+        [match_times(rec.timestamps[:n], r.timestamps) for r, _, _ in runs[1:]]
+    predicted = [fused_predicted] + list(own_predicted)
+    spreads = [model.spread] + [m.spread for m in model.members_]
+    combined = np.full((n, 3), np.nan)
+    for i in range(n):
+        here = [(p[f[i]], s) for p, f, s in zip(predicted, frames, spreads)
+                if 0 <= f[i] < len(p) and np.isfinite(p[f[i]]).all()]
+        if here:
+            combined[i] = combine_estimates(*zip(*here))
+    return combined
+
+
+def fit_fused_cnn(model, runs, poses, members, *, every=1, progress=None, log=None):
+    """Train a CnnModel on several cameras' clouds fused (:func:`fused_run`), with ``members``,
+    the network of the cameras' own clouds once per camera (``CnnModel.for_camera``, in the
+    order of ``runs``), whose estimates the fused tracker combines with its own. The Kalman
+    smoother is fitted on the combined estimates of the training run. ``progress`` and
+    ``log`` go to ``CnnModel.fit``. Returns the model and the matched-frame counts."""
+    from o3dtrack.models import SMOOTHER_FRAMES, fit_smoother
+    from o3dtrack.pipeline import training_set
+
+    fused, matched = fused_run(runs, poses)
+    rec, _, truth = runs[0]
+    model.fit(*training_set([(fused, truth)], every=every), progress=progress, log=log)
+    model.members_ = list(members)
+    fused_predicted = model.predict_run(fused[:SMOOTHER_FRAMES])
+    last = rec.timestamps[len(fused_predicted) - 1] if len(fused_predicted) else -np.inf
+    # each camera's frames up to the last of the first camera's that the smoother is fitted on
+    own = [m.predict_run([c for c, t in zip(clouds, r.timestamps) if t <= last + 1.0])
+           for m, (r, clouds, _) in zip(members, runs)]
+    combined = _combined_run(runs, model, fused_predicted, own)
+    model.smoother_ = fit_smoother(combined, rec.timestamps)
     return model, matched
 
 
@@ -301,13 +336,16 @@ class FusedTracker:
         self.tracker = make_tracker(model, self.cameras[0], cnn_backend=cnn_backend)
         self.names = [c.name for c in self.cameras]
         members = getattr(model, "members_", None) or []
-        # each camera's own model, where the fused model has one per camera: the one trained
-        # from nearest where the camera stands, so that the sources may come in any order
+        # each camera's own model, where the fused model has one per camera (and every model
+        # knows its spread, to weigh its estimates by): the one trained from nearest where the
+        # camera stands, so that the sources may come in any order
         self.members = []
-        if len(members) == len(self.cameras):
+        spreads = [model.spread] + [m.spread for m in members]
+        if len(members) == len(self.cameras) and all(s is not None for s in spreads):
             trained_at = np.array([m.viewpoint_ for m in members])
             order = _nearest_assignment([c.cam2robot[:3, 3] for c in self.cameras], trained_at)
-            self.members = [make_tracker(members[k], c) for k, c in zip(order, self.cameras)]
+            self.members = [make_tracker(members[k], c, cnn_backend=cnn_backend)
+                            for k, c in zip(order, self.cameras)]
 
     def reset(self):
         self.tracker.reset()

@@ -161,27 +161,30 @@ def run_pair(out, pair, arm, plan, *, cnn=False, log=print, progress=None):
 
 def _train_cnn(arm, runs, plan, poses, log):
     """One CNN on both cameras' own clouds (scored on each camera) and, with two or more
-    cameras, one on their clouds fused frame by frame (``train cnn --fused``)."""
+    cameras, one on their clouds fused frame by frame with the first as its members
+    (``train cnn --fused``)."""
     from o3dtrack.cnn.train import TrainConfig
-    from o3dtrack.fusion import fused_run
+    from o3dtrack.fusion import fit_fused_cnn
     from o3dtrack.models import CnnModel
     from o3dtrack.pipeline import training_set
 
-    def fit(sets, name):
-        model = CnnModel(arm, config=TrainConfig(epochs=plan.cnn_epochs,
-                                                 max_minutes=plan.cnn_minutes)).fit(
-            *training_set(sets), run=(sets[0][0], rec.timestamps))
+    config = TrainConfig(epochs=plan.cnn_epochs, max_minutes=plan.cnn_minutes)
+
+    def report(model, name):
         t = model.training_
         log(f"   {name}: {t['stopped']} in {t['history'][-1]['minutes']:.1f} min, best epoch "
             f"{t['best_epoch']}, validation {np.mean(t['best_val_mae_deg']):.2f} deg")
         return model
 
-    rec, _, runs_truth = next(iter(runs.values()))
-    model = fit([(c, t) for _, c, t in runs.values()], "cnn")
+    rec, first_clouds, _ = next(iter(runs.values()))
+    clouds, truth, sources = training_set([(c, t) for _, c, t in runs.values()], sources=True)
+    model = report(CnnModel(arm, config=config).fit(
+        clouds, truth, run=(first_clouds, rec.timestamps), sources=sources), "cnn")
     models = {("cnn", cam): model for cam in runs}
     if len(runs) > 1:  # as the fused tracker sees the run
-        fused, _ = fused_run(list(runs.values()), poses)
-        models["cnn-fused", "+".join(runs)] = fit([(fused, runs_truth)], "cnn-fused")
+        members = [model.for_camera(k, pose[:3, 3]) for k, pose in enumerate(poses)]
+        fused, _ = fit_fused_cnn(CnnModel(arm, config=config), list(runs.values()), poses, members)
+        models["cnn-fused", "+".join(runs)] = report(fused, "cnn-fused")
     return models
 
 
@@ -221,8 +224,8 @@ def summary_rows(results):
 
 
 #: The trackers scored: the graph fit on the learned shape, on the arm file's tubes, the CNN,
-#: on a URDF arm's meshes as they are, and the learned-shape graph fit and a CNN trained on both
-#: cameras' clouds fused (one track for the pair).
+#: on a URDF arm's meshes as they are, and the learned-shape graph fit and a CNN of both
+#: cameras' clouds fused, each combined with the cameras' own estimates (one track for the pair).
 KINDS = ("graph", "tubes", "cnn", "mesh", "fused", "cnn-fused")
 HEADER = ["arm / rig", "cameras calibrated", "calibration worst (deg / mm mean)",
           "graph (deg / mm)", "graph on tubes", "CNN", "graph on meshes", "graph, fused",

@@ -12,6 +12,7 @@ returns ``self``, learned state ends in ``_``. A model knows nothing of cameras:
 
 from __future__ import annotations
 
+import copy
 import json
 from pathlib import Path
 
@@ -367,6 +368,11 @@ class GraphModel:
         return model
 
 
+#: what a CNN model's manifest keeps of its training
+TRAINING_FIELDS = ("history", "best_epoch", "best_val_mae_deg", "stopped", "val_spread_deg",
+                   "val_spread_deg_by_source")
+
+
 class CnnModel:
     """The sparse 3D CNN's model: the network and the coder of its inputs and outputs.
 
@@ -381,15 +387,24 @@ class CnnModel:
     coder_ : o3dtrack.cnn.network.CloudCoder
     smoother_ : KalmanSmoother or None
     training_ : dict
-        The training curve and how training stopped.
+        The training curve, how training stopped, and the robust spread of the best network's
+        errors on the validation frames (``val_spread_deg``), also per training camera
+        (``val_spread_deg_by_source``) when ``fit`` was told which camera each cloud came from.
+    viewpoint_ : ndarray (3,) or None
+        A fused model's member: the position of the camera it serves (robot frame).
+    members_ : list of CnnModel or None
+        A model of fused clouds: a network of the cameras' own clouds once per training camera,
+        each with that camera's position and its errors there (:meth:`for_camera`); the fused
+        tracker combines their estimates with its own, as a fused graph model's.
     """
 
     kind = "cnn"
 
     def __init__(self, arm, *, config=None):
         self.arm, self.config = arm, config
+        self.viewpoint_, self.members_, self._spread_deg = None, None, None
 
-    def fit(self, clouds, angles, *, run=None, progress=None, log=None):
+    def fit(self, clouds, angles, *, run=None, sources=None, progress=None, log=None):
         """Train the network on clouds (robot frame) and their true angles.
 
         Parameters
@@ -400,6 +415,9 @@ class CnnModel:
         run : (clouds, timestamps), optional
             Consecutive frames of a training run: a Kalman smoother is fitted on the network's
             predictions over them.
+        sources : ndarray of int, shape (n,), optional
+            The camera each cloud came from (0, 1, ...): the validation errors' spread is also
+            kept per camera, so that the model can serve as a fused model's members.
         progress, log : see ``o3dtrack.cnn.train.train_cnn``
 
         Returns
@@ -414,17 +432,48 @@ class CnnModel:
         self.net_, self.coder_ = result.net, result.coder
         self.training_ = {"history": result.history, "best_epoch": result.best_epoch,
                           "best_val_mae_deg": result.best_val_mae_deg, "stopped": result.stopped}
+        if result.val_predicted is not None:
+            error = result.val_predicted - np.asarray(angles)[result.val_index]
+            self.training_["val_spread_deg"] = _spread_deg(error)
+            if sources is not None:
+                of = np.asarray(sources)[result.val_index]
+                self.training_["val_spread_deg_by_source"] = [
+                    _spread_deg(error[of == k]) if (of == k).any() else None
+                    for k in range(int(np.max(sources)) + 1)]
         self.smoother_ = None
         if run is not None:
-            self.smoother_ = self._fit_smoother(*run)
+            self.smoother_ = fit_smoother(self.predict_run(run[0][:SMOOTHER_FRAMES]), run[1])
         return self
 
-    def _fit_smoother(self, clouds, timestamps):
-        clouds = clouds[:SMOOTHER_FRAMES]
-        has = np.array([len(c) >= MIN_ARM_POINTS for c in clouds])
+    @property
+    def spread(self):
+        """The network's typical error per angle (3,), radians: the robust spread of its errors
+        on the validation frames (a member's: on its camera's), None for a model saved
+        without it."""
+        spread = self._spread_deg if self._spread_deg is not None else \
+            self.training_.get("val_spread_deg")
+        return None if spread is None else np.radians(np.asarray(spread, float))
+
+    def for_camera(self, source, viewpoint):
+        """This network as a fused model's member for training camera ``source`` (see ``fit``'s
+        ``sources``), which stands at ``viewpoint`` (3,), robot frame."""
+        by_source = self.training_.get("val_spread_deg_by_source") or []
+        if source >= len(by_source) or by_source[source] is None:
+            raise ModelError(f"the network has no validation frames of training camera "
+                             f"{source + 1}; train it with each cloud's camera given")
+        member = copy.copy(self)
+        member._spread_deg, member.viewpoint_ = by_source[source], np.asarray(viewpoint, float)
+        member.members_, member.smoother_ = None, None
+        return member
+
+    def predict_run(self, clouds):
+        """Angles (n, 3), radians, of consecutive frames' clouds, NaN where a cloud has too
+        few points for the tracker."""
+        has = np.array([len(c) >= MIN_ARM_POINTS for c in clouds], bool)
         predicted = np.full((len(clouds), 3), np.nan)
-        predicted[has] = self.predict([c for c, h in zip(clouds, has) if h])
-        return fit_smoother(predicted, timestamps)
+        if has.any():
+            predicted[has] = self.predict([c for c, h in zip(clouds, has) if h])
+        return predicted
 
     def predict(self, clouds):
         """Angles (n, 3), radians, of clouds (robot frame), before clipping to the limits."""
@@ -443,12 +492,20 @@ class CnnModel:
                   str(path / WEIGHTS))
         if self.smoother_ is not None:
             self.smoother_.save(path / SMOOTHER)
+        serves = {}
+        if self.viewpoint_ is not None:
+            serves = {"viewpoint_mm": (self.viewpoint_ * 1000).round(3).tolist(),
+                      "spread_deg": self._spread_deg}
+        if self.members_:
+            serves["members"] = [f"{MEMBERS}/{k}" for k in range(len(self.members_))]
+            for k, member in enumerate(self.members_):
+                member.save(path / MEMBERS / str(k))
         _write_manifest(path, self.kind, input=self.coder_.to_dict(),
                         network={"channels": list(self.net_.channels), "patch": self.net_.patch},
                         output="(B - heading) / b_scale, L and R scaled to [-1, 1] over their "
                                "limits",
                         config=self.config.to_dict() if self.config else {},
-                        training=training or {}, **self.training_)
+                        training=training or {}, **self.training_, **serves)
         return path
 
     @classmethod
@@ -477,8 +534,14 @@ class CnnModel:
                 from None
         model.net_ = net.eval()
         model.smoother_ = _load_smoother(path)
-        model.training_ = {k: manifest.get(k) for k in ("history", "best_epoch",
-                                                         "best_val_mae_deg", "stopped")}
+        model.training_ = {k: manifest.get(k) for k in TRAINING_FIELDS if k in manifest}
+        try:
+            if "viewpoint_mm" in manifest:
+                model.viewpoint_ = np.asarray(manifest["viewpoint_mm"], float) / 1000
+                model._spread_deg = manifest["spread_deg"]
+            model.members_ = [cls.load(path / member, arm) for member in manifest.get("members", [])]
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ModelError(f"{path}/{MANIFEST}: malformed members ({exc})") from None
         return model
 
 

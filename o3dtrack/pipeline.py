@@ -249,15 +249,20 @@ def training_frames(clouds, angles, *, every=1):
     return np.flatnonzero(np.isfinite(angles).all(axis=1) & has_arm)[::every]
 
 
-def training_set(runs, *, every=1):
+def training_set(runs, *, every=1, sources=False):
     """The CNN's training set from several runs, each (clouds, angles): the clouds of the
-    :func:`training_frames` of every run, in order, and their angles (n, 3)."""
-    clouds, angles = [], []
-    for run_clouds, run_angles in runs:
+    :func:`training_frames` of every run, in order, and their angles (n, 3); with ``sources``
+    also the run each came from (n,), for ``CnnModel.fit``."""
+    clouds, angles, of = [], [], []
+    for k, (run_clouds, run_angles) in enumerate(runs):
         use = training_frames(run_clouds, run_angles, every=every)
         clouds += [run_clouds[i] for i in use]
         angles.append(np.asarray(run_angles)[use])
-    return clouds, np.concatenate(angles) if angles else np.empty((0, 3))
+        of.append(np.full(len(use), k))
+    angles = np.concatenate(angles) if angles else np.empty((0, 3))
+    if sources:
+        return clouds, angles, np.concatenate(of) if of else np.empty(0, int)
+    return clouds, angles
 
 
 def calibrate_camera(recordings, arm, output, *, background=None, poses_deg=None, frames=30,

@@ -204,3 +204,78 @@ def test_bench_fusion_scores_each_camera_and_the_fused_cloud(rig_runs, left_mode
     # frames 10 s apart from a model of a 40x-fast grid: a few degrees, finite
     assert all(0 < float(r[1]) < 5.0 for r in rows.values())
     assert "fused / better single camera" in stdout
+
+
+def test_a_cnn_keeps_its_validation_spread_per_camera_for_its_members(arm, rng, monkeypatch):
+    from o3dtrack.cnn import train
+    from o3dtrack.models import CnnModel, ModelError
+
+    n = 2000
+    truth = rng.uniform(-1.0, 1.0, (n, 3))
+    sources = np.repeat([0, 1], n // 2)
+    sigma = np.where(sources == 0, 0.5, 2.0)  # degrees: the second camera sees the arm worse
+    predicted = truth + np.radians(sigma)[:, None] * rng.standard_normal((n, 3))
+
+    def trained(clouds, angles, arm, **_):
+        val = np.arange(4, n, 5)
+        return train.TrainResult(None, None, best_epoch=1, stopped="all epochs", val_index=val,
+                                 val_predicted=predicted[val])
+
+    monkeypatch.setattr(train, "train_cnn", trained)
+    model = CnnModel(arm).fit([np.zeros((1, 3))] * n, truth, sources=sources)
+    near, far = model.for_camera(0, [1.0, 0, 0]), model.for_camera(1, [0, 1.0, 0])
+    # the robust spread of each camera's own validation errors: its noise, not the other's
+    np.testing.assert_allclose(np.degrees(near.spread), 0.5, rtol=0.25)
+    np.testing.assert_allclose(np.degrees(far.spread), 2.0, rtol=0.25)
+    assert 0.5 < np.degrees(model.spread).mean() < 2.0
+    assert near.viewpoint_.tolist() == [1.0, 0, 0] and model.viewpoint_ is None
+    with pytest.raises(ModelError, match="no validation frames of training camera 3"):
+        model.for_camera(2, [0, 0, 1.0])
+
+
+def test_a_fused_cnn_runs_the_cameras_network_on_each_camera_and_combines(rig_runs, left_model,
+                                                                         right_calib, tmp_path,
+                                                                         arm):
+    from o3dtrack.fusion import FusedTracker, MatchedSources
+    from o3dtrack.io.sources import FolderSource
+    from o3dtrack.models import load_model
+    from o3dtrack.pipeline import Camera, make_tracker
+
+    pytest.importorskip("torch")
+    calib, _ = left_model
+    train, test = rig_runs / "train", rig_runs / "test"
+    model_dir = tmp_path / "fused"
+    _, stdout, stderr = run_cli("train", "cnn", "--train", train / "left", "--train",
+                                train / "right", "--calib", calib, "--calib", right_calib, "-o",
+                                model_dir, "--fused", "--epochs", "4", "--batch-size", "8",
+                                "--channels", "8,16,16,16")
+    assert "members/0-1" in stdout
+    assert "the network of each camera's own clouds" in stderr
+    model = load_model(model_dir, arm)
+    cameras = [Camera.load(calib, arm), Camera.load(right_calib, arm)]
+    assert len(model.members_) == 2 and model.spread is not None
+    for member, camera in zip(model.members_, cameras):
+        np.testing.assert_allclose(member.viewpoint_, camera.cam2robot[:3, 3], atol=1e-6)
+        assert member.spread is not None and not member.members_
+    # one network of the cameras' own clouds, kept once per camera
+    cloud = cameras[0].cloud(next(iter(Recording(test / "left"))))
+    np.testing.assert_allclose(model.members_[0].predict([cloud]),
+                               model.members_[1].predict([cloud]), atol=1e-6)
+    assert not np.allclose(model.predict([cloud]), model.members_[0].predict([cloud]))
+
+    # each step: the fused network's estimate combined with each camera's network's, by spread
+    tracker = FusedTracker(model, cameras)
+    fused_alone = make_tracker(model, cameras[0])
+    own = [make_tracker(m, c) for m, c in zip(model.members_, cameras)]
+    steps = list(MatchedSources([FolderSource(test / "left"), FolderSource(test / "right")]))[:4]
+    for step in steps:
+        points, result = tracker.track(step)
+        clouds = [c.cloud(f) for c, f in zip(cameras, step.frames)]
+        estimates = [fused_alone.estimate(points).angles] + \
+            [t.estimate(c).angles for t, c in zip(own, clouds)]
+        spreads = [model.spread] + [m.spread for m in model.members_]
+        np.testing.assert_allclose(result.angles, combine_estimates(estimates, spreads),
+                                   atol=1e-6)
+    # the sources in the other order: each camera still gets its own spread
+    swapped = FusedTracker(model, cameras[::-1])
+    assert [t.model for t in swapped.members] == model.members_[::-1]

@@ -146,19 +146,22 @@ def _epoch_bar():
               help="Comma-separated widths of the stages, log2(16 / patch) + 3 of them.  "
                    "[default: 16,32,48,32 for patch 8; 16,32,64,96,32 for patch 4]")
 @click.option("--fused", is_flag=True,
-              help="The --train recordings are one run seen by the cameras of one rig: train on "
-                   "their clouds fused frame by frame (track with several sources), not on each "
-                   "camera's alone.")
+              help="The --train recordings are one run seen by the cameras of one rig: train a "
+                   "network on their clouds fused frame by frame (track with several sources) "
+                   "after the network of the cameras' own clouds, which the fused tracker runs "
+                   "on each camera to combine their estimates. Two trainings, each up to "
+                   "--max-minutes.")
 @arm_option
 def cnn(train_paths, calib, output, epochs, every, max_minutes, batch_size, lr, seed, patch,
         channels, fused, arm):
     """Train the sparse 3D CNN on 1 mm voxels of the arm cloud (80/20 split, early stopping).
 
-    Ctrl-C stops training and keeps the best weights so far.
+    Ctrl-C stops training and keeps the best weights so far (with --fused: during the
+    fused network's training; before it, nothing is written).
     """
     from o3dtrack.cnn.network import WIDTHS, check_widths
     from o3dtrack.cnn.train import TrainConfig
-    from o3dtrack.models import CnnModel
+    from o3dtrack.models import MEMBERS, CnnModel
     from o3dtrack.pipeline import training_set
 
     network = {}
@@ -181,23 +184,37 @@ def cnn(train_paths, calib, output, epochs, every, max_minutes, batch_size, lr, 
         raise click.BadParameter("--fused needs two or more --train recordings",
                                  param_hint="--fused")
     runs = _runs(train_paths, calib, arm, "train cnn")
-    if fused:
-        from o3dtrack.calibrate import Calibration
-        from o3dtrack.fusion import fused_run
-
-        poses = [Calibration.load(c).cam2robot for c in calib]
-        fused, matched = fused_run(runs, poses)
-        _report_matches(train_paths, matched, len(runs[0][0]))
-        runs = [(runs[0][0], fused, runs[0][2])]
-    clouds, truth = training_set([(clouds, truth) for _, clouds, truth in runs], every=every)
+    clouds, truth, sources = training_set([(clouds, truth) for _, clouds, truth in runs],
+                                          every=every, sources=True)
     progress_bar, progress = _epoch_bar()
     with progress_bar:
+        if fused:
+            progress_bar.write("the network of each camera's own clouds", file=sys.stderr)
+        log = lambda line: progress_bar.write(line, file=sys.stderr)  # noqa: E731
         model = CnnModel(arm, config=config).fit(
-            clouds, truth, run=(runs[0][1], runs[0][0].timestamps), progress=progress,
-            log=lambda line: progress_bar.write(line, file=sys.stderr))
-    model.save(output, training={"recordings": [str(p) for p in train_paths],
-                                 "calibrations": [str(p) for p in calib], "frames": len(clouds),
-                                 "fused": fused})
+            clouds, truth, run=None if fused else (runs[0][1], runs[0][0].timestamps),
+            sources=sources, progress=progress, log=log)
+    if fused and model.training_["stopped"].startswith("interrupted"):
+        raise KeyboardInterrupt  # half the model, and not the half that tracks fused clouds
+    training = {"recordings": [str(p) for p in train_paths],
+                "calibrations": [str(p) for p in calib], "frames": len(clouds), "fused": fused}
+    if fused:
+        from o3dtrack.calibrate import Calibration
+        from o3dtrack.fusion import fit_fused_cnn
+
+        poses = [Calibration.load(c).cam2robot for c in calib]
+        members = [model.for_camera(k, pose[:3, 3]) for k, pose in enumerate(poses)]
+        progress_bar, progress = _epoch_bar()
+        with progress_bar:
+            progress_bar.write("the network of the clouds fused", file=sys.stderr)
+            model, matched = fit_fused_cnn(CnnModel(arm, config=config), runs, poses, members,
+                                           every=every, progress=progress, log=log)
+        _report_matches(train_paths, matched, len(runs[0][0]))
+    model.save(output, training=training)
+    if fused:
+        click.echo(f"with the network of the cameras' own clouds as a member per camera "
+                   f"({MEMBERS}/0-{len(model.members_) - 1}); the fused tracker combines "
+                   "their estimates with its own")
     t = model.training_
     click.echo(f"{output}: {t['stopped']}; best epoch {t['best_epoch']}, validation MAE per "
                f"angle {t['best_val_mae_deg']} deg")

@@ -55,6 +55,8 @@ class TrainResult:
     best_epoch: int = -1
     best_val_mae_deg: list | None = None
     stopped: str = ""
+    val_index: np.ndarray | None = None       # the validation frames
+    val_predicted: np.ndarray | None = None   # the best network's angles of them, radians
 
 
 def validation_split(n, block=50, every=5):
@@ -151,7 +153,7 @@ def train_cnn(clouds, angles, arm, *, config=None, progress=None, log=None):
     optimiser = torch.optim.AdamW(net.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     steps = len(train_idx) // config.batch_size
     planned = config.epochs  # the schedule's length, cut to what the time limit lets finish
-    result = TrainResult(net, coder)
+    result = TrainResult(net, coder, val_index=val_idx)
     best_state, best, waited = None, math.inf, 0
     started = time.monotonic()
     val_clouds = [clouds[i] for i in val_idx]
@@ -175,8 +177,8 @@ def train_cnn(clouds, angles, arm, *, config=None, progress=None, log=None):
                 losses.append(loss.item())
                 if progress is not None:
                     progress(epoch, step + 1, steps, float(np.mean(losses[-20:])), planned)
-            mae = np.degrees(np.abs(predict_angles(net, coder, val_clouds)
-                                    - angles[val_idx]).mean(axis=0))
+            predicted = predict_angles(net, coder, val_clouds)
+            mae = np.degrees(np.abs(predicted - angles[val_idx]).mean(axis=0))
             minutes = (time.monotonic() - started) / 60
             result.history.append({"epoch": epoch + 1, "train_loss": float(np.mean(losses)),
                                    "val_mae_deg": mae.round(3).tolist(),
@@ -194,6 +196,7 @@ def train_cnn(clouds, angles, arm, *, config=None, progress=None, log=None):
                 best, waited = mae.mean(), 0
                 best_state = {k: v.clone() for k, v in net.state_dict().items()}
                 result.best_epoch, result.best_val_mae_deg = epoch + 1, mae.round(3).tolist()
+                result.val_predicted = predicted
             elif _annealed((epoch + 1) / planned):
                 waited += 1
             if waited >= config.patience:
