@@ -268,8 +268,9 @@ def fit_fused_graph(model, runs, poses, *, members=None, **fit_options):
                 clouds, angles, timestamps=r.timestamps, viewpoint=pose[:3, 3],
                 progress=fit_options.get("progress")))
     model.members_ = list(members)
-    combined = _combined_run(runs, model, model.train_predicted_,
-                             [m.train_predicted_ for m in members])
+    frames = _run_frames(runs, len(fused))
+    combined = _combined_run(model, [model.train_predicted_] +
+                             [m.train_predicted_ for m in members], frames)
     model.smoother_ = fit_smoother(combined, rec.timestamps)
     use = np.isfinite(combined).all(axis=1) & np.isfinite(truth).all(axis=1)
     model.metrics_["train_mae_deg_combined"] = np.degrees(
@@ -277,19 +278,22 @@ def fit_fused_graph(model, runs, poses, *, members=None, **fit_options):
     return model, matched
 
 
-def _combined_run(runs, model, fused_predicted, own_predicted):
-    """The fused tracker's estimates of a training run's frames (those of its first camera):
-    the fused model's (``fused_predicted``, (n, 3)) combined with each camera's member's
-    estimates of that camera's own frames (``own_predicted``, one (n_k, 3) per camera in the
-    order of ``runs``), NaN where none was made."""
+def _run_frames(runs, n):
+    """For each of the first ``n`` frames of a training run's first camera: the index of the
+    fused cloud (the same frame) and of each camera's own frame of the same moment
+    (:func:`match_times`, -1 where it has none), one array per estimate that is combined."""
     rec = runs[0][0]
-    n = len(fused_predicted)
-    frames = [np.arange(n), np.arange(n)] + \
+    return [np.arange(n), np.arange(n)] + \
         [match_times(rec.timestamps[:n], r.timestamps) for r, _, _ in runs[1:]]
-    predicted = [fused_predicted] + list(own_predicted)
+
+
+def _combined_run(model, predicted, frames):
+    """The fused tracker's estimates of a training run's frames: the fused model's and each
+    member's predictions (``predicted``: the fused clouds', then each camera's own frames'),
+    picked by ``frames`` (:func:`_run_frames`) and combined, NaN where none was made."""
     spreads = [model.spread] + [m.spread for m in model.members_]
-    combined = np.full((n, 3), np.nan)
-    for i in range(n):
+    combined = np.full((len(frames[0]), 3), np.nan)
+    for i in range(len(combined)):
         here = [(p[f[i]], s) for p, f, s in zip(predicted, frames, spreads)
                 if 0 <= f[i] < len(p) and np.isfinite(p[f[i]]).all()]
         if here:
@@ -310,12 +314,11 @@ def fit_fused_cnn(model, runs, poses, members, *, every=1, progress=None, log=No
     rec, _, truth = runs[0]
     model.fit(*training_set([(fused, truth)], every=every), progress=progress, log=log)
     model.members_ = list(members)
-    fused_predicted = model.predict_run(fused[:SMOOTHER_FRAMES])
-    last = rec.timestamps[len(fused_predicted) - 1] if len(fused_predicted) else -np.inf
-    # each camera's frames up to the last of the first camera's that the smoother is fitted on
-    own = [m.predict_run([c for c, t in zip(clouds, r.timestamps) if t <= last + 1.0])
-           for m, (r, clouds, _) in zip(members, runs)]
-    combined = _combined_run(runs, model, fused_predicted, own)
+    frames = _run_frames(runs, min(len(fused), SMOOTHER_FRAMES))
+    # each camera's frames up to the last one matched to those the smoother is fitted on
+    own = [m.predict_run(clouds[:f.max(initial=-1) + 1])
+           for m, (_, clouds, _), f in zip(members, runs, frames[1:])]
+    combined = _combined_run(model, [model.predict_run(fused[:len(frames[0])])] + own, frames)
     model.smoother_ = fit_smoother(combined, rec.timestamps)
     return model, matched
 
