@@ -306,9 +306,14 @@ class Recorder:
             raise RecordingError(problem)
 
     # ------------------------------------------------------------------ motion
-    def go(self, angles_deg, *, timeout=None):
+    def go(self, angles_deg, *, timeout=None, until=np.inf):
         """Move the tool to the pose ``angles_deg`` (B, L, R) and wait until the robot reports
-        it there.
+        it there, or until the clock reaches ``until``.
+
+        Returns
+        -------
+        bool
+            True if the arm got there, False if ``until`` came first (the arm is still moving).
 
         Raises
         ------
@@ -328,15 +333,19 @@ class Recorder:
         sent = self.clock()
         self.robot.move_tool(tool, self.speed * 60)
         timeout = timeout or (5.0 + 3 * distance / self.speed)
+        cut = until < sent + timeout
         arrived = self.logger.wait_for(
             lambda s: s.time > sent and np.all(np.abs(s.angles_deg - target) < ARRIVED_DEG),
-            timeout)
+            max(until - sent, 0.0) if cut else timeout)
         self._check()
+        if not arrived and cut:
+            return False
         if not arrived:
             now = self.state_deg()
             raise RecordingError(f"the arm did not reach {np.round(target, 2).tolist()} deg within "
                                  f"{timeout:.0f} s (it reports {np.round(now, 2).tolist()}): "
                                  "blocked, or its steps lost?")
+        return True
 
     def dwell(self, seconds):
         """Stay still for ``seconds`` (recording goes on)."""
@@ -469,9 +478,12 @@ def record_run(out, camera_specs, robot_spec, arm, kind, *, names=None, poses_de
                         progress(None, None, recorder.state_deg(), recorder.report)
             else:
                 for k, target in enumerate(targets):
-                    recorder.go(target)
+                    # the duration ends the run where it falls, mid-move or mid-hold
+                    if not recorder.go(target, until=end):
+                        recorder.halt()
+                        break
                     if kind == "hold":
-                        recorder.dwell(hold_s)
+                        recorder.dwell(min(hold_s, max(end - recorder.clock(), 0.0)))
                     if progress is not None:
                         progress(k + 1, len(targets), recorder.state_deg(), recorder.report)
                     if recorder.clock() >= end:
