@@ -23,7 +23,8 @@ from o3dtrack.io.recording import Recording
 from o3dtrack.io.sources import FolderSource
 from o3dtrack.metrics import result_errors
 from o3dtrack.models import CnnModel, GraphModel
-from o3dtrack.pipeline import Camera, calibrate_camera, clouds_from_recording, make_tracker, training_set
+from o3dtrack.pipeline import (Camera, bending_links, calibrate_camera, clouds_from_recording,
+                               make_tracker, training_set)
 from o3dtrack.robot import ArmModel
 from o3dtrack.sim.simulate import azimuth_deg, default_rig, simulate_run
 from o3dtrack.tracking import track_source
@@ -172,14 +173,17 @@ class Demo:
 
         self._step(f"train the CNN on both cameras' clouds (up to {self.plan.cnn_epochs} epochs, "
                    f"{self.plan.cnn_minutes:g} min)")
-        clouds, truth = training_set([self.train[cam][1:] for cam in CAMERAS],
-                                     every=self.plan.cnn_every)
+        clouds, truth, sources = training_set([self.train[cam][1:] for cam in CAMERAS],
+                                              every=self.plan.cnn_every, sources=True)
         config = TrainConfig(epochs=self.plan.cnn_epochs, max_minutes=self.plan.cnn_minutes,
                              seed=self.seed)
+        positions = np.array([self.cameras[cam].cam2robot[:3, 3] for cam in CAMERAS])
+        links, _ = bending_links(self.arm, clouds, truth, positions[sources],
+                                 log=lambda line: self.log(f"   {line}"))
         bar = self._bar("train cnn (epochs)", config.epochs)
         rec, run_clouds, _ = self.train["left"]
         model = CnnModel(self.arm, config=config).fit(
-            clouds, truth, run=(run_clouds, rec.timestamps),
+            clouds, truth, run=(run_clouds, rec.timestamps), links=links,
             progress=lambda epoch, step, steps, *_: bar(epoch + 1 if step == steps else epoch),
             log=lambda line: self.log(f"   {line}"))
         model.save(self.out / "models" / "cnn",

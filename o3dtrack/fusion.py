@@ -301,18 +301,23 @@ def _combined_run(model, predicted, frames):
     return combined
 
 
-def fit_fused_cnn(model, runs, poses, members, *, every=1, progress=None, log=None):
+def fit_fused_cnn(model, runs, poses, members, *, every=1, shape=None, progress=None,
+                  log=None):
     """Train a CnnModel on several cameras' clouds fused (:func:`fused_run`), with ``members``,
     the network of the cameras' own clouds once per camera (``CnnModel.for_camera``, in the
     order of ``runs``), whose estimates the fused tracker combines with its own. The Kalman
-    smoother is fitted on the combined estimates of the training run. ``progress`` and
-    ``log`` go to ``CnnModel.fit``. Returns the model and the matched-frame counts."""
+    smoother is fitted on the combined estimates of the training run. With ``shape`` (an
+    ArmShape, see ``pipeline.bending_links``) the fused clouds are bent in training.
+    ``progress`` and ``log`` go to ``CnnModel.fit``. Returns the model and the matched-frame
+    counts."""
     from o3dtrack.models import SMOOTHER_FRAMES, fit_smoother
-    from o3dtrack.pipeline import training_set
+    from o3dtrack.pipeline import bending_links, training_set
 
     fused, matched = fused_run(runs, poses)
     rec, _, truth = runs[0]
-    model.fit(*training_set([(fused, truth)], every=every), progress=progress, log=log)
+    clouds, angles = training_set([(fused, truth)], every=every)
+    links = None if shape is None else bending_links(model.arm, clouds, angles, shape=shape)[0]
+    model.fit(clouds, angles, links=links, progress=progress, log=log)
     model.members_ = list(members)
     frames = _run_frames(runs, min(len(fused), SMOOTHER_FRAMES))
     # each camera's frames up to the last one matched to those the smoother is fitted on

@@ -166,7 +166,7 @@ def _train_cnn(arm, runs, plan, poses, log):
     from o3dtrack.cnn.train import TrainConfig
     from o3dtrack.fusion import fit_fused_cnn
     from o3dtrack.models import CnnModel
-    from o3dtrack.pipeline import training_set
+    from o3dtrack.pipeline import bending_links, training_set
 
     config = TrainConfig(epochs=plan.cnn_epochs, max_minutes=plan.cnn_minutes)
 
@@ -178,12 +178,15 @@ def _train_cnn(arm, runs, plan, poses, log):
 
     rec, first_clouds, _ = next(iter(runs.values()))
     clouds, truth, sources = training_set([(c, t) for _, c, t in runs.values()], sources=True)
+    viewpoints = np.array([pose[:3, 3] for pose in poses])[sources]
+    links, shape = bending_links(arm, clouds, truth, viewpoints, log=log)
     model = report(CnnModel(arm, config=config).fit(
-        clouds, truth, run=(first_clouds, rec.timestamps), sources=sources), "cnn")
+        clouds, truth, run=(first_clouds, rec.timestamps), sources=sources, links=links), "cnn")
     models = {("cnn", cam): model for cam in runs}
     if len(runs) > 1:  # as the fused tracker sees the run
         members = [model.for_camera(k, pose[:3, 3]) for k, pose in enumerate(poses)]
-        fused, _ = fit_fused_cnn(CnnModel(arm, config=config), list(runs.values()), poses, members)
+        fused, _ = fit_fused_cnn(CnnModel(arm, config=config), list(runs.values()), poses, members,
+                                 shape=shape)
         models["cnn-fused", "+".join(runs)] = report(fused, "cnn-fused")
     return models
 

@@ -370,7 +370,7 @@ class GraphModel:
 
 #: what a CNN model's manifest keeps of its training
 TRAINING_FIELDS = ("history", "best_epoch", "best_val_mae_deg", "stopped", "val_spread_deg",
-                   "val_spread_deg_by_source")
+                   "val_spread_deg_by_source", "bend_deg")
 
 
 class CnnModel:
@@ -404,7 +404,8 @@ class CnnModel:
         self.arm, self.config = arm, config
         self.viewpoint_, self.members_, self._spread_deg = None, None, None
 
-    def fit(self, clouds, angles, *, run=None, sources=None, progress=None, log=None):
+    def fit(self, clouds, angles, *, run=None, sources=None, links=None, progress=None,
+            log=None):
         """Train the network on clouds (robot frame) and their true angles.
 
         Parameters
@@ -418,7 +419,8 @@ class CnnModel:
         sources : ndarray of int, shape (n,), optional
             The camera each cloud came from (0, 1, ...): the validation errors' spread is also
             kept per camera, so that the model can serve as a fused model's members.
-        progress, log : see ``o3dtrack.cnn.train.train_cnn``
+        links, progress, log : see ``o3dtrack.cnn.train.train_cnn``
+            (``links``: ``o3dtrack.pipeline.bending_links``)
 
         Returns
         -------
@@ -427,11 +429,12 @@ class CnnModel:
         from o3dtrack.cnn.train import TrainConfig, train_cnn
 
         self.config = self.config or TrainConfig()
-        result = train_cnn(clouds, angles, self.arm, config=self.config, progress=progress,
-                           log=log)
+        result = train_cnn(clouds, angles, self.arm, links=links, config=self.config,
+                           progress=progress, log=log)
         self.net_, self.coder_ = result.net, result.coder
         self.training_ = {"history": result.history, "best_epoch": result.best_epoch,
-                          "best_val_mae_deg": result.best_val_mae_deg, "stopped": result.stopped}
+                          "best_val_mae_deg": result.best_val_mae_deg, "stopped": result.stopped,
+                          "bend_deg": result.bend_deg}
         if result.val_predicted is not None:
             error = result.val_predicted - np.asarray(angles)[result.val_index]
             self.training_["val_spread_deg"] = _spread_deg(error)

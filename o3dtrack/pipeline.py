@@ -265,6 +265,31 @@ def training_set(runs, *, every=1, sources=False):
     return clouds, angles
 
 
+def bending_links(arm, clouds, angles, viewpoints=None, *, shape=None, log=None):
+    """Each training cloud's points labelled with the moving link they lie on, for the CNN's
+    bending augmentation (``TrainConfig.bend_deg``): the links of an arm shape
+    (``ArmShape.link_labels``), learned from the clouds themselves (``ArmShape.learn``;
+    ``viewpoints`` (n, 3) the camera of each cloud, robot frame) unless ``shape`` is given.
+
+    Returns
+    -------
+    links : list of ndarray (n_i,) of int, or None
+        None, with a line to ``log``, when the clouds are too few to learn the shape from: they
+        are then trained on unbent.
+    shape : ArmShape or None
+    """
+    from o3dtrack.shape import ArmShape, ShapeError
+
+    if shape is None:
+        try:
+            shape = ArmShape.learn(arm, clouds, angles, viewpoints)
+        except ShapeError as exc:
+            if log is not None:
+                log(f"the training clouds are not bent: {exc}")
+            return None, None
+    return [shape.link_labels(c, a) for c, a in zip(clouds, angles)], shape
+
+
 def calibrate_camera(recordings, arm, output, *, background=None, poses_deg=None, frames=30,
                      max_residual=None, training=None, log=None):
     """Calibrate one camera and write its calibration file, with its background subtractor

@@ -155,6 +155,18 @@ class ArmShape:
         local = np.einsum("kji,knj->kni", R, points[None] - o[:, None])
         return np.abs(self.local_distance(local)).argmin(axis=0)
 
+    def link_labels(self, points, angles):
+        """Which moving link each robot-frame point (n, 3) lies on, the arm at ``angles``: the
+        nearest learned surface, or -1 for a point farther than the grid's ``MARGIN`` from every
+        link (the base, stray points), which moves with none."""
+        points = np.asarray(points, float)
+        if not len(points):
+            return np.empty(0, np.int64)
+        frames = self.arm.link_frames(np.asarray(angles, float))
+        link = self.nearest_link(points, frames)
+        d, _ = self.link_distance(points, link, frames)
+        return np.where(np.abs(d) < MARGIN, link, -1)
+
     def link_distance(self, points, link, frames):
         """Signed distance of robot-frame points (n, 3) to the surface of a given link each (n,),
         and its gradient by the point (n, 3), robot frame."""

@@ -101,6 +101,38 @@ def test_shape_jacobian_and_file(detailed, shape, arm, tmp_path):
         ArmShape.load(tmp_path / "bad.npz", arm)
 
 
+def _distance_to_arm_mm(surface, points, angles):
+    import open3d as o3d
+
+    mesh = surface.moving(angles)
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(mesh.vertices.astype(np.float32), mesh.triangles.astype(np.uint32))
+    return scene.compute_distance(np.asarray(points, np.float32)).numpy() * 1000
+
+
+def test_a_cloud_bent_with_its_learned_links_is_the_arm_at_the_bent_pose(detailed, shape, arm):
+    """The CNN's bending augmentation: each point of a cloud carried with the link the learned
+    shape gives it lands on the true (detailed) arm posed at the bent angles."""
+    from o3dtrack.cnn.train import bend
+
+    surface = ArmSurface(arm, detailed_parts(arm))
+    _, (_, clouds, angles) = detailed
+    for i in range(0, len(clouds), 8):
+        a = angles[i]
+        b = a + np.radians([0.0, 6.0, -6.0])
+        if not arm.within_limits(b):
+            b = a + np.radians([0.0, -6.0, 6.0])
+        before = _distance_to_arm_mm(surface, clouds[i], a)
+        links = shape.link_labels(clouds[i], a)
+        assert np.mean(links >= 1) > 0.5  # most of the cloud is on the links that bend
+        bent = _distance_to_arm_mm(surface, bend(clouds[i], links, arm, a, b), b)
+        unbent = _distance_to_arm_mm(surface, clouds[i], b)
+        # points move rigidly with their link, so only the wrongly labelled ones move off
+        assert np.mean(bent > before + 2.0) < 0.05, i
+        assert np.median(bent) < np.median(before) + 0.2
+        assert np.mean(unbent > before + 2.0) > 0.2  # a 6 deg bend moves the arm that much
+
+
 def test_too_little_arm_to_learn_is_refused(arm):
     with pytest.raises(ShapeError, match="needs a training run"):
         ArmShape.learn(arm, [np.zeros((5, 3))] * 30, np.zeros((30, 3)), np.ones(3))

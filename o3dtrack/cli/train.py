@@ -145,6 +145,12 @@ def _epoch_bar():
 @click.option("--channels", default=None,
               help="Comma-separated widths of the stages, log2(16 / patch) + 3 of them.  "
                    "[default: 16,32,48,32 for patch 8; 16,32,64,96,32 for patch 4]")
+@click.option("--bend-deg", type=click.FloatRange(min=0, max=30),
+              help="Bend half the training draws at the shoulder and the elbow by up to this "
+                   "much, each point carried with its link of an arm shape learned from the "
+                   "clouds, so that the network also sees poses between the run's; 0: none.  "
+                   "[default: twice how far a pose in the run's range lies from the nearest "
+                   "of its poses, measured]")
 @click.option("--fused", is_flag=True,
               help="The --train recordings are one run seen by the cameras of one rig: train a "
                    "network on their clouds fused frame by frame (track with several sources) "
@@ -153,16 +159,18 @@ def _epoch_bar():
                    "--max-minutes.")
 @arm_option
 def cnn(train_paths, calib, output, epochs, every, max_minutes, batch_size, lr, seed, patch,
-        channels, fused, arm):
+        channels, bend_deg, fused, arm):
     """Train the sparse 3D CNN on 1 mm voxels of the arm cloud (80/20 split, early stopping).
 
     Ctrl-C stops training and keeps the best weights so far (with --fused: during the
     fused network's training; before it, nothing is written).
     """
+    import numpy as np
+
     from o3dtrack.cnn.network import WIDTHS, check_widths
     from o3dtrack.cnn.train import TrainConfig
     from o3dtrack.models import MEMBERS, CnnModel
-    from o3dtrack.pipeline import training_set
+    from o3dtrack.pipeline import bending_links, training_set
 
     network = {}
     if patch is not None:
@@ -175,7 +183,7 @@ def cnn(train_paths, calib, output, epochs, every, max_minutes, batch_size, lr, 
             raise click.BadParameter(f"expected comma-separated integers, got {channels!r}",
                                      param_hint="--channels") from None
     config = TrainConfig(epochs=epochs, max_minutes=max_minutes, batch_size=batch_size, lr=lr,
-                         seed=seed, **network)
+                         seed=seed, bend_deg=bend_deg, **network)
     try:  # before the clouds, which take minutes
         check_widths(config.channels, config.patch)
     except ValueError as exc:
@@ -186,6 +194,16 @@ def cnn(train_paths, calib, output, epochs, every, max_minutes, batch_size, lr, 
     runs = _runs(train_paths, calib, arm, "train cnn")
     clouds, truth, sources = training_set([(clouds, truth) for _, clouds, truth in runs],
                                           every=every, sources=True)
+    from o3dtrack.calibrate import Calibration
+
+    poses = [Calibration.load(c).cam2robot for c in calib]
+    links = shape = None
+    if bend_deg != 0:
+        click.echo("learning the arm's shape from the training clouds, to bend them "
+                   "(--bend-deg)", err=True)
+        viewpoints = np.array([pose[:3, 3] for pose in poses])[sources]
+        links, shape = bending_links(arm, clouds, truth, viewpoints,
+                                     log=lambda line: click.echo(line, err=True))
     progress_bar, progress = _epoch_bar()
     with progress_bar:
         if fused:
@@ -193,22 +211,20 @@ def cnn(train_paths, calib, output, epochs, every, max_minutes, batch_size, lr, 
         log = lambda line: progress_bar.write(line, file=sys.stderr)  # noqa: E731
         model = CnnModel(arm, config=config).fit(
             clouds, truth, run=None if fused else (runs[0][1], runs[0][0].timestamps),
-            sources=sources, progress=progress, log=log)
+            sources=sources, links=links, progress=progress, log=log)
     if fused and model.training_["stopped"].startswith("interrupted"):
         raise KeyboardInterrupt  # half the model, and not the half that tracks fused clouds
     training = {"recordings": [str(p) for p in train_paths],
                 "calibrations": [str(p) for p in calib], "frames": len(clouds), "fused": fused}
     if fused:
-        from o3dtrack.calibrate import Calibration
         from o3dtrack.fusion import fit_fused_cnn
 
-        poses = [Calibration.load(c).cam2robot for c in calib]
         members = [model.for_camera(k, pose[:3, 3]) for k, pose in enumerate(poses)]
         progress_bar, progress = _epoch_bar()
         with progress_bar:
             progress_bar.write("the network of the clouds fused", file=sys.stderr)
             model, matched = fit_fused_cnn(CnnModel(arm, config=config), runs, poses, members,
-                                           every=every, progress=progress, log=log)
+                                           every=every, shape=shape, progress=progress, log=log)
         _report_matches(train_paths, matched, len(runs[0][0]))
     model.save(output, training=training)
     if fused:

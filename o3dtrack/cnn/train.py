@@ -41,6 +41,8 @@ class TrainConfig:
     jitter_mm: float = 1.5       # random shift of the whole cloud (calibration error)
     drop: float = 0.2            # pepper: up to this fraction of points removed
     salt: float = 0.02           # salt: up to this fraction of points added at random near the arm
+    bend_deg: float | None = None  # bend at the shoulder and elbow by up to this (None: twice
+    bend_share: float = 0.7        # the run's pose gap), in this share of draws (links given)
     block: int = 50              # frames per validation block
 
     def to_dict(self):
@@ -57,6 +59,7 @@ class TrainResult:
     stopped: str = ""
     val_index: np.ndarray | None = None       # the validation frames
     val_predicted: np.ndarray | None = None   # the best network's angles of them, radians
+    bend_deg: float | None = None             # the bending augmentation's reach (None: none)
 
 
 def validation_split(n, block=50, every=5):
@@ -68,13 +71,54 @@ def validation_split(n, block=50, every=5):
     return (np.arange(n) // block) % every == every - 1
 
 
-def augment(points, angles, limits, rng, config):
+def bend(points, links, arm, angles, new_angles):
+    """The cloud of the arm at ``angles`` carried to ``new_angles``: each point labelled with a
+    moving link (``links``, -1 for none) moves rigidly with that link's frame; the others stay."""
+    before, after = arm.link_frames(angles), arm.link_frames(new_angles)
+    out = np.array(points, dtype=float)
+    for k in range(len(before)):
+        on = links == k
+        if on.any():
+            move = after[k] @ np.linalg.inv(before[k])
+            out[on] = out[on] @ move[:3, :3].T + move[:3, 3]
+    return out.astype(np.asarray(points).dtype)
+
+
+def pose_gap_deg(angles, arm, samples=4000, seed=0):
+    """How far, in the shoulder and elbow angles (L, R), a pose within the range of a run's
+    poses lies from the nearest of them: the median over poses drawn evenly in that range and
+    the arm's limits, degrees. A grid run leaves gaps between its lines that the network must
+    bridge; the bending augmentation spans them."""
+    from scipy.spatial import cKDTree
+
+    angles = np.asarray(angles, float)
+    angles = angles[np.isfinite(angles).all(axis=1)]
+    if len(angles) < 2:
+        return 0.0
+    drawn = np.random.default_rng(seed).uniform(angles.min(axis=0), angles.max(axis=0),
+                                                (samples, 3))
+    drawn = drawn[arm.within_limits(drawn)]
+    if not len(drawn):
+        return 0.0
+    gap, _ = cKDTree(angles[:, 1:]).query(drawn[:, 1:])
+    return float(np.degrees(np.median(gap)))
+
+
+def augment(points, angles, limits, rng, config, *, links=None, arm=None, bend_deg=None):
     """One random variant of a training cloud and its angles (radians).
 
     Turning the cloud about the base axis by delta turns the arm's state by delta in B (the robot
     frame's z axis is the base axis); the shift, the dropped points and the salt change nothing
-    the label knows about.
+    the label knows about. With each point's link (``links``) and the ``arm``, a share of the
+    draws also bends the cloud at the shoulder and the elbow (:func:`bend`), so that the network
+    sees poses between those the training run held, not only along its path.
     """
+    bend_deg = config.bend_deg if bend_deg is None else bend_deg
+    if links is not None and bend_deg and rng.random() < config.bend_share:
+        turn = np.radians(rng.uniform(-bend_deg, bend_deg, 2))
+        bent = np.array([angles[0], angles[1] + turn[0], angles[2] + turn[1]])
+        if arm.within_limits(bent):
+            points, angles = bend(points, links, arm, angles, bent), bent
     delta = np.radians(rng.uniform(-config.rotate_deg, config.rotate_deg))
     b = angles[0] + delta
     if not limits[0, 0] <= b <= limits[0, 1]:
@@ -120,7 +164,7 @@ def predict_angles(net, coder, clouds, batch_size=32):
     return np.concatenate(out) if out else np.empty((0, 3))
 
 
-def train_cnn(clouds, angles, arm, *, config=None, progress=None, log=None):
+def train_cnn(clouds, angles, arm, *, links=None, config=None, progress=None, log=None):
     """Train an ArmNet on clouds (robot frame) and their true angles.
 
     Parameters
@@ -128,6 +172,11 @@ def train_cnn(clouds, angles, arm, *, config=None, progress=None, log=None):
     clouds : list of ndarray, each (n_i, 3), metres
     angles : ndarray, shape (n, 3), radians
     arm : o3dtrack.robot.ArmModel
+    links : list of ndarray (n_i,) of int, optional
+        Each training point's moving link (-1 for none), for the bending augmentation
+        (``ArmShape.link_labels``) by up to ``config.bend_deg`` (None: twice the training
+        poses' :func:`pose_gap_deg`, the farthest a pose lies from the nearest of a regular
+        grid's, whether of lines or of points); without them the clouds are not bent.
     config : TrainConfig
     progress : callable(epoch, step, steps, loss, planned_epochs) or None
     log : callable(str) or None
@@ -141,6 +190,9 @@ def train_cnn(clouds, angles, arm, *, config=None, progress=None, log=None):
     config = config or TrainConfig()
     if len(clouds) != len(angles):
         raise TrainingError(f"Expected one angle triple per cloud, got {len(angles)} for {len(clouds)}")
+    if links is not None and len(links) != len(clouds):
+        raise TrainingError(f"Expected one link label array per cloud, got {len(links)} for "
+                            f"{len(clouds)}")
     torch.manual_seed(config.seed)
     rng = np.random.default_rng(config.seed)
     coder = CloudCoder.for_arm(arm)
@@ -149,11 +201,18 @@ def train_cnn(clouds, angles, arm, *, config=None, progress=None, log=None):
     if len(train_idx) < config.batch_size or len(val_idx) == 0:
         raise TrainingError(f"only {len(clouds)} training frames with an arm and a robot state; "
                             f"need at least {2 * config.batch_size}")
+    bend_deg = None
+    if links is not None:
+        bend_deg = (config.bend_deg if config.bend_deg is not None else
+                    round(2 * pose_gap_deg(angles[train_idx], arm), 1))
+        if log is not None:
+            log(f"clouds bent at the shoulder and the elbow by up to {bend_deg:g} deg"
+                + (" (twice the training poses' gap)" if config.bend_deg is None else ""))
     net = ArmNet(coder.grid.size, config.channels, patch=config.patch)
     optimiser = torch.optim.AdamW(net.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     steps = len(train_idx) // config.batch_size
     planned = config.epochs  # the schedule's length, cut to what the time limit lets finish
-    result = TrainResult(net, coder, val_index=val_idx)
+    result = TrainResult(net, coder, val_index=val_idx, bend_deg=bend_deg)
     best_state, best, waited = None, math.inf, 0
     started = time.monotonic()
     val_clouds = [clouds[i] for i in val_idx]
@@ -167,7 +226,9 @@ def train_cnn(clouds, angles, arm, *, config=None, progress=None, log=None):
                 for group in optimiser.param_groups:
                     group["lr"] = one_cycle_lr((epoch + step / steps) / planned, config.lr)
                 chosen = order[step * config.batch_size:(step + 1) * config.batch_size]
-                batch = [augment(clouds[i], angles[i], arm.limits, rng, config) for i in chosen]
+                batch = [augment(clouds[i], angles[i], arm.limits, rng, config, arm=arm,
+                                 links=None if links is None else links[i], bend_deg=bend_deg)
+                         for i in chosen]
                 x, headings = coder.inputs([b[0] for b in batch])
                 target = coder.targets(np.array([b[1] for b in batch]), headings)
                 loss = torch.nn.functional.smooth_l1_loss(net(x), target, beta=0.02)

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from o3dtrack.cloud import arm_cloud
+from o3dtrack.cnn.train import pose_gap_deg
 from o3dtrack.cnn.voxels import VoxelGrid, heading_of_cloud, rotate_about_z
 from o3dtrack.io import Recording
 
@@ -112,3 +113,15 @@ def test_the_box_holds_the_arm_pointing_along_x(arm, rng):
     for l_deg, r_deg in [(134.0, 30.0), (30.0, 0.0), (90.0, -4.0), (60.0, 110.0)]:
         nodes = arm.nodes_from_angles(np.radians([90.0, l_deg, r_deg]))
         assert (nodes >= grid.origin).all() and (nodes <= high).all(), (l_deg, r_deg)
+
+
+def test_the_bending_reach_is_the_gap_between_the_runs_poses(arm):
+    # a run along lines of L 10 deg apart, R swept finely along each: a pose in the run's range
+    # lies 0-5 deg from the nearest line, 2.5 deg at the median
+    lines = np.radians(np.arange(40.0, 101.0, 10.0))
+    sweep = np.radians(np.arange(10.0, 60.01, 0.25))
+    angles = np.array([(np.pi / 2, l, r) for l in lines for r in sweep])
+    assert pose_gap_deg(angles, arm) == pytest.approx(2.5, abs=0.25)
+    # lines twice as far apart, twice the gap
+    assert pose_gap_deg(angles[np.isin(angles[:, 1], lines[::2])], arm) == \
+        pytest.approx(5.0, abs=0.5)
