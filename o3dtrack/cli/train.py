@@ -146,7 +146,7 @@ def _epoch_bar():
               help="Comma-separated widths of the stages, log2(16 / patch) + 3 of them.  "
                    "[default: 16,32,48,32 for patch 8; 16,32,64,96,32 for patch 4]")
 @click.option("--bend-deg", type=click.FloatRange(min=0, max=30),
-              help="Bend half the training draws at the shoulder and the elbow by up to this "
+              help="Bend 70% of the training draws at the shoulder and the elbow by up to this "
                    "much, each point carried with its link of an arm shape learned from the "
                    "clouds, so that the network also sees poses between the run's; 0: none.  "
                    "[default: twice how far a pose in the run's range lies from the nearest "
