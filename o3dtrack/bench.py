@@ -349,8 +349,10 @@ def _with_reader(recording, tracker, smoother, n):
     return 1000 * (time.perf_counter() - t0) / max(count, 1)
 
 
-def live_table(recording, trackers, *, fps=90.0, seconds=60.0, frames=150, core=None):
-    """Each tracker fed frames at a live camera's pace (``PacedSource``), on one core.
+def live_table(recording, trackers, *, fps=90.0, seconds=60.0, frames=150, core=None,
+               queues=None):
+    """Each tracker fed frames at a live camera's pace (``PacedSource``), on one core, through
+    a camera's frame queue of each size in ``queues``.
 
     Parameters
     ----------
@@ -362,6 +364,9 @@ def live_table(recording, trackers, *, fps=90.0, seconds=60.0, frames=150, core=
     core : int or None
         The CPU to pin this process to (Linux): one core for the camera's clock, the tracker and
         all; None keeps the current affinity.
+    queues : sequence of int, optional
+        The frame queues to run each tracker through (default: 1, the SDK pipeline's own, and
+        ``LIVE_QUEUE``, the live sources').
 
     Returns
     -------
@@ -374,9 +379,10 @@ def live_table(recording, trackers, *, fps=90.0, seconds=60.0, frames=150, core=
     import tempfile
     from pathlib import Path
 
-    from o3dtrack.io.sources import PacedSource
+    from o3dtrack.io.sources import LIVE_QUEUE, PacedSource
     from o3dtrack.tracking import track_source
 
+    queues = sorted(set(queues or (1, LIVE_QUEUE)))
     if core is not None:
         os.sched_setaffinity(0, {core})
     decoded = [recording.frame(i, mask=False) for i in range(min(frames, len(recording)))]
@@ -384,21 +390,24 @@ def live_table(recording, trackers, *, fps=90.0, seconds=60.0, frames=150, core=
     with tempfile.TemporaryDirectory() as tmp:
         for name, tracker in trackers.items():
             tracker.track(decoded[0])  # untimed: lazy imports and compiled code load once
-            source = PacedSource(decoded, fps, seconds)
-            run = track_source(source, tracker, Path(tmp) / "track.csv",
-                               smoother=tracker.model.smoother_, smooth="online")
-            busy = 1000 * np.array(source.busy_s)
-            rows.append([name, str(source.offered), str(len(run.frames)), str(source.dropped),
-                         str(source.dropped_late), f"{np.median(busy):.2f}",
-                         f"{np.percentile(busy, 99):.2f}", f"{busy.max():.2f}",
-                         f"{1000 * source.clock_late_s:.1f}"])
+            for queue in queues:
+                source = PacedSource(decoded, fps, seconds, queue=queue)
+                run = track_source(source, tracker, Path(tmp) / "track.csv",
+                                   smoother=tracker.model.smoother_, smooth="online")
+                busy = 1000 * np.array(source.busy_s)
+                rows.append([name, str(queue), str(source.offered), str(len(run.frames)),
+                             str(source.dropped), str(source.dropped_late),
+                             f"{np.median(busy):.2f}", f"{np.percentile(busy, 99):.2f}",
+                             f"{busy.max():.2f}", f"{1000 * source.clock_late_s:.1f}"])
     where = f"core {core}" if core is not None else f"{len(os.sched_getaffinity(0))} cores"
-    return (_table(["model", "offered", "tracked", "dropped", "in host stalls", "ms median",
-                    "ms p99", "ms worst", "clock late, ms"], rows)
+    return (_table(["model", "queue", "offered", "tracked", "dropped", "in host stalls",
+                    "ms median", "ms p99", "ms worst", "clock late, ms"], rows)
             + f"\n\n{fps:g} FPS for {seconds:g} s on {where}: the first {len(decoded)} frames of "
               f"{recording.path} ({decoded[0].depth.shape[1]}x{decoded[0].depth.shape[0]}), "
-              "forward and back;\nms: from a frame's arrival to the tracker ready for the next "
-              f"(the camera's interval is {1000 / fps:.1f} ms);\nin host stalls: frames dropped "
+              "forward and back;\nqueue: the frames the camera holds while the tracker is busy "
+              "(a full queue drops its oldest);\nms: from a frame's arrival to the tracker "
+              f"ready for the next, its wait in the queue included (the camera's interval is "
+              f"{1000 / fps:.1f} ms);\nin host stalls: frames dropped "
               "while the clock thread itself woke more than an interval late (the host stalled "
               "every thread)")
 

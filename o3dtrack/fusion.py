@@ -34,6 +34,11 @@ class FusedItem:
     timestamp: float
     frames: list
 
+    @property
+    def arrived(self):
+        """When the first source's frame reached the host (a live camera's), or None."""
+        return getattr(self.frames[0], "arrived", None) if self.frames else None
+
 
 @dataclass
 class MatchReport:

@@ -163,6 +163,9 @@ class LiveCamera:
                 start = (clock(), frame.timestamp) if start is None else start
                 stop.wait(max(0.0, start[0] + frame.timestamp - start[1] - clock()))
             now = clock() - t0
+            if frame.arrived is not None and not self.paced:
+                # a frame that waited in the camera's queue is timed when it arrived
+                now -= max(0.0, time.monotonic() - frame.arrived)
             if last is not None and frame.timestamp - last > 1.5 / self.fps:
                 stats.dropped += int(round((frame.timestamp - last) * self.fps)) - 1
             last = frame.timestamp

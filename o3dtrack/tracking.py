@@ -236,7 +236,10 @@ def track_source(source, tracker, output, *, smoother=None, smooth="auto", max_f
             output, extra, cameras=fused,
             append_at=None if not resumed else resumed.offset) as writer:
         for n, item in enumerate(item for item in source if item.index > after):
-            arrived = time.monotonic()
+            # a live frame may have waited in its camera's queue: the robot's state it is judged
+            # against is the one when it arrived, not when it was taken
+            arrived = getattr(item, "arrived", None)
+            arrived = time.monotonic() if arrived is None else arrived
             if max_frames is not None and n >= max_frames:
                 break
             if isinstance(item, BadFrame):

@@ -475,8 +475,9 @@ def test_a_1280x720_recording_is_read_at_its_depth_size(rig_runs, left_model, tm
 
 def test_colour_of_another_size_is_aligned_to_depth(rig_runs, left_model, tmp_path):
     """Colour recorded at twice the depth's size is reprojected onto the depth: where there is
-    depth it is the colour of the same run recorded at the depth's size, and the tracker's
-    error against the robot log is what it is on that run."""
+    depth it is the colour of the same run recorded at the depth's size, and the tracker tracks
+    it as well as that run, within the two runs' own frame-to-frame spread."""
+    from o3dtrack.io.recording import Recording
     from o3dtrack.io.sources import open_source
 
     calib, model = left_model
@@ -490,13 +491,22 @@ def test_colour_of_another_size_is_aligned_to_depth(rig_runs, left_model, tmp_pa
         assert y.color.shape == x.color.shape
         # 1.3 of 255 here; colour 4 pixels off would be 2.4
         assert np.abs(y.color[seen].astype(int) - x.color[seen]).mean() < 2.0
+    truth, _ = Recording(rig_runs / "test" / "left").state_at()
     errors = []
     for path in (same, other):
         out = path.with_suffix(".csv")
         run_cli("track", path, "--calib", calib, "--model", model, "-o", out, "--smooth", "none")
-        _, text, _ = run_cli("evaluate", out, "--truth", rig_runs / "test" / "left")
-        errors.append(float(text.split("err_alpha")[1].split()[0]))
-    assert errors[1] < errors[0] + 1.0, errors  # degrees
+        with open(out, newline="") as f:
+            rows = list(csv.DictReader(f))
+        assert [r["status"] for r in rows] == ["ok"] * 12
+        errors.append(np.array([[abs(float(r[f"alpha{j}_deg"]) - truth[int(r["frame"]), j])
+                                 for j in range(3)] for r in rows]).ravel())
+    # the reprojected colour is resampled, so the subtractor's mask differs by a few edge pixels
+    # and this small test model's fits move by degrees; paired frame by frame and joint by joint,
+    # the run is allowed three standard errors of those differences worse, no more
+    worse = errors[1] - errors[0]
+    assert worse.mean() < 3 * worse.std(ddof=1) / np.sqrt(len(worse)), (errors[0].mean(),
+                                                                       errors[1].mean())
 
 
 def test_a_bag_open3d_cannot_pair_says_so(tmp_path, monkeypatch):

@@ -213,3 +213,53 @@ def test_the_unexplained_share_is_the_part_of_a_cloud_off_the_posed_arm(arm, rng
     assert share == pytest.approx(1 / 3, abs=0.07)
     # the same cloud against a pose 20 degrees off in B: most of it is off the arm
     assert unexplained(arm, on_arm, angles + np.radians([20.0, 0, 0])) > 0.5
+
+
+def test_a_frame_that_waited_in_the_camera_queue_is_judged_at_its_arrival(arm, rig_runs,
+                                                                         tmp_path):
+    """A live frame held in the camera's queue while a slow fit ran is compared with the robot's
+    state when the frame arrived, not when it was taken: otherwise a moving arm would seem
+    to lag its own log by the wait."""
+    import time
+
+    from o3dtrack.io.sources import PacedSource
+    from o3dtrack.monitor import RobotColumns
+    from o3dtrack.tracking import track_source
+
+    fps = 20
+
+    class SlowNowAndThen:
+        """A tracker whose every fifth fit takes three frame intervals."""
+
+        def __init__(self):
+            self.arm, self.taken = arm, []
+
+        def reset(self):
+            pass
+
+        def track(self, frame):
+            self.taken.append(time.monotonic())
+            time.sleep((3.0 if frame.index % 5 == 2 else 0.1) / fps)
+            return None, TrackResult.from_angles(np.radians([90.0, 60.0, 30.0]), arm)
+
+    class Robot:
+        """Reports when it was asked about: the time a frame is judged at."""
+
+        def __init__(self):
+            self.asked = []
+
+        def at(self, timestamp, arrived=None):
+            self.asked.append(arrived)
+            return np.zeros(3), 0.0
+
+    frames = [Recording(rig_runs / "test" / "left").frame(i) for i in range(3)]
+    source = PacedSource(frames, fps, 1.5, queue=4)
+    tracker, robot = SlowNowAndThen(), Robot()
+    run = track_source(source, tracker, tmp_path / "o.csv", smooth="none",
+                       monitor=RobotColumns(robot))
+    assert run.rows == 30 and source.dropped == 0
+    asked, taken = np.array(robot.asked), np.array(tracker.taken)
+    # judged at the camera's pace, one interval apart, though the frames were taken in bursts
+    np.testing.assert_allclose(np.diff(asked), 1 / fps, atol=0.01)
+    waited = taken - asked
+    assert waited.max() > 1.5 / fps and np.all(waited >= -0.005)

@@ -189,10 +189,13 @@ def _played(help):
 @click.option("--seconds", type=click.FloatRange(min=1), default=60.0, show_default=True)
 @click.option("--core", type=click.IntRange(min=0), default=0, show_default=True,
               help="The CPU the whole benchmark runs on.")
+@click.option("--queue", "queues", type=click.IntRange(min=1), multiple=True,
+              help="Frames the camera's queue holds; repeat to compare [default: 1, the SDK "
+                   "pipeline's own, and 4, a live source's].")
 @arm_option
-def live(test_path, calib, model, fps, seconds, core, arm):
-    """A live camera's pace on one core: frames offered at --fps for --seconds, each tracker
-    keeping up or dropping frames, as a camera's one-frame queue does."""
+def live(test_path, calib, model, fps, seconds, core, queues, arm):
+    """A live camera's pace on one core: frames offered at --fps for --seconds into a camera's
+    frame queue, each tracker keeping up or the queue dropping its oldest frames."""
     import os
 
     from o3dtrack.bench import live_table, one_thread
@@ -203,7 +206,8 @@ def live(test_path, calib, model, fps, seconds, core, arm):
                                  f"(available: {sorted(os.sched_getaffinity(0))})", param_hint="--core")
     one_thread()
     trackers = _trackers(model, calib, arm)
-    click.echo(live_table(Recording(test_path), trackers, fps=fps, seconds=seconds, core=core))
+    click.echo(live_table(Recording(test_path), trackers, fps=fps, seconds=seconds, core=core,
+                          queues=queues))
 
 
 @command.command("soak")

@@ -32,8 +32,8 @@ ALARM_STATUS = 3
 @click.option("--exit-on-alarm", is_flag=True,
               help=f"Stop at the first 'diverged' alarm and exit with status {ALARM_STATUS} (the "
                    "rows so far are kept).")
-def command(sources, calib, model, output, json_lines, max_frames, size, fps, cnn_backend, rate,
-            arm, robot, smooth, factor, max_deg, max_mm, confirm, blind, exit_on_alarm):
+def command(sources, calib, model, output, json_lines, max_frames, size, fps, queue, cnn_backend,
+            rate, arm, robot, smooth, factor, max_deg, max_mm, confirm, blind, exit_on_alarm):
     """Watch the arm in SOURCE (several: fused, as with `track`) against the state the robot
     reports.
 
@@ -67,7 +67,7 @@ def command(sources, calib, model, output, json_lines, max_frames, size, fps, cn
         watch = Monitor(arm, open_robot(robot, rate_hz=rate, stack=stack), thresholds)
         run = run_tracking(stack, sources, fitted, tracker, output, smooth=smooth,
                            json_lines=json_lines, max_frames=max_frames, size=size, fps=fps,
-                           monitor=watch, on_event=on_event, stop=stop)
+                           queue=queue, monitor=watch, on_event=on_event, stop=stop)
     summarise(run, output, err=json_lines, sources=sources)
     alarms = [e for e in run.events if e["event"] == "diverged"]
     click.echo(f"monitor: {len(alarms)} alarm(s), "

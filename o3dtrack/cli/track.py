@@ -24,6 +24,10 @@ def source_options(function):
                      show_default=True, help="Depth mode of a live camera."),
         click.option("--fps", type=click.IntRange(min=6, max=90), default=30, show_default=True,
                      help="Frame rate of a live camera."),
+        click.option("--queue", type=click.IntRange(min=1),
+                     help="Frames a live camera holds while the tracker is busy: a slow frame "
+                          "delays the next ones by up to this many intervals instead of dropping "
+                          "them; 1 keeps only the newest [default: 4, 44 ms at 90 FPS]."),
         click.option("--cnn-backend", type=click.Choice(["native", "spconv"]), default="native",
                      show_default=True,
                      help="Sparse layers for a CNN model: o3dtrack's own or spconv's."),
@@ -57,7 +61,7 @@ def load_tracker(model, calibs, arm, cnn_backend, smooth):
 
 
 def run_tracking(stack, sources, fitted, tracker, output, *, smooth, json_lines, max_frames, size,
-                 fps, monitor=None, snapshots=None, every=30, on_event=None, stop=None,
+                 fps, queue=None, monitor=None, snapshots=None, every=30, on_event=None, stop=None,
                  resume=False):
     """Open the sources (several: matched in time, ``o3dtrack.fusion.MatchedSources``) and
     track them into ``output`` (``o3dtrack.tracking.track_source``), with a progress bar (a
@@ -68,7 +72,8 @@ def run_tracking(stack, sources, fitted, tracker, output, *, smooth, json_lines,
     from o3dtrack.tracking import track_source
 
     width, height = (int(v) for v in size.split("x"))
-    opened = [stack.enter_context(open_source(s, width=width, height=height, fps=fps))
+    live = {} if queue is None else {"queue": queue}
+    opened = [stack.enter_context(open_source(s, width=width, height=height, fps=fps, **live))
               for s in sources]
     src = opened[0] if len(opened) == 1 else MatchedSources(opened)
     total = src.length if max_frames is None or src.length is None else min(src.length, max_frames)
@@ -134,8 +139,8 @@ def summarise(run, output, *, err, sources=()):
               help="Go on from the rows an interrupted run left in the output CSV (a recording "
                    "only): its frames are not tracked again, the new rows follow its last whole "
                    "one.")
-def command(sources, calib, model, output, json_lines, max_frames, size, fps, cnn_backend, rate,
-            arm, smooth, snapshots, every, robot, resume):
+def command(sources, calib, model, output, json_lines, max_frames, size, fps, queue, cnn_backend,
+            rate, arm, smooth, snapshots, every, robot, resume):
     """Track the arm in SOURCE and write the SPEC CSV.
 
     SOURCE is a recording folder, a RealSense .bag (ROS1) or .db3 (ROS2) file, or
@@ -165,5 +170,6 @@ def command(sources, calib, model, output, json_lines, max_frames, size, fps, cn
                                                                      stack=stack))
         run = run_tracking(stack, sources, fitted, tracker, output, smooth=smooth,
                            json_lines=json_lines, max_frames=max_frames, size=size, fps=fps,
-                           monitor=columns, snapshots=snapshots, every=every, resume=resume)
+                           queue=queue, monitor=columns, snapshots=snapshots, every=every,
+                           resume=resume)
     summarise(run, output, err=json_lines, sources=sources)

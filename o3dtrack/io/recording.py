@@ -87,6 +87,9 @@ class Frame:
     grey : ndarray, shape (ceil(h / 2), ceil(w / 2)), uint8, or None
         The grey level at half size, decoded straight from the colour file where the frame was
         read without its colour (the background subtractor needs no more).
+    arrived : float or None, seconds of ``time.monotonic()``
+        When a live frame reached this host (a camera's queue may hold it a few frames before
+        it is taken); None for a recording, which has no arrival of its own.
     """
 
     index: int
@@ -97,6 +100,7 @@ class Frame:
     depth_scale: float
     mask: np.ndarray | None = None
     grey: np.ndarray | None = None
+    arrived: float | None = None
 
     def grey_image(self, size):
         """The grey level (uint8) at ``size`` (width, height), area-averaged: from the half-size

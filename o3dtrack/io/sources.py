@@ -159,14 +159,22 @@ def read_ahead(items, depth):
         reader.join(timeout=1.0)
 
 
-class PacedSource(Source):
-    """Frames delivered at a camera's pace, as a live camera with a one-frame queue delivers them:
-    a benchmark's stand-in for a D435 at up to 90 FPS.
+#: Frames a live camera holds for the tracker (``rs.frame_queue``): a fit that takes longer than
+#: a frame interval (a restart from the coarse search) then delays the next frames instead of
+#: dropping them, and the tracker catches up while its fits are quicker than the interval. At
+#: 90 FPS four frames bound the wait at 44 ms; with one, the newest frame replaces a waiting one,
+#: as the SDK's own pipeline queue does.
+LIVE_QUEUE = 4
 
-    A clock thread offers frame k at ``start + k / fps``. The consumer gets the newest frame
-    offered; a frame still waiting when the next one comes is dropped, as a camera's frame queue
-    of one drops it. The frames play forward then backward (the motion stays continuous) for
-    ``seconds``.
+
+class PacedSource(Source):
+    """Frames delivered at a camera's pace, through a camera's frame queue: a benchmark's
+    stand-in for a D435 at up to 90 FPS.
+
+    A clock thread offers frame k at ``start + k / fps`` into a queue of ``queue`` frames. The
+    consumer takes the oldest frame waiting; a frame offered to a full queue pushes out the
+    oldest, which is dropped, as the SDK's ``frame_queue`` drops it. The frames play forward
+    then backward (the motion stays continuous) for ``seconds``.
 
     Parameters
     ----------
@@ -174,28 +182,33 @@ class PacedSource(Source):
         Decoded frames, colour included, as a camera gives them.
     fps : float
     seconds : float
+    queue : int
+        Frames the queue holds (:data:`LIVE_QUEUE` for a live camera; 1: only the newest).
 
     Attributes
     ----------
     offered, dropped : int
-        Frames the clock offered, and those overwritten before they were taken.
+        Frames the clock offered, and those pushed out before they were taken.
     clock_late_s : float
         The most the clock thread itself woke after a frame was due. Past a frame interval the
         host stalled everything (a VM's stolen time), the clock then offers the missed frames at
-        once, and those it overwrites are counted in ``dropped_late`` too.
+        once, and those it pushes out are counted in ``dropped_late`` too.
     dropped_late : int
     busy_s : list of float
         For each frame taken, the seconds from its offer until the consumer came back for the
-        next: its wait, plus the time the tracker spent on it.
+        next: its wait in the queue, plus the time the tracker spent on it.
     """
 
     live = True
 
-    def __init__(self, frames, fps, seconds):
+    def __init__(self, frames, fps, seconds, *, queue=1):
         super().__init__(f"paced:{fps:g}fps")
         if not frames:
             raise SourceError("a paced source needs at least one frame")
+        if queue < 1:
+            raise SourceError(f"a frame queue holds at least one frame (got {queue})")
         self.frames, self.fps, self.seconds = list(frames), float(fps), float(seconds)
+        self.queue = int(queue)
         self.length = int(self.fps * self.seconds)
         self.offered = self.dropped = self.dropped_late = 0
         self.clock_late_s = 0.0
@@ -205,24 +218,27 @@ class PacedSource(Source):
         return bounced(self.frames, k)
 
     def __iter__(self):
+        import collections
         import threading
         import time
 
-        slot, ready, done = [None], threading.Condition(), threading.Event()
-        start = time.perf_counter() + 0.05
+        waiting, ready, done = collections.deque(), threading.Condition(), threading.Event()
+        start = time.monotonic() + 0.05
 
         def clock():
             for k in range(self.length):
-                delay = start + k / self.fps - time.perf_counter()
+                due = start + k / self.fps
+                delay = due - time.monotonic()
                 if delay > 0 and done.wait(delay):
                     return
-                late = time.perf_counter() - (start + k / self.fps)
+                late = time.monotonic() - due
                 self.clock_late_s = max(self.clock_late_s, late)
                 with ready:
-                    if slot[0] is not None:
+                    if len(waiting) == self.queue:
+                        waiting.popleft()
                         self.dropped += 1
                         self.dropped_late += late > 1 / self.fps
-                    slot[0] = (k, start + k / self.fps)
+                    waiting.append((k, due))
                     self.offered += 1
                     ready.notify()
             with ready:
@@ -234,15 +250,15 @@ class PacedSource(Source):
         try:
             while True:
                 with ready:
-                    while slot[0] is None and not done.is_set():
+                    while not waiting and not done.is_set():
                         ready.wait()
-                    if slot[0] is None:
+                    if not waiting:
                         return
-                    (k, offered_at), slot[0] = slot[0], None
+                    k, offered_at = waiting.popleft()
                 frame = self._frame(k)
                 yield Frame(k, offered_at - start, frame.color, frame.depth, frame.K,
-                            frame.depth_scale)
-                self.busy_s.append(time.perf_counter() - offered_at)
+                            frame.depth_scale, arrived=offered_at)
+                self.busy_s.append(time.monotonic() - offered_at)
         finally:
             done.set()
             thread.join(timeout=1.0)
@@ -348,11 +364,21 @@ class _PipelineSource(Source):
         """Whether the camera is still attached (a file always is)."""
         return True
 
-    def _start(self, config):
+    #: The frame queue the pipeline delivers into (:meth:`_start`), or None: the pipeline's own.
+    _queue = None
+
+    def _start(self, config, queue=None):
+        """Start the pipeline on ``config``; with ``queue``, into a frame queue of that many
+        framesets (``rs.frame_queue``, keeping its frames so the SDK's pool can refill), where
+        the pipeline's own holds one."""
         rs = self._rs
         self._pipeline = rs.pipeline()
         try:
-            profile = self._pipeline.start(config)
+            if queue is None:
+                profile = self._pipeline.start(config)
+            else:
+                self._queue = rs.frame_queue(int(queue), keep_frames=True)
+                profile = self._pipeline.start(config, self._queue)
         except RuntimeError as exc:
             raise SourceError(f"{self.name}: {self._refused} ({exc})") from None
         self._profile = profile
@@ -394,7 +420,7 @@ class _PipelineSource(Source):
         wait = self.silence_ms if self.live else self.timeout_ms
         while True:
             try:
-                ok, frames = self._pipeline.try_wait_for_frames(wait)
+                ok, frames, arrived = self._next(wait)
             except RuntimeError as exc:
                 self.ended = f"{self.name}: stream ended ({exc})"
                 return
@@ -436,8 +462,33 @@ class _PipelineSource(Source):
                     continue
                 last = stamp
                 yield Frame(i, float(stamp), color_image, depth_image, self._K,
-                            self._depth_scale)
+                            self._depth_scale, arrived=arrived)
             i += 1
+
+    def _next(self, wait_ms):
+        """The next frameset: (ok, frameset, the host's monotonic time it arrived, or None)."""
+        if self._queue is None:
+            ok, frames = self._pipeline.try_wait_for_frames(wait_ms)
+            return ok, frames, None
+        ok, frame = self._queue.try_wait_for_frame(wait_ms)
+        if not ok:
+            return False, None, None
+        return True, frame.as_frameset(), self._arrival(frame)
+
+    def _arrival(self, frame):
+        """When a queued frame reached the host, on ``time.monotonic()``'s clock: the SDK's
+        time of arrival (the system clock, ms), moved over by the two clocks' offset now. None
+        where the frame does not carry it (it is then taken as arriving when it is taken)."""
+        import time
+
+        value = self._rs.frame_metadata_value.time_of_arrival
+        try:
+            if not frame.supports_frame_metadata(value):
+                return None
+            waited = time.time() - frame.get_frame_metadata(value) / 1000.0
+        except (RuntimeError, AttributeError):
+            return None
+        return time.monotonic() - max(waited, 0.0)
 
     def close(self):
         try:
@@ -554,11 +605,14 @@ class RealSenseSource(_PipelineSource):
     width, height : int
         640x480 or 848x480 (the D435's depth modes used here).
     fps : int
+    queue : int
+        Framesets held while the tracker is busy (:data:`LIVE_QUEUE`); a full queue drops its
+        oldest.
     """
 
     live = True
 
-    def __init__(self, serial=None, width=640, height=480, fps=30):
+    def __init__(self, serial=None, width=640, height=480, fps=30, *, queue=LIVE_QUEUE):
         super().__init__(f"realsense:{serial}" if serial else "realsense")
         self._rs = rs = _pyrealsense()
         if (width, height) not in ((640, 480), (848, 480)):
@@ -578,7 +632,7 @@ class RealSenseSource(_PipelineSource):
         colour = colour_mode((width, height), fps, _colour_modes(rs, device))
         if colour is not None:
             config.enable_stream(rs.stream.color, colour[0], colour[1], rs.format.rgb8, colour[2])
-        self._start(config)
+        self._start(config, queue=queue)
         self._serial = self._profile.get_device().get_info(rs.camera_info.serial_number)
 
     def _connected(self):
@@ -604,12 +658,13 @@ def _colour_modes(rs, device):
     return sorted(modes)
 
 
-def open_source(spec, *, width=640, height=480, fps=30):
-    """The source named by ``spec``: a folder, ``*.bag``, ``*.db3`` or ``realsense[:SERIAL]``."""
+def open_source(spec, *, width=640, height=480, fps=30, queue=LIVE_QUEUE):
+    """The source named by ``spec``: a folder, ``*.bag``, ``*.db3`` or ``realsense[:SERIAL]``
+    (``width``, ``height``, ``fps`` and ``queue`` are a live camera's)."""
     text = str(spec)
     if text == "realsense" or text.startswith("realsense:"):
         serial = text.partition(":")[2] or None
-        return RealSenseSource(serial, width, height, fps)
+        return RealSenseSource(serial, width, height, fps, queue=queue)
     path = Path(text)
     if path.is_dir():
         return FolderSource(path)

@@ -246,10 +246,11 @@ def test_train_cnn_and_track_with_it(rig_runs, left_model, arm, tmp_path):
     assert len(reader) == 1 and all(float(v) > 0 for v in reader[0])
     _, out, _ = run_cli("bench", "live", "--test", rig_runs / "test" / "left", "--calib", calib,
                         "--model", left_model[1], "--model", model, "--fps", 20, "--seconds", 1)
-    rows = {line.split()[0] + line.split()[1]: line.split()[2:] for line in out.splitlines()
-            if line.startswith(("graph:", "cnn:"))}
-    assert len(rows) == 2
-    for offered, tracked, dropped, *_ in rows.values():
+    rows = [line.split() for line in out.splitlines() if line.startswith(("graph:", "cnn:"))]
+    # each model through the SDK pipeline's one-frame queue and a live source's
+    assert sorted((r[0], r[2]) for r in rows) == [("cnn:", "1"), ("cnn:", "4"), ("graph:", "1"),
+                                                  ("graph:", "4")]
+    for _, _, _, offered, tracked, dropped, *_ in rows:
         assert int(offered) == 20 and int(tracked) + int(dropped) == 20 and int(tracked) > 0
     # a model directory with weights of another shape is refused in one line
     manifest["network"]["channels"] = [8, 8, 8, 8]

@@ -231,6 +231,40 @@ def test_a_paced_source_drops_what_a_slow_consumer_cannot_take(tmp_path, rng):
     assert slow.dropped_late <= 2 and slow.clock_late_s < 0.02
 
 
+def test_a_camera_queue_holds_the_frames_a_slow_fit_would_drop(tmp_path, rng):
+    """A consumer that is quick but for a slow frame now and then (a fit restarting): through a
+    one-frame queue the frames offered while it is slow are dropped; through a queue of four
+    every frame is taken, in order, each carrying when it arrived, and the wait shows in its
+    time from arrival."""
+    import time
+
+    from o3dtrack.io.sources import PacedSource
+
+    write_recording(tmp_path / "rec", rng)
+    frames = list(Recording(tmp_path / "rec"))
+    fps = 40
+
+    def consume(source):
+        taken = []
+        for frame in source:
+            taken.append(frame)
+            # a fit of 2.5 intervals every tenth frame, a quarter interval otherwise
+            time.sleep((2.5 if frame.index % 10 == 5 else 0.25) / fps)
+        return taken
+
+    newest = PacedSource(frames, fps, 1.0, queue=1)
+    consume(newest)
+    held = PacedSource(frames, fps, 1.0, queue=4)
+    taken = consume(held)
+    assert newest.offered == held.offered == fps
+    assert newest.dropped >= 4  # the frames offered while each slow fit ran, but the newest
+    assert held.dropped == 0 and [f.index for f in taken] == list(range(fps))
+    arrivals = np.array([f.arrived for f in taken])
+    assert np.allclose(np.diff(arrivals), 1 / fps, atol=0.01)
+    # a frame offered while a slow fit ran waited for it: its time from arrival is longer
+    assert max(held.busy_s) > 1.5 / fps and np.median(held.busy_s) < 0.6 / fps
+
+
 def test_a_looped_source_plays_as_long_as_asked(tmp_path, rng):
     """A soak run's stream: as many frames as asked, each its own index and time, the
     recording's frames forward then back."""

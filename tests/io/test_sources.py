@@ -37,6 +37,48 @@ def test_db3_plays_back_the_frames_recorded(rig_runs, db3):
         assert abs(frame.timestamp - truth.timestamp) < 1e-6
 
 
+def test_a_camera_queue_delivers_the_sdks_framesets_whole_and_in_order(rig_runs, db3):
+    """A live camera's path through the SDK: the pipeline delivers into a frame queue
+    (``rs.frame_queue``, here from a .db3 played at its own pace as a camera streams), and the
+    framesets come out whole, in order, each with a host arrival time no later than its taking."""
+    import time
+
+    import pyrealsense2 as rs
+
+    from o3dtrack.io.sources import _PipelineSource
+
+    class Replay(_PipelineSource):
+        live = True
+
+        def __init__(self):
+            super().__init__("replay")
+            self._rs = rs
+            config = rs.config()
+            config.enable_device_from_file(str(db3), repeat_playback=False)
+            self._start(config, queue=4)
+            self._playback = self._profile.get_device().as_playback()
+
+        def __iter__(self):
+            stopped = rs.playback_status.stopped
+            return self._frames(lambda: self._playback.current_status() == stopped)
+
+    rec = Recording(rig_runs / "test" / "left")
+    taken = []
+    with Replay() as source:
+        assert source._queue is not None
+        for frame in source:
+            taken.append((frame, time.monotonic()))
+    # real-time playback may lose its very first frameset while the pipeline starts
+    assert len(taken) >= len(rec) - 1
+    stamps = [f.timestamp for f, _ in taken]
+    assert np.all(np.diff(stamps) > 0)
+    for frame, at in taken:
+        i = int(np.argmin(np.abs(rec.timestamps - frame.timestamp)))
+        assert abs(rec.timestamps[i] - frame.timestamp) < 1e-6
+        np.testing.assert_array_equal(frame.depth, rec.frame(i).depth)
+        assert frame.arrived is None or frame.arrived <= at
+
+
 def test_tracking_a_db3_gives_the_rows_of_its_folder(rig_runs, left_model, db3, tmp_path):
     calib, model = left_model
     for name, source in (("folder", rig_runs / "test" / "left"), ("db3", db3)):
