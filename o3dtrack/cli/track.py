@@ -72,8 +72,7 @@ def run_tracking(stack, sources, fitted, tracker, output, *, smooth, json_lines,
     from o3dtrack.tracking import track_source
 
     width, height = (int(v) for v in size.split("x"))
-    live = {} if queue is None else {"queue": queue}
-    opened = [stack.enter_context(open_source(s, width=width, height=height, fps=fps, **live))
+    opened = [stack.enter_context(open_source(s, width=width, height=height, fps=fps, queue=queue))
               for s in sources]
     src = opened[0] if len(opened) == 1 else MatchedSources(opened)
     total = src.length if max_frames is None or src.length is None else min(src.length, max_frames)

@@ -167,6 +167,7 @@ def cnn(train_paths, calib, output, epochs, every, max_minutes, batch_size, lr, 
     """
     import numpy as np
 
+    from o3dtrack.calibrate import Calibration
     from o3dtrack.cnn.network import WIDTHS, check_widths
     from o3dtrack.cnn.train import TrainConfig
     from o3dtrack.models import MEMBERS, CnnModel
@@ -194,8 +195,6 @@ def cnn(train_paths, calib, output, epochs, every, max_minutes, batch_size, lr, 
     runs = _runs(train_paths, calib, arm, "train cnn")
     clouds, truth, sources = training_set([(clouds, truth) for _, clouds, truth in runs],
                                           every=every, sources=True)
-    from o3dtrack.calibrate import Calibration
-
     poses = [Calibration.load(c).cam2robot for c in calib]
     links = shape = None
     if bend_deg != 0:

@@ -658,13 +658,15 @@ def _colour_modes(rs, device):
     return sorted(modes)
 
 
-def open_source(spec, *, width=640, height=480, fps=30, queue=LIVE_QUEUE):
+def open_source(spec, *, width=640, height=480, fps=30, queue=None):
     """The source named by ``spec``: a folder, ``*.bag``, ``*.db3`` or ``realsense[:SERIAL]``
-    (``width``, ``height``, ``fps`` and ``queue`` are a live camera's)."""
+    (``width``, ``height``, ``fps`` and ``queue`` are a live camera's; ``queue`` None:
+    :data:`LIVE_QUEUE`)."""
     text = str(spec)
     if text == "realsense" or text.startswith("realsense:"):
         serial = text.partition(":")[2] or None
-        return RealSenseSource(serial, width, height, fps, queue=queue)
+        return RealSenseSource(serial, width, height, fps,
+                               queue=LIVE_QUEUE if queue is None else queue)
     path = Path(text)
     if path.is_dir():
         return FolderSource(path)
