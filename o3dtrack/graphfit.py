@@ -41,6 +41,10 @@ CELL = 0.015
 #: the full solve: the starts differ by whole basins, which a few steps already tell apart, and
 #: three full solves made a restart cost two camera frames.
 SCREEN_ITER = 12
+# The least damping after a step that raised the cost. The damping scales the normal matrix's
+# diagonal, so below about 1 the retried step is nearly the rejected one again, and from the
+# tiny damping that a run of good steps leaves, ten-fold rises take a dozen evaluations to bite.
+REJECTED_DAMPING = 1.0
 
 
 def moving_segments(arm, angles):
@@ -387,9 +391,10 @@ def robust_least_squares(evaluate, start, bounds, f_scale, max_iter, *, xtol=1e-
     ``least_squares`` spent more time on it than on the residuals) is the cost to avoid. The
     weights ρ'(z) = 1/sqrt(1 + z) make a fixed point meet the soft-L1 problem's own stationarity
     condition. A step is clipped to the bounds; a step that raises the cost is retried with ten
-    times the damping. ``max_iter`` bounds the residual evaluations. The iteration stops once a
-    step moves the angles less than ``xtol`` (radians; 1e-4 is 0.006°) or lowers the cost by
-    less than ``ftol`` of it.
+    times the damping, and at least ``REJECTED_DAMPING`` (about half its length). ``max_iter``
+    bounds the residual evaluations. The iteration stops once a step moves the angles less than
+    ``xtol`` (radians; 1e-4 is 0.006°) or lowers the cost by less than ``ftol`` of it, or when a
+    step shorter than ``xtol`` raises the cost.
     """
     lower, upper = bounds
     x = np.asarray(start, float)
@@ -402,7 +407,9 @@ def robust_least_squares(evaluate, start, bounds, f_scale, max_iter, *, xtol=1e-
         evaluations += 1
         cost_trial, h_trial, g_trial = kernels.soft_l1_normal(r_trial, jac_trial, f_scale)
         if cost_trial > cost:
-            damping *= 10.0
+            if float(np.abs(trial - x).max()) < xtol:
+                break  # even a step this short raises the cost: x is the minimum to within xtol
+            damping = max(10.0 * damping, REJECTED_DAMPING)
             if damping > 1e8:
                 break
             continue

@@ -242,3 +242,44 @@ def test_the_fits_residuals_have_the_jacobian_they_report(detailed, shape, arm):
     assert smooth.mean() > 0.97
     np.testing.assert_allclose(jac[smooth], numeric[smooth], atol=1e-4)
     assert np.abs(jac).max() > 0.01  # not all zero
+
+
+def test_a_rejected_step_is_retried_shorter_so_the_fit_spends_fewer_evaluations(detailed,
+                                                                               graph_models,
+                                                                               monkeypatch):
+    """A step that raised the cost, retried at ten times the tiny damping that good steps leave,
+    is nearly the same step again, for up to a dozen evaluations. Retried at least at a damping of
+    the normal matrix's own diagonal (about half the step), the fits end at the same poses in
+    fewer evaluations."""
+    from o3dtrack import graphfit
+
+    _, (_, test_clouds, test_angles) = detailed
+    # a subtractor's mask errs at the arm's edges: stray points beside the arm make the fit's
+    # nearest partners jump from step to step, and steps overshoot
+    rng = np.random.default_rng(0)
+    test_clouds = [np.concatenate([c, c[rng.choice(len(c), len(c) // 10)]
+                                   + rng.normal(0, 0.01, (len(c) // 10, 3))]) for c in test_clouds]
+    model = graph_models[0]["learn"]
+    fits, evaluations = {}, {}
+    retry = graphfit.REJECTED_DAMPING
+    for damping in (retry, 0.0):
+        monkeypatch.setattr(graphfit, "REJECTED_DAMPING", damping)
+        fitter = model.fitter()
+        count = [0]
+        evaluate = fitter._evaluate
+
+        def counted(angles, centres, evaluate=evaluate, count=count):
+            count[0] += 1
+            return evaluate(angles, centres)
+
+        fitter._evaluate = counted
+        fits[damping] = fit_run(fitter, test_clouds)[0]
+        evaluations[damping] = count[0]
+    # measured: 439 evaluations against 473, the same poses in every frame; on the held-out
+    # pair 201's test runs, through the subtractor's masks, 16% and 23% fewer
+    assert evaluations[retry] < 0.97 * evaluations[0.0]
+    error = {k: np.degrees(np.abs(v - test_angles).mean()) for k, v in fits.items()}
+    assert error[retry] < error[0.0] + 0.05
+    new, old = fits[retry], fits[0.0]
+    # the same minimum, frame by frame, in most frames
+    assert np.median(np.degrees(np.abs(new - old)).max(axis=1)) < 0.05

@@ -20,6 +20,7 @@ import numpy as np
 import open3d as o3d
 
 from o3dtrack.errors import RecordingError
+from o3dtrack.io.png import decode_depth_png
 
 FRAMES_COLUMNS = ("frame", "timestamp_s")
 STATE_COLUMNS = ("timestamp_s", "alpha0_deg", "alpha1_deg", "alpha2_deg")
@@ -224,9 +225,19 @@ class Recording:
                      depth=depth, K=self.K, depth_scale=self.depth_scale, mask=truth, grey=grey)
 
     def _read_image(self, path, flags, dtype, channels, reduced=1):
-        image = cv2.imread(str(path), flags)
+        try:
+            data = path.read_bytes()
+        except FileNotFoundError:
+            raise RecordingError(f"{path}: missing") from None
+        except OSError as exc:
+            raise RecordingError(f"{path}: {exc.strerror or exc}") from None
+        image = None
+        if dtype == np.uint16 and flags == cv2.IMREAD_UNCHANGED:
+            image = decode_depth_png(data)
         if image is None:
-            raise RecordingError(f"{path}: {'unreadable image' if path.exists() else 'missing'}")
+            image = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
+        if image is None:
+            raise RecordingError(f"{path}: unreadable image")
         # a reduced decode rounds up (JPEG) or down (other formats)
         sizes = {(-(-self.height // reduced), -(-self.width // reduced)),
                  (self.height // reduced, self.width // reduced)}
