@@ -1,8 +1,8 @@
 """Depth PNGs decoded fast.
 
 A recording's depth PNG (16-bit grey, SPEC) is most of a frame's read: libpng, through OpenCV,
-takes 4-6 ms for 640x480, and most of that is zlib's inflate. ISA-L's inflate (``isal``) does the
-same in a third of the time, and undoing PNG's row filters is one compiled loop. A PNG of another
+takes about 3.5 ms for 640x480, and most of that is zlib's inflate. ISA-L's inflate (``isal``)
+does the same in less than half the time, and undoing PNG's row filters is one compiled loop. A PNG of another
 kind (interlaced, 8-bit, colour, an unknown critical chunk) is left to OpenCV, and so is one
 that does not decode here, so that its error is OpenCV's.
 """
@@ -23,6 +23,8 @@ except ImportError:  # the same stream, inflated by zlib at its own pace
 SIGNATURE = b"\x89PNG\r\n\x1a\n"
 # chunks whose meaning changes the pixels; any other critical chunk is left to OpenCV
 _KNOWN_CRITICAL = {b"IHDR", b"IDAT", b"IEND"}
+# deflate's largest expansion: 258 bytes from a 2-bit code, about 1032 to 1
+DEFLATE_MAX_RATIO = 1040
 
 
 def decode_depth_png(data):
@@ -39,6 +41,8 @@ def decode_depth_png(data):
         if end > len(data):
             return None
         if kind == b"IHDR":
+            if length != 13:
+                return None
             header = struct.unpack_from(">IIBBBBB", data, pos + 8)
         elif kind == b"IDAT":
             idat.append(view[pos + 8:pos + 8 + length])
@@ -55,6 +59,8 @@ def decode_depth_png(data):
     if (bits, colour, compression, filtering, interlace) != (16, 0, 0, 0, 0) or not width or not height:
         return None
     expected = height * (1 + 2 * width)
+    if expected > DEFLATE_MAX_RATIO * len(data):
+        return None  # a header no stream this long can fill (and no buffer to allocate for it)
     try:
         raw = _inflater.decompress(b"".join(idat), bufsize=expected)
     except (zlib.error, _inflater.error):

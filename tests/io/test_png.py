@@ -104,3 +104,10 @@ def test_a_recordings_depth_reads_as_written_whichever_decoder_reads_it(tmp_path
     with pytest.raises(RecordingError, match=r"00001\.png: unreadable image"):
         rec.frame(1)
     np.testing.assert_array_equal(rec.frame(2).depth, frames[2])
+
+
+def test_a_header_larger_than_its_stream_could_fill_is_not_allocated(depth):
+    data = bytearray(_png(depth, [1] * len(depth)))
+    data[16:24] = struct.pack(">II", 1 << 20, 1 << 20)  # IHDR's width and height: a 2 TB image
+    data[29:33] = struct.pack(">I", zlib.crc32(bytes(data[12:29])))
+    assert decode_depth_png(bytes(data)) is None
