@@ -10,6 +10,8 @@ import open3d as o3d
 #: D435 pixel spans about 2.6 mm, so 80 points cover some 5 cm2, less than one side of one link,
 #: too little to tell three angles. Training keeps only the frames the trackers would accept.
 MIN_ARM_POINTS = 80
+_EYE3 = np.eye(3)
+_LAST_ROW = np.array([0.0, 0.0, 0.0, 1.0])
 
 
 def check_transform(T):
@@ -20,9 +22,12 @@ def check_transform(T):
     if not np.isfinite(T).all():
         raise ValueError("Expected finite numbers in the transform, got NaN or infinity")
     R = T[:3, :3]
-    if not np.allclose(R.T @ R, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
+    # checked on every frame's cloud, so without np.allclose (tens of microseconds of argument
+    # handling each time); the tolerances are its defaults, and atol=1e-6 for R^T R
+    orthogonal = (np.abs(R.T @ R - _EYE3) <= 1e-6 + 1e-5 * _EYE3).all()
+    if not orthogonal or np.linalg.det(R) < 0:
         raise ValueError("Expected a rotation (orthogonal, det +1) in the transform")
-    if not np.allclose(T[3], [0, 0, 0, 1]):
+    if not (np.abs(T[3] - _LAST_ROW) <= 1e-8 + 1e-5 * _LAST_ROW).all():
         raise ValueError(f"Expected last row (0, 0, 0, 1), got {T[3]}")
     return T
 

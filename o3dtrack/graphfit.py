@@ -232,6 +232,11 @@ class GraphFitter:
         j_graph = -np.einsum("cj,cjp->cp", unit, dclosest)
         return self._with_limit(angles, to_cloud, j_cloud, to_graph, j_graph)
 
+    def _link_frames(self, angles):
+        """``ArmModel.link_frames`` of one pose (3,), from the compiled kinematics (the same
+        frames; a test checks them), a few times a frame without NumPy's per-call overheads."""
+        return kernels.arm_motion(angles, self._dims)[2]
+
     def _posed_samples(self, frames):
         """The learned surface's samples posed by the link ``frames`` (robot frame), and which
         of them face a camera and can have points (those in the base zone cannot: its points
@@ -290,7 +295,7 @@ class GraphFitter:
     def _solve(self, start, centres, max_iter):
         start = np.clip(start, self._bounds[0] + 1e-9, self._bounds[1] - 1e-9)
         if self.shape is not None:
-            self._fit_link = self.shape.nearest_link(self._fit_cloud, self.arm.link_frames(start))
+            self._fit_link = self.shape.nearest_link(self._fit_cloud, self._link_frames(start))
         return robust_least_squares(lambda x: self._evaluate(x, centres), start, self._bounds,
                                     self.f_scale, max_iter)
 
@@ -322,7 +327,7 @@ class GraphFitter:
         """With a learned shape: the median distance from the surface samples facing the camera
         to the frame's points (:meth:`set_points`), metres; a fit's measure of whether the arm
         is where the cloud is (the points-to-surface side can be small with the arm slid off)."""
-        s, seen = self._posed_samples(self.arm.link_frames(np.asarray(angles, float)))
+        s, seen = self._posed_samples(self._link_frames(np.asarray(angles, float)))
         if not seen.any():
             return np.inf
         return float(np.median(self._cells.nearest(s[seen])[0]))

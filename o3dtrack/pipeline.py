@@ -84,8 +84,9 @@ class Camera:
         height, width = frame.depth.shape
         size, said = self.mode[:2], self.mode[2:]
         got = (frame.K[0, 0], frame.K[1, 1], frame.K[0, 2], frame.K[1, 2])
-        if size[0] not in (None, width) or size[1] not in (None, height) or \
-                not np.allclose(got, said, rtol=1e-3, atol=0.05):
+        # np.allclose's test, written out: this runs on every frame
+        close = all(abs(g - w) <= 0.05 + 1e-3 * abs(w) for g, w in zip(got, said))
+        if size[0] not in (None, width) or size[1] not in (None, height) or not close:
             from o3dtrack.calibrate import CalibrationError
 
             size = (size[0] or width, size[1] or height)

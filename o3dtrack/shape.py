@@ -152,7 +152,7 @@ class ArmShape:
         """The link (n,) whose learned surface is nearest each robot-frame point, the arm posed
         with ``frames`` (``ArmModel.link_frames``)."""
         R, o = frames[:, :3, :3], frames[:, :3, 3]
-        local = np.einsum("kji,knj->kni", R, points[None] - o[:, None])
+        local = (points[None] - o[:, None]) @ R  # each link's R^T applied to each point
         return np.abs(self.local_distance(local)).argmin(axis=0)
 
     def link_labels(self, points, angles):

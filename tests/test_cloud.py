@@ -30,6 +30,19 @@ def test_check_transform():
     bad[0, 0] = -1
     with pytest.raises(ValueError, match="det"):
         check_transform(bad)
+    turned = np.eye(4)
+    c, s = np.cos(0.7), np.sin(0.7)
+    turned[:3, :3] = [[c, -s, 0], [s, c, 0], [0, 0, 1]]
+    turned[:3, 3] = [0.3, -1.2, 0.5]
+    np.testing.assert_array_equal(check_transform(turned + 1e-8), turned + 1e-8)  # rounding passes
+    scaled = turned.copy()
+    scaled[:3, :3] *= 1.001
+    with pytest.raises(ValueError, match="orthogonal"):
+        check_transform(scaled)
+    lifted = turned.copy()
+    lifted[3, 2] = 1e-3
+    with pytest.raises(ValueError, match=r"last row \(0, 0, 0, 1\)"):
+        check_transform(lifted)
 
 
 def test_arm_cloud_lies_on_the_arm(rig_runs, arm):
