@@ -27,6 +27,17 @@ def test_help_of_every_command(command):
     assert out.startswith(f"Usage: o3dtrack {' '.join(command)}")
 
 
+@pytest.mark.parametrize("command", [["track"], ["monitor"]], ids=" ".join)
+def test_the_queue_default_in_the_help_is_the_live_sources(command):
+    """The help is written out (the command line does not import the camera code to show it);
+    the default it names must be the one a live source gets, and its wait at 90 FPS."""
+    from o3dtrack.io.sources import LIVE_QUEUE
+
+    _, out, _ = run_cli(*command, "--help")
+    said = " ".join(out.split())
+    assert f"[default: {LIVE_QUEUE}, {round(1000 * LIVE_QUEUE / 90)} ms at 90 FPS]" in said
+
+
 def test_the_entry_point_runs_as_a_module():
     result = subprocess.run([sys.executable, "-m", "o3dtrack", "--version"], capture_output=True,
                             text=True)
