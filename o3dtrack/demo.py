@@ -177,8 +177,8 @@ class Demo:
                                               every=self.plan.cnn_every, sources=True)
         config = TrainConfig(epochs=self.plan.cnn_epochs, max_minutes=self.plan.cnn_minutes,
                              seed=self.seed)
-        positions = np.array([self.cameras[cam].cam2robot[:3, 3] for cam in CAMERAS])
-        links, _ = bending_links(self.arm, clouds, truth, positions[sources],
+        poses = [self.cameras[cam].cam2robot for cam in CAMERAS]
+        links, _ = bending_links(self.arm, clouds, truth, poses, sources,
                                  log=lambda line: self.log(f"   {line}"))
         bar = self._bar("train cnn (epochs)", config.epochs)
         rec, run_clouds, _ = self.train["left"]

@@ -178,8 +178,7 @@ def _train_cnn(arm, runs, plan, poses, log):
 
     rec, first_clouds, _ = next(iter(runs.values()))
     clouds, truth, sources = training_set([(c, t) for _, c, t in runs.values()], sources=True)
-    viewpoints = np.array([pose[:3, 3] for pose in poses])[sources]
-    links, shape = bending_links(arm, clouds, truth, viewpoints, log=log)
+    links, shape = bending_links(arm, clouds, truth, poses, sources, log=log)
     model = report(CnnModel(arm, config=config).fit(
         clouds, truth, run=(first_clouds, rec.timestamps), sources=sources, links=links), "cnn")
     models = {("cnn", cam): model for cam in runs}

@@ -266,11 +266,12 @@ def training_set(runs, *, every=1, sources=False):
     return clouds, angles
 
 
-def bending_links(arm, clouds, angles, viewpoints=None, *, shape=None, log=None):
+def bending_links(arm, clouds, angles, poses=None, sources=None, *, shape=None, log=None):
     """Each training cloud's points labelled with the moving link they lie on, for the CNN's
     bending augmentation (``TrainConfig.bend_deg``): the links of an arm shape
-    (``ArmShape.link_labels``), learned from the clouds themselves (``ArmShape.learn``;
-    ``viewpoints`` (n, 3) the camera of each cloud, robot frame) unless ``shape`` is given.
+    (``ArmShape.link_labels``), learned from the clouds themselves (``ArmShape.learn``, each
+    cloud seen from its camera: ``poses`` the cameras' cam2robot (k, 4, 4), ``sources`` (n,) the
+    camera of each cloud, as ``training_set`` gives them) unless ``shape`` is given.
 
     Returns
     -------
@@ -282,6 +283,7 @@ def bending_links(arm, clouds, angles, viewpoints=None, *, shape=None, log=None)
     from o3dtrack.shape import ArmShape, ShapeError
 
     if shape is None:
+        viewpoints = np.asarray(poses, float)[:, :3, 3][sources]
         try:
             shape = ArmShape.learn(arm, clouds, angles, viewpoints)
         except ShapeError as exc:

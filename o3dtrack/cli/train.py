@@ -165,8 +165,6 @@ def cnn(train_paths, calib, output, epochs, every, max_minutes, batch_size, lr, 
     Ctrl-C stops training and keeps the best weights so far (with --fused: during the
     fused network's training; before it, nothing is written).
     """
-    import numpy as np
-
     from o3dtrack.calibrate import Calibration
     from o3dtrack.cnn.network import WIDTHS, check_widths
     from o3dtrack.cnn.train import TrainConfig
@@ -200,8 +198,7 @@ def cnn(train_paths, calib, output, epochs, every, max_minutes, batch_size, lr, 
     if bend_deg != 0:
         click.echo("learning the arm's shape from the training clouds, to bend them "
                    "(--bend-deg)", err=True)
-        viewpoints = np.array([pose[:3, 3] for pose in poses])[sources]
-        links, shape = bending_links(arm, clouds, truth, viewpoints,
+        links, shape = bending_links(arm, clouds, truth, poses, sources,
                                      log=lambda line: click.echo(line, err=True))
     progress_bar, progress = _epoch_bar()
     with progress_bar:
