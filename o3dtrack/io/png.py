@@ -2,23 +2,18 @@
 
 A recording's depth PNG (16-bit grey, SPEC) is most of a frame's read: libpng, through OpenCV,
 takes about 3.5 ms for 640x480, and most of that is zlib's inflate. ISA-L's inflate (``isal``)
-does the same in less than half the time, and undoing PNG's row filters is one compiled loop. A PNG of another
-kind (interlaced, 8-bit, colour, an unknown critical chunk) is left to OpenCV, and so is one
-that does not decode here, so that its error is OpenCV's.
+does the same in less than half the time, and undoing PNG's row filters is one compiled loop.
+A PNG of another kind (interlaced, 8-bit, colour, an unknown critical chunk) is left to OpenCV,
+and so is one that does not decode here, so that its error is OpenCV's.
 """
 
 from __future__ import annotations
 
 import struct
-import zlib
 
 import numpy as np
+from isal import isal_zlib
 from numba import njit
-
-try:
-    from isal import isal_zlib as _inflater
-except ImportError:  # the same stream, inflated by zlib at its own pace
-    _inflater = zlib
 
 SIGNATURE = b"\x89PNG\r\n\x1a\n"
 # chunks whose meaning changes the pixels; any other critical chunk is left to OpenCV
@@ -31,7 +26,7 @@ def decode_depth_png(data):
     """A 16-bit grey PNG's pixels (height, width) as native uint16, or None when ``data`` is not
     such a PNG (non-interlaced, one channel, 16 bits) or does not decode: the caller then reads it
     another way."""
-    if len(data) < 33 or data[:8] != SIGNATURE:
+    if len(data) < 8 + 25 or data[:8] != SIGNATURE:  # the signature and an IHDR chunk
         return None
     view = memoryview(data)
     pos, header, idat = 8, None, []
@@ -62,8 +57,8 @@ def decode_depth_png(data):
     if expected > DEFLATE_MAX_RATIO * len(data):
         return None  # a header no stream this long can fill (and no buffer to allocate for it)
     try:
-        raw = _inflater.decompress(b"".join(idat), bufsize=expected)
-    except (zlib.error, _inflater.error):
+        raw = isal_zlib.decompress(b"".join(idat), bufsize=expected)
+    except isal_zlib.error:
         return None
     if len(raw) != expected:
         return None

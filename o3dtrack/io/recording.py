@@ -218,22 +218,23 @@ class Recording:
         else:
             grey = self._read_image(self.color_files[index], cv2.IMREAD_REDUCED_GRAYSCALE_2,
                                     np.uint8, None, reduced=2)
-        depth = self._read_image(self.depth_files[index], cv2.IMREAD_UNCHANGED, np.uint16, None)
+        depth = self._read_image(self.depth_files[index], cv2.IMREAD_UNCHANGED, np.uint16, None,
+                                 decode=decode_depth_png)
         if mask and self.mask_files is not None:
             truth = self._read_image(self.mask_files[index], cv2.IMREAD_UNCHANGED, np.uint8, None)
         return Frame(index=index, timestamp=float(self.timestamps[index]), color=rgb,
                      depth=depth, K=self.K, depth_scale=self.depth_scale, mask=truth, grey=grey)
 
-    def _read_image(self, path, flags, dtype, channels, reduced=1):
+    def _read_image(self, path, flags, dtype, channels, reduced=1, decode=None):
+        """An image file decoded by OpenCV with ``flags``, or first by ``decode(data)`` where that
+        gives it (None: OpenCV's turn), checked against the recording's size and ``dtype``."""
         try:
             data = path.read_bytes()
         except FileNotFoundError:
             raise RecordingError(f"{path}: missing") from None
         except OSError as exc:
             raise RecordingError(f"{path}: {exc.strerror or exc}") from None
-        image = None
-        if dtype == np.uint16 and flags == cv2.IMREAD_UNCHANGED:
-            image = decode_depth_png(data)
+        image = None if decode is None else decode(data)
         if image is None:
             image = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
         if image is None:
