@@ -45,6 +45,12 @@ SCREEN_ITER = 12
 # diagonal, so below about 1 the retried step is nearly the rejected one again, and from the
 # tiny damping that a run of good steps leaves, ten-fold rises take a dozen evaluations to bite.
 REJECTED_DAMPING = 1.0
+# How much longer than the Gauss-Newton step the next trial goes once two accepted steps in a row
+# point the same way. On the learned surface, where the warm start is far from the minimum (fast
+# motion), the fit walks down a long valley in steps of a few tenths of a degree, each much like
+# the last (successive steps' median cosine 0.8-0.9 on the demos' test runs): the local model is
+# stiffer than the valley. A longer trial that raises the cost falls back to the plain step.
+STEP_GROWTH = 2.0
 
 
 def moving_segments(arm, angles):
@@ -399,19 +405,26 @@ def robust_least_squares(evaluate, start, bounds, f_scale, max_iter, *, xtol=1e-
     times the damping, and at least ``REJECTED_DAMPING`` (about half its length). ``max_iter``
     bounds the residual evaluations. The iteration stops once a step moves the angles less than
     ``xtol`` (radians; 1e-4 is 0.006°) or lowers the cost by less than ``ftol`` of it, or when a
-    step shorter than ``xtol`` raises the cost.
+    step shorter than ``xtol`` raises the cost. After two accepted steps that point the same way
+    (a positive dot product), the next trial is ``STEP_GROWTH`` times the step; should it raise
+    the cost, the plain step is tried next.
     """
     lower, upper = bounds
     x = np.asarray(start, float)
     r, jac = evaluate(x)
     cost, hessian, gradient = kernels.soft_l1_normal(r, jac, f_scale)
     damping, evaluations = 1e-3, 1
+    taken, longer = None, False
     while evaluations < max_iter:
-        trial = np.clip(x + kernels.damped_step(hessian, gradient, damping), lower, upper)
+        step = kernels.damped_step(hessian, gradient, damping)
+        trial = np.clip(x + (STEP_GROWTH * step if longer else step), lower, upper)
         r_trial, jac_trial = evaluate(trial)
         evaluations += 1
         cost_trial, h_trial, g_trial = kernels.soft_l1_normal(r_trial, jac_trial, f_scale)
         if cost_trial > cost:
+            if longer:
+                taken, longer = None, False
+                continue
             if float(np.abs(trial - x).max()) < xtol:
                 break  # even a step this short raises the cost: x is the minimum to within xtol
             damping = max(10.0 * damping, REJECTED_DAMPING)
@@ -419,6 +432,8 @@ def robust_least_squares(evaluate, start, bounds, f_scale, max_iter, *, xtol=1e-
                 break
             continue
         moved, gain = float(np.abs(trial - x).max()), cost - cost_trial
+        longer = taken is not None and float((trial - x) @ taken) > 0.0
+        taken = trial - x
         x, r, cost, hessian, gradient = trial, r_trial, cost_trial, h_trial, g_trial
         damping = max(damping / 10.0, 1e-9)
         if moved < xtol or gain <= ftol * cost:

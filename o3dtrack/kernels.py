@@ -336,35 +336,45 @@ def _nearest(origin, dims, cell, points, starts, queries, reach):
     m = queries.shape[0]
     distance = np.empty(m)
     partner = np.empty((m, 3))
+    c = np.empty(3, np.int64)
     for q in range(m):
-        c = np.empty(3, np.int64)
+        # the query's cell, and how far it is from that cell's nearest face: the points outside
+        # the cube of rings 0..r are at least r cells and this margin away
+        margin = np.inf
         for a in range(3):
-            c[a] = int(np.floor((queries[q, a] - origin[a]) / cell))
-        # the farthest ring that still holds cells of the grid
-        last = 0
+            f = (queries[q, a] - origin[a]) / cell
+            c[a] = int(np.floor(f))
+            inside = (f - c[a]) * cell
+            margin = min(margin, inside, cell - inside)
+        # rings that hold cells of the grid: from the first that reaches it to the farthest
+        first, last = 0, 0
         for a in range(3):
+            first = max(first, -c[a], c[a] - (dims[a] - 1))
             last = max(last, c[a], dims[a] - 1 - c[a])
-        best, pick, r = np.inf, -1, 0
-        while r <= last:
+        best, pick = np.inf, -1
+        for r in range(first, last + 1):
+            if r > 0:
+                bound = (r - 1) * cell + margin
+                if bound * bound >= best or bound > reach:
+                    break  # nothing in this ring or beyond can be nearer, or within reach
             lo0, hi0 = max(c[0] - r, 0), min(c[0] + r, dims[0] - 1)
             lo1, hi1 = max(c[1] - r, 0), min(c[1] + r, dims[1] - 1)
             lo2, hi2 = max(c[2] - r, 0), min(c[2] + r, dims[2] - 1)
             for x in range(lo0, hi0 + 1):
                 for y in range(lo1, hi1 + 1):
-                    for z in range(lo2, hi2 + 1):
-                        if max(abs(x - c[0]), abs(y - c[1]), abs(z - c[2])) != r:
-                            continue  # inside the ring: searched already
-                        cid = (x * dims[1] + y) * dims[2] + z
-                        for i in range(starts[cid], starts[cid + 1]):
-                            d2 = ((points[i, 0] - queries[q, 0]) ** 2
-                                  + (points[i, 1] - queries[q, 1]) ** 2
-                                  + (points[i, 2] - queries[q, 2]) ** 2)
-                            if d2 < best:
-                                best, pick = d2, i
-            # any point beyond ring r is at least r cells away from the query
-            if best <= (r * cell) ** 2 or r * cell > reach:
-                break
-            r += 1
+                    row = (x * dims[1] + y) * dims[2]
+                    # only the ring's shell: off its x and y faces, only its two z faces
+                    face = r == 0 or abs(x - c[0]) == r or abs(y - c[1]) == r
+                    z = lo2 if face else c[2] - r
+                    while z <= hi2:
+                        if z >= lo2:
+                            for i in range(starts[row + z], starts[row + z + 1]):
+                                d2 = ((points[i, 0] - queries[q, 0]) ** 2
+                                      + (points[i, 1] - queries[q, 1]) ** 2
+                                      + (points[i, 2] - queries[q, 2]) ** 2)
+                                if d2 < best:
+                                    best, pick = d2, i
+                        z += 1 if face else 2 * r
         d = np.sqrt(best)
         if pick < 0 or d > reach:
             distance[q] = reach

@@ -20,8 +20,10 @@ def test_arm_motion_is_the_arm_models_kinematics(arm, rng):
 
 
 def test_cell_grid_finds_the_nearest_point_within_its_reach(rng):
-    for spread in ([0.2, 0.05, 0.1], [0.01, 0.01, 0.01], [2.0, 0.1, 0.1]):  # the last: 64 cells
-        points = rng.normal(size=(1500, 3)) * spread
+    shell = rng.normal(size=(1500, 3))
+    shell *= 0.1 / np.linalg.norm(shell, axis=1, keepdims=True)  # a surface, as a cloud is
+    for spread in ([0.2, 0.05, 0.1], [0.01, 0.01, 0.01], [2.0, 0.1, 0.1], None):  # 3rd: 64 cells
+        points = shell if spread is None else rng.normal(size=(1500, 3)) * spread
         queries = rng.normal(size=(300, 3)) * 0.15
         truth, index = cKDTree(points).query(queries)
         grid = kernels.CellGrid(points, 0.015)

@@ -244,6 +244,28 @@ def test_the_fits_residuals_have_the_jacobian_they_report(detailed, shape, arm):
     assert np.abs(jac).max() > 0.01  # not all zero
 
 
+def _with_stray_points(clouds):
+    """The clouds with a tenth more points scattered about 1 cm beside the arm, as a subtractor's
+    mask leaves at the arm's edges."""
+    rng = np.random.default_rng(0)
+    return [np.concatenate([c, c[rng.choice(len(c), len(c) // 10)]
+                            + rng.normal(0, 0.01, (len(c) // 10, 3))]) for c in clouds]
+
+
+def _counted_fit_run(model, clouds):
+    """A fresh fitter's raw fits of ``clouds`` (``fit_run``) and the residual evaluations spent."""
+    fitter = model.fitter()
+    count = [0]
+    evaluate = fitter._evaluate
+
+    def counted(angles, centres):
+        count[0] += 1
+        return evaluate(angles, centres)
+
+    fitter._evaluate = counted
+    return fit_run(fitter, clouds)[0], count[0]
+
+
 def test_a_rejected_step_is_retried_shorter_so_the_fit_spends_fewer_evaluations(detailed,
                                                                                graph_models,
                                                                                monkeypatch):
@@ -254,27 +276,18 @@ def test_a_rejected_step_is_retried_shorter_so_the_fit_spends_fewer_evaluations(
     from o3dtrack import graphfit
 
     _, (_, test_clouds, test_angles) = detailed
-    # a subtractor's mask errs at the arm's edges: stray points beside the arm make the fit's
-    # nearest partners jump from step to step, and steps overshoot
-    rng = np.random.default_rng(0)
-    test_clouds = [np.concatenate([c, c[rng.choice(len(c), len(c) // 10)]
-                                   + rng.normal(0, 0.01, (len(c) // 10, 3))]) for c in test_clouds]
+    # stray points make the fit's nearest partners jump from step to step, and steps overshoot
+    test_clouds = _with_stray_points(test_clouds)
     model = graph_models[0]["learn"]
     fits, evaluations = {}, {}
     retry = graphfit.REJECTED_DAMPING
+    # the rule alone: a longer trial's fallback to the plain step avoids some of the same
+    # rejections (on the demo --quick test run, with both, 12.2 evaluations a frame; without
+    # the retry's least damping 14.2)
+    monkeypatch.setattr(graphfit, "STEP_GROWTH", 1.0)
     for damping in (retry, 0.0):
         monkeypatch.setattr(graphfit, "REJECTED_DAMPING", damping)
-        fitter = model.fitter()
-        count = [0]
-        evaluate = fitter._evaluate
-
-        def counted(angles, centres, evaluate=evaluate, count=count):
-            count[0] += 1
-            return evaluate(angles, centres)
-
-        fitter._evaluate = counted
-        fits[damping] = fit_run(fitter, test_clouds)[0]
-        evaluations[damping] = count[0]
+        fits[damping], evaluations[damping] = _counted_fit_run(model, test_clouds)
     # measured: 439 evaluations against 473, the same poses in every frame; on the held-out
     # pair 201's test runs, through the subtractor's masks, 16% and 23% fewer
     assert evaluations[retry] < 0.97 * evaluations[0.0]
@@ -283,3 +296,26 @@ def test_a_rejected_step_is_retried_shorter_so_the_fit_spends_fewer_evaluations(
     new, old = fits[retry], fits[0.0]
     # the same minimum, frame by frame, in most frames
     assert np.median(np.degrees(np.abs(new - old)).max(axis=1)) < 0.05
+
+
+def test_a_step_along_the_last_is_tried_longer_so_the_fit_spends_fewer_evaluations(
+        detailed, graph_models, monkeypatch):
+    """On the learned surface the accepted steps run down a valley, each much like the one
+    before and shorter than the way left. Trying the next step twice as long, after two that
+    agree, reaches the minimum in fewer evaluations, and no farther from the truth."""
+    from o3dtrack import graphfit
+
+    _, (_, test_clouds, test_angles) = detailed
+    test_clouds = _with_stray_points(test_clouds)
+    model = graph_models[0]["learn"]
+    fits, evaluations = {}, {}
+    growth = graphfit.STEP_GROWTH
+    assert growth > 1.0
+    for factor in (growth, 1.0):
+        monkeypatch.setattr(graphfit, "STEP_GROWTH", factor)
+        fits[factor], evaluations[factor] = _counted_fit_run(model, test_clouds)
+    # measured: 421 evaluations against 444, 0.64 deg against 0.80 deg; on the demo --quick
+    # test run, through the subtractor's masks, 12.2 against 14.9 a frame
+    assert evaluations[growth] < 0.97 * evaluations[1.0]
+    error = {k: np.degrees(np.abs(v - test_angles).mean()) for k, v in fits.items()}
+    assert error[growth] < error[1.0] + 0.02
