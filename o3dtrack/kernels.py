@@ -91,6 +91,30 @@ def lookup(flat, starts, shapes, origins, voxel, local, link):
 
 
 @njit(cache=True, nogil=True)
+def nearest_link(flat, starts, shapes, origins, voxel, points, frames):
+    """The link (n,) whose surface is nearest each robot-frame point (n, 3), the arm posed by
+    link ``frames`` (k, 4, 4): the least absolute signed distance, the first link on a tie."""
+    n, k = points.shape[0], frames.shape[0]
+    link = np.zeros(n, np.int64)
+    grad = np.empty(3)
+    for i in range(n):
+        best = np.inf
+        for j in range(k):
+            rel0 = points[i, 0] - frames[j, 0, 3]
+            rel1 = points[i, 1] - frames[j, 1, 3]
+            rel2 = points[i, 2] - frames[j, 2, 3]
+            lx = frames[j, 0, 0] * rel0 + frames[j, 1, 0] * rel1 + frames[j, 2, 0] * rel2
+            ly = frames[j, 0, 1] * rel0 + frames[j, 1, 1] * rel1 + frames[j, 2, 1] * rel2
+            lz = frames[j, 0, 2] * rel0 + frames[j, 1, 2] * rel1 + frames[j, 2, 2] * rel2
+            d = abs(_lookup_one(flat, starts[j], shapes[j, 0], shapes[j, 1], shapes[j, 2],
+                                origins[j, 0], origins[j, 1], origins[j, 2], voxel, lx, ly, lz,
+                                grad))
+            if d < best:
+                best, link[i] = d, j
+    return link
+
+
+@njit(cache=True, nogil=True)
 def fit_point_terms(flat, starts, shapes, origins, voxel, points, link, frames, omega, offset):
     """Each robot-frame point's (n, 3) signed distance (n,) to the posed surface of its link (n,)
     and the distance's derivative by the angles (n, 3): the link moving under a fixed point

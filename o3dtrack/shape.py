@@ -151,9 +151,8 @@ class ArmShape:
     def nearest_link(self, points, frames):
         """The link (n,) whose learned surface is nearest each robot-frame point, the arm posed
         with ``frames`` (``ArmModel.link_frames``)."""
-        R, o = frames[:, :3, :3], frames[:, :3, 3]
-        local = (points[None] - o[:, None]) @ R  # each link's R^T applied to each point
-        return np.abs(self.local_distance(local)).argmin(axis=0)
+        return kernels.nearest_link(*self.grid_arrays(), np.ascontiguousarray(points, float),
+                                    np.ascontiguousarray(frames, float))
 
     def link_labels(self, points, angles):
         """Which moving link each robot-frame point (n, 3) lies on, the arm at ``angles``: the

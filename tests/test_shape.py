@@ -244,6 +244,20 @@ def test_the_fits_residuals_have_the_jacobian_they_report(detailed, shape, arm):
     assert np.abs(jac).max() > 0.01  # not all zero
 
 
+def test_nearest_link_is_the_link_whose_surface_is_nearest(shape, arm, rng):
+    """The compiled choice of each point's link against each link's learned distance in NumPy,
+    for points about the posed arm."""
+    for angles in rng.uniform(arm.limits[:, 0], arm.limits[:, 1], (5, 3)):
+        frames = arm.link_frames(angles)
+        points = arm.key_points(angles)[rng.integers(1, 6, 400)] + rng.normal(0, 0.03, (400, 3))
+        R, o = frames[:, :3, :3], frames[:, :3, 3]
+        local = np.einsum("kji,knj->kni", R, points[None] - o[:, None])
+        want = np.abs(shape.local_distance(local)).argmin(axis=0)
+        got = shape.nearest_link(points, frames)
+        np.testing.assert_array_equal(got, want)
+        assert len(np.unique(got)) >= 3
+
+
 def _with_stray_points(clouds):
     """The clouds with a tenth more points scattered about 1 cm beside the arm, as a subtractor's
     mask leaves at the arm's edges."""
