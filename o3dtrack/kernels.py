@@ -90,6 +90,21 @@ def lookup(flat, starts, shapes, origins, voxel, local, link):
     return distance, grad
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _posed_lookup(flat, starts, shapes, origins, voxel, frames, k, point, grad):
+    """:func:`_lookup_one` of a robot-frame point (3,) in the grid of link ``k``, posed by its
+    ``frames[k]`` (4, 4): the point taken into the link's frame by R^T (p - o). The gradient
+    written into ``grad`` is in the link's frame."""
+    rel0 = point[0] - frames[k, 0, 3]
+    rel1 = point[1] - frames[k, 1, 3]
+    rel2 = point[2] - frames[k, 2, 3]
+    lx = frames[k, 0, 0] * rel0 + frames[k, 1, 0] * rel1 + frames[k, 2, 0] * rel2
+    ly = frames[k, 0, 1] * rel0 + frames[k, 1, 1] * rel1 + frames[k, 2, 1] * rel2
+    lz = frames[k, 0, 2] * rel0 + frames[k, 1, 2] * rel1 + frames[k, 2, 2] * rel2
+    return _lookup_one(flat, starts[k], shapes[k, 0], shapes[k, 1], shapes[k, 2],
+                       origins[k, 0], origins[k, 1], origins[k, 2], voxel, lx, ly, lz, grad)
+
+
 @njit(cache=True, nogil=True)
 def nearest_link(flat, starts, shapes, origins, voxel, points, frames):
     """The link (n,) whose surface is nearest each robot-frame point (n, 3), the arm posed by
@@ -100,15 +115,8 @@ def nearest_link(flat, starts, shapes, origins, voxel, points, frames):
     for i in range(n):
         best = np.inf
         for j in range(k):
-            rel0 = points[i, 0] - frames[j, 0, 3]
-            rel1 = points[i, 1] - frames[j, 1, 3]
-            rel2 = points[i, 2] - frames[j, 2, 3]
-            lx = frames[j, 0, 0] * rel0 + frames[j, 1, 0] * rel1 + frames[j, 2, 0] * rel2
-            ly = frames[j, 0, 1] * rel0 + frames[j, 1, 1] * rel1 + frames[j, 2, 1] * rel2
-            lz = frames[j, 0, 2] * rel0 + frames[j, 1, 2] * rel1 + frames[j, 2, 2] * rel2
-            d = abs(_lookup_one(flat, starts[j], shapes[j, 0], shapes[j, 1], shapes[j, 2],
-                                origins[j, 0], origins[j, 1], origins[j, 2], voxel, lx, ly, lz,
-                                grad))
+            d = abs(_posed_lookup(flat, starts, shapes, origins, voxel, frames, j, points[i],
+                                  grad))
             if d < best:
                 best, link[i] = d, j
     return link
@@ -125,15 +133,7 @@ def fit_point_terms(flat, starts, shapes, origins, voxel, points, link, frames, 
     gl = np.empty(3)
     for i in range(n):
         k = link[i]
-        rel0 = points[i, 0] - frames[k, 0, 3]
-        rel1 = points[i, 1] - frames[k, 1, 3]
-        rel2 = points[i, 2] - frames[k, 2, 3]
-        lx = frames[k, 0, 0] * rel0 + frames[k, 1, 0] * rel1 + frames[k, 2, 0] * rel2
-        ly = frames[k, 0, 1] * rel0 + frames[k, 1, 1] * rel1 + frames[k, 2, 1] * rel2
-        lz = frames[k, 0, 2] * rel0 + frames[k, 1, 2] * rel1 + frames[k, 2, 2] * rel2
-        distance[i] = _lookup_one(flat, starts[k], shapes[k, 0], shapes[k, 1], shapes[k, 2],
-                                  origins[k, 0], origins[k, 1], origins[k, 2], voxel, lx, ly, lz,
-                                  gl)
+        distance[i] = _posed_lookup(flat, starts, shapes, origins, voxel, frames, k, points[i], gl)
         g0 = frames[k, 0, 0] * gl[0] + frames[k, 0, 1] * gl[1] + frames[k, 0, 2] * gl[2]
         g1 = frames[k, 1, 0] * gl[0] + frames[k, 1, 1] * gl[1] + frames[k, 1, 2] * gl[2]
         g2 = frames[k, 2, 0] * gl[0] + frames[k, 2, 1] * gl[1] + frames[k, 2, 2] * gl[2]
