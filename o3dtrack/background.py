@@ -148,6 +148,10 @@ def background_depth(z, moved, tail=0.05, n_iter=3, floor=1e-3):
 
 
 _NEAR_ARM = np.ones((5, 5), np.uint8)  # "next to": within two pixels
+#: A still surface that showed in this share of the training frames is learnt as the pixel's
+#: background; a pixel without depth in this share, and no surface learnt, had a background
+#: the camera could not range.
+BLANK_SHARE = 0.2
 
 
 class KMeansBackground:
@@ -188,6 +192,8 @@ class KMeansBackground:
     always_moving_ : ndarray, shape (h', w'), bool
         Pixels the arm covered throughout training (their depth never settled); only with
         ``use_depth``.
+    depth_valid_ : ndarray, shape (h', w'), float32
+        Fraction of the training frames in which a pixel had a depth; only with ``use_depth``.
     shape_ : tuple (h, w)
         Native image size.
     """
@@ -256,14 +262,15 @@ class KMeansBackground:
         if self.use_depth:
             grey_changed = grey_spread > 3 * np.median(grey_spread) + 2.0
             centre, std, seen = background_depth(depths.reshape(t, -1), grey_changed)
-            known = seen >= 0.2
+            known = seen >= BLANK_SHARE
             # A pixel whose grey level changed and whose far surface showed in under a fifth of
             # the run was covered by the arm throughout training (next to the base, say).
             covered = grey_changed & ~known & ((depths.reshape(t, -1) > 0).mean(axis=0) >= 0.5)
             self.always_moving_ = covered.reshape(h, w)
+            self.depth_valid_ = (depths > 0).mean(axis=0).reshape(h, w).astype(np.float32)
             self.depth_centre_ = np.where(known, centre, np.nan).reshape(h, w).astype(np.float32)
             self.depth_std_ = np.where(known, std, np.nan).reshape(h, w).astype(np.float32)
-        self._native = self._threshold = None
+        self._native = self._threshold = self._blank = None
         return self
 
     # ------------------------------------------------------------------ predict
@@ -299,6 +306,23 @@ class KMeansBackground:
             near = np.clip(np.ceil(near * depth_scale), 0, np.iinfo(np.uint16).max)
             self._native = (depth_scale, near.astype(np.uint16), ~known & ~covered)
         return self._native[1:]
+
+    def blank_background(self, depth_scale):
+        """Where the camera had no depth behind the arm (native size, bool): no background
+        surface was learnt, and the pixel had no depth in a fifth of the training frames or
+        more (a far wall, a window, a black surface; a still surface would have shown its
+        depth), so its depths came from what moved in front; None for a model without depth,
+        or fitted before this was kept. A fifth, as a surface that showed in a fifth of the
+        run is learnt (``known``)."""
+        if not self.use_depth or getattr(self, "depth_valid_", None) is None:
+            return None
+        if self._blank is None:
+            h, w = self.shape_
+            _, unknown = self._native_depth_limits(depth_scale)
+            rare = cv2.resize((self.depth_valid_ <= 1 - BLANK_SHARE).astype(np.uint8), (w, h),
+                              interpolation=cv2.INTER_NEAREST).view(bool)
+            self._blank = unknown & rare
+        return self._blank
 
     def predict(self, frame):
         """The moving-arm mask of a frame.
@@ -371,7 +395,7 @@ class KMeansBackground:
             raise BackgroundModelError(f"{path}: cannot read background model ({exc})") from None
         model.shape_ = tuple(meta["shape"])
         model._small = tuple(meta["small"])
-        model._native = model._threshold = None
+        model._native = model._threshold = model._blank = None
         return model
 
 
@@ -413,7 +437,46 @@ class MOG2Background:
         return np.where(self.predict(frame), frame.depth, 0).astype(np.uint16)
 
 
-class ArmZone:
+class _RaySpace:
+    """A space in the robot frame seen by a calibrated camera: for each pixel, the depths at
+    which its ray is inside, solved once per camera mode. Subclasses give
+    ``_interval(steps, origin)``: the ray parameters (metres of depth) between which a ray
+    ``origin + t * steps`` (robot frame; steps (h, w, 3) per metre of depth) is inside."""
+
+    def __init__(self, cam2robot):
+        self.cam2robot = np.asarray(cam2robot, dtype=float)
+        if self.cam2robot.shape != (4, 4):
+            raise ValueError(f"Expected (4, 4) transform, got {self.cam2robot.shape}")
+        self._limits = None
+
+    def _depth_limits(self, frame):
+        """Per pixel, the depths (uint16 units) at which its ray is inside, made once for a
+        camera: (rows, cols) of the window holding every such pixel, and low / high there (low >
+        high where the ray misses)."""
+        K = np.asarray(frame.K, dtype=float)
+        key = (K.tobytes(), frame.depth_scale, frame.depth.shape)
+        if self._limits is not None and self._limits[0] == key:
+            return self._limits[1:]
+        h, w = frame.depth.shape
+        v, u = np.mgrid[0:h, 0:w]
+        ray = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones((h, w))], -1)
+        d = ray @ self.cam2robot[:3, :3].T  # robot-frame step per metre of depth
+        with np.errstate(divide="ignore", invalid="ignore"):
+            lo, hi = self._interval(d, self.cam2robot[:3, 3])
+        scale = float(frame.depth_scale)
+        top = np.iinfo(np.uint16).max
+        low = np.clip(np.ceil(np.maximum(lo, 0.0) * scale), 1, top)
+        high = np.clip(np.floor(hi * scale), 0, top)
+        rows, cols = np.nonzero(low <= high)
+        if rows.size == 0:
+            window = (slice(0, 0), slice(0, 0))
+        else:
+            window = (slice(rows.min(), rows.max() + 1), slice(cols.min(), cols.max() + 1))
+        self._limits = (key, window, low[window].astype(np.uint16), high[window].astype(np.uint16))
+        return self._limits[1:]
+
+
+class ArmZone(_RaySpace):
     """The space only the arm can be in: above its static base, within the base's radius, up to
     the shoulder block.
 
@@ -431,11 +494,8 @@ class ArmZone:
     """
 
     def __init__(self, cam2robot, *, radius, bottom, top):
-        self.cam2robot = np.asarray(cam2robot, dtype=float)
-        if self.cam2robot.shape != (4, 4):
-            raise ValueError(f"Expected (4, 4) transform, got {self.cam2robot.shape}")
+        super().__init__(cam2robot)
         self.radius, self.bottom, self.top = float(radius), float(bottom), float(top)
-        self._limits = None
 
     @classmethod
     def for_arm(cls, arm, cam2robot):
@@ -447,47 +507,24 @@ class ArmZone:
         radius, bottom, top = zone
         return cls(cam2robot, radius=radius, bottom=bottom, top=top)
 
-    def _depth_limits(self, frame):
-        """Per pixel, the depths (uint16 units) at which its ray is inside the zone, made once for
-        a camera: (rows, cols) of the window holding every such pixel, and low / high there
-        (low > high where the ray misses)."""
-        K = np.asarray(frame.K, dtype=float)
-        key = (K.tobytes(), frame.depth_scale, frame.depth.shape)
-        if self._limits is not None and self._limits[0] == key:
-            return self._limits[1:]
-        h, w = frame.depth.shape
-        v, u = np.mgrid[0:h, 0:w]
-        ray = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones((h, w))], -1)
-        d = ray @ self.cam2robot[:3, :3].T  # robot-frame step per metre of depth
-        o = self.cam2robot[:3, 3]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            # heights: bottom < o_z + t d_z < top
-            t1, t2 = (self.bottom - o[2]) / d[..., 2], (self.top - o[2]) / d[..., 2]
-            lo, hi = np.minimum(t1, t2), np.maximum(t1, t2)
-            flat = d[..., 2] == 0
-            inside = (self.bottom < o[2]) & (o[2] < self.top)
-            lo = np.where(flat, np.where(inside, 0.0, np.inf), lo)
-            hi = np.where(flat, np.where(inside, np.inf, -np.inf), hi)
-            # radius: |o_xy + t d_xy|^2 < r^2, a quadratic a t^2 + b t + c < 0
-            a = d[..., 0] ** 2 + d[..., 1] ** 2
-            b = 2 * (o[0] * d[..., 0] + o[1] * d[..., 1])
-            c = o[0] ** 2 + o[1] ** 2 - self.radius ** 2
-            root = np.sqrt(np.maximum(b * b - 4 * a * c, 0.0))
-            hit = (b * b - 4 * a * c > 0) & (a > 0)
-            upright = (a == 0) & (c < 0)  # a vertical ray inside the cylinder: the heights decide
-            lo = np.where(hit, np.maximum(lo, (-b - root) / (2 * a)), np.where(upright, lo, np.inf))
-            hi = np.where(hit, np.minimum(hi, (-b + root) / (2 * a)), np.where(upright, hi, -np.inf))
-        scale = float(frame.depth_scale)
-        top = np.iinfo(np.uint16).max
-        low = np.clip(np.ceil(np.maximum(lo, 0.0) * scale), 1, top)
-        high = np.clip(np.floor(hi * scale), 0, top)
-        rows, cols = np.nonzero(low <= high)
-        if rows.size == 0:
-            window = (slice(0, 0), slice(0, 0))
-        else:
-            window = (slice(rows.min(), rows.max() + 1), slice(cols.min(), cols.max() + 1))
-        self._limits = (key, window, low[window].astype(np.uint16), high[window].astype(np.uint16))
-        return self._limits[1:]
+    def _interval(self, d, o):
+        # heights: bottom < o_z + t d_z < top
+        t1, t2 = (self.bottom - o[2]) / d[..., 2], (self.top - o[2]) / d[..., 2]
+        lo, hi = np.minimum(t1, t2), np.maximum(t1, t2)
+        flat = d[..., 2] == 0
+        inside = (self.bottom < o[2]) & (o[2] < self.top)
+        lo = np.where(flat, np.where(inside, 0.0, np.inf), lo)
+        hi = np.where(flat, np.where(inside, np.inf, -np.inf), hi)
+        # radius: |o_xy + t d_xy|^2 < r^2, a quadratic a t^2 + b t + c < 0
+        a = d[..., 0] ** 2 + d[..., 1] ** 2
+        b = 2 * (o[0] * d[..., 0] + o[1] * d[..., 1])
+        c = o[0] ** 2 + o[1] ** 2 - self.radius ** 2
+        root = np.sqrt(np.maximum(b * b - 4 * a * c, 0.0))
+        hit = (b * b - 4 * a * c > 0) & (a > 0)
+        upright = (a == 0) & (c < 0)  # a vertical ray inside the cylinder: the heights decide
+        lo = np.where(hit, np.maximum(lo, (-b - root) / (2 * a)), np.where(upright, lo, np.inf))
+        hi = np.where(hit, np.minimum(hi, (-b + root) / (2 * a)), np.where(upright, hi, -np.inf))
+        return lo, hi
 
     def add_to(self, mask, frame):
         """Set ``mask`` (h, w, bool) where the frame's depth lies inside the zone; returns it."""
@@ -497,9 +534,62 @@ class ArmZone:
         return mask
 
 
+class ArmReach(_RaySpace):
+    """The space the arm can reach: a ball about its shoulder, as far as any of its key points
+    goes within the joint limits, and ``margin`` beyond (the surface about the pin lines, a
+    tool held past the tool point).
+
+    Parameters
+    ----------
+    cam2robot : ndarray, shape (4, 4)
+    centre : ndarray, shape (3,), robot frame, metres
+    radius : float, metres
+    """
+
+    #: Beyond the key points' farthest reach: generous, since the ball only keeps far depth
+    #: (the edge of a sensor's range) out, and arms carry tools past their tool point.
+    MARGIN = 0.1
+
+    def __init__(self, cam2robot, *, centre, radius):
+        super().__init__(cam2robot)
+        self.centre, self.radius = np.asarray(centre, float), float(radius)
+
+    @classmethod
+    def for_arm(cls, arm, cam2robot, margin=MARGIN):
+        """The reach of an o3dtrack.robot.ArmModel, from its key points over a grid of its joint
+        space."""
+        lower, upper = arm.limits[:, 0], arm.limits[:, 1]
+        grid = np.stack(np.meshgrid(*[np.linspace(lo, hi, 9) for lo, hi in zip(lower, upper)],
+                                    indexing="ij"), -1).reshape(-1, 3)
+        grid = grid[arm.within_limits(grid)]
+        centre = np.array([0.0, 0.0, arm.shoulder_height])
+        far = np.linalg.norm(arm.key_points(grid) - centre, axis=-1).max()
+        return cls(cam2robot, centre=centre, radius=far + margin)
+
+    def _interval(self, d, o):
+        # |o + t d - centre|^2 < r^2: a t^2 + b t + c < 0
+        o = o - self.centre
+        a = (d * d).sum(-1)
+        b = 2 * (d @ o)
+        c = o @ o - self.radius ** 2
+        disc = b * b - 4 * a * c
+        root = np.sqrt(np.maximum(disc, 0.0))
+        return (np.where(disc > 0, (-b - root) / (2 * a), np.inf),
+                np.where(disc > 0, (-b + root) / (2 * a), -np.inf))
+
+    def pixels(self, frame, where):
+        """Of the pixels ``where`` (h, w, bool) whose ray crosses the ball: their flat indices
+        into the frame and the depths (uint16 units) between which they are inside it."""
+        window, low, high = self._depth_limits(frame)
+        rows, cols = np.nonzero(where[window] & (low <= high))
+        flat = (rows + window[0].start) * frame.depth.shape[1] + cols + window[1].start
+        return flat, low[rows, cols], high[rows, cols]
+
+
 class ArmMask:
     """The arm's mask as the trackers use it: a fitted subtractor's mask, plus the depth inside
-    the arm's zone, with the holes in the arm's depth filled.
+    the arm's zone, plus the depth within the arm's reach where the background had none, with
+    the holes in the arm's depth filled.
 
     Parameters
     ----------
@@ -508,23 +598,58 @@ class ArmMask:
     fill_size : int, pixels
         A pixel without depth that a closing of this size puts inside the mask is arm: the
         camera lost its depth (an edge, a grazing face), not the arm (1 turns it off).
+    reach : ArmReach, optional
+        Where the subtractor's background had no depth (its ``blank_background``), the colour
+        alone decides, and a dark arm before a dark, unranged background is lost; any depth
+        there within the arm's reach is something in front of that background: the arm.
     """
 
-    def __init__(self, subtractor, zone=None, fill_size=5):
+    def __init__(self, subtractor, zone=None, fill_size=5, reach=None):
         self.subtractor, self.zone, self.fill_size = subtractor, zone, fill_size
+        self.reach = reach
         self._kernel = np.ones((fill_size, fill_size), np.uint8)
+        self._blank = None
 
     @classmethod
     def for_arm(cls, subtractor, arm, cam2robot):
-        """The mask of a calibrated camera: ``subtractor``'s, with the zone of ``arm`` (an
-        o3dtrack.robot.ArmModel; none where its description gives no base)."""
-        return cls(subtractor, ArmZone.for_arm(arm, cam2robot))
+        """The mask of a calibrated camera: ``subtractor``'s, with the zone and the reach of
+        ``arm`` (an o3dtrack.robot.ArmModel; no zone where its description gives no base)."""
+        return cls(subtractor, ArmZone.for_arm(arm, cam2robot),
+                   reach=ArmReach.for_arm(arm, cam2robot))
+
+    def _before_blank(self, mask, frame):
+        """Set ``mask`` where the frame has depth within the arm's reach before a background
+        the camera never ranged; specks smaller than the subtractor's opening are left out."""
+        blank = getattr(self.subtractor, "blank_background", None)
+        blank = None if blank is None else blank(frame.depth_scale)
+        if blank is None:
+            return
+        key = (frame.K.tobytes(), frame.depth_scale, frame.depth.shape)
+        if self._blank is None or self._blank[0] != key:
+            self._blank = (key, *self.reach.pixels(frame, blank))
+        _, flat, low, high = self._blank
+        depth = frame.depth.ravel()[flat]
+        flat = flat[(depth >= low) & (depth <= high)]
+        if not flat.size:
+            return
+        width = frame.depth.shape[1]
+        rows, cols = flat // width, flat % width
+        size = getattr(self.subtractor, "open_size", 1)
+        top, left = max(rows.min() - size, 0), max(cols.min() - size, 0)
+        found = np.zeros((rows.max() + size + 1 - top, cols.max() + size + 1 - left), np.uint8)
+        found[rows - top, cols - left] = 1
+        if size > 1:
+            found = cv2.morphologyEx(found, cv2.MORPH_OPEN, np.ones((size, size), np.uint8))
+        part = mask[top:top + found.shape[0], left:left + found.shape[1]]
+        part |= found[:part.shape[0], :part.shape[1]].view(bool)
 
     def predict(self, frame):
         """The arm mask of a frame: ndarray, shape (h, w), bool."""
         mask = self.subtractor.predict(frame)
         if self.zone is not None:
             self.zone.add_to(mask, frame)
+        if self.reach is not None:
+            self._before_blank(mask, frame)
         if self.fill_size > 1:
             u, v, w, h = cv2.boundingRect(mask.view(np.uint8))
             if w and h:

@@ -67,11 +67,12 @@ def mask_scores(model, frames, learnable):
                    "ms": float(np.median(ms))}
 
 
-def background_table(models, train, test, *, every=3, zone=None):
+def background_table(models, train, test, *, every=3, zone=None, reach=None):
     """Fit each subtractor on ``train``, score it on ``test``'s ground-truth masks.
 
-    With ``zone`` (an o3dtrack.background.ArmZone of the test camera), each subtractor is also
-    scored as the trackers use it: completed with the zone, holes filled (ArmMask).
+    With ``zone`` and ``reach`` (an o3dtrack.background.ArmZone and ArmReach of the test
+    camera), each subtractor is also scored as the trackers use it: completed with the zone and
+    the depth within reach before a background without depth, holes filled (ArmMask).
 
     Returns
     -------
@@ -98,7 +99,8 @@ def background_table(models, train, test, *, every=3, zone=None):
         model.fit(train)
         masks = row(name, model, f"{time.perf_counter() - t0:.1f}")
         if zone is not None:
-            masks = row(f"{name} + arm zone, holes filled", ArmMask(model, zone), "-")
+            masks = row(f"{name} + arm zone and reach, holes filled",
+                        ArmMask(model, zone, reach=reach), "-")
         first = masks if first is None else first
     table = _table(["subtractor", "fit s", "IoU mean", "IoU min", "IoU learnable", "ms/frame"], rows)
     ms, counts = [], []

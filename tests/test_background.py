@@ -3,6 +3,7 @@ import pytest
 
 from o3dtrack.background import (
     ArmMask,
+    ArmReach,
     ArmZone,
     BackgroundModelError,
     KMeansBackground,
@@ -141,3 +142,82 @@ def test_arm_mask_completes_what_no_pixel_can_learn(arm, fitted, rig_runs):
     frame = test.frame(2)
     np.testing.assert_array_equal(ArmMask(fitted["depth"], fill_size=1).predict(frame),
                                   fitted["depth"].predict(frame))
+
+
+def _unranged(frame, region):
+    """The frame as its camera would see it before a black wall beyond its range in ``region``
+    (h, w, bool): no depth there but the arm's, and everything there black, the arm too."""
+    arm = frame.mask == 255
+    depth = np.where(region & ~arm, 0, frame.depth).astype(np.uint16)
+    color = np.where(region[..., None], 10, frame.color).astype(np.uint8)
+    return type(frame)(frame.index, frame.timestamp, color, depth, frame.K, frame.depth_scale,
+                       mask=frame.mask)
+
+
+def test_arm_mask_takes_depth_within_reach_before_a_background_without_depth(arm, rig_runs):
+    """A dark arm before a dark wall the camera cannot range: colour cannot tell them apart and
+    the background has no depth to be in front of, so the subtractor alone loses the arm
+    there. The mask takes any depth within the arm's reach there, and nothing beyond it."""
+    train, test = (Recording(rig_runs / run / "left") for run in ("train", "test"))
+    h, w = train.frame(0).depth.shape
+    region = np.zeros((h, w), bool)
+    region[: h // 2] = True  # the upper half: the links above the base
+    model = KMeansBackground().fit([_unranged(f, region) for f in train])
+    assert model.blank_background(train.depth_scale)[: h // 2].mean() > 0.9
+    mask = ArmMask.for_arm(model, arm, test.cam2robot)
+    plain = ArmMask(model, ArmZone.for_arm(arm, test.cam2robot))
+    found = kept = wrong = total = 0
+    for frame in test:
+        frame = _unranged(frame, region)
+        arm_px = (frame.mask == 255) & region & (frame.depth > 0)
+        got = mask.predict(frame)
+        found += (got & arm_px).sum()
+        kept += (plain.predict(frame) & arm_px).sum()
+        wrong += (got & ~(frame.mask == 255) & (frame.depth > 0)).sum()
+        total += arm_px.sum()
+    assert kept < 0.3 * total  # what the subtractor alone keeps of the arm there
+    # the short training run covers some pixels with the arm in most of its frames: those
+    # stay the subtractor's to judge
+    assert found > 0.75 * total
+    assert wrong < 0.02 * total
+    # depth beyond the arm's reach before that wall (the edge of the sensor's range) is not arm
+    frame = _unranged(test.frame(0), region)
+    reach = ArmReach.for_arm(arm, test.cam2robot)
+    far = frame.depth.copy()
+    far[region & (frame.mask != 255)] = int((np.linalg.norm(test.cam2robot[:3, 3]) + reach.radius
+                                             + 0.3) * frame.depth_scale)
+    far_frame = type(frame)(0, 0.0, frame.color, far, frame.K, frame.depth_scale, mask=frame.mask)
+    got = mask.predict(far_frame)
+    assert not (got & region & (frame.mask != 255)).any()
+    # a subtractor saved before it kept how often each pixel had depth is used as it was
+    del model.depth_valid_
+    model._blank = None
+    np.testing.assert_array_equal(mask.predict(frame), plain.predict(frame))
+
+
+def test_arm_reach_holds_every_pose_of_the_arm(arm):
+    """The reach ball's per-pixel depth limits hold each key point of the arm at any pose."""
+    rng = np.random.default_rng(4)
+    cam2robot = np.eye(4)
+    cam2robot[:3, :3] = [[0, 0, 1], [-1, 0, 0], [0, -1, 0]]  # looking along +x, from behind
+    cam2robot[:3, 3] = [-0.8, 0.0, 0.2]
+    reach = ArmReach.for_arm(arm, cam2robot)
+    K = np.array([[600.0, 0, 320], [0, 600.0, 240], [0, 0, 1]])
+    frame = type("F", (), {"K": K, "depth_scale": 1000.0, "depth": np.zeros((480, 640), np.uint16)})
+    window, low, high = reach._depth_limits(frame)
+    lo, hi = arm.limits[:, 0], arm.limits[:, 1]
+    states = rng.uniform(lo, hi, (5000, 3))
+    points = arm.key_points(states[arm.within_limits(states)]).reshape(-1, 3)
+    cam = (points - cam2robot[:3, 3]) @ cam2robot[:3, :3]
+    u = np.round(K[0, 0] * cam[:, 0] / cam[:, 2] + K[0, 2]).astype(int)
+    v = np.round(K[1, 1] * cam[:, 1] / cam[:, 2] + K[1, 2]).astype(int)
+    z = np.round(cam[:, 2] * 1000).astype(int)
+    seen = (u >= 0) & (u < 640) & (v >= 0) & (v < 480)
+    assert seen.mean() > 0.9
+    u, v, z = u[seen], v[seen], z[seen]
+    rows, cols = v - window[0].start, u - window[1].start
+    assert (rows >= 0).all() and (cols >= 0).all()
+    assert ((low[rows, cols] <= z) & (z <= high[rows, cols])).all()
+    # and the ball is no bigger than the arm's reach and its margin
+    farthest = np.linalg.norm(points - reach.centre, axis=1).max()
+    assert farthest + ArmReach.MARGIN - 0.01 < reach.radius <= farthest + ArmReach.MARGIN + 0.01

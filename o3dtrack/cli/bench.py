@@ -72,7 +72,7 @@ def background(train, test, every, calib, arm):
     TRAIN fits each subtractor; TEST (a simulated recording, with masks/) scores it. Also times the
     point cloud made from the k-means mask.
     """
-    from o3dtrack.background import ArmZone, KMeansBackground, MOG2Background
+    from o3dtrack.background import ArmReach, ArmZone, KMeansBackground, MOG2Background
     from o3dtrack.bench import background_table
     from o3dtrack.calibrate import Calibration
     from o3dtrack.io.recording import Recording
@@ -80,15 +80,17 @@ def background(train, test, every, calib, arm):
     test_rec = Recording(test)
     if test_rec.mask_files is None:
         raise click.BadParameter(f"{test} has no masks/ to score against", param_hint="TEST")
-    zone = None
+    zone = reach = None
     if calib is not None:
-        zone = ArmZone.for_arm(arm, Calibration.load(calib).cam2robot)
+        cam2robot = Calibration.load(calib).cam2robot
+        zone, reach = ArmZone.for_arm(arm, cam2robot), ArmReach.for_arm(arm, cam2robot)
         if zone is None:
             raise click.BadParameter("the arm description gives no base_mm", param_hint="--arm")
     models = {"k-means, grey + depth": KMeansBackground(),
               "k-means, grey only (the paper)": KMeansBackground(use_depth=False),
               "OpenCV MOG2, grey": MOG2Background()}
-    click.echo(background_table(models, Recording(train), test_rec, every=every, zone=zone))
+    click.echo(background_table(models, Recording(train), test_rec, every=every, zone=zone,
+                                reach=reach))
 
 
 @command.command("graph")

@@ -294,8 +294,8 @@ def test_bench_background_scores_the_masks(rig_runs, left_model):
                         rig_runs / "test" / "left", "--calib", calib, "--every", 4)
     iou = {line.split("  ")[0]: float(line.split()[-4]) for line in out.splitlines()
            if line.startswith(("k-means", "OpenCV"))}
-    assert iou["k-means, grey + depth + arm zone, holes filled"] > 0.8
-    assert iou["k-means, grey + depth + arm zone, holes filled"] > iou["k-means, grey + depth"]
+    trackers = iou["k-means, grey + depth + arm zone and reach, holes filled"]
+    assert trackers > 0.8 and trackers > iou["k-means, grey + depth"]
 
 
 def test_train_graph_with_the_arm_files_tubes(rig_runs, left_model, tmp_path):
