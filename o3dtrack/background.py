@@ -265,9 +265,10 @@ class KMeansBackground:
             known = seen >= BLANK_SHARE
             # A pixel whose grey level changed and whose far surface showed in under a fifth of
             # the run was covered by the arm throughout training (next to the base, say).
-            covered = grey_changed & ~known & ((depths.reshape(t, -1) > 0).mean(axis=0) >= 0.5)
+            valid = (depths.reshape(t, -1) > 0).mean(axis=0)
+            covered = grey_changed & ~known & (valid >= 0.5)
             self.always_moving_ = covered.reshape(h, w)
-            self.depth_valid_ = (depths > 0).mean(axis=0).reshape(h, w).astype(np.float32)
+            self.depth_valid_ = valid.reshape(h, w).astype(np.float32)
             self.depth_centre_ = np.where(known, centre, np.nan).reshape(h, w).astype(np.float32)
             self.depth_std_ = np.where(known, std, np.nan).reshape(h, w).astype(np.float32)
         self._native = self._threshold = self._blank = None
@@ -449,12 +450,17 @@ class _RaySpace:
             raise ValueError(f"Expected (4, 4) transform, got {self.cam2robot.shape}")
         self._limits = None
 
+    @staticmethod
+    def mode(frame):
+        """What the per-pixel limits depend on: the frame's intrinsics, depth scale and size."""
+        return (np.asarray(frame.K, dtype=float).tobytes(), frame.depth_scale, frame.depth.shape)
+
     def _depth_limits(self, frame):
         """Per pixel, the depths (uint16 units) at which its ray is inside, made once for a
         camera: (rows, cols) of the window holding every such pixel, and low / high there (low >
         high where the ray misses)."""
         K = np.asarray(frame.K, dtype=float)
-        key = (K.tobytes(), frame.depth_scale, frame.depth.shape)
+        key = self.mode(frame)
         if self._limits is not None and self._limits[0] == key:
             return self._limits[1:]
         h, w = frame.depth.shape
@@ -624,7 +630,7 @@ class ArmMask:
         blank = None if blank is None else blank(frame.depth_scale)
         if blank is None:
             return
-        key = (frame.K.tobytes(), frame.depth_scale, frame.depth.shape)
+        key = self.reach.mode(frame)
         if self._blank is None or self._blank[0] != key:
             self._blank = (key, *self.reach.pixels(frame, blank))
         _, flat, low, high = self._blank
