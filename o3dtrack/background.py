@@ -325,6 +325,24 @@ class KMeansBackground:
             self._blank = unknown & rare
         return self._blank
 
+    def sometimes_ranged(self, depth_scale):
+        """Where a background surface was learnt though the pixel had no depth in a fifth of
+        the training frames or more (native size, bool), with that surface's depth and the
+        depth gap that puts a pixel in front of it (metres, native size); None as
+        :meth:`blank_background`. A still surface the camera ranges only at times is such a
+        pixel, and so is the arm itself where it was the only thing the camera ranged: before
+        a background the camera never ranged, the arm's own depth, where it stood often
+        enough, is learnt as the surface."""
+        if not self.use_depth or getattr(self, "depth_valid_", None) is None:
+            return None
+        h, w = self.shape_
+        size = (w, h)
+        rare = (self.depth_valid_ <= 1 - BLANK_SHARE) & np.isfinite(self.depth_centre_)
+        where = cv2.resize(rare.astype(np.uint8), size, interpolation=cv2.INTER_NEAREST).view(bool)
+        centre = cv2.resize(self.depth_centre_, size, interpolation=cv2.INTER_NEAREST)
+        std = cv2.resize(self.depth_std_, size, interpolation=cv2.INTER_NEAREST)
+        return where, centre, np.maximum(self.depth_sigma * std, self.depth_margin)
+
     def predict(self, frame):
         """The moving-arm mask of a frame.
 
@@ -583,6 +601,23 @@ class ArmReach(_RaySpace):
         return (np.where(disc > 0, (-b - root) / (2 * a), np.inf),
                 np.where(disc > 0, (-b + root) / (2 * a), -np.inf))
 
+    def holds(self, frame, where, depth, gap, zone=None):
+        """Which of the pixels ``where`` (h, w, bool) see, at ``depth`` (h, w, metres), a point
+        inside the ball and higher above the table than ``gap`` (h, w, metres), and outside the
+        cylinder of ``zone`` (an ArmZone) below its top: (h, w, bool)."""
+        rows, cols = np.nonzero(where)
+        K = np.asarray(frame.K, dtype=float)
+        z = depth[rows, cols].astype(float)
+        local = np.stack([(cols - K[0, 2]) / K[0, 0] * z, (rows - K[1, 2]) / K[1, 1] * z, z], -1)
+        point = local @ self.cam2robot[:3, :3].T + self.cam2robot[:3, 3]
+        inside = (np.linalg.norm(point - self.centre, axis=1) < self.radius) \
+            & (point[:, 2] > gap[rows, cols])
+        if zone is not None:
+            inside &= (np.hypot(point[:, 0], point[:, 1]) >= zone.radius) | (point[:, 2] >= zone.top)
+        out = np.zeros(where.shape, bool)
+        out[rows[inside], cols[inside]] = True
+        return out
+
     def pixels(self, frame, where):
         """Of the pixels ``where`` (h, w, bool) whose ray crosses the ball: their flat indices
         into the frame and the depths (uint16 units) between which they are inside it."""
@@ -590,6 +625,23 @@ class ArmReach(_RaySpace):
         rows, cols = np.nonzero(where[window] & (low <= high))
         flat = (rows + window[0].start) * frame.depth.shape[1] + cols + window[1].start
         return flat, low[rows, cols], high[rows, cols]
+
+
+class AnyDepth:
+    """In place of an :class:`ArmReach` before a camera is calibrated, when there is no robot
+    frame to bound the arm's reach: any depth before a background the camera never ranged is
+    something in front of it, and while the camera is calibrated only the arm moves there."""
+
+    @staticmethod
+    def mode(frame):
+        return frame.depth.shape
+
+    @staticmethod
+    def pixels(frame, where):
+        """The flat indices of the pixels ``where`` (h, w, bool), and the depths (uint16 units)
+        between which they count: any."""
+        flat = np.flatnonzero(where)
+        return flat, np.uint16(1), np.uint16(np.iinfo(np.uint16).max)
 
 
 class ArmMask:
@@ -604,7 +656,7 @@ class ArmMask:
     fill_size : int, pixels
         A pixel without depth that a closing of this size puts inside the mask is arm: the
         camera lost its depth (an edge, a grazing face), not the arm (1 turns it off).
-    reach : ArmReach, optional
+    reach : ArmReach or AnyDepth, optional
         Where the subtractor's background had no depth (its ``blank_background``), the colour
         alone decides, and a dark arm before a dark, unranged background is lost; any depth
         there within the arm's reach is something in front of that background: the arm.
@@ -623,16 +675,38 @@ class ArmMask:
         return cls(subtractor, ArmZone.for_arm(arm, cam2robot),
                    reach=ArmReach.for_arm(arm, cam2robot))
 
+    @classmethod
+    def uncalibrated(cls, subtractor):
+        """The mask of a camera being calibrated: ``subtractor``'s, with any depth before a
+        background it never ranged (:class:`AnyDepth`), and no hole filling (the calibration
+        fits the points the camera measured)."""
+        return cls(subtractor, fill_size=1, reach=AnyDepth())
+
+    def _blank_background(self, frame):
+        """The pixels whose background the camera never ranged (``blank_background``), and,
+        with an :class:`ArmReach`, those whose learnt surface is the arm's own: ranged only at
+        times, inside the arm's reach above the table and beside the base (whose block the
+        zone takes), in stretches that meet the unranged background (``sometimes_ranged``).
+        A still surface's dropouts, at its edges or in the arm's shadow, are not beside it."""
+        scale = frame.depth_scale
+        blank = self.subtractor.blank_background(scale)
+        if not isinstance(self.reach, ArmReach) or not blank.any():
+            return blank
+        made = self.reach.holds(frame, *self.subtractor.sometimes_ranged(scale), zone=self.zone)
+        _, labels = cv2.connectedComponents(made.view(np.uint8), connectivity=8)
+        edge = cv2.dilate(blank.view(np.uint8), np.ones((3, 3), np.uint8)).view(bool) & made
+        meets = np.unique(labels[edge])
+        return blank | np.isin(labels, meets[meets > 0])
+
     def _before_blank(self, mask, frame):
         """Set ``mask`` where the frame has depth within the arm's reach before a background
         the camera never ranged; specks smaller than the subtractor's opening are left out."""
         blank = getattr(self.subtractor, "blank_background", None)
-        blank = None if blank is None else blank(frame.depth_scale)
-        if blank is None:
+        if blank is None or blank(frame.depth_scale) is None:
             return
         key = self.reach.mode(frame)
         if self._blank is None or self._blank[0] != key:
-            self._blank = (key, *self.reach.pixels(frame, blank))
+            self._blank = (key, *self.reach.pixels(frame, self._blank_background(frame)))
         _, flat, low, high = self._blank
         depth = frame.depth.ravel()[flat]
         flat = flat[(depth >= low) & (depth <= high)]

@@ -27,6 +27,7 @@ import open3d as o3d
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
+from o3dtrack.background import ArmMask
 from o3dtrack.cloud import check_transform, drop_flying_pixels, points_from_depth
 from o3dtrack.errors import O3dTrackError
 from o3dtrack.io.recording import evenly_spaced
@@ -540,7 +541,9 @@ def calibrate_recordings(recordings, arm, *, poses_deg=None, background=None, fr
         The pose held in each recording; by default every still stretch of each recording's
         robot_state.csv is a pose.
     background : fitted background subtractor, optional
-        Segments the arm; without it, the poses' differences (or geometry, for one pose) do.
+        Segments the arm, with any depth where it never ranged a background
+        (``ArmMask.uncalibrated``); without it, the poses' differences (or geometry, for one
+        pose) do.
     frames : int
         Frames averaged per pose.
     training : o3dtrack.io.Recording, optional
@@ -555,6 +558,8 @@ def calibrate_recordings(recordings, arm, *, poses_deg=None, background=None, fr
     """
     if poses_deg is not None and len(poses_deg) != len(recordings):
         raise CalibrationError(f"give one pose per recording ({len(recordings)}), or none")
+    if background is not None:
+        background = ArmMask.uncalibrated(background)
     views = []
     for k, rec in enumerate(recordings):
         if poses_deg is not None:

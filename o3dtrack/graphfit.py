@@ -112,7 +112,10 @@ class GraphFitter:
     shape : o3dtrack.shape.ArmShape, optional
         The arm's learned surface. With it, the centres-to-links term gives way to the cloud's
         points scored by their signed distance to the posed surface, and a graph point's
-        distance to its nearest centre counts only beyond ``graph_radii``.
+        distance to its nearest centre counts only beyond ``graph_radii``, and only where the
+        cloud does not hide it from the camera (a camera behind the arm sees no forearm when
+        the arm points away; the points nearer the camera along a graph point's line of sight,
+        within the cloud's spacing, tell that the forearm is hidden, not missing).
     graph_radii : ndarray, optional
         With ``shape``: the farthest each graph point was from its nearest centre at the true
         pose in training (a high quantile of :meth:`graph_centre_distances`).
@@ -213,7 +216,8 @@ class GraphFitter:
         if self.shape is not None:
             # the graph guards against a link laid where the cloud has nothing: a graph point
             # counts once it is farther from every centre than it ever was at the true pose in
-            # training (any pull short of that would bias it); the points and the surface
+            # training (any pull short of that would bias it) and in plain view of the camera
+            # (behind the cloud, nothing could be seen of it); the points and the surface
             # samples score the arm's learned surface against the cloud, both ways (a link
             # could slide along its own points under the points' side alone)
             cells = self._cells
@@ -222,7 +226,7 @@ class GraphFitter:
                 self.shape.grid_arrays(), self._fit_cloud, self._fit_link, self._samples,
                 (cells.origin, cells.dims, cells.cell, cells.points, cells.starts),
                 self.viewpoint, self._zone, -1.0 if self.seen_scale is None else self.seen_scale,
-                self._seen_weight, self._fit_weight, self._elbow)
+                self._seen_weight, self._fit_weight, self._elbow, self._sight)
         key, dkey, frames, omega, offset = kernels.arm_motion(angles, self._dims)
         to_cloud, j_cloud = kernels.graph_terms(self._graph_weights, key, dkey, centres,
                                                 self._radius, False)
@@ -328,15 +332,26 @@ class GraphFitter:
         self._cells = kernels.CellGrid(points[spread], CELL)
         # each side weighs as much as the centres' term of the plain fit
         self._fit_weight = np.sqrt(self.n_kmeans / len(pick))
+        # what lies behind these points, seen from the camera, is hidden: within their spacing
+        # of a line of sight, a surface the cloud samples this finely stops it
+        self._sight = kernels.spacing(self._fit_cloud)
 
     def surface_gap(self, angles):
         """With a learned shape: the median distance from the surface samples facing the camera
-        to the frame's points (:meth:`set_points`), metres; a fit's measure of whether the arm
-        is where the cloud is (the points-to-surface side can be small with the arm slid off)."""
+        to the frame's points (:meth:`set_points`), metres, leaving out those the points hide
+        from it; a fit's measure of whether the arm is where the cloud is (the
+        points-to-surface side can be small with the arm slid off)."""
         s, seen = self._posed_samples(self._link_frames(np.asarray(angles, float)))
         if not seen.any():
             return np.inf
-        return float(np.median(self._cells.nearest(s[seen])[0]))
+        s = s[seen]
+        gaps = self._cells.nearest(s)[0]
+        # a sample far from every point because the points hide it from the camera (another
+        # link in front) tells nothing of where the arm is
+        far = np.flatnonzero(gaps > self._sight)
+        gaps = np.delete(gaps, far[kernels.hidden(s[far], self._fit_cloud, self.viewpoint,
+                                                   self._sight)])
+        return float(np.median(gaps)) if len(gaps) else np.inf
 
     def fit_centres(self, centres, points=None):
         """Fit the graph to a frame's k-means centres (from :meth:`reduce`); with a learned

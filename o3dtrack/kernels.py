@@ -448,8 +448,64 @@ def kmeans(points, centres, n_iter):
 
 
 @njit(cache=True, nogil=True)
+def spacing(points, stride=5):
+    """The median distance (metres) from every ``stride``-th of ``points`` (n, 3) to its nearest
+    other point: how finely the cloud samples the arm's surface."""
+    n = points.shape[0]
+    if n < 2:
+        return np.inf
+    queries = np.arange(0, n, stride)
+    nearest = np.empty(queries.shape[0])
+    for k in range(queries.shape[0]):
+        i = queries[k]
+        x, y, z = points[i, 0], points[i, 1], points[i, 2]
+        best = np.inf
+        for j in range(n):
+            d2 = (points[j, 0] - x) ** 2 + (points[j, 1] - y) ** 2 + (points[j, 2] - z) ** 2
+            if j != i and d2 < best:
+                best = d2
+        nearest[k] = np.sqrt(best)
+    return np.median(nearest)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _hidden(point, cloud, viewpoints, width):
+    """Whether ``point`` (3,) lies behind the cloud (n, 3) from every one of the ``viewpoints``
+    (v, 3): some cloud point within ``width`` of its line of sight, and nearer the camera by
+    more than ``width``."""
+    w2 = width * width
+    for v in range(viewpoints.shape[0]):
+        ox, oy, oz = viewpoints[v, 0], viewpoints[v, 1], viewpoints[v, 2]
+        ux, uy, uz = point[0] - ox, point[1] - oy, point[2] - oz
+        far = np.sqrt(ux * ux + uy * uy + uz * uz)
+        inv = 1.0 / max(far, 1e-12)
+        ux, uy, uz = ux * inv, uy * inv, uz * inv
+        limit = far - width
+        blocked = False
+        for j in range(cloud.shape[0]):
+            qx, qy, qz = cloud[j, 0] - ox, cloud[j, 1] - oy, cloud[j, 2] - oz
+            along = qx * ux + qy * uy + qz * uz
+            if along < limit and qx * qx + qy * qy + qz * qz - along * along < w2:
+                blocked = True
+                break
+        if not blocked:
+            return False
+    return True
+
+
+@njit(cache=True, nogil=True)
+def hidden(points, cloud, viewpoints, width):
+    """Which of ``points`` (m, 3) lie behind the ``cloud`` from every viewpoint (:func:`_hidden`)."""
+    out = np.zeros(points.shape[0], np.bool_)
+    for i in range(points.shape[0]):
+        out[i] = _hidden(points[i], cloud, viewpoints, width)
+    return out
+
+
+@njit(cache=True, nogil=True)
 def learned_residuals(angles, dims, weights, centres, radius, grids, fit_cloud, fit_link,
-                      samples, cells, viewpoints, zone, scale, seen_weight, fit_weight, elbow):
+                      samples, cells, viewpoints, zone, scale, seen_weight, fit_weight, elbow,
+                      width):
     """All of a learned-shape fit's residuals at ``angles`` and their Jacobian, in one call (the
     fit evaluates them some fifty times a frame, and each Python step between the kernels cost
     as much as a kernel): the graph points' hinge beyond their ``radius`` of the ``centres``
@@ -459,10 +515,24 @@ def learned_residuals(angles, dims, weights, centres, radius, grids, fit_cloud, 
 
     ``grids`` is the shape's (flat, starts, shapes, origins, voxel); ``samples`` its (points,
     normals, links); ``cells`` a :class:`CellGrid`'s (origin, dims, cell, points, starts);
-    ``elbow`` (low, high), radians; ``scale`` < 0: the gaps do not saturate.
+    ``elbow`` (low, high), radians; ``scale`` < 0: the gaps do not saturate. With ``width`` > 0,
+    a graph point hidden behind the fit points (:func:`_hidden`, from every viewpoint) is not
+    scored.
     """
     key, dkey, frames, omega, offset = arm_motion(angles, dims)
     to_graph, j_graph = graph_terms(weights, key, dkey, centres, radius, True)
+    if width > 0:
+        # a graph point far from every centre because the cloud hides it is no sign of a link
+        # laid where there is nothing; one in plain view is
+        for i in range(to_graph.shape[0]):
+            if to_graph[i] <= 0:
+                continue
+            p = np.zeros(3)
+            for k in range(key.shape[0]):
+                p += weights[i, k] * key[k]
+            if _hidden(p, fit_cloud, viewpoints, width):
+                to_graph[i] = 0.0
+                j_graph[i] = 0.0
     posed, seen = posed_samples(samples[0], samples[1], samples[2], frames, viewpoints, zone)
     m = posed.shape[0]
     gap, j_gap = np.zeros(m), np.zeros((m, 3))

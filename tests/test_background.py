@@ -157,7 +157,8 @@ def _unranged(frame, region):
 def test_arm_mask_takes_depth_within_reach_before_a_background_without_depth(arm, rig_runs):
     """A dark arm before a dark wall the camera cannot range: colour cannot tell them apart and
     the background has no depth to be in front of, so the subtractor alone loses the arm
-    there. The mask takes any depth within the arm's reach there, and nothing beyond it."""
+    there. The mask takes any depth within the arm's reach there, and nothing beyond it; the
+    mask of a camera being calibrated takes any depth there."""
     train, test = (Recording(rig_runs / run / "left") for run in ("train", "test"))
     h, w = train.frame(0).depth.shape
     region = np.zeros((h, w), bool)
@@ -166,7 +167,10 @@ def test_arm_mask_takes_depth_within_reach_before_a_background_without_depth(arm
     assert model.blank_background(train.depth_scale)[: h // 2].mean() > 0.9
     mask = ArmMask.for_arm(model, arm, test.cam2robot)
     plain = ArmMask(model, ArmZone.for_arm(arm, test.cam2robot))
+    uncalibrated = ArmMask.uncalibrated(model)
+    arm_made = model.sometimes_ranged(train.depth_scale)[0] & region
     found = kept = wrong = total = 0
+    bare = bare_wrong = made = made_found = 0
     for frame in test:
         frame = _unranged(frame, region)
         arm_px = (frame.mask == 255) & region & (frame.depth > 0)
@@ -175,11 +179,23 @@ def test_arm_mask_takes_depth_within_reach_before_a_background_without_depth(arm
         kept += (plain.predict(frame) & arm_px).sum()
         wrong += (got & ~(frame.mask == 255) & (frame.depth > 0)).sum()
         total += arm_px.sum()
+        got = uncalibrated.predict(frame)
+        bare += (got & arm_px).sum()
+        bare_wrong += (got & ~(frame.mask == 255) & (frame.depth > 0)).sum()
+        made += (arm_px & arm_made).sum()
+        made_found += (mask.predict(frame) & arm_px & arm_made).sum()
     assert kept < 0.3 * total  # what the subtractor alone keeps of the arm there
     # the short training run covers some pixels with the arm in most of its frames: those
     # stay the subtractor's to judge
     assert found > 0.75 * total
     assert wrong < 0.02 * total
+    # where the short run's arm stood often enough for its depth to be learnt as the surface,
+    # the surface is inside the arm's reach and was ranged only at times: it is the arm's
+    assert made > 0.01 * total
+    assert made_found > 0.9 * made
+    # before calibration (no robot frame, no reach) any depth before the wall is taken
+    assert bare > 0.5 * total
+    assert bare_wrong < 0.02 * total
     # depth beyond the arm's reach before that wall (the edge of the sensor's range) is not arm
     frame = _unranged(test.frame(0), region)
     reach = ArmReach.for_arm(arm, test.cam2robot)

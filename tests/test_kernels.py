@@ -121,3 +121,30 @@ def test_ray_columns_picks_the_column_under_where_the_ray_meets_the_surface(rng)
     _, lateral, near = kernels.ray_columns(points[:1], np.array([[1.0, 0, 0]]), centre, normal,
                                            idx[:1], np.isfinite(dist[:1]), 0.3, 0.01)
     assert np.isinf(lateral[0]) and np.array_equal(near, points[:1])
+
+
+def test_spacing_is_the_median_gap_to_the_nearest_other_point(rng):
+    step = 0.004
+    grid = np.stack(np.meshgrid(np.arange(20) * step, np.arange(15) * step, [0.5]), -1)
+    points = grid.reshape(-1, 3) + rng.normal(scale=step / 50, size=(300, 3))
+    assert abs(kernels.spacing(points) - step) < step / 10
+    truth = cKDTree(points).query(points, k=2)[0][:, 1]
+    assert abs(kernels.spacing(points, 1) - np.median(truth)) < 1e-9
+    assert abs(kernels.spacing(points) - np.median(truth[::5])) < 1e-9
+
+
+def test_hidden_is_behind_the_cloud_along_every_line_of_sight(rng):
+    """A patch of cloud 0.5 m in front of the camera hides what lies behind it, not what lies
+    beside or in front of it, nor what a second camera sees past it."""
+    step = 0.004
+    wall = np.stack(np.meshgrid(np.arange(-10, 11) * step, np.arange(-10, 11) * step, [0.5]),
+                    -1).reshape(-1, 3)
+    camera = np.zeros((1, 3))
+    behind = np.array([[0.0, 0.0, 0.6], [0.02, -0.01, 0.8]])
+    beside = np.array([[0.1, 0.0, 0.6], [0.0, 0.06, 0.6]])  # outside the patch's shadow
+    front = np.array([[0.0, 0.0, 0.45], [0.0, 0.0, 0.5 + step / 2]])  # or on the patch
+    got = kernels.hidden(np.concatenate([behind, beside, front]), wall, camera, step)
+    np.testing.assert_array_equal(got, [True, True, False, False, False, False])
+    # a second camera off to the side sees the first point past the patch's edge
+    cameras = np.array([[0.0, 0.0, 0.0], [0.6, 0.0, 0.6]])
+    np.testing.assert_array_equal(kernels.hidden(behind[:1], wall, cameras, step), [False])
