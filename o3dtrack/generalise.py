@@ -7,8 +7,9 @@ clouds fused (and, on some pairs, one CNN on both cameras' clouds and one on the
 track the squares test run and score it against the robot log. The trackers never see a variant's surface.
 
 The pairs' seeds (:data:`HELD_OUT`) were used for nothing else: tuning used the detailed arm on the
-default rig, the random arms and rigs of seeds 1-3 and the detailed arm on random rigs 4 and 2
-(:data:`TUNING`; random rig 2 has a camera behind the arm, low).
+default rig, the random arms and rigs of seeds 1-3 and 8 and the detailed arm on random rigs 4, 2
+and 12 (:data:`TUNING`; random rigs 2, 8 and 12 have cameras behind the arm, 12 both, one of
+them low before a background the camera cannot range).
 """
 
 from __future__ import annotations
@@ -37,6 +38,8 @@ TUNING = (
     ("random", 3, "random", 3),
     ("detailed", 0, "random", 4),
     ("detailed", 0, "random", 2),
+    ("random", 8, "random", 8),
+    ("detailed", 0, "random", 12),
 )
 CAMERAS = ("left", "right")
 

@@ -37,3 +37,45 @@ def test_graph_fit_recovers_the_angles(rig_runs, arm, camera):
     # little; a wrong solution (mirror elbow, wrong heading) is off by tens of degrees
     assert np.median(errors) < 2.5
     assert np.percentile(errors, 90) < 8.0
+
+
+def test_a_link_the_cloud_hides_from_the_camera_is_not_taken_for_missing(arm, left_model):
+    """The learned arm posed, its lower arm in the cloud, its forearm and effector not: once
+    with nothing before them (the arm is not where the pose says), once behind a plate of points
+    nearer the camera (a hand before them). Only the first counts against the pose."""
+    from o3dtrack.models import GraphModel
+    from o3dtrack.robot import LINKS
+
+    model = GraphModel.load(left_model[1], arm)
+    angles = np.radians([90.0, 60.0, 40.0])
+    surface, link = model.shape_.posed_surface(angles)
+    lower = surface[link == LINKS.index("lower")]
+    hidden = surface[(link == LINKS.index("fore")) | (link == LINKS.index("effector"))]
+    camera = np.array([0.15, -0.9, 0.35])
+    # the plate: across the lines of sight to the hidden links, halfway to them, 3 mm pitch
+    centre = hidden.mean(axis=0)
+    sight = (centre - camera) / np.linalg.norm(centre - camera)
+    across = np.cross(sight, [0.0, 0.0, 1.0])
+    across /= np.linalg.norm(across)
+    up = np.cross(across, sight)
+    steps = np.arange(-0.06, 0.0601, 0.003)
+    plate = (camera + 0.5 * (centre - camera) + steps[:, None, None] * across
+             + steps[None, :, None] * up).reshape(-1, 3)
+    fitter = model.fitter(viewpoint=camera)
+    graph = fitter.graph_points(angles)
+    behind = np.linalg.norm(graph - centre, axis=1) < 0.06
+
+    def graph_terms(points):
+        fitter.reset()
+        fitter.set_points(points)
+        centres = fitter.reduce(points)
+        fitter._fit_link = fitter.shape.nearest_link(fitter._fit_cloud,
+                                                     fitter._link_frames(angles))
+        residuals, _ = fitter._evaluate(angles, centres)
+        return residuals[:len(graph)], fitter.surface_gap(angles)
+
+    plain, plain_gap = graph_terms(lower)
+    shaded, shaded_gap = graph_terms(np.concatenate([lower, plate]))
+    assert behind.sum() >= 5 and (plain[behind] > 0).sum() >= 3  # missing: counted
+    assert not shaded[behind].any()  # hidden: not counted
+    assert shaded_gap < 0.5 * plain_gap

@@ -343,8 +343,8 @@ def _pointing(errors):
 
 @command.command("generalise")
 @click.argument("out", type=click.Path(file_okay=False, path_type=Path))
-@click.option("--pairs", type=click.IntRange(min=1, max=5), default=5, show_default=True,
-              help="How many of the (arm variant, rig) pairs to run (5 held out, 5 for tuning).")
+@click.option("--pairs", type=click.IntRange(min=1), default=5, show_default=True,
+              help="How many of the (arm variant, rig) pairs to run (5 held out, 8 for tuning).")
 @click.option("--grid-frames", type=click.IntRange(min=100), default=1500, show_default=True,
               help="Frames of each training run (the whole grid, played faster).")
 @click.option("--test-frames", type=click.IntRange(min=50), default=400, show_default=True,
