@@ -271,7 +271,7 @@ class KMeansBackground:
             self.depth_valid_ = valid.reshape(h, w).astype(np.float32)
             self.depth_centre_ = np.where(known, centre, np.nan).reshape(h, w).astype(np.float32)
             self.depth_std_ = np.where(known, std, np.nan).reshape(h, w).astype(np.float32)
-        self._native = self._threshold = self._blank = None
+        self._native_limits = self._threshold = self._blank = None
         return self
 
     # ------------------------------------------------------------------ predict
@@ -288,25 +288,40 @@ class KMeansBackground:
             self._threshold = np.maximum(self.n_sigma * self.grey_std_, self.min_contrast)
         return self._threshold
 
+    def _native(self, small):
+        """A reduced-size per-pixel array at native size (nearest pixel)."""
+        h, w = self.shape_
+        return cv2.resize(small, (w, h), interpolation=cv2.INTER_NEAREST)
+
+    def _native_surface(self):
+        """The learnt background surface's depth (NaN where none was learnt) and the depth gap
+        that puts a pixel in front of it, metres, at native size."""
+        std = self._native(self.depth_std_)
+        return self._native(self.depth_centre_), np.maximum(self.depth_sigma * std,
+                                                            self.depth_margin)
+
+    def _rarely_ranged(self):
+        """Pixels without depth in a fifth of the training frames or more, at native size; None
+        for a model without depth, or fitted before ``depth_valid_`` was kept."""
+        if not self.use_depth or getattr(self, "depth_valid_", None) is None:
+            return None
+        return self._native((self.depth_valid_ <= 1 - BLANK_SHARE).astype(np.uint8)).view(bool)
+
     def _native_depth_limits(self, depth_scale):
         """Per-pixel thresholds at native size for depth images in ``depth_scale`` units per
         metre, made once: a pixel is in front of its background where its depth is below
         ``near`` (uint16; 0 where the background is unknown, the top where the arm covered the
         pixel throughout training), and ``unknown`` (bool) where no background depth was learnt."""
-        if self._native is None or self._native[0] != depth_scale:
-            h, w = self.shape_
-            centre = cv2.resize(self.depth_centre_, (w, h), interpolation=cv2.INTER_NEAREST)
-            std = cv2.resize(self.depth_std_, (w, h), interpolation=cv2.INTER_NEAREST)
-            gap = np.maximum(self.depth_sigma * std, self.depth_margin)
+        if self._native_limits is None or self._native_limits[0] != depth_scale:
+            centre, gap = self._native_surface()
             # pixels always covered by the arm are in front of any background: near = infinity
-            covered = cv2.resize(self.always_moving_.astype(np.uint8), (w, h),
-                                 interpolation=cv2.INTER_NEAREST).astype(bool)
+            covered = self._native(self.always_moving_.astype(np.uint8)).astype(bool)
             known = np.isfinite(centre)
             near = np.where(known, centre - gap, np.where(covered, np.inf, 0.0))
             # an integer depth d is below x exactly where it is below ceil(x)
             near = np.clip(np.ceil(near * depth_scale), 0, np.iinfo(np.uint16).max)
-            self._native = (depth_scale, near.astype(np.uint16), ~known & ~covered)
-        return self._native[1:]
+            self._native_limits = (depth_scale, near.astype(np.uint16), ~known & ~covered)
+        return self._native_limits[1:]
 
     def blank_background(self, depth_scale):
         """Where the camera had no depth behind the arm (native size, bool): no background
@@ -315,13 +330,11 @@ class KMeansBackground:
         depth), so its depths came from what moved in front; None for a model without depth,
         or fitted before this was kept. A fifth, as a surface that showed in a fifth of the
         run is learnt (``known``)."""
-        if not self.use_depth or getattr(self, "depth_valid_", None) is None:
+        rare = self._rarely_ranged()
+        if rare is None:
             return None
         if self._blank is None:
-            h, w = self.shape_
             _, unknown = self._native_depth_limits(depth_scale)
-            rare = cv2.resize((self.depth_valid_ <= 1 - BLANK_SHARE).astype(np.uint8), (w, h),
-                              interpolation=cv2.INTER_NEAREST).view(bool)
             self._blank = unknown & rare
         return self._blank
 
@@ -333,15 +346,11 @@ class KMeansBackground:
         pixel, and so is the arm itself where it was the only thing the camera ranged: before
         a background the camera never ranged, the arm's own depth, where it stood often
         enough, is learnt as the surface."""
-        if not self.use_depth or getattr(self, "depth_valid_", None) is None:
+        rare = self._rarely_ranged()
+        if rare is None:
             return None
-        h, w = self.shape_
-        size = (w, h)
-        rare = (self.depth_valid_ <= 1 - BLANK_SHARE) & np.isfinite(self.depth_centre_)
-        where = cv2.resize(rare.astype(np.uint8), size, interpolation=cv2.INTER_NEAREST).view(bool)
-        centre = cv2.resize(self.depth_centre_, size, interpolation=cv2.INTER_NEAREST)
-        std = cv2.resize(self.depth_std_, size, interpolation=cv2.INTER_NEAREST)
-        return where, centre, np.maximum(self.depth_sigma * std, self.depth_margin)
+        centre, gap = self._native_surface()
+        return rare & np.isfinite(centre), centre, gap
 
     def predict(self, frame):
         """The moving-arm mask of a frame.
@@ -414,7 +423,7 @@ class KMeansBackground:
             raise BackgroundModelError(f"{path}: cannot read background model ({exc})") from None
         model.shape_ = tuple(meta["shape"])
         model._small = tuple(meta["small"])
-        model._native = model._threshold = model._blank = None
+        model._native_limits = model._threshold = model._blank = None
         return model
 
 
