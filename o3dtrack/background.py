@@ -614,11 +614,12 @@ class ArmReach(_RaySpace):
         """Which of the pixels ``where`` (h, w, bool) see, at ``depth`` (h, w, metres), a point
         inside the ball and higher above the table than ``gap`` (h, w, metres), and outside the
         cylinder of ``zone`` (an ArmZone) below its top: (h, w, bool)."""
+        from o3dtrack.cloud import points_from_depth, robot_from_camera
+
+        where = where & (depth > 0)
         rows, cols = np.nonzero(where)
-        K = np.asarray(frame.K, dtype=float)
-        z = depth[rows, cols].astype(float)
-        local = np.stack([(cols - K[0, 2]) / K[0, 0] * z, (rows - K[1, 2]) / K[1, 1] * z, z], -1)
-        point = local @ self.cam2robot[:3, :3].T + self.cam2robot[:3, 3]
+        point = robot_from_camera(points_from_depth(depth, frame.K, 1.0, np.inf, where),
+                                  self.cam2robot)
         inside = (np.linalg.norm(point - self.centre, axis=1) < self.radius) \
             & (point[:, 2] > gap[rows, cols])
         if zone is not None:

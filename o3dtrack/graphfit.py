@@ -228,7 +228,7 @@ class GraphFitter:
                 self.viewpoint, self._zone, -1.0 if self.seen_scale is None else self.seen_scale,
                 self._seen_weight, self._fit_weight, self._elbow, self._sight)
         key, dkey, frames, omega, offset = kernels.arm_motion(angles, self._dims)
-        to_cloud, j_cloud = kernels.graph_terms(self._graph_weights, key, dkey, centres,
+        to_cloud, j_cloud, _ = kernels.graph_terms(self._graph_weights, key, dkey, centres,
                                                 self._radius, False)
 
         seg = key[SEGMENT_ENDS]  # (5, 2, 3)

@@ -215,12 +215,14 @@ def seen_terms(posed, which, partners, distance, omega, offset, scale):
 def graph_terms(weights, key, dkey, centres, radius, hinge):
     """Each graph point's (``weights`` (g, 6) of the key points ``key`` (6, 3), their Jacobian
     ``dkey`` (6, 3, 3)) distance to its nearest centre less its ``radius`` (g,), and the derivative
-    by the angles (g, 3). With ``hinge`` only the part beyond the radius counts."""
+    by the angles (g, 3), and the graph points themselves (g, 3). With ``hinge`` only the part
+    beyond the radius counts."""
     g, c = weights.shape[0], centres.shape[0]
     out = np.empty(g)
     jac = np.zeros((g, 3))
+    points = np.zeros((g, 3))
     for i in range(g):
-        p = np.zeros(3)
+        p = points[i]
         for k in range(key.shape[0]):
             for a in range(3):
                 p[a] += weights[i, k] * key[k, a]
@@ -243,7 +245,7 @@ def graph_terms(weights, key, dkey, centres, radius, hinge):
                 if w != 0:
                     for q in range(3):
                         jac[i, q] += u * w * dkey[k, a, q]
-    return out, jac
+    return out, jac, points
 
 
 def arm_dimensions(arm):
@@ -520,17 +522,12 @@ def learned_residuals(angles, dims, weights, centres, radius, grids, fit_cloud, 
     scored.
     """
     key, dkey, frames, omega, offset = arm_motion(angles, dims)
-    to_graph, j_graph = graph_terms(weights, key, dkey, centres, radius, True)
+    to_graph, j_graph, graph = graph_terms(weights, key, dkey, centres, radius, True)
     if width > 0:
         # a graph point far from every centre because the cloud hides it is no sign of a link
         # laid where there is nothing; one in plain view is
         for i in range(to_graph.shape[0]):
-            if to_graph[i] <= 0:
-                continue
-            p = np.zeros(3)
-            for k in range(key.shape[0]):
-                p += weights[i, k] * key[k]
-            if _hidden(p, fit_cloud, viewpoints, width):
+            if to_graph[i] > 0 and _hidden(graph[i], fit_cloud, viewpoints, width):
                 to_graph[i] = 0.0
                 j_graph[i] = 0.0
     posed, seen = posed_samples(samples[0], samples[1], samples[2], frames, viewpoints, zone)
