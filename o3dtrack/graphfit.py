@@ -51,6 +51,10 @@ REJECTED_DAMPING = 1.0
 # the last (successive steps' median cosine 0.8-0.9 on the demos' test runs): the local model is
 # stiffer than the valley. A longer trial that raises the cost falls back to the plain step.
 STEP_GROWTH = 2.0
+#: Evaluations the last solve with the outliers' pull saturated gets (``GraphFitter``'s
+#: ``outlier_scale``): it starts at the converged fit, which a few steps move by the outliers'
+#: pull (measured: about four evaluations on the frames that have outliers).
+OUTLIER_ITER = 10
 
 
 def moving_segments(arm, angles):
@@ -132,11 +136,20 @@ class GraphFitter:
         pulling (its residual saturates). A sample that faces the camera may still be hidden,
         by another link or out of the cloud, and a hidden sample's pull, growing with its gap,
         would drag the arm toward the points that are seen.
+    outlier_scale : float, metres, optional
+        With ``shape``: a point of the cloud farther than this from the converged fit's surface
+        is taken for something other than the arm (a shadow the mask let in, clutter, a cable),
+        and a last few steps are taken with every point's pull saturating at this distance.
+        At the true pose, 1-4% of the points of a random rig's cloud lie 10-500 mm off the
+        arm, and under the linear tail of the soft L1 loss those few outweigh the hundreds on
+        it. The fit gets there with the linear pull first: a fit lost by tens of millimetres is
+        drawn back by the points of the arm it left, which a saturated pull no longer reaches.
     """
 
     def __init__(self, arm, *, n_kmeans=40, n_graph=4, f_scale=0.004, restart_residual=0.008,
                  kmeans_iter=3, max_points=1500, seed=0, shape=None, graph_radii=None,
-                 fit_points=300, surface_samples=64, viewpoint=None, seen_scale=None):
+                 fit_points=300, surface_samples=64, viewpoint=None, seen_scale=None,
+                 outlier_scale=None):
         self.arm = arm
         self._dims = kernels.arm_dimensions(arm)
         self.n_kmeans = n_kmeans
@@ -147,7 +160,8 @@ class GraphFitter:
         self.max_points = max_points
         self.seed = seed
         self.shape, self.fit_points = shape, fit_points
-        self.seen_scale = seen_scale
+        self.seen_scale, self.outlier_scale = seen_scale, outlier_scale
+        self._outlier = -1.0
         if shape is not None:
             if viewpoint is None:
                 raise ValueError("a fitter with a learned shape needs the camera's position")
@@ -226,7 +240,7 @@ class GraphFitter:
                 self.shape.grid_arrays(), self._fit_cloud, self._fit_link, self._samples,
                 (cells.origin, cells.dims, cells.cell, cells.points, cells.starts),
                 self.viewpoint, self._zone, -1.0 if self.seen_scale is None else self.seen_scale,
-                self._seen_weight, self._fit_weight, self._elbow, self._sight)
+                self._seen_weight, self._fit_weight, self._elbow, self._sight, self._outlier)
         key, dkey, frames, omega, offset = kernels.arm_motion(angles, self._dims)
         to_cloud, j_cloud, _ = kernels.graph_terms(self._graph_weights, key, dkey, centres,
                                                 self._radius, False)
@@ -380,6 +394,13 @@ class GraphFitter:
             if best is not warm:
                 best = self._solve(best.x, centres, 60 - SCREEN_ITER)
                 quality = self._quality(best)
+        if self._has_outliers(best):
+            self._outlier = self.outlier_scale
+            try:
+                best = self._solve(best.x, centres, OUTLIER_ITER)
+            finally:
+                self._outlier = -1.0
+            quality = self._quality(best)
         # only with a learned shape does a fit's quality (the surface's gap) tell a fit that
         # slid off the arm, which then restarts; the tubes' residual spread does not, and moving
         # on a lost fit's start by its own changes carries it further off frame after frame
@@ -392,6 +413,14 @@ class GraphFitter:
         self._velocity = change
         self._previous, self._centres = best.x, centres
         return GraphFit(best.x.copy(), quality, centres, restarted)
+
+    def _has_outliers(self, sol):
+        """Whether a learned-shape solution leaves a fit point farther than ``outlier_scale``
+        from its surface (the points' residuals come after the graph's and the samples')."""
+        if self.shape is None or self.outlier_scale is None:
+            return False
+        points = sol.fun[len(self._radius) + len(self._samples[0]):-1]
+        return bool(np.abs(points).max() > self._fit_weight * self.outlier_scale)
 
     def _quality(self, sol):
         """A solution's residual: with a learned shape its :meth:`surface_gap`, else the robust

@@ -507,7 +507,7 @@ def hidden(points, cloud, viewpoints, width):
 @njit(cache=True, nogil=True)
 def learned_residuals(angles, dims, weights, centres, radius, grids, fit_cloud, fit_link,
                       samples, cells, viewpoints, zone, scale, seen_weight, fit_weight, elbow,
-                      width):
+                      width, outlier):
     """All of a learned-shape fit's residuals at ``angles`` and their Jacobian, in one call (the
     fit evaluates them some fifty times a frame, and each Python step between the kernels cost
     as much as a kernel): the graph points' hinge beyond their ``radius`` of the ``centres``
@@ -519,7 +519,8 @@ def learned_residuals(angles, dims, weights, centres, radius, grids, fit_cloud, 
     normals, links); ``cells`` a :class:`CellGrid`'s (origin, dims, cell, points, starts);
     ``elbow`` (low, high), radians; ``scale`` < 0: the gaps do not saturate. With ``width`` > 0,
     a graph point hidden behind the fit points (:func:`_hidden`, from every viewpoint) is not
-    scored.
+    scored. With ``outlier`` > 0 the fit points' distances saturate as the gaps do, at that
+    scale.
     """
     key, dkey, frames, omega, offset = arm_motion(angles, dims)
     to_graph, j_graph, graph = graph_terms(weights, key, dkey, centres, radius, True)
@@ -547,6 +548,12 @@ def learned_residuals(angles, dims, weights, centres, radius, grids, fit_cloud, 
             j_gap[picked[k]] = jg[k]
     d, j_points = fit_point_terms(grids[0], grids[1], grids[2], grids[3], grids[4], fit_cloud,
                                   fit_link, frames, omega, offset)
+    if outlier > 0:
+        for i in range(d.shape[0]):
+            t = np.tanh(d[i] / outlier)
+            d[i] = outlier * t
+            for j in range(3):
+                j_points[i, j] *= 1.0 - t * t
     a, b, c = to_graph.shape[0], m, d.shape[0]
     residuals = np.empty(a + b + c + 1)
     jac = np.zeros((a + b + c + 1, 3))

@@ -194,8 +194,11 @@ class GraphModel:
         it warm-starts from the previous frame); ``viewpoint`` is the camera's position (robot
         frame; default: the training camera's)."""
         viewpoint = self.viewpoint_ if viewpoint is None else viewpoint
+        # past the seen samples' saturation, a point is as far off the arm as a sample the
+        # camera did not see: one scale, learned from the run, for both
         extra = {} if self.shape_ is None else {"restart_residual": self.restart_residual_,
-                                                "seen_scale": self.seen_scale_}
+                                                "seen_scale": self.seen_scale_,
+                                                "outlier_scale": self.seen_scale_}
         return GraphFitter(self.arm, **self.config, shape=self.shape_, graph_radii=self.graph_radii_,
                            viewpoint=viewpoint, **extra)
 
