@@ -177,6 +177,30 @@ def test_graph_fit_with_the_learned_shape_beats_the_tubes(detailed, graph_models
     assert occluded[learned.seen_scale_] < 0.9 * occluded[None]
 
 
+def test_points_off_the_arm_do_not_drag_the_learned_fit(detailed, graph_models, arm, rng):
+    _, (_, test_clouds, test_angles) = detailed
+    models, raw = graph_models
+    learned = models["learn"]
+    # a shadow the mask let in: a patch of table under the tool, 4% of the cloud's points
+    shadowed = []
+    for p, a in zip(test_clouds, test_angles):
+        n = int(0.04 * len(p))
+        tool = arm.key_points(a)[-1]
+        patch = np.column_stack([tool[0] + rng.uniform(-0.03, 0.03, n),
+                                 tool[1] + rng.uniform(-0.03, 0.03, n), rng.uniform(0, 0.005, n)])
+        shadowed.append(np.vstack([p, patch]))
+    error = {}
+    for scale in (learned.seen_scale_, None):
+        fitter = learned.fitter()
+        assert fitter.outlier_scale == learned.seen_scale_
+        fitter.outlier_scale = scale
+        fits, _ = fit_run(fitter, shadowed)
+        error[scale] = np.degrees(np.abs(fits - test_angles).mean())
+    # measured: 0.55 deg with the saturated steps, 2.9 deg without, 0.49 deg with no shadow
+    assert error[learned.seen_scale_] < raw["learn"] + 0.2
+    assert error[learned.seen_scale_] < 0.8 * error[None]
+
+
 def test_a_urdf_arms_meshes_are_a_shape_and_where_learning_starts(detailed, graph_models, arm,
                                                                  tmp_path):
     pytest.importorskip("yourdfpy")
@@ -267,8 +291,11 @@ def _with_stray_points(clouds):
 
 
 def _counted_fit_run(model, clouds):
-    """A fresh fitter's raw fits of ``clouds`` (``fit_run``) and the residual evaluations spent."""
+    """A fresh fitter's raw fits of ``clouds`` (``fit_run``) and the residual evaluations spent,
+    the solve's own rules alone: without the last steps with outliers saturated, which the stray
+    points set off in most frames, each a few more evaluations under rules of its own."""
     fitter = model.fitter()
+    fitter.outlier_scale = None
     count = [0]
     evaluate = fitter._evaluate
 
