@@ -140,10 +140,11 @@ class GraphFitter:
         With ``shape``: a point of the cloud farther than this from the converged fit's surface
         is taken for something other than the arm (a shadow the mask let in, clutter, a cable),
         and a last few steps are taken with every point's pull saturating at this distance.
-        At the true pose, 1-4% of the points of a random rig's cloud lie 10-500 mm off the
-        arm, and under the linear tail of the soft L1 loss those few outweigh the hundreds on
-        it. The fit gets there with the linear pull first: a fit lost by tens of millimetres is
-        drawn back by the points of the arm it left, which a saturated pull no longer reaches.
+        At the true pose, up to 4% of the points of a random rig's cloud lie that far off the
+        arm, some over half a metre, and under the linear tail of the soft L1 loss those few
+        outweigh the hundreds on it. The fit gets there with the linear pull first: a fit lost
+        by tens of millimetres is drawn back by the points of the arm it left, which a
+        saturated pull no longer reaches.
     """
 
     def __init__(self, arm, *, n_kmeans=40, n_graph=4, f_scale=0.004, restart_residual=0.008,
