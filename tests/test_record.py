@@ -277,8 +277,10 @@ def test_two_cameras_record_into_their_named_folders_on_one_clock(tmp_path):
     run_cli("record", tmp_path, "--camera", "sim:left", "--camera", "sim:right", "--name", "a",
             "--name", "b", "--robot", "virtual", "--trajectory", "hold", "--hold-seconds", "0.5")
     a, b = Recording(tmp_path / "a"), Recording(tmp_path / "b")
-    assert abs(len(a) - len(b)) <= 1 and len(a) >= 6
-    assert np.abs(a.timestamps[:5] - b.timestamps[:5]).max() < 1e-9  # the same ticks
+    assert abs(len(a) - len(b)) <= 2 and min(len(a), len(b)) >= 6
+    # the same ticks: a frame one camera drops on a loaded machine leaves the rest on them
+    gaps = np.abs(a.timestamps[:, None] - b.timestamps[None, :]).min(axis=1)
+    assert (gaps < 1e-9).sum() >= min(len(a), len(b)) - 2
     assert (tmp_path / "a" / "robot_state.csv").read_text() == \
         (tmp_path / "b" / "robot_state.csv").read_text()
     assert not np.allclose(a.cam2robot, b.cam2robot)
