@@ -185,6 +185,16 @@ def posed_samples(samples, normals, which, frames, viewpoints, zone):
     return posed, seen
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _saturate(d, scale):
+    """``d`` saturated as scale * tanh(d / scale), and its slope by ``d``; ``d`` itself, with
+    slope 1, where ``scale`` <= 0."""
+    if scale <= 0:
+        return d, 1.0
+    t = np.tanh(d / scale)
+    return scale * t, 1.0 - t * t
+
+
 @njit(cache=True, nogil=True)
 def seen_terms(posed, which, partners, distance, omega, offset, scale):
     """Each posed sample's (m, 3) gap to its nearest cloud point ``partners`` (m, 3) at
@@ -199,10 +209,7 @@ def seen_terms(posed, which, partners, distance, omega, offset, scale):
         u0 = (posed[i, 0] - partners[i, 0]) * inv
         u1 = (posed[i, 1] - partners[i, 1]) * inv
         u2 = (posed[i, 2] - partners[i, 2]) * inv
-        slope = 1.0
-        if scale > 0:
-            t = np.tanh(d / scale)
-            d, slope = scale * t, 1.0 - t * t
+        d, slope = _saturate(d, scale)
         gap[i] = d
         for j in range(3):
             jac[i, j] = slope * (u0 * _velocity(omega, offset, k, j, 0, posed[i])
@@ -550,10 +557,9 @@ def learned_residuals(angles, dims, weights, centres, radius, grids, fit_cloud, 
                                   fit_link, frames, omega, offset)
     if outlier > 0:
         for i in range(d.shape[0]):
-            t = np.tanh(d[i] / outlier)
-            d[i] = outlier * t
+            d[i], slope = _saturate(d[i], outlier)
             for j in range(3):
-                j_points[i, j] *= 1.0 - t * t
+                j_points[i, j] *= slope
     a, b, c = to_graph.shape[0], m, d.shape[0]
     residuals = np.empty(a + b + c + 1)
     jac = np.zeros((a + b + c + 1, 3))
