@@ -78,6 +78,28 @@ def first_alarm(checks, stamps, after):
     return None
 
 
+def held_divergence(checks, stamps, confirm_s, column):
+    """The largest divergence of a run that stayed at or above itself for the monitor's confirm
+    window (two frames or more, spanning ``confirm_s``): the run raises no alarm on that measure
+    with a threshold above it, and does with one below. ``column`` 3 is degrees, 4 millimetres
+    (:data:`o3dtrack.monitor.MONITOR_COLUMNS`'s order); a frame without one ends a stretch. NaN
+    for a run with no such window."""
+    values = [c.values[column] for c in checks]
+    best = np.nan
+    for i, first in enumerate(values):
+        if first is None:
+            continue
+        low = first
+        for j in range(i + 1, len(values)):
+            if values[j] is None:
+                break
+            low = min(low, values[j])
+            if stamps[j] - stamps[i] >= confirm_s:
+                best = low if np.isnan(best) else max(best, low)
+                break
+    return float(best)
+
+
 def tool_mm(arm, deg):
     return 1000 * arm.tool_from_angles(np.radians(deg))
 
@@ -119,9 +141,10 @@ def bench_monitor(recording, tracker, smoother, thresholds, *, faults=12, seed=0
     -------
     dict
         ``frames``, ``false_alarms`` (alarms on the run as recorded), ``max_deg``/``max_mm``
-        (its largest divergence), ``ms`` (the monitor's own time per frame: screening and
-        checking), ``faults`` (a list of FaultResult) and ``occlusions`` (per occlusion, the
-        alarms and blind events it raised).
+        (its largest divergence), ``held_deg``/``held_mm`` (the largest held for the confirm
+        window, :func:`held_divergence`: the thresholds above which it raises none), ``ms``
+        (the monitor's own time per frame: screening and checking), ``faults`` (a list of
+        FaultResult) and ``occlusions`` (per occlusion, the alarms and blind events it raised).
     """
     log = log or (lambda line: None)
     arm = tracker.arm
@@ -139,7 +162,9 @@ def bench_monitor(recording, tracker, smoother, thresholds, *, faults=12, seed=0
     out = {"frames": len(frames), "false_alarms": sum(e["event"] == "diverged"
                                                       for e in monitor.events),
            "max_deg": max((c.values[3] for c in normal), default=np.nan),
-           "max_mm": max((c.values[4] for c in normal), default=np.nan), "ms": ms, "faults": []}
+           "max_mm": max((c.values[4] for c in normal), default=np.nan), "ms": ms, "faults": [],
+           "held_deg": held_divergence(checks, stamps, thresholds.confirm_s, 3),
+           "held_mm": held_divergence(checks, stamps, thresholds.confirm_s, 4)}
     span = (stamps[0] + WARM_S, stamps[-1] - 3.0)
     period = float(np.median(np.diff(stamps)))
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from conftest import run_cli
-from o3dtrack.faults import lost_steps, occluded
+from o3dtrack.faults import held_divergence, lost_steps, occluded
 from o3dtrack.io.output import read_track
 from o3dtrack.io.recording import Recording
 from o3dtrack.monitor import Monitor, MonitorError, RobotLog, Thresholds
@@ -72,6 +72,22 @@ def test_a_short_spike_is_not_an_alarm_and_a_fault_that_ends_is_recovered(arm):
     monitor, _ = _watch(arm, shifted, stamps, results)
     assert [e["event"] for e in monitor.events] == ["diverged", "recovered"]
     assert 7.0 <= monitor.events[1]["timestamp_s"] <= 7.2
+
+
+def test_the_divergence_held_for_the_confirm_window_is_the_threshold_of_no_alarm(arm):
+    robot, stamps, results = _run(arm)
+    # a 3-degree bump for 0.4 s: above the noise, shorter than a fault
+    bumped = [TrackResult.from_angles(r.angles + np.radians([0, 0, 3.0]), arm, 0.003)
+              if 9.0 <= t < 9.4 else r for t, r in zip(stamps, results)]
+    _, checks = _watch(arm, robot, stamps, bumped)
+    held = held_divergence(checks, stamps, 0.15, 3)
+    # about the bump less the noise, never the single-frame peak
+    assert 2.0 < held < max(c.values[3] for c in checks)
+    for deg, alarms in ((held + 1e-6, 0), (held - 1e-3, 1)):
+        monitor = Monitor(arm, robot, Thresholds(deg=deg, mm=np.inf))
+        for k, (t, r) in enumerate(zip(stamps, bumped)):
+            monitor.check(k, t, r)
+        assert sum(e["event"] == "diverged" for e in monitor.events) == alarms
 
 
 def test_misses_go_blind_only_when_they_last_and_a_silent_robot_is_its_own_event(arm):

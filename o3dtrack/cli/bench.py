@@ -273,7 +273,8 @@ def monitor(test_path, calib, model, faults, factor, seed, arm):
 def monitor_rows(name, result, thresholds):
     """The table rows of one model's ``bench_monitor`` result."""
     rows = [[name, "normal run", result["frames"], result["false_alarms"], "-", "-",
-             f"largest divergence {result['max_deg']:.2f} deg / {result['max_mm']:.1f} mm "
+             f"largest divergence {result['max_deg']:.2f} deg / {result['max_mm']:.1f} mm, "
+             f"held {thresholds.confirm_s:g} s {result['held_deg']:.2f} / {result['held_mm']:.1f} "
              f"(thresholds {thresholds.deg:.2f} / {thresholds.mm:.1f}); "
              f"monitor {result['ms']:.3f} ms/frame"]]
     groups = {}
