@@ -12,6 +12,10 @@ robot's reported state and the images disagree, as they would on a real rig:
 
 A fault is due once the difference it makes reaches the issue's size (3 degrees in a joint or
 15 mm at the tool), and is detected by the first alarm at or after its start.
+
+With several cameras' recordings of the run, each time step is the first camera's frame with the
+others' nearest in time (a fused tracker's step). A collision stops the arm in every camera; the
+hand stands in front of the first camera only, so the others still see the arm.
 """
 
 from __future__ import annotations
@@ -21,6 +25,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from o3dtrack.fusion import FusedItem, match_times
 from o3dtrack.monitor import Monitor, RobotLog
 from o3dtrack.tracking import filtered
 
@@ -134,8 +139,46 @@ def occluded(frame, centre, radius_px, in_front_m=0.15):
     return replace(frame, depth=depth, color=color, mask=None)
 
 
+def run_steps(recordings):
+    """A run's time steps, in memory: the first recording's frames (with their masks), or with
+    several recordings (cameras of the same run) one FusedItem each, the others' frames nearest
+    in time (:func:`o3dtrack.fusion.match_times`; None where a camera has none near)."""
+    first = recordings[0]
+    frames = [first.frame(i, mask=True) for i in range(len(first))]
+    if len(recordings) == 1:
+        return frames
+    others = []
+    for recording in recordings[1:]:
+        picks = match_times(first.timestamps, recording.timestamps)
+        others.append([None if j < 0 else recording.frame(int(j)) for j in picks])
+    return [FusedItem(f.index, f.timestamp, [f, *rest]) for f, *rest in zip(frames, *others)]
+
+
+def _frames_of(step):
+    return step.frames if isinstance(step, FusedItem) else [step]
+
+
+def _held(step, like):
+    """``step``'s images at ``like``'s time (the arm stopped while the clock went on)."""
+    if not isinstance(step, FusedItem):
+        return replace(step, index=like.index, timestamp=like.timestamp)
+    frames = [None if f is None else replace(f, index=like.index, timestamp=like.timestamp)
+              for f in step.frames]
+    return FusedItem(like.index, like.timestamp, frames)
+
+
+def _covered(step, centre, radius_px):
+    """``step`` with a hand in front of the arm in its first camera's image."""
+    if not isinstance(step, FusedItem):
+        return occluded(step, centre, radius_px)
+    return replace(step, frames=[occluded(step.frames[0], centre, radius_px), *step.frames[1:]])
+
+
 def bench_monitor(recording, tracker, smoother, thresholds, *, faults=12, seed=0, log=None):
     """The monitor on a recorded run: false alarms on the run as it is, and the injected faults.
+
+    ``recording`` is a Recording, or a list of the cameras' Recordings of one run for a fused
+    tracker (:class:`o3dtrack.fusion.FusedTracker`); the first one's clock and robot log count.
 
     Returns
     -------
@@ -149,10 +192,12 @@ def bench_monitor(recording, tracker, smoother, thresholds, *, faults=12, seed=0
     log = log or (lambda line: None)
     arm = tracker.arm
     rng = np.random.default_rng(seed)
+    recordings = list(recording) if isinstance(recording, (list, tuple)) else [recording]
+    recording = recordings[0]
     stamps = np.asarray(recording.timestamps, float)
     truth = RobotLog(*recording.robot_state, name=str(recording.path / "robot_state.csv"))
-    log(f"tracking {len(recording)} frames of {recording.path}")
-    frames = [recording.frame(i, mask=True) for i in range(len(recording))]
+    log(f"tracking {len(recording)} frames of {', '.join(str(r.path) for r in recordings)}")
+    frames = run_steps(recordings)
     results, screening = run_tracker(tracker, frames, smoother, Monitor(arm, truth, thresholds))
     monitor = Monitor(arm, truth, thresholds)
     started = time.perf_counter()
@@ -184,10 +229,7 @@ def bench_monitor(recording, tracker, smoother, thresholds, *, faults=12, seed=0
         i0 = int(np.searchsorted(stamps, start))
         first = int(np.searchsorted(stamps, start - WARM_S))
         last = min(len(frames), i0 + int(round(3.0 / period)))
-        held = frames[i0]
-        segment = frames[first:i0] + [replace(held, index=frames[i].index,
-                                              timestamp=frames[i].timestamp)
-                                      for i in range(i0, last)]
+        segment = frames[first:i0] + [_held(frames[i0], frames[i]) for i in range(i0, last)]
         seg_stamps = stamps[first:last]
         seg_results, _ = run_tracker(tracker, segment, smoother, Monitor(arm, truth, thresholds))
         checks = replay(Monitor(arm, truth, thresholds), seg_stamps, seg_results)
@@ -209,14 +251,14 @@ def bench_monitor(recording, tracker, smoother, thresholds, *, faults=12, seed=0
         first = int(np.searchsorted(stamps, start - WARM_S))
         last = min(len(frames), i0 + int(round(1.0 / period)))
         end = min(len(frames), last + int(round(1.0 / period)))
-        pixels = np.argwhere(frames[i0].mask == 255) if frames[i0].mask is not None else []
+        seen = _frames_of(frames[i0])[0]
+        pixels = np.argwhere(seen.mask == 255) if seen.mask is not None else []
         if not len(pixels):
             continue
         v, u = pixels[rng.integers(len(pixels))]
-        z = np.median(frames[i0].depth[(frames[i0].mask == 255) & (frames[i0].depth > 0)]) \
-            / frames[i0].depth_scale
-        radius = frames[i0].K[0, 0] * HAND_M / max(z, 0.3)
-        segment = (frames[first:i0] + [occluded(f, (u, v), radius) for f in frames[i0:last]]
+        z = np.median(seen.depth[(seen.mask == 255) & (seen.depth > 0)]) / seen.depth_scale
+        radius = seen.K[0, 0] * HAND_M / max(z, 0.3)
+        segment = (frames[first:i0] + [_covered(f, (u, v), radius) for f in frames[i0:last]]
                    + frames[last:end])
         monitor = Monitor(arm, truth, thresholds)
         replay(monitor, stamps[first:end],

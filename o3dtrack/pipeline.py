@@ -113,22 +113,15 @@ def unexplained(arm, points, angles):
     """The share of a cloud (robot frame, less the base zone) farther from the posed arm's
     moving links than twice the link's tube radius: points that are not on the arm where the
     estimate puts it (a hand over the arm, a wrong fit)."""
-    from o3dtrack.graphfit import SEGMENT_EDGE, moving_segments
+    from o3dtrack import kernels
+    from o3dtrack.graphfit import SEGMENT_EDGE, SEGMENT_ENDS
 
-    if not len(points):
-        return 0.0
-    points = points[::max(1, len(points) // UNEXPLAINED_POINTS)]
-    points = points[~arm.in_base_zone(points)]
-    if not len(points):
-        return 0.0
-    segments = moving_segments(arm, angles)
-    start, axis = segments[:, 0], segments[:, 1] - segments[:, 0]
-    rel = points[:, None, :] - start  # (n, 4, 3)
-    along = np.clip((rel * axis).sum(axis=2) / (axis * axis).sum(axis=1), 0.0, 1.0)
-    off = rel - along[..., None] * axis
-    # off the tube of the nearest link, in units of its radius
-    scaled = (off * off).sum(axis=2) / arm.link_radii[SEGMENT_EDGE] ** 2
-    return float(np.mean(scaled[np.arange(len(points)), scaled.argmin(axis=1)] > 4.0))
+    zone = arm.base_zone()
+    key = kernels.arm_motion(np.asarray(angles, float), kernels.arm_dimensions(arm))[0]
+    return float(kernels.off_tubes(np.asarray(points),
+                                   max(1, len(points) // UNEXPLAINED_POINTS), key,
+                                   SEGMENT_ENDS[:len(SEGMENT_EDGE)], arm.link_radii[SEGMENT_EDGE],
+                                   np.array((0.0, 0.0, 0.0) if zone is None else zone, float)))
 
 
 class _Tracker:

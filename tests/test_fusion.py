@@ -157,6 +157,9 @@ def test_one_calibration_per_source_and_no_camera_twice(rig_runs, left_model, tm
     code, _, stderr = run_cli("track", test / "left", test / "left", "--calib", calib, "--calib",
                               calib, "--model", model, "-o", tmp_path / "x.csv", check=False)
     assert code == 2 and "the same camera" in stderr
+    code, _, stderr = run_cli("bench", "monitor", "--test", test / "left", "--test", test / "right",
+                              "--calib", calib, "--model", model, check=False)
+    assert code == 2 and "one --calib per --test recording" in stderr
 
 
 def test_a_cross_check_sees_a_camera_shifted_off_its_calibration(rig_runs, left_model,

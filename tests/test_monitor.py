@@ -229,6 +229,13 @@ def test_the_unexplained_share_is_the_part_of_a_cloud_off_the_posed_arm(arm, rng
     assert share == pytest.approx(1 / 3, abs=0.07)
     # the same cloud against a pose 20 degrees off in B: most of it is off the arm
     assert unexplained(arm, on_arm, angles + np.radians([20.0, 0, 0])) > 0.5
+    # the base zone is left out: the turret turning there is off the moving links' tubes
+    radius, bottom, top = arm.base_zone()
+    around = rng.uniform(0, 2 * np.pi, 300)
+    turret = np.column_stack([0.8 * radius * np.cos(around), 0.8 * radius * np.sin(around),
+                              rng.uniform(bottom, top, 300)])
+    assert unexplained(arm, np.concatenate([on_arm, turret]), angles) == 0.0
+    assert unexplained(arm, turret + [0.0, 0.0, top - bottom], angles) > 0.5
 
 
 def test_a_frame_that_waited_in_the_camera_queue_is_judged_at_its_arrival(arm, rig_runs,
@@ -279,3 +286,48 @@ def test_a_frame_that_waited_in_the_camera_queue_is_judged_at_its_arrival(arm, r
     np.testing.assert_allclose(np.diff(asked), 1 / fps, atol=0.01)
     waited = taken - asked
     assert waited.max() > 1.5 / fps and np.all(waited >= -0.005)
+
+
+def test_faults_injected_into_fused_cameras_stop_every_camera_and_cover_only_the_first(arm,
+                                                                                       tmp_path):
+    from o3dtrack.faults import bench_monitor
+    from o3dtrack.sim.simulate import make_trajectory, simulate
+
+    simulate(tmp_path, make_trajectory("squares", arm, duration=10.0), fps=6.0, seed=4, clutter=0)
+    left, right = Recording(tmp_path / "left"), Recording(tmp_path / "right")
+    truth_deg, _ = left.state_at()
+    images = [{hash(rec.frame(i).depth.tobytes()): i for i in range(len(rec))}
+              for rec in (left, right)]
+    seen = []
+
+    class Truthful:
+        """Reads the arm's true angles off the first camera's image it is given: a stopped
+        image gives the angles of its moment; a covered one, those of its frame."""
+
+        def __init__(self):
+            self.arm = arm
+
+        def reset(self):
+            pass
+
+        def track(self, step):
+            first, second = step.frames
+            k = images[0].get(hash(first.depth.tobytes()))
+            seen.append((step.timestamp, k, images[1].get(hash(second.depth.tobytes())),
+                         second.timestamp))
+            angles = truth_deg[first.index if k is None else k]
+            return None, TrackResult.from_angles(np.radians(angles), arm)
+
+    result = bench_monitor([left, right], Truthful(), None, Thresholds(deg=1.0, mm=5.0), faults=3)
+    interval = np.median(np.diff(left.timestamps))
+    # each step pairs the right camera's own frame nearest in time, untouched by any fault
+    assert all(j is not None and abs(t2 - t) <= interval / 2 for t, _, j, t2 in seen)
+    assert result["false_alarms"] == 0 and result["held_deg"] < 0.01
+    slips = [f for f in result["faults"] if f.kind == "lost steps"]
+    stops = [f for f in result["faults"] if f.kind == "collision" and f.due is not None]
+    assert len(slips) == 3 and all(f.delay is not None and f.delay <= 0.5 for f in slips)
+    assert stops and all(f.delay is not None and f.delay <= 0.5 for f in stops)
+    # the hand: the first camera's image changed, no alarm from a tracker it does not fool
+    covered = [k for _, k, _, _ in seen if k is None]
+    assert len(covered) >= 3 * round(1.0 / interval) - 3
+    assert [o["alarms"] for o in result["occlusions"]] == [0, 0, 0]

@@ -232,10 +232,13 @@ def soak(test_path, calib, model, frames, every, arm):
 
 
 @command.command("monitor")
-@click.option("--test", "test_path", required=True, type=click.Path(path_type=Path),
-              help="A test recording with its robot log (the truth of where the arm is).")
-@calib_option()
-@model_option(multiple=True, help="A model directory; repeat to compare models.")
+@click.option("--test", "test_paths", required=True, multiple=True, type=click.Path(path_type=Path),
+              help="A test recording with its robot log (the truth of where the arm is); repeat "
+                   "with each camera's recording of the run to monitor them fused.")
+@calib_option(multiple=True, help="Calibration of each --test recording, in order.")
+@model_option(multiple=True, help="A model directory; repeat to compare models. With several "
+                                  "--test, a model for fused clouds (train graph or train cnn "
+                                  "--fused with every camera's --train).")
 @click.option("--faults", type=click.IntRange(min=1), default=12, show_default=True,
               help="Faults of each kind injected (lost steps, collisions, occlusions).")
 @click.option("--factor", type=click.FloatRange(min=0, min_open=True),
@@ -243,29 +246,32 @@ def soak(test_path, calib, model, frames, every, arm):
                    "`monitor`].")
 @click.option("--seed", type=int, default=0, show_default=True)
 @arm_option
-def monitor(test_path, calib, model, faults, factor, seed, arm):
+def monitor(test_paths, calib, model, faults, factor, seed, arm):
     """The safety monitor on a recorded run: false alarms on the run as it is, and faults
     injected into it (lost steps of 3 and 6 degrees in each joint, collisions that stop the arm
-    in the images while the log moves on, a hand over the arm), with the time to each alarm."""
+    in the images while the log moves on, a hand over the arm), with the time to each alarm.
+    Several --test recordings of one run are tracked fused, as `monitor SOURCE...` does; the
+    hand then stands in front of the first camera only."""
     from o3dtrack.bench import _table
+    from o3dtrack.cli.options import check_pairs
+    from o3dtrack.cli.track import load_tracker
     from o3dtrack.faults import FAULT_DEG, FAULT_MM, bench_monitor
     from o3dtrack.io.recording import Recording
-    from o3dtrack.models import load_model
     from o3dtrack.monitor import FACTOR, Thresholds
-    from o3dtrack.pipeline import Camera, make_tracker
 
+    check_pairs(test_paths, calib, "--test recording")
+    recordings = [Recording(p) for p in test_paths]
     rows = []
     for path in model:
-        fitted = load_model(path, arm)
-        tracker = make_tracker(fitted, Camera.load(calib, arm))
+        fitted, tracker = load_tracker(path, calib, arm, "native", "none")
         thresholds = Thresholds.for_model(fitted, arm, factor=factor or FACTOR)
         click.echo(f"{path.name}: {thresholds.describe()}", err=True)
-        result = bench_monitor(Recording(test_path), tracker, fitted.smoother_, thresholds,
+        result = bench_monitor(recordings, tracker, fitted.smoother_, thresholds,
                                faults=faults, seed=seed,
                                log=lambda line: click.echo(line, err=True))
         rows.extend(monitor_rows(path.name, result, thresholds))
-    click.echo(f"Monitor on {test_path} (faults of {FAULT_DEG:g} deg or {FAULT_MM:g} mm and more "
-               "are due to be alarmed within 0.5 s)\n")
+    click.echo(f"Monitor on {' + '.join(str(p) for p in test_paths)} (faults of {FAULT_DEG:g} deg "
+               f"or {FAULT_MM:g} mm and more are due to be alarmed within 0.5 s)\n")
     click.echo(_table(["model", "case", "cases", "alarmed", "in 0.5 s", "delay median / worst s",
                        "note"], rows))
 
