@@ -484,6 +484,32 @@ def off_tubes(points, stride, key, ends, radii, zone):
 
 
 @njit(cache=True, nogil=True)
+def occupied_voxels(points, origin, scale, size):
+    """The distinct voxels (m, 3) int64 that ``points`` (n, 3) fall in, cells of 1 / ``scale``
+    from ``origin`` with ``size`` (3,) cells per axis, in x, y, z order; points outside are
+    dropped (``VoxelGrid.voxels_from_cloud``)."""
+    keys = np.empty(points.shape[0], np.int64)
+    m = 0
+    for i in range(points.shape[0]):
+        x = np.int64(np.floor((points[i, 0] - origin[0]) * scale))
+        y = np.int64(np.floor((points[i, 1] - origin[1]) * scale))
+        z = np.int64(np.floor((points[i, 2] - origin[2]) * scale))
+        if 0 <= x < size[0] and 0 <= y < size[1] and 0 <= z < size[2]:
+            keys[m] = (x * size[1] + y) * size[2] + z
+            m += 1
+    keys = np.sort(keys[:m])
+    out = np.empty((m, 3), np.int64)
+    k = 0
+    for i in range(m):
+        if i == 0 or keys[i] != keys[i - 1]:
+            out[k, 0] = keys[i] // (size[1] * size[2])
+            out[k, 1] = keys[i] // size[2] % size[1]
+            out[k, 2] = keys[i] % size[2]
+            k += 1
+    return out[:k]
+
+
+@njit(cache=True, nogil=True)
 def spacing(points, stride=5):
     """The median distance (metres) from every ``stride``-th of ``points`` (n, 3) to its nearest
     other point: how finely the cloud samples the arm's surface."""

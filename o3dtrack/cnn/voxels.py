@@ -57,15 +57,13 @@ class VoxelGrid:
         -------
         ndarray, shape (m, 3), int64, each axis in [0, size)
         """
+        from o3dtrack.kernels import occupied_voxels
+
         points = np.asarray(points, dtype=float)
         if points.ndim != 2 or points.shape[1] != 3:
             raise ValueError(f"Expected points of shape (n, 3), got {points.shape}")
-        ijk = np.floor((points - self.origin) * (1.0 / self.voxel)).astype(np.int64)
-        ijk = ijk[((ijk >= 0) & (ijk < self.size)).all(axis=1)]
-        key = np.sort((ijk[:, 0] * self.size[1] + ijk[:, 1]) * self.size[2] + ijk[:, 2])
-        key = key[np.concatenate([[True], key[1:] != key[:-1]])] if len(key) else key
-        yz = self.size[1] * self.size[2]
-        return np.stack([key // yz, key // self.size[2] % self.size[1], key % self.size[2]], axis=1)
+        return occupied_voxels(points, np.asarray(self.origin, float), 1.0 / self.voxel,
+                               np.asarray(self.size, np.int64))
 
     def centres(self, ijk):
         """Voxel centres (m, 3), metres, of integer coordinates (m, 3)."""
