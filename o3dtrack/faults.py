@@ -174,11 +174,11 @@ def _covered(step, centre, radius_px):
     return replace(step, frames=[occluded(step.frames[0], centre, radius_px), *step.frames[1:]])
 
 
-def bench_monitor(recording, tracker, smoother, thresholds, *, faults=12, seed=0, log=None):
+def bench_monitor(recordings, tracker, smoother, thresholds, *, faults=12, seed=0, log=None):
     """The monitor on a recorded run: false alarms on the run as it is, and the injected faults.
 
-    ``recording`` is a Recording, or a list of the cameras' Recordings of one run for a fused
-    tracker (:class:`o3dtrack.fusion.FusedTracker`); the first one's clock and robot log count.
+    ``recordings``: one Recording, or the cameras' Recordings of one run for a fused tracker
+    (:class:`o3dtrack.fusion.FusedTracker`); the first one's clock and robot log count.
 
     Returns
     -------
@@ -192,7 +192,6 @@ def bench_monitor(recording, tracker, smoother, thresholds, *, faults=12, seed=0
     log = log or (lambda line: None)
     arm = tracker.arm
     rng = np.random.default_rng(seed)
-    recordings = list(recording) if isinstance(recording, (list, tuple)) else [recording]
     recording = recordings[0]
     stamps = np.asarray(recording.timestamps, float)
     truth = RobotLog(*recording.robot_state, name=str(recording.path / "robot_state.csv"))

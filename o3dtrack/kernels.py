@@ -457,20 +457,20 @@ def kmeans(points, centres, n_iter):
 
 
 @njit(cache=True, nogil=True)
-def off_tubes(points, stride, key, ends, radii, zone):
+def off_tubes(points, stride, segments, radii, zone):
     """The share of every ``stride``-th of ``points`` (n, 3), robot frame, outside the base
     zone (radius, bottom, top; a radius of 0 for none) that lies farther from its nearest
-    segment than twice that segment's radius. Segment s runs from key point ``ends[s, 0]`` to
-    ``ends[s, 1]`` of ``key`` (6, 3) and has the radius ``radii[s]``; "nearest" is in units of
-    the radius. 0 for no such point."""
+    segment than twice that segment's radius. ``segments`` (s, 2, 3) are the segments' end
+    points, ``radii`` (s,) their radii; "nearest" is in units of the radius. 0 for no such
+    point."""
     counted = beyond = 0
     for i in range(0, points.shape[0], stride):
         x, y, z = points[i, 0], points[i, 1], points[i, 2]
         if x * x + y * y < zone[0] * zone[0] and zone[1] < z < zone[2]:
             continue
         best = np.inf
-        for s in range(ends.shape[0]):
-            a, b = key[ends[s, 0]], key[ends[s, 1]]
+        for s in range(segments.shape[0]):
+            a, b = segments[s, 0], segments[s, 1]
             ax, ay, az = b[0] - a[0], b[1] - a[1], b[2] - a[2]
             rx, ry, rz = x - a[0], y - a[1], z - a[2]
             length2 = ax * ax + ay * ay + az * az

@@ -113,15 +113,13 @@ def unexplained(arm, points, angles):
     """The share of a cloud (robot frame, less the base zone) farther from the posed arm's
     moving links than twice the link's tube radius: points that are not on the arm where the
     estimate puts it (a hand over the arm, a wrong fit)."""
-    from o3dtrack import kernels
-    from o3dtrack.graphfit import SEGMENT_EDGE, SEGMENT_ENDS
+    from o3dtrack.graphfit import SEGMENT_EDGE, moving_segments
+    from o3dtrack.kernels import off_tubes
 
     zone = arm.base_zone()
-    key = kernels.arm_motion(np.asarray(angles, float), kernels.arm_dimensions(arm))[0]
-    return float(kernels.off_tubes(np.asarray(points),
-                                   max(1, len(points) // UNEXPLAINED_POINTS), key,
-                                   SEGMENT_ENDS[:len(SEGMENT_EDGE)], arm.link_radii[SEGMENT_EDGE],
-                                   np.array((0.0, 0.0, 0.0) if zone is None else zone, float)))
+    return float(off_tubes(np.asarray(points), max(1, len(points) // UNEXPLAINED_POINTS),
+                           moving_segments(arm, angles), arm.link_radii[SEGMENT_EDGE],
+                           np.array((0.0, 0.0, 0.0) if zone is None else zone, float)))
 
 
 class _Tracker:
