@@ -135,7 +135,8 @@ def graph_sweep_table(arm, clouds, truth, *, n_kmeans=(20, 40, 60), n_graph=(3, 
     rows = []
     for k in n_kmeans:
         for g in n_graph:
-            angles, seconds = fit_run(GraphFitter(arm, n_kmeans=k, n_graph=g), clouds)
+            fits = fit_run(GraphFitter(arm, n_kmeans=k, n_graph=g), clouds)
+            angles, seconds = fits.angles, fits.seconds
             mae, missed = _mae_deg(angles, truth)
             timed = seconds[seconds > 0] * 1000
             rows.append([str(k), str(g), f"{timed.mean():.2f}", f"{np.median(timed):.2f}",
@@ -155,7 +156,7 @@ def correction_table(arm, train, test, *, config=None, kinds=("huber", "sgd", "m
 
     fits = {}
     for name, (clouds, truth) in (("train", train), ("test", test)):
-        fits[name] = fit_run(GraphFitter(arm, **(config or {})), clouds)[0], truth
+        fits[name] = fit_run(GraphFitter(arm, **(config or {})), clouds).angles, truth
     (raw_train, y_train), (raw_test, y_test) = fits["train"], fits["test"]
     use_train = np.isfinite(raw_train).all(axis=1) & np.isfinite(y_train).all(axis=1)
     use_test = np.isfinite(raw_test).all(axis=1) & np.isfinite(y_test).all(axis=1)
@@ -314,7 +315,8 @@ def stage_table(recording, trackers, *, frames=200):
             else:
                 result = timed("CNN", tracker.estimate, points)
             if online is not None and result is not None and result.status == "ok":
-                timed("Kalman (online)", online.update, result.angles, frame.timestamp)
+                timed("Kalman (online)", online.update, result.angles, frame.timestamp,
+                      result.residual)
         columns[name] = {s: (np.mean(v) if v else None) for s, v in times.items()}
         beside[name] = _with_reader(recording, tracker, smoother, n)
     names = list(trackers)
@@ -347,7 +349,7 @@ def _with_reader(recording, tracker, smoother, n):
             continue
         _, result = tracker.track(frame)
         if online is not None and result.status == "ok":
-            online.update(result.angles, frame.timestamp)
+            online.update(result.angles, frame.timestamp, result.residual)
     return 1000 * (time.perf_counter() - t0) / max(count, 1)
 
 

@@ -276,7 +276,9 @@ def fit_fused_graph(model, runs, poses, *, members=None, **fit_options):
     frames = _run_frames(runs, len(fused))
     combined = _combined_run(model, [model.train_predicted_] +
                              [m.train_predicted_ for m in members], frames)
-    model.smoother_ = fit_smoother(combined, rec.timestamps)
+    # a combined estimate carries the fused fit's residual (FusedTracker), and is trusted by it
+    model.smoother_ = fit_smoother(combined, rec.timestamps, truth=truth,
+                                   residuals=model.train_residual_[:len(combined)])
     use = np.isfinite(combined).all(axis=1) & np.isfinite(truth).all(axis=1)
     model.metrics_["train_mae_deg_combined"] = np.degrees(
         np.abs(combined[use] - truth[use]).mean(axis=0)).round(3).tolist()

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -486,29 +487,39 @@ def robust_least_squares(evaluate, start, bounds, f_scale, max_iter, *, xtol=1e-
     return Solution(x, cost, r)
 
 
+class RunFits(NamedTuple):
+    """A run's raw graph fits (:func:`fit_run`)."""
+
+    angles: np.ndarray
+    residuals: np.ndarray
+    seconds: np.ndarray
+
+
 def fit_run(fitter, clouds, *, progress=None):
     """Raw graph fits of consecutive clouds (warm-started frame to frame).
 
     Returns
     -------
-    angles : ndarray, shape (n, 3), radians, NaN where a cloud had too few points
-    seconds : ndarray, shape (n,)
-        Time of each frame's k-means + fit.
+    RunFits
+        The angles (n, 3), radians, NaN where a cloud had too few points; each fit's residual
+        (n,), metres (``GraphFit.residual``), NaN there too; the seconds of each frame's
+        k-means + fit (n,).
     """
     angles = np.full((len(clouds), 3), np.nan)
+    residuals = np.full(len(clouds), np.nan)
     seconds = np.zeros(len(clouds))
     fitter.reset()
     for i, points in enumerate(clouds):
         start = time.perf_counter()
         fit = fitter.fit_cloud(points)
         if fit is not None:
-            angles[i] = fit.angles
+            angles[i], residuals[i] = fit.angles, fit.residual
             seconds[i] = time.perf_counter() - start
         else:
             fitter.reset()
         if progress is not None:
             progress(i + 1)
-    return angles, seconds
+    return RunFits(angles, residuals, seconds)
 
 
 def _rms(residuals):

@@ -100,19 +100,26 @@ def _manifest_of(path, kind, manifest=None):
     return path, manifest
 
 
-def fit_smoother(predicted, timestamps):
-    """A KalmanSmoother fitted by EM on a model's predictions over consecutive training frames.
+def fit_smoother(predicted, timestamps, *, truth=None, residuals=None):
+    """A KalmanSmoother fitted by EM on a model's predictions over consecutive training frames;
+    with the true angles and each prediction's residual, it also learns how far to trust a
+    prediction of a given residual (``KalmanSmoother.learn_noise``, over all the frames).
 
     Parameters
     ----------
     predicted : ndarray, shape (n, 3), radians, NaN where the model gave none
     timestamps : ndarray, shape (n,), seconds
+    truth : ndarray, shape (n, 3), radians, NaN where unknown, optional
+    residuals : ndarray, shape (n,), metres, NaN where none, optional
     """
     from o3dtrack.smoothing import KalmanSmoother
 
-    timestamps = np.asarray(timestamps, dtype=float)[:SMOOTHER_FRAMES]
-    dt = float(np.median(np.diff(timestamps))) if len(timestamps) > 1 else 1 / 30
-    return KalmanSmoother(dt=dt).fit(predicted[:SMOOTHER_FRAMES])
+    stamps = np.asarray(timestamps, dtype=float)[:SMOOTHER_FRAMES]
+    dt = float(np.median(np.diff(stamps))) if len(stamps) > 1 else 1 / 30
+    smoother = KalmanSmoother(dt=dt).fit(predicted[:SMOOTHER_FRAMES])
+    if truth is not None and residuals is not None:
+        smoother.learn_noise(predicted, truth, residuals)
+    return smoother
 
 
 def _load_smoother(path):
@@ -167,6 +174,9 @@ class GraphModel:
     train_predicted_ : ndarray, shape (n, 3), radians
         After ``fit``: the corrected fit of each training frame (NaN where none), which the
         smoother and a fused model's combination are fitted on (not saved).
+    train_residual_ : ndarray, shape (n,), metres
+        After ``fit``: each training fit's residual (NaN where none), by which the smoother
+        learns how far to trust a fit (not saved).
     """
 
     kind = "graph"
@@ -282,7 +292,8 @@ class GraphModel:
             log("learning the arm's shape")
             self.learn_shape(clouds, angles, viewpoint, views=views)
         log("fit")
-        raw, _ = fit_run(self.fitter(), clouds, progress=progress)
+        fits = fit_run(self.fitter(), clouds, progress=progress)
+        raw, self.train_residual_ = fits.angles, fits.residuals
         use = np.isfinite(raw).all(axis=1) & np.isfinite(angles).all(axis=1)
         if use.sum() < MIN_TRAINING_FRAMES:
             raise ModelError(f"only {use.sum()} training frames with an arm and a robot state; "
@@ -293,7 +304,8 @@ class GraphModel:
         self.train_predicted_[fitted] = self.correction_.predict(raw[fitted])
         self.smoother_ = None
         if timestamps is not None:
-            self.smoother_ = fit_smoother(self.train_predicted_, timestamps)
+            self.smoother_ = fit_smoother(self.train_predicted_, timestamps, truth=angles,
+                                          residuals=self.train_residual_)
         error = self.train_predicted_[use] - angles[use]
         self.metrics_ = {"frames": int(use.sum()), "correction": self.correction,
                          "train_mae_deg_raw": _mae_deg(raw[use], angles[use]),

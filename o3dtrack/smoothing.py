@@ -6,6 +6,13 @@ noise on a model's predictions over its training run; the result is stored with 
 (``kalman.json``). Recordings are smoothed offline (forward filter and backward pass); live
 streams are filtered online, one update per frame with no look-ahead. Frames without an estimate
 (misses) are steps with no observation.
+
+A tracker whose estimates come with a residual (the graph fit's gap to the cloud) says how far
+to trust each one. Over the training run, the estimates' squared errors are averaged in bins of
+that residual (:meth:`KalmanSmoother.learn_noise`); each frame's observation noise is then the
+EM's, scaled by what the training run says of estimates with its residual. A fit that lost the
+arm (a link hidden behind another) is trusted as little as such fits were, and the smoother
+carries the motion before and after across it, where a fixed noise would follow the fit off.
 """
 
 from __future__ import annotations
@@ -39,10 +46,16 @@ class KalmanSmoother:
 
     #: a step longer than this many frame intervals is a gap: the model starts afresh after it
     GAP = 5.0
+    #: equal-count bins of the training residuals the observation noise is learned in, and the
+    #: fewest estimates per bin (fewer: the noise stays fixed): ten bins of at least 30 estimates
+    #: resolve the tail of lost fits, a tenth of the run, and average each bin's errors well
+    NOISE_BINS = 10
+    NOISE_MIN_PER_BIN = 30
 
     def __init__(self, *, dt=1 / 6, n_iter=10):
         self.dt = dt
         self.n_iter = n_iter
+        self.noise_residuals_ = self.noise_scales_ = None
 
     def _matrices(self, dt=None):
         F = np.eye(6)
@@ -59,7 +72,7 @@ class KalmanSmoother:
         dt = self.dt if dt is None or not np.isfinite(dt) or dt <= 0 else float(dt)
         return self._matrices(dt)[0], self.transition_covariance_ * (dt / self.dt)
 
-    def _filter(self, first, timestamps=None):
+    def _filter(self, first, timestamps=None, scales=None):
         from pykalman import KalmanFilter
 
         check_fitted(self, "observation_covariance_", how="fit() or from_dict()")
@@ -68,9 +81,10 @@ class KalmanSmoother:
         if timestamps is not None and len(timestamps) > 1:
             steps = [self._step(dt) for dt in np.diff(np.asarray(timestamps, dtype=float))]
             F, Q = np.array([f for f, _ in steps]), np.array([q for _, q in steps])
+        R = self.observation_covariance_ if scales is None else _scaled(
+            self.observation_covariance_, scales)
         return KalmanFilter(transition_matrices=F, observation_matrices=H, n_dim_state=6,
-                            n_dim_obs=3, transition_covariance=Q,
-                            observation_covariance=self.observation_covariance_,
+                            n_dim_obs=3, transition_covariance=Q, observation_covariance=R,
                             initial_state_mean=np.concatenate([first, np.zeros(3)]),
                             initial_state_covariance=np.diag([1e-2] * 3 + [1.0] * 3))
 
@@ -94,14 +108,60 @@ class KalmanSmoother:
         self.observation_covariance_ = np.asarray(kf.observation_covariance)
         return self
 
-    def smooth(self, angles, timestamps=None):
+    def learn_noise(self, predicted, truth, residuals):
+        """Learn how the estimates' errors grow with their residual, from a training run.
+
+        The estimates are put in ``NOISE_BINS`` bins of equal count by residual. In each bin,
+        the mean squared error per angle is taken at the bin's median residual; a larger
+        residual is never trusted more (the means are made non-decreasing). The scales are those
+        means over the run's median estimate's, so the EM's noise stays that of a typical frame.
+        With too few estimates the noise stays fixed.
+
+        Parameters
+        ----------
+        predicted, truth : ndarray, shape (n, 3), radians, NaN where none
+        residuals : ndarray, shape (n,), NaN where none
+        """
+        predicted, truth = np.asarray(predicted, float), np.asarray(truth, float)
+        residuals = np.asarray(residuals, float)
+        use = np.isfinite(predicted).all(axis=1) & np.isfinite(truth).all(axis=1) & \
+            np.isfinite(residuals)
+        self.noise_residuals_ = self.noise_scales_ = None
+        if use.sum() < self.NOISE_BINS * self.NOISE_MIN_PER_BIN:
+            return self
+        r, squared = residuals[use], (predicted[use] - truth[use]) ** 2
+        order = np.argsort(r, kind="stable")
+        bins = np.array_split(order, self.NOISE_BINS)
+        levels = np.array([np.median(r[b]) for b in bins])
+        means = np.maximum.accumulate(np.array([squared[b].mean(axis=0) for b in bins]), axis=0)
+        typical = np.median(_interpolated(r, levels, means), axis=0)
+        if not (typical > 0).all():
+            return self
+        self.noise_residuals_, self.noise_scales_ = levels, means / typical
+        return self
+
+    def noise_scale(self, residuals):
+        """Each estimate's observation-noise scale per angle (n, 3) from its residual (n,):
+        one where the smoother learned none, or where the residual is unknown (NaN)."""
+        residuals = np.asarray(residuals, float).reshape(-1)
+        if self.noise_scales_ is None:
+            return np.ones((len(residuals), 3))
+        known = np.isfinite(residuals)
+        out = np.ones((len(residuals), 3))
+        out[known] = _interpolated(residuals[known], self.noise_residuals_, self.noise_scales_)
+        return out
+
+    def smooth(self, angles, timestamps=None, residuals=None):
         """Offline: smoothed angles (n, 3) of a whole run of estimates (n, 3), NaN for misses.
 
         ``timestamps`` (n,) seconds: the frame times; by default one ``dt`` apart. A gap of more
         than ``GAP`` frame intervals starts a new stretch (the rates before it say nothing about
-        the state after it), smoothed on its own.
+        the state after it), smoothed on its own. ``residuals`` (n,): each estimate's residual,
+        which scales its noise where the smoother learned how (:meth:`learn_noise`).
         """
         obs = _masked(angles)
+        scales = None if residuals is None or self.noise_scales_ is None else \
+            self.noise_scale(residuals)
         out = np.full(obs.shape, np.nan)
         if timestamps is None:
             bounds = [0, len(obs)]
@@ -117,24 +177,31 @@ class KalmanSmoother:
                 out[a:b] = part.filled(np.nan)
                 continue
             times = None if timestamps is None else stamps[a:b]
-            means, _ = self._filter(_first(part), times).smooth(part)
+            means, _ = self._filter(_first(part), times,
+                                    None if scales is None else scales[a:b]).smooth(part)
             out[a:b] = means[:, :3]
         return out
 
-    def filter(self, angles, timestamps=None):
+    def filter(self, angles, timestamps=None, residuals=None):
         """Causal: the online filter's output for each frame of a run (n, 3)."""
         online = self.online()
         stamps = [None] * len(angles) if timestamps is None else timestamps
-        return np.array([online.update(a, t) for a, t in zip(np.asarray(angles, dtype=float), stamps)])
+        residuals = [None] * len(angles) if residuals is None else residuals
+        return np.array([online.update(a, t, r) for a, t, r in
+                         zip(np.asarray(angles, dtype=float), stamps, residuals)])
 
     def online(self):
         """An :class:`OnlineFilter` that takes one estimate per frame."""
         return OnlineFilter(self)
 
     def to_dict(self):
-        return {"kind": "kalman_constant_velocity", "dt_s": self.dt, "n_iter": self.n_iter,
-                "transition_covariance": self.transition_covariance_.tolist(),
-                "observation_covariance": self.observation_covariance_.tolist()}
+        out = {"kind": "kalman_constant_velocity", "dt_s": self.dt, "n_iter": self.n_iter,
+               "transition_covariance": self.transition_covariance_.tolist(),
+               "observation_covariance": self.observation_covariance_.tolist()}
+        if self.noise_scales_ is not None:
+            out["noise_by_residual"] = {"residual": self.noise_residuals_.tolist(),
+                                        "scale": self.noise_scales_.tolist()}
+        return out
 
     @classmethod
     def from_dict(cls, data):
@@ -142,10 +209,20 @@ class KalmanSmoother:
             model = cls(dt=float(data["dt_s"]), n_iter=int(data["n_iter"]))
             model.transition_covariance_ = np.asarray(data["transition_covariance"], dtype=float)
             model.observation_covariance_ = np.asarray(data["observation_covariance"], dtype=float)
+            noise = data.get("noise_by_residual")  # a smoother saved before it was learned has none
+            if noise is not None:
+                model.noise_residuals_ = np.asarray(noise["residual"], dtype=float)
+                model.noise_scales_ = np.asarray(noise["scale"], dtype=float)
         except (KeyError, TypeError, ValueError) as exc:
             raise SmootherError(f"malformed smoother parameters ({exc})") from None
         if model.transition_covariance_.shape != (6, 6) or model.observation_covariance_.shape != (3, 3):
             raise SmootherError("malformed smoother parameters (covariance shapes)")
+        if model.noise_scales_ is not None and (
+                model.noise_residuals_.ndim != 1
+                or model.noise_scales_.shape != (len(model.noise_residuals_), 3)
+                or not (model.noise_scales_ > 0).all()
+                or (np.diff(model.noise_residuals_) < 0).any()):
+            raise SmootherError("malformed smoother parameters (noise by residual)")
         return model
 
     def save(self, path):
@@ -175,11 +252,15 @@ class OnlineFilter:
         self._R = smoother.observation_covariance_
         self._mean = self._cov = self._time = None
 
-    def update(self, angles, timestamp=None):
+    def update(self, angles, timestamp=None, residual=None):
         """Filtered angles (3,) after this frame's estimate (3,) radians, or NaN before the first.
 
         ``timestamp`` (seconds): the frame's time; by default one ``dt`` after the last.
+        ``residual``: the estimate's, which scales its noise (:meth:`KalmanSmoother.learn_noise`).
         """
+        R = self._R
+        if residual is not None and self.smoother.noise_scales_ is not None:
+            R = _scaled(R, self.smoother.noise_scale([residual]))[0]
         dt = None
         if timestamp is not None:
             dt = None if self._time is None else timestamp - self._time
@@ -193,17 +274,17 @@ class OnlineFilter:
                 return np.full(3, np.nan)
             self._mean = np.concatenate([angles, np.zeros(3)])
             self._cov = np.diag([1e-2] * 3 + [1.0] * 3)
-            self._update(angles)
+            self._update(angles, R)
             return self._mean[:3].copy()
         F, Q = self.smoother._step(dt)
         self._mean = F @ self._mean
         self._cov = F @ self._cov @ F.T + Q
         if not missing:
-            self._update(angles)
+            self._update(angles, R)
         return self._mean[:3].copy()
 
-    def _update(self, angles):
-        H, R = self._H, self._R
+    def _update(self, angles, R):
+        H = self._H
         S = H @ self._cov @ H.T + R
         K = np.linalg.solve(S, H @ self._cov).T
         self._mean = self._mean + K @ (angles - H @ self._mean)
@@ -212,6 +293,19 @@ class OnlineFilter:
         # 90 FPS, until S cannot be solved
         A = np.eye(len(self._mean)) - K @ H
         self._cov = A @ self._cov @ A.T + K @ R @ K.T
+
+
+def _interpolated(x, levels, values):
+    """``values`` (m, 3) given at ``levels`` (m,), linearly interpolated at ``x`` (n,) per
+    column, held at the ends."""
+    return np.stack([np.interp(x, levels, values[:, k]) for k in range(values.shape[1])], axis=1)
+
+
+def _scaled(R, scales):
+    """Observation covariances (n, 3, 3): ``R`` with each angle's variance times its scale
+    (n, 3), the correlations kept."""
+    root = np.sqrt(np.asarray(scales, float))
+    return R[None] * root[:, :, None] * root[:, None, :]
 
 
 def _masked(angles):

@@ -31,14 +31,22 @@ def smoothed(results, smoother, arm, timestamps=None):
     angles = np.array([r.angles if r.status == "ok" else np.full(3, np.nan) for r in results])
     if not len(results) or not np.isfinite(angles).any():
         return list(results)
-    out = smoother.smooth(angles.reshape(-1, 3), timestamps)
+    out = smoother.smooth(angles.reshape(-1, 3), timestamps, _residuals(results))
     return [replace(TrackResult.from_angles(a, arm, r.residual), cameras=r.cameras)
             if r.status == "ok" else r for r, a in zip(results, out)]
 
 
+def _residuals(results):
+    """Each result's residual (metres), NaN where it has none: what the smoother weighs it by."""
+    return np.array([np.nan if r.status != "ok" or r.residual is None else r.residual
+                     for r in results], float)
+
+
 def filtered(result, online, arm, timestamp=None):
     """Online: one frame's result after the Kalman update (misses update with no observation)."""
-    angles = online.update(result.angles if result.status == "ok" else None, timestamp)
+    ok = result.status == "ok"
+    angles = online.update(result.angles if ok else None, timestamp,
+                           result.residual if ok else None)
     if result.status != "ok":
         return result
     return replace(TrackResult.from_angles(angles, arm, result.residual), cameras=result.cameras)
@@ -87,8 +95,9 @@ def _resume(run, source, output, columns, arm, online, hold, keep, monitor):
         return None
     for index, stamp, result, _ in resumed.rows:
         if online is not None:
-            online.update(result.angles if result.status == "ok" else None,
-                          stamp if np.isfinite(stamp) else None)
+            ok = result.status == "ok"
+            online.update(result.angles if ok else None, stamp if np.isfinite(stamp) else None,
+                          result.residual if ok else None)
         run.counts[result.status] = run.counts.get(result.status, 0) + 1
         run.rows += 1
         if hold:

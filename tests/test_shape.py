@@ -139,7 +139,7 @@ def test_too_little_arm_to_learn_is_refused(arm):
 
 
 def _raw_error_deg(model, clouds, angles):
-    fits, _ = fit_run(model.fitter(), clouds)
+    fits = fit_run(model.fitter(), clouds).angles
     return np.degrees(np.abs(fits - angles).mean())
 
 
@@ -171,7 +171,7 @@ def test_graph_fit_with_the_learned_shape_beats_the_tubes(detailed, graph_models
     for scale in (learned.seen_scale_, None):
         fitter = learned.fitter()
         fitter.seen_scale = scale
-        fits, _ = fit_run(fitter, hidden)
+        fits = fit_run(fitter, hidden).angles
         occluded[scale] = np.degrees(np.abs(fits - test_angles).mean())
     assert occluded[learned.seen_scale_] < raw["learn"] + 0.4
     assert occluded[learned.seen_scale_] < 0.9 * occluded[None]
@@ -194,7 +194,7 @@ def test_points_off_the_arm_do_not_drag_the_learned_fit(detailed, graph_models, 
         fitter = learned.fitter()
         assert fitter.outlier_scale == learned.seen_scale_
         fitter.outlier_scale = scale
-        fits, _ = fit_run(fitter, shadowed)
+        fits = fit_run(fitter, shadowed).angles
         error[scale] = np.degrees(np.abs(fits - test_angles).mean())
     # measured: 0.55 deg with the saturated steps, 2.9 deg without, 0.49 deg with no shadow
     assert error[learned.seen_scale_] < raw["learn"] + 0.2
@@ -304,7 +304,7 @@ def _counted_fit_run(model, clouds):
         return evaluate(angles, centres)
 
     fitter._evaluate = counted
-    return fit_run(fitter, clouds)[0], count[0]
+    return fit_run(fitter, clouds).angles, count[0]
 
 
 def test_a_rejected_step_is_retried_shorter_so_the_fit_spends_fewer_evaluations(detailed,

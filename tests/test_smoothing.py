@@ -90,3 +90,74 @@ def test_the_online_filter_holds_over_a_long_run_at_a_cameras_top_rate(rng):
         errors.append(np.abs(online.update(truth + rng.normal(0, 0.003, 3), t) - truth).max())
     assert np.linalg.eigvalsh(online._cov).min() > 0
     assert np.mean(errors[-1000:]) < 0.003
+
+
+def _lost_run(rng, n=900):
+    """A run whose fits lose the forearm (R) now and then, as a camera behind the arm does when
+    the lower arm hides it: in stretches of 15 frames R is 0.3-0.6 rad off and the fit's residual
+    is high; elsewhere the estimates are within 0.01 rad, at a low residual."""
+    truth, measured = _run(rng, n=n)
+    residuals = rng.normal(0.003, 0.0002, n)
+    lost = np.zeros(n, bool)
+    for start in rng.choice(np.arange(20, n - 40, 60), n // 120, replace=False):
+        lost[start:start + 15] = True
+    measured[lost, 2] = truth[lost, 2] + rng.choice([-1, 1], lost.sum()) * rng.uniform(0.3, 0.6,
+                                                                                      lost.sum())
+    residuals[lost] = rng.normal(0.008, 0.001, lost.sum())
+    return truth, measured, residuals, lost
+
+
+def test_fits_of_a_high_residual_are_trusted_as_little_as_they_were_in_training(rng, tmp_path):
+    truth, measured, residuals, lost = _lost_run(rng)
+    model = KalmanSmoother(dt=1 / 6).fit(measured).learn_noise(measured, truth, residuals)
+    scales = model.noise_scale([0.003, 0.008, np.nan])
+    # what was learned: at the lost fits' residual R is far worse than a typical fit, B and L
+    # are not; an unknown residual keeps the EM's noise
+    assert scales[1, 2] > 100 and np.all(scales[1, :2] < 3) and np.all(scales[0] < 2)
+    np.testing.assert_array_equal(scales[2], 1.0)
+    # on a new run: smoothed with the residuals, R crosses the lost stretches with the motion
+    # before and after them; without, it follows the lost fits part of the way
+    truth, measured, residuals, lost = _lost_run(rng)
+    plain = np.abs(model.smooth(measured) - truth)[lost, 2].mean()
+    weighed = np.abs(model.smooth(measured, residuals=residuals) - truth)[lost, 2].mean()
+    online = np.abs(model.filter(measured, residuals=residuals) - truth)[lost, 2].mean()
+    assert weighed < 0.3 * plain and weighed < 0.03 and online < 0.5 * plain
+    # where the fits are good the smoothing is as it was
+    good = np.abs(model.smooth(measured, residuals=residuals) - truth)[~lost].mean()
+    assert good < 1.2 * np.abs(model.smooth(measured) - truth)[~lost].mean() + 0.001
+    model.save(tmp_path / "k.json")
+    np.testing.assert_allclose(KalmanSmoother.load(tmp_path / "k.json").smooth(
+        measured, residuals=residuals), model.smooth(measured, residuals=residuals))
+    data = model.to_dict()
+    data["noise_by_residual"]["residual"] = data["noise_by_residual"]["residual"][::-1]
+    with pytest.raises(SmootherError, match="noise by residual"):
+        KalmanSmoother.from_dict(data)
+
+
+def test_too_few_training_estimates_leave_the_noise_fixed(rng):
+    truth, measured, residuals, _ = _lost_run(rng, n=200)
+    model = KalmanSmoother(dt=1 / 6).fit(measured).learn_noise(measured[:100], truth[:100],
+                                                               residuals[:100])
+    assert model.noise_scales_ is None
+    np.testing.assert_allclose(model.smooth(measured, residuals=residuals), model.smooth(measured))
+
+
+def test_the_tracking_loop_gives_the_smoother_each_estimates_residual(rng, arm):
+    from dataclasses import replace
+
+    from o3dtrack.pipeline import TrackResult
+    from o3dtrack.tracking import filtered, smoothed
+
+    truth, measured, residuals, _ = _lost_run(rng)
+    model = KalmanSmoother(dt=1 / 6).fit(measured).learn_noise(measured, truth, residuals)
+    truth, measured, residuals, lost = _lost_run(rng)
+    results = [TrackResult("ok", m, None, r) for m, r in zip(measured, residuals)]
+    blind = [replace(r, residual=None) for r in results]
+
+    def lost_error(out):
+        return np.abs(np.array([r.angles for r in out]) - truth)[lost, 2].mean()
+
+    assert lost_error(smoothed(results, model, arm)) < 0.3 * lost_error(smoothed(blind, model, arm))
+    with_residuals, without = model.online(), model.online()
+    assert lost_error([filtered(r, with_residuals, arm) for r in results]) < \
+        0.5 * lost_error([filtered(r, without, arm) for r in blind])
