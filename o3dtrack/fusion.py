@@ -278,7 +278,7 @@ def fit_fused_graph(model, runs, poses, *, members=None, **fit_options):
                              [m.train_predicted_ for m in members], frames)
     # a combined estimate carries the fused fit's residual (FusedTracker), and is trusted by it
     model.smoother_ = fit_smoother(combined, rec.timestamps, truth=truth,
-                                   residuals=model.train_residual_[:len(combined)])
+                                   residuals=model.train_residual_)
     use = np.isfinite(combined).all(axis=1) & np.isfinite(truth).all(axis=1)
     model.metrics_["train_mae_deg_combined"] = np.degrees(
         np.abs(combined[use] - truth[use]).mean(axis=0)).round(3).tolist()

@@ -134,7 +134,7 @@ class KalmanSmoother:
         bins = np.array_split(order, self.NOISE_BINS)
         levels = np.array([np.median(r[b]) for b in bins])
         means = np.maximum.accumulate(np.array([squared[b].mean(axis=0) for b in bins]), axis=0)
-        typical = np.median(_interpolated(r, levels, means), axis=0)
+        typical = _interpolated(np.median(r, keepdims=True), levels, means)[0]
         if not (typical > 0).all():
             return self
         self.noise_residuals_, self.noise_scales_ = levels, means / typical
@@ -258,9 +258,6 @@ class OnlineFilter:
         ``timestamp`` (seconds): the frame's time; by default one ``dt`` after the last.
         ``residual``: the estimate's, which scales its noise (:meth:`KalmanSmoother.learn_noise`).
         """
-        R = self._R
-        if residual is not None and self.smoother.noise_scales_ is not None:
-            R = _scaled(R, self.smoother.noise_scale([residual]))[0]
         dt = None
         if timestamp is not None:
             dt = None if self._time is None else timestamp - self._time
@@ -274,17 +271,19 @@ class OnlineFilter:
                 return np.full(3, np.nan)
             self._mean = np.concatenate([angles, np.zeros(3)])
             self._cov = np.diag([1e-2] * 3 + [1.0] * 3)
-            self._update(angles, R)
+            self._update(angles, residual)
             return self._mean[:3].copy()
         F, Q = self.smoother._step(dt)
         self._mean = F @ self._mean
         self._cov = F @ self._cov @ F.T + Q
         if not missing:
-            self._update(angles, R)
+            self._update(angles, residual)
         return self._mean[:3].copy()
 
-    def _update(self, angles, R):
-        H = self._H
+    def _update(self, angles, residual):
+        H, R = self._H, self._R
+        if residual is not None and self.smoother.noise_scales_ is not None:
+            R = _scaled(R, self.smoother.noise_scale([residual]))[0]
         S = H @ self._cov @ H.T + R
         K = np.linalg.solve(S, H @ self._cov).T
         self._mean = self._mean + K @ (angles - H @ self._mean)
