@@ -268,8 +268,8 @@ def fit_fused_graph(model, runs, poses, *, members=None, **fit_options):
         members = []
         for k, ((r, clouds, angles), pose) in enumerate(zip(runs, poses)):
             log(f"camera {k + 1} of {len(runs)}'s own model")
-            members.append(GraphModel(model.arm, n_kmeans=model.n_kmeans, n_graph=model.n_graph,
-                                      correction=model.correction, shape=model.shape).fit(
+            members.append(GraphModel(model.arm, **model.config, correction=model.correction,
+                                      shape=model.shape).fit(
                 clouds, angles, timestamps=r.timestamps, viewpoint=pose[:3, 3],
                 progress=fit_options.get("progress")))
     model.members_ = list(members)

@@ -56,6 +56,18 @@ STEP_GROWTH = 2.0
 #: ``outlier_scale``): it starts at the converged fit, which a few steps move by the outliers'
 #: pull (measured: about four evaluations on the frames that have outliers).
 OUTLIER_ITER = 10
+#: Samples of each link's learned surface that the fit scores against the cloud
+#: (``train graph --surface-samples``). The samples stand in for the whole surface, and which of
+#: them face the camera changes as the arm turns, so few leave an error that follows the pose
+#: from frame to frame, which the Kalman filter cannot average out. 192 a link erred less on seven
+#: of eight tuning cameras (README, More surface samples) for about 1.5 ms more a frame, but the
+#: monitor's thresholds, a multiple of the training run's mean error, then fell faster than the
+#: tail they have to clear, and a fused model raised a false alarm on a normal run; until the
+#: thresholds follow the tail, the default stays where those thresholds were measured.
+SURFACE_SAMPLES = 64
+#: Samples of each link that :meth:`GraphFitter.surface_gap` takes the median gap of: a median
+#: needs no more to be placed, and every fit is judged by it, some of them several times.
+GAP_SAMPLES = 64
 
 
 def moving_segments(arm, angles):
@@ -150,7 +162,7 @@ class GraphFitter:
 
     def __init__(self, arm, *, n_kmeans=40, n_graph=4, f_scale=0.004, restart_residual=0.008,
                  kmeans_iter=3, max_points=1500, seed=0, shape=None, graph_radii=None,
-                 fit_points=300, surface_samples=64, viewpoint=None, seen_scale=None,
+                 fit_points=300, surface_samples=SURFACE_SAMPLES, viewpoint=None, seen_scale=None,
                  outlier_scale=None):
         self.arm = arm
         self._dims = kernels.arm_dimensions(arm)
@@ -168,9 +180,8 @@ class GraphFitter:
             if viewpoint is None:
                 raise ValueError("a fitter with a learned shape needs the camera's position")
             self.viewpoint = np.asarray(viewpoint, float).reshape(-1, 3)
-            q, normals, which = shape.samples(surface_samples)
-            self._samples = (np.ascontiguousarray(q, float), np.ascontiguousarray(normals, float),
-                             which.astype(np.int64))
+            self._samples = _contiguous(shape.samples(surface_samples))
+            self._gap_samples = _contiguous(shape.samples(min(surface_samples, GAP_SAMPLES)))
             zone = arm.base_zone()
             self._zone = np.zeros(3) if zone is None else np.asarray(zone, float)
             self._seen_weight = np.sqrt(self.n_kmeans / len(self._samples[0]))
@@ -263,11 +274,11 @@ class GraphFitter:
         frames; a test checks them), a few times a frame without NumPy's per-call overheads."""
         return kernels.arm_motion(angles, self._dims)[2]
 
-    def _posed_samples(self, frames):
-        """The learned surface's samples posed by the link ``frames`` (robot frame), and which
-        of them face a camera and can have points (those in the base zone cannot: its points
-        are left out of every frame, :meth:`link_points`)."""
-        q, normals, which = self._samples
+    def _posed_samples(self, frames, samples):
+        """The learned surface's ``samples`` posed by the link ``frames`` (robot frame), and
+        which of them face a camera and can have points (those in the base zone cannot: its
+        points are left out of every frame, :meth:`link_points`)."""
+        q, normals, which = samples
         return kernels.posed_samples(q, normals, which, frames, self.viewpoint, self._zone)
 
     def _with_limit(self, angles, to_cloud, j_cloud, to_graph, j_graph):
@@ -357,7 +368,8 @@ class GraphFitter:
         to the frame's points (:meth:`set_points`), metres, leaving out those the points hide
         from it; a fit's measure of whether the arm is where the cloud is (the
         points-to-surface side can be small with the arm slid off)."""
-        s, seen = self._posed_samples(self._link_frames(np.asarray(angles, float)))
+        s, seen = self._posed_samples(self._link_frames(np.asarray(angles, float)),
+                                      self._gap_samples)
         if not seen.any():
             return np.inf
         s = s[seen]
@@ -428,6 +440,12 @@ class GraphFitter:
         """A solution's residual: with a learned shape its :meth:`surface_gap`, else the robust
         spread of its closeness residuals."""
         return self.surface_gap(sol.x) if self.shape is not None else _rms(sol.fun)
+
+
+def _contiguous(samples):
+    """A shape's samples (points, normals, links) as the compiled kernels take them."""
+    q, normals, which = samples
+    return np.ascontiguousarray(q, float), np.ascontiguousarray(normals, float), which.astype(np.int64)
 
 
 @dataclass

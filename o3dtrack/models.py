@@ -22,7 +22,7 @@ from o3dtrack import __version__
 from o3dtrack.cloud import MIN_ARM_POINTS
 from o3dtrack.correction import CORRECTIONS, load_correction
 from o3dtrack.errors import O3dTrackError, check_fitted
-from o3dtrack.graphfit import GraphFitter, fit_run
+from o3dtrack.graphfit import SURFACE_SAMPLES, GraphFitter, fit_run
 
 MANIFEST = "manifest.json"
 SMOOTHER = "kalman.json"
@@ -40,6 +40,8 @@ MIN_TRAINING_FRAMES = 20
 #: A learned-shape fit's seen samples saturate at this multiple of their median gap to the cloud
 #: at the true pose in training (``GraphFitter(seen_scale=)``).
 SEEN_SCALE = 3.0
+#: The surface samples a link of a graph model saved without the count was trained with.
+OLD_SURFACE_SAMPLES = 64
 
 
 class ModelError(O3dTrackError, ValueError):
@@ -147,6 +149,9 @@ class GraphModel:
     arm : o3dtrack.robot.ArmModel
     n_kmeans, n_graph : int
         Centres the cloud is reduced to, and points along each edge (``GraphFitter``).
+    surface_samples : int
+        Samples of each link's learned surface the fit scores (``GraphFitter``); a model saved
+        without it was trained with 64.
     correction : str
         A key of ``o3dtrack.correction.CORRECTIONS``.
     shape : {'learn', 'tubes', 'mesh'}
@@ -181,7 +186,8 @@ class GraphModel:
 
     kind = "graph"
 
-    def __init__(self, arm, *, n_kmeans=40, n_graph=4, correction="huber", shape="learn"):
+    def __init__(self, arm, *, n_kmeans=40, n_graph=4, surface_samples=SURFACE_SAMPLES,
+                 correction="huber", shape="learn"):
         if correction not in CORRECTIONS:
             raise ModelError(f"unknown correction {correction!r} (expected "
                              f"{', '.join(sorted(CORRECTIONS))})")
@@ -191,13 +197,15 @@ class GraphModel:
             raise ModelError("shape 'mesh' needs an arm read from a URDF with meshes (--arm "
                              "robot.urdf)")
         self.arm, self.n_kmeans, self.n_graph, self.correction = arm, n_kmeans, n_graph, correction
+        self.surface_samples = surface_samples
         self.shape = shape
         self.shape_, self.graph_radii_, self.viewpoint_ = None, None, None
         self.seen_scale_, self.members_ = None, None
 
     @property
     def config(self):
-        return {"n_kmeans": self.n_kmeans, "n_graph": self.n_graph}
+        return {"n_kmeans": self.n_kmeans, "n_graph": self.n_graph,
+                "surface_samples": self.surface_samples}
 
     def fitter(self, viewpoint=None):
         """A new GraphFitter with this model's parameters (each tracker keeps its own, since
@@ -360,6 +368,7 @@ class GraphModel:
         try:
             config = manifest["config"]
             model = cls(arm, n_kmeans=int(config["n_kmeans"]), n_graph=int(config["n_graph"]),
+                        surface_samples=int(config.get("surface_samples", OLD_SURFACE_SAMPLES)),
                         correction=manifest.get("training", {}).get("correction", "huber"),
                         shape="tubes")
             model.shape = config.get("shape_from", "learn") if "shape" in config else "tubes"

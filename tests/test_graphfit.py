@@ -79,3 +79,42 @@ def test_a_link_the_cloud_hides_from_the_camera_is_not_taken_for_missing(arm, le
     assert behind.sum() >= 5 and (plain[behind] > 0).sum() >= 3  # missing: counted
     assert not shaded[behind].any()  # hidden: not counted
     assert shaded_gap < 0.5 * plain_gap
+
+
+def test_a_graph_model_fits_with_the_surface_samples_it_was_trained_with(arm, left_model,
+                                                                         tmp_path):
+    """The count of surface samples is part of a model (its correction learned the fits they
+    give); a model saved before the count was kept was trained with 64 a link, and is tracked
+    with 64. The surface's gap to the cloud, a median, takes at most 64 a link whatever the
+    count."""
+    import json
+    import shutil
+
+    from o3dtrack.graphfit import GAP_SAMPLES, SURFACE_SAMPLES
+    from o3dtrack.models import OLD_SURFACE_SAMPLES, GraphModel
+
+    def saved_with(count):
+        path = tmp_path / str(count)
+        shutil.copytree(left_model[1], path)
+        manifest = json.loads((path / "manifest.json").read_text())
+        if count is None:
+            del manifest["config"]["surface_samples"]
+        else:
+            manifest["config"]["surface_samples"] = count
+        (path / "manifest.json").write_text(json.dumps(manifest))
+        return GraphModel.load(path, arm).fitter()
+
+    trained = GraphModel.load(left_model[1], arm)
+    assert trained.surface_samples == SURFACE_SAMPLES
+    sizes = np.array([len(s) for s in trained.shape_.surfaces])
+    assert np.median(sizes) > 3 * GAP_SAMPLES  # the counts below differ on most links
+
+    def per_link(samples):
+        return np.bincount(samples[2], minlength=len(sizes))
+
+    for count, expected in ((3 * GAP_SAMPLES, 3 * GAP_SAMPLES), (None, OLD_SURFACE_SAMPLES),
+                            (GAP_SAMPLES // 2, GAP_SAMPLES // 2)):
+        fitter = saved_with(count)
+        np.testing.assert_array_equal(per_link(fitter._samples), np.minimum(sizes, expected))
+        np.testing.assert_array_equal(per_link(fitter._gap_samples),
+                                      np.minimum(sizes, min(expected, GAP_SAMPLES)))

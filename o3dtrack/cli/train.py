@@ -66,6 +66,10 @@ def _report_matches(train_paths, matched, frames):
 @output_option(folder=True, help="Model directory to write.")
 @click.option("--n-kmeans", type=click.IntRange(min=4), default=40, show_default=True)
 @click.option("--n-graph", type=click.IntRange(min=1), default=4, show_default=True)
+@click.option("--surface-samples", type=click.IntRange(min=8), default=None,
+              help="Samples of each link's learned surface the fit scores against the cloud: "
+                   "fewer fit faster and err more. Default: the fitter's "
+                   "(o3dtrack.graphfit.SURFACE_SAMPLES).")
 @click.option("--correction", type=click.Choice(["huber", "sgd", "mlp"]), default="huber",
               show_default=True,
               help="Regressor that corrects the fit (huber = Huber on Nyström features).")
@@ -75,7 +79,8 @@ def _report_matches(train_paths, matched, frames):
                    "in the model), starting from a URDF arm's meshes where --arm is one; tubes: "
                    "the arm file's link tubes; mesh: a URDF arm's meshes as they are.")
 @arm_option
-def graph(train_paths, calib, output, n_kmeans, n_graph, correction, shape, arm):
+def graph(train_paths, calib, output, n_kmeans, n_graph, surface_samples, correction, shape,
+          arm):
     """Learn the arm's shape, fit the graph over the training run and learn its correction.
 
     With several --train recordings (one per camera of a rig, the same run), the shape is
@@ -88,7 +93,9 @@ def graph(train_paths, calib, output, n_kmeans, n_graph, correction, shape, arm)
     runs = _runs(train_paths, calib, arm, "train graph")
     poses = [Calibration.load(c).cam2robot for c in calib]
     rec, clouds, truth = runs[0]
-    model = GraphModel(arm, n_kmeans=n_kmeans, n_graph=n_graph, correction=correction, shape=shape)
+    samples = {} if surface_samples is None else {"surface_samples": surface_samples}
+    model = GraphModel(arm, n_kmeans=n_kmeans, n_graph=n_graph, correction=correction, shape=shape,
+                       **samples)
     with bar("train graph: fit", len(clouds)) as b:
         options = dict(progress=updater(b),
                        log=lambda line: b.set_description_str(f"train graph: {line}"))
