@@ -60,7 +60,7 @@ OUTLIER_ITER = 10
 #: (``train graph --surface-samples``). The samples stand in for the whole surface, and which of
 #: them face the camera changes as the arm turns, so few leave an error that follows the pose
 #: from frame to frame, which the Kalman filter cannot average out. 192 a link erred less on seven
-#: of eight tuning cameras (README, More surface samples) for about 1.5 ms more a frame, but the
+#: of eight tuning cameras (README, More surface samples) for 1.4-3.4 ms more a frame, but the
 #: monitor's thresholds, a multiple of the training run's mean error, then fell faster than the
 #: tail they have to clear, and a fused model raised a false alarm on a normal run; until the
 #: thresholds follow the tail, the default stays where those thresholds were measured.
