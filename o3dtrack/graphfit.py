@@ -181,7 +181,8 @@ class GraphFitter:
                 raise ValueError("a fitter with a learned shape needs the camera's position")
             self.viewpoint = np.asarray(viewpoint, float).reshape(-1, 3)
             self._samples = _contiguous(shape.samples(surface_samples))
-            self._gap_samples = _contiguous(shape.samples(min(surface_samples, GAP_SAMPLES)))
+            self._gap_samples = self._samples if surface_samples <= GAP_SAMPLES else \
+                _contiguous(shape.samples(GAP_SAMPLES))
             zone = arm.base_zone()
             self._zone = np.zeros(3) if zone is None else np.asarray(zone, float)
             self._seen_weight = np.sqrt(self.n_kmeans / len(self._samples[0]))
