@@ -282,6 +282,8 @@ def fit_fused_graph(model, runs, poses, *, members=None, **fit_options):
     use = np.isfinite(combined).all(axis=1) & np.isfinite(truth).all(axis=1)
     model.metrics_["train_mae_deg_combined"] = np.degrees(
         np.abs(combined[use] - truth[use]).mean(axis=0)).round(3).tolist()
+    # the monitor judges the combined estimate, not the fused fit alone
+    model.set_divergence_tail(combined, truth, rec.timestamps, model.train_residual_, fused)
     return model, matched
 
 

@@ -320,8 +320,23 @@ class GraphModel:
                          "train_mae_deg_corrected":
                              _mae_deg(self.train_predicted_[use], angles[use]),
                          "train_spread_deg": _spread_deg(error)}
+        self.set_divergence_tail(self.train_predicted_, angles, timestamps, self.train_residual_,
+                                 clouds)
         self.members_ = None
         return self
+
+    def set_divergence_tail(self, predicted, angles, timestamps, residuals, clouds):
+        """Measure the divergence the estimate the tracker gives (``predicted`` over the training
+        run of ``clouds``, screened as the monitor screens it and filtered by the smoother where
+        there is one) kept under, for the monitor's thresholds
+        (``o3dtrack.monitor.divergence_tail``)."""
+        from o3dtrack.monitor import divergence_tail, screened_run
+
+        trusted = screened_run(self.arm, predicted, residuals, clouds)
+        tail = divergence_tail(self.arm, trusted, angles, timestamps, self.smoother_, residuals)
+        self.metrics_.pop("train_divergence_tail", None)
+        if tail is not None:
+            self.metrics_["train_divergence_tail"] = tail
 
     @property
     def spread(self):

@@ -15,7 +15,8 @@ tool's distance, mm) and a status:
   miss (for the Kalman filter too) and counts towards ``blind``.
 - ``robot_silent``: the robot's log has no state near the frame.
 
-The thresholds default to a multiple of the model's own measured error (:meth:`Thresholds.for_model`).
+The thresholds default to a multiple of the model's own measured mean angle error, or of the
+divergence its estimate kept under over its training run (:meth:`Thresholds.for_model`).
 """
 
 from __future__ import annotations
@@ -37,6 +38,16 @@ MONITOR_COLUMNS = ROBOT_COLUMNS + ("divergence_deg", "divergence_mm")
 #: largest joint error is a few times the mean (the largest of three, and its tail), and a new
 #: run is less accurate than the run the error was measured on.
 FACTOR = 5.0
+#: The percentile of a training run's divergence (:func:`divergence_tail`) the thresholds from
+#: the tail are a multiple of: set by the run's harder poses, not by its single worst moment.
+TAIL_PERCENTILE = 99.0
+#: The default thresholds from the tail as a multiple of it: a run being watched holds rarer
+#: poses than its share of the training run's frames beyond the percentile, and its estimate
+#: was not fitted on it.
+TAIL_FACTOR = 1.5
+#: Fewer frames than this with an estimate and a true state tell no tail: the percentile
+#: would be the largest divergence of the run.
+TAIL_MIN_FRAMES = 100
 #: A fit whose residual is this many times the run's typical (median) residual does not explain
 #: its cloud; normal fits stay within about 1.5 times it.
 OCCLUDED_FACTOR = 2.0
@@ -190,15 +201,37 @@ class Thresholds:
     basis: str = "given"
 
     @classmethod
-    def for_model(cls, model, arm, *, factor=FACTOR, deg=None, mm=None, **kwargs):
-        """Thresholds of ``factor`` times the model's measured mean angle error, and the tool
-        distance that error makes at the arm's reach; ``deg`` or ``mm`` override either."""
-        error, where = model_error_deg(model)
-        reach_mm = 1000 * float(arm.lower_arm + arm.forearm)
-        derived_deg = factor * error
-        derived_mm = np.radians(derived_deg) * reach_mm
-        basis = (f"{factor:g} x the model's {where} mean angle error {error:.2f} deg; the tool "
-                 f"distance that makes at the arm's {reach_mm:.0f} mm reach")
+    def for_model(cls, model, arm, *, measure="error", factor=None, deg=None, mm=None, **kwargs):
+        """Thresholds from the model's own measured error; ``deg`` or ``mm`` override either.
+
+        ``measure`` 'error': ``factor`` (default :data:`FACTOR`) times the model's mean angle
+        error, and the tool distance that error makes at the arm's reach. 'tail': ``factor``
+        (default :data:`TAIL_FACTOR`) times the divergence tail of its training run
+        (:func:`divergence_tail`), in degrees and in mm, where the model measured it."""
+        if measure not in ("error", "tail"):
+            raise ValueError(f"Expected measure 'error' or 'tail', got {measure!r}")
+        if measure == "tail":
+            tail = model_tail(model)
+            if tail is None:
+                raise MonitorError("the model's manifest holds no divergence tail (a graph model "
+                                   "trained by this release has one); use the mean error or give "
+                                   "--max-deg and --max-mm")
+            factor = TAIL_FACTOR if factor is None else factor
+            derived_deg, derived_mm = factor * tail[0], factor * tail[1]
+            basis = (f"{factor:g} x the {TAIL_PERCENTILE:g}th percentile of the divergence of the "
+                     f"model's estimate over its training run, {tail[0]:.2f} deg / {tail[1]:.1f} mm")
+        else:
+            factor = FACTOR if factor is None else factor
+            error, where = model_error_deg(model)
+            reach_mm = 1000 * float(arm.lower_arm + arm.forearm)
+            derived_deg = factor * error
+            derived_mm = np.radians(derived_deg) * reach_mm
+            basis = (f"{factor:g} x the model's {where} mean angle error {error:.2f} deg; the tool "
+                     f"distance that makes at the arm's {reach_mm:.0f} mm reach")
+            tail = model_tail(model)
+            if tail is not None:
+                basis += (f"; its training run's {TAIL_PERCENTILE:g}th-percentile divergence: "
+                          f"{tail[0]:.2f} deg / {tail[1]:.1f} mm")
         if deg is not None or mm is not None:
             basis = "given" if deg is not None and mm is not None else basis + " (one given)"
         return cls(float(derived_deg if deg is None else deg),
@@ -209,10 +242,80 @@ class Thresholds:
                 f"blind after {self.blind_s:g} s without an estimate ({self.basis})")
 
 
+def _measured(model):
+    return {**(getattr(model, "training_", None) or {}), **(getattr(model, "metrics_", None) or {})}
+
+
+def model_tail(model):
+    """The divergence tail a model measured over its training run (:func:`divergence_tail`):
+    (degrees, mm), or None for a model that did not."""
+    tail = _measured(model).get("train_divergence_tail")
+    try:
+        values = (float(tail["deg"]), float(tail["mm"]))
+    except (KeyError, TypeError, ValueError):
+        return None
+    return values if all(np.isfinite(v) and v > 0 for v in values) else None
+
+
+def divergence_tail(arm, predicted, truth, timestamps, smoother=None, residuals=None):
+    """The divergence a model's estimate kept under over its training run, as the monitor judges
+    it (``predicted`` :func:`screened_run` first, where the monitor screens the estimates): the
+    :data:`TAIL_PERCENTILE`-th percentile of the largest joint difference (degrees) and
+    of the tool distance (mm) between the estimate and the truth. The estimate is the online
+    Kalman filter's (``smoother``'s, each prediction trusted by its residual, as the tracker
+    filters it) where one is given. The manifest's ``train_divergence_tail``.
+
+    Parameters
+    ----------
+    arm : o3dtrack.robot.ArmModel
+    predicted, truth : ndarray, shape (n, 3), radians, NaN where none (consecutive frames)
+    timestamps : ndarray, shape (n,), seconds
+    smoother : o3dtrack.smoothing.KalmanSmoother, optional
+    residuals : ndarray, shape (n,), metres, NaN where none, optional
+
+    Returns
+    -------
+    dict or None
+        ``percentile``, ``deg``, ``mm`` and ``frames`` (those with an estimate and a true
+        state); None with fewer than :data:`TAIL_MIN_FRAMES` of them.
+    """
+    estimate = np.asarray(predicted, float)
+    truth = np.asarray(truth, float)
+    if smoother is not None:
+        estimate = smoother.filter(estimate, np.asarray(timestamps, float), residuals)
+    use = np.isfinite(estimate).all(axis=1) & np.isfinite(truth).all(axis=1)
+    if use.sum() < TAIL_MIN_FRAMES:
+        return None
+    estimate = np.clip(estimate[use], arm.limits[:, 0], arm.limits[:, 1])  # as TrackResult
+    deg = np.degrees(np.abs(estimate - truth[use])).max(axis=1)
+    mm = 1000 * np.linalg.norm(arm.tool_from_angles(estimate) - arm.tool_from_angles(truth[use]),
+                               axis=1)
+    return {"percentile": TAIL_PERCENTILE, "deg": round(float(np.percentile(deg, TAIL_PERCENTILE)), 4),
+            "mm": round(float(np.percentile(mm, TAIL_PERCENTILE)), 3), "frames": int(use.sum())}
+
+
+def screened_run(arm, predicted, residuals, clouds):
+    """A run's raw estimates (n, 3), radians, as the monitor trusts them (:meth:`Monitor.screen`,
+    over the run in order): NaN where it would take the estimate for an occluded miss.
+    ``residuals`` (n,) metres, NaN where none; ``clouds``: each estimate's cloud."""
+    from o3dtrack.pipeline import TrackResult
+
+    screen = Monitor(arm, None, None)
+    out = np.array(predicted, dtype=float)
+    for i, (angles, residual, points) in enumerate(zip(out, residuals, clouds)):
+        if not np.isfinite(angles).all():
+            continue
+        result = TrackResult("ok", angles, residual=float(residual) if np.isfinite(residual)
+                             else None)
+        if screen.screen(result, points).status != "ok":
+            out[i] = np.nan
+    return out
+
+
 def model_error_deg(model):
     """The model's own measured mean angle error (degrees) and where it was measured: the
     CNN's validation error, the graph model's corrected error over its training run."""
-    metrics = {**(getattr(model, "training_", None) or {}), **(getattr(model, "metrics_", None) or {})}
+    metrics = _measured(model)
     for key, where in (("best_val_mae_deg", "validation"),
                        ("train_mae_deg_corrected", "training-run")):
         value = metrics.get(key)

@@ -9,7 +9,8 @@ from conftest import run_cli
 from o3dtrack.faults import held_divergence, lost_steps, occluded
 from o3dtrack.io.output import read_track
 from o3dtrack.io.recording import Recording
-from o3dtrack.monitor import Monitor, MonitorError, RobotLog, Thresholds
+from o3dtrack.monitor import (FACTOR, TAIL_FACTOR, Monitor, MonitorError, RobotLog, Thresholds,
+                              divergence_tail)
 from o3dtrack.pipeline import TrackResult
 
 FPS = 30.0
@@ -124,7 +125,40 @@ def test_an_estimate_that_does_not_explain_its_cloud_is_occluded_not_diverged(ar
     assert not any(c.status for c in checks)  # a miss, not an alarm
 
 
+def test_the_divergence_tail_is_a_percentile_of_the_estimates_error_in_angle_and_at_the_tool(arm):
+    n = 1000
+    t = np.arange(n) / FPS
+    truth = np.radians(np.stack([90 + 30 * np.sin(0.4 * t), 60 + 15 * np.sin(0.3 * t),
+                                 30 + 10 * np.cos(0.5 * t)], axis=1))
+    # the base turned by an error growing from 0 to 2 degrees over the run: the tool moves on a
+    # circle about the base axis (z), a chord of 2 r sin(error / 2) at its distance r from it
+    error = np.linspace(0.0, 2.0, n)
+    predicted = truth.copy()
+    predicted[:, 0] += np.radians(error)
+    predicted[::10] = np.nan  # misses count for neither
+    tail = divergence_tail(arm, predicted, truth, t)
+    kept = np.isfinite(predicted).all(axis=1)
+    assert tail["frames"] == kept.sum()
+    assert tail["deg"] == pytest.approx(np.percentile(error[kept], 99), abs=1e-3)
+    r = np.hypot(*arm.tool_from_angles(truth)[:, :2].T)
+    chord_mm = 1000 * 2 * r * np.sin(np.radians(error) / 2)
+    assert tail["mm"] == pytest.approx(np.percentile(chord_mm[kept], 99), rel=1e-3)
+    assert divergence_tail(arm, predicted[:100], truth[:100], t[:100]) is None  # too few to tell
+
+
 def test_thresholds_come_from_the_models_measured_error(arm):
+    class Tailed:
+        metrics_ = {"train_mae_deg_corrected": [0.2, 0.4, 0.6],
+                    "train_divergence_tail": {"percentile": 99.0, "deg": 0.8, "mm": 3.0}}
+
+    derived = Thresholds.for_model(Tailed(), arm, measure="tail")
+    assert (derived.deg, derived.mm) == pytest.approx((TAIL_FACTOR * 0.8, TAIL_FACTOR * 3.0))
+    assert "percentile" in derived.describe()
+    assert Thresholds.for_model(Tailed(), arm, measure="tail", factor=2.0).mm == pytest.approx(6.0)
+    by_error = Thresholds.for_model(Tailed(), arm)  # the mean error, the tail told beside it
+    assert by_error.deg == pytest.approx(FACTOR * 0.4)
+    assert "0.80 deg / 3.0 mm" in by_error.describe()
+
     class Model:
         metrics_ = {"best_val_mae_deg": [0.2, 0.4, 0.6]}
 
@@ -134,6 +168,8 @@ def test_thresholds_come_from_the_models_measured_error(arm):
     assert derived.mm == pytest.approx(np.radians(2.0) * reach)
     assert "validation" in derived.describe()
     assert Thresholds.for_model(Model(), arm, deg=1.0).deg == 1.0
+    with pytest.raises(MonitorError, match="no divergence tail"):
+        Thresholds.for_model(Model(), arm, measure="tail")
     Model.metrics_ = {}
     with pytest.raises(MonitorError, match="--max-deg"):
         Thresholds.for_model(Model(), arm)
@@ -331,3 +367,38 @@ def test_faults_injected_into_fused_cameras_stop_every_camera_and_cover_only_the
     covered = [k for _, k, _, _ in seen if k is None]
     assert len(covered) >= 3 * round(1.0 / interval) - 3
     assert [o["alarms"] for o in result["occlusions"]] == [0, 0, 0]
+
+
+def test_a_graph_model_keeps_its_training_runs_divergence_tail_for_the_thresholds(arm, left_model):
+    from o3dtrack.models import load_model
+
+    calib, model = left_model
+    fitted = load_model(model, arm)
+    tail = fitted.metrics_["train_divergence_tail"]
+    assert tail["frames"] == fitted.metrics_["frames"]
+    # the largest joint error of nearly every frame is above each joint's mean error
+    assert max(fitted.metrics_["train_mae_deg_corrected"]) < tail["deg"]
+    thresholds = Thresholds.for_model(fitted, arm, measure="tail")
+    assert thresholds.deg == pytest.approx(TAIL_FACTOR * tail["deg"])
+    assert thresholds.mm == pytest.approx(TAIL_FACTOR * tail["mm"])
+
+
+def test_monitor_takes_its_thresholds_from_the_tail_or_says_in_one_line_the_model_has_none(
+        rig_runs, left_model, tmp_path):
+    import shutil
+
+    calib, model = left_model
+    test = rig_runs / "test" / "left"
+    args = ("monitor", test, "--calib", calib, "-o", tmp_path / "mon.csv", "--robot",
+            test / "robot_state.csv", "--thresholds", "tail", "--max-frames", "2")
+    code, _, stderr = run_cli(*args, "--model", model, check=False)
+    tail = json.loads((model / "manifest.json").read_text())["training"]["train_divergence_tail"]
+    assert code == 0, stderr
+    assert f"alarm above {TAIL_FACTOR * tail['deg']:.2f} deg" in stderr
+    old = tmp_path / "old"  # a model saved before the tail was measured
+    shutil.copytree(model, old)
+    manifest = json.loads((old / "manifest.json").read_text())
+    del manifest["training"]["train_divergence_tail"]
+    (old / "manifest.json").write_text(json.dumps(manifest))
+    code, _, stderr = run_cli(*args, "--model", old, check=False)
+    assert code == 1 and "no divergence tail" in stderr and "Traceback" not in stderr

@@ -6,7 +6,14 @@ from pathlib import Path
 import click
 import numpy as np
 
-from o3dtrack.cli.options import arm_option, bar, calib_option, clouds_with_bar, model_option
+from o3dtrack.cli.options import (
+    arm_option,
+    bar,
+    calib_option,
+    clouds_with_bar,
+    model_option,
+    thresholds_option,
+)
 
 
 def _tracker(model_path, camera, arm):
@@ -241,12 +248,13 @@ def soak(test_path, calib, model, frames, every, arm):
                                   "--fused with every camera's --train).")
 @click.option("--faults", type=click.IntRange(min=1), default=12, show_default=True,
               help="Faults of each kind injected (lost steps, collisions, occlusions).")
+@thresholds_option
 @click.option("--factor", type=click.FloatRange(min=0, min_open=True),
-              help="Thresholds as this multiple of the model's measured error [default: as "
-                   "`monitor`].")
+              help="Thresholds as this multiple of the measure --thresholds names [default: as "
+                   "`monitor --factor`].")
 @click.option("--seed", type=int, default=0, show_default=True)
 @arm_option
-def monitor(test_paths, calib, model, faults, factor, seed, arm):
+def monitor(test_paths, calib, model, faults, thresholds, factor, seed, arm):
     """The safety monitor on a recorded run: false alarms on the run as it is, and faults
     injected into it (lost steps of 3 and 6 degrees in each joint, collisions that stop the arm
     in the images while the log moves on, a hand over the arm), with the time to each alarm.
@@ -257,19 +265,19 @@ def monitor(test_paths, calib, model, faults, factor, seed, arm):
     from o3dtrack.cli.track import load_tracker
     from o3dtrack.faults import FAULT_DEG, FAULT_MM, bench_monitor
     from o3dtrack.io.recording import Recording
-    from o3dtrack.monitor import FACTOR, Thresholds
+    from o3dtrack.monitor import Thresholds
 
     check_pairs(test_paths, calib, "--test recording")
     recordings = [Recording(p) for p in test_paths]
     rows = []
     for path in model:
         fitted, tracker = load_tracker(path, calib, arm, "native", "none")
-        thresholds = Thresholds.for_model(fitted, arm, factor=factor or FACTOR)
-        click.echo(f"{path.name}: {thresholds.describe()}", err=True)
-        result = bench_monitor(recordings, tracker, fitted.smoother_, thresholds,
+        limits = Thresholds.for_model(fitted, arm, measure=thresholds, factor=factor)
+        click.echo(f"{path.name}: {limits.describe()}", err=True)
+        result = bench_monitor(recordings, tracker, fitted.smoother_, limits,
                                faults=faults, seed=seed,
                                log=lambda line: click.echo(line, err=True))
-        rows.extend(monitor_rows(path.name, result, thresholds))
+        rows.extend(monitor_rows(path.name, result, limits))
     click.echo(f"Monitor on {' + '.join(str(p) for p in test_paths)} (faults of {FAULT_DEG:g} deg "
                f"or {FAULT_MM:g} mm and more are due to be alarmed within 0.5 s)\n")
     click.echo(_table(["model", "case", "cases", "alarmed", "in 0.5 s", "delay median / worst s",

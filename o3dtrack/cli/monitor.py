@@ -4,6 +4,7 @@ import json
 
 import click
 
+from o3dtrack.cli.options import thresholds_option
 from o3dtrack.cli.track import load_tracker, run_tracking, source_options, summarise
 
 #: The exit status of ``--exit-on-alarm`` (1 is bad input, 2 a bug, 130 Ctrl-C).
@@ -17,9 +18,10 @@ ALARM_STATUS = 3
                    "uArm's serial port, polled as the frames come.")
 @click.option("--smooth", type=click.Choice(["online", "none"]), default="online",
               show_default=True, help="Kalman filter of the estimates (no look-ahead).")
+@thresholds_option
 @click.option("--factor", type=click.FloatRange(min=0, min_open=True), default=None,
-              help="The thresholds as this multiple of the model's measured mean angle error "
-                   "[default: 6].")
+              help="The thresholds as this multiple of the measure --thresholds names [default: "
+                   "5 of the mean error, 1.5 of the tail].")
 @click.option("--max-deg", type=click.FloatRange(min=0, min_open=True),
               help="Alarm threshold on the largest joint difference, degrees [default: derived "
                    "from the model].")
@@ -33,7 +35,8 @@ ALARM_STATUS = 3
               help=f"Stop at the first 'diverged' alarm and exit with status {ALARM_STATUS} (the "
                    "rows so far are kept).")
 def command(sources, calib, model, output, json_lines, max_frames, size, fps, queue, cnn_backend,
-            rate, arm, robot, smooth, factor, max_deg, max_mm, confirm, blind, exit_on_alarm):
+            rate, arm, robot, smooth, thresholds, factor, max_deg, max_mm, confirm, blind,
+            exit_on_alarm):
     """Watch the arm in SOURCE (several: fused, as with `track`) against the state the robot
     reports.
 
@@ -46,11 +49,11 @@ def command(sources, calib, model, output, json_lines, max_frames, size, fps, qu
     from contextlib import ExitStack
 
     from o3dtrack.cli.options import check_pairs
-    from o3dtrack.monitor import FACTOR, Monitor, Thresholds, open_robot
+    from o3dtrack.monitor import Monitor, Thresholds, open_robot
 
     check_pairs(sources, calib, "source")
     fitted, tracker = load_tracker(model, calib, arm, cnn_backend, smooth)
-    thresholds = Thresholds.for_model(fitted, arm, factor=FACTOR if factor is None else factor,
+    thresholds = Thresholds.for_model(fitted, arm, measure=thresholds, factor=factor,
                                       deg=max_deg, mm=max_mm, confirm_s=confirm, blind_s=blind)
     click.echo(f"monitor: {thresholds.describe()}", err=True)
 

@@ -21,6 +21,16 @@ arm_option = click.option(
     help="Arm description: a TOML, or a URDF whose links have meshes (see `export-urdf`) "
          "[default: the bundled uArm Swift Pro].")
 
+#: ``--thresholds error|tail``: what the monitor's default thresholds are a multiple of
+#: (``o3dtrack.monitor.Thresholds.for_model``'s ``measure``).
+thresholds_option = click.option(
+    "--thresholds", "thresholds", type=click.Choice(["error", "tail"]), default="error",
+    show_default=True,
+    help="What the thresholds are a multiple of: the model's mean angle error (a CNN's "
+         "validation error, a graph model's corrected training-run error), or the tail of the "
+         "divergence its estimate kept under over its training run (the 99th percentile, in "
+         "degrees and in mm; graph models trained by this release).")
+
 
 def calib_option(*, multiple=False, required=True, help=None):
     """``--calib FILE``: a camera's calibration, its background subtractor beside it."""
