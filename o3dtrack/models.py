@@ -105,7 +105,8 @@ def _manifest_of(path, kind, manifest=None):
 def fit_smoother(predicted, timestamps, *, truth=None, residuals=None):
     """A KalmanSmoother fitted by EM on a model's predictions over consecutive training frames;
     with the true angles and each prediction's residual, it also learns how far to trust a
-    prediction of a given residual (``KalmanSmoother.learn_noise``, over all the frames).
+    prediction of a given residual (``KalmanSmoother.learn_noise``, over all the frames), and
+    with the true angles the offline smoother's noise (``KalmanSmoother.learn_from_truth``).
 
     Parameters
     ----------
@@ -121,6 +122,8 @@ def fit_smoother(predicted, timestamps, *, truth=None, residuals=None):
     smoother = KalmanSmoother(dt=dt).fit(predicted[:SMOOTHER_FRAMES])
     if truth is not None and residuals is not None:
         smoother.learn_noise(predicted, truth, residuals)
+    if truth is not None:
+        smoother.learn_from_truth(predicted, truth, residuals, em_frames=SMOOTHER_FRAMES)
     return smoother
 
 

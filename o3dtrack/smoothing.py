@@ -42,6 +42,10 @@ class KalmanSmoother:
     ----------
     transition_covariance_ : ndarray, shape (6, 6)
     observation_covariance_ : ndarray, shape (3, 3)
+        The noise EM fitted, which the online filter uses.
+    smooth_covariances_ : (ndarray (6, 6), ndarray (3, 3)) or None
+        The noise learned from a training run's truth (:meth:`learn_from_truth`), which the
+        offline smoother uses where there is one.
     """
 
     #: a step longer than this many frame intervals is a gap: the model starts afresh after it
@@ -56,6 +60,7 @@ class KalmanSmoother:
         self.dt = dt
         self.n_iter = n_iter
         self.noise_residuals_ = self.noise_scales_ = None
+        self.smooth_covariances_ = None
 
     def _matrices(self, dt=None):
         F = np.eye(6)
@@ -63,26 +68,29 @@ class KalmanSmoother:
         H = np.hstack([np.eye(3), np.zeros((3, 3))])
         return F, H
 
-    def _step(self, dt):
+    def _step(self, dt, Q=None):
         """Transition matrix and process noise of a step of ``dt`` seconds.
 
-        EM fits the noise of one training frame interval; a longer step (a dropped frame, a slower
-        camera) gets proportionally more, so the estimates are trusted more after a gap.
+        The noise is fitted for one training frame interval; a longer step (a dropped frame, a
+        slower camera) gets proportionally more, so the estimates are trusted more after a gap.
         """
         dt = self.dt if dt is None or not np.isfinite(dt) or dt <= 0 else float(dt)
-        return self._matrices(dt)[0], self.transition_covariance_ * (dt / self.dt)
+        Q = self.transition_covariance_ if Q is None else Q
+        return self._matrices(dt)[0], Q * (dt / self.dt)
 
     def _filter(self, first, timestamps=None, scales=None):
+        """pykalman's filter of the offline smoother: the noise learned from the truth where
+        there is one, else EM's."""
         from pykalman import KalmanFilter
 
         check_fitted(self, "observation_covariance_", how="fit() or from_dict()")
+        Q, R = self.smooth_covariances_ or (self.transition_covariance_,
+                                            self.observation_covariance_)
         F, H = self._matrices()
-        Q = self.transition_covariance_
         if timestamps is not None and len(timestamps) > 1:
-            steps = [self._step(dt) for dt in np.diff(np.asarray(timestamps, dtype=float))]
+            steps = [self._step(dt, Q) for dt in np.diff(np.asarray(timestamps, dtype=float))]
             F, Q = np.array([f for f, _ in steps]), np.array([q for _, q in steps])
-        R = self.observation_covariance_ if scales is None else _scaled(
-            self.observation_covariance_, scales)
+        R = R if scales is None else _scaled(R, scales)
         return KalmanFilter(transition_matrices=F, observation_matrices=H, n_dim_state=6,
                             n_dim_obs=3, transition_covariance=Q, observation_covariance=R,
                             initial_state_mean=np.concatenate([first, np.zeros(3)]),
@@ -138,6 +146,51 @@ class KalmanSmoother:
         if not (typical > 0).all():
             return self
         self.noise_residuals_, self.noise_scales_ = levels, means / typical
+        return self
+
+    def learn_from_truth(self, predicted, truth, residuals=None, *, em_frames=None):
+        """Learn the offline smoother's noise from a training run's truth (the robot's log).
+
+        EM sees only the estimates, and cannot tell an error that lasts a few frames (the fit's
+        error follows the pose) from motion: it takes part of the error for the arm moving, and
+        smooths too little. Here the process noise is EM's over the true angles themselves (how
+        the arm moved), and the observation noise the covariance of the estimates' errors, each
+        error over the square root of its noise scale (:meth:`noise_scale`), so that a typical
+        frame's noise is a typical error. Fewer than ``NOISE_BINS * NOISE_MIN_PER_BIN`` frames with
+        both learn nothing. The online filter keeps EM's noise: smoothing that much without
+        the frames to come would only lag.
+
+        Parameters
+        ----------
+        predicted, truth : ndarray, shape (n, 3), radians, NaN where none (consecutive frames)
+        residuals : ndarray, shape (n,), NaN where none, optional
+        em_frames : int, optional
+            The EM over the true angles runs on this many first frames (its cost grows with
+            them); the errors are taken over all.
+        """
+        from pykalman import KalmanFilter
+
+        predicted, truth = np.asarray(predicted, float), np.asarray(truth, float)
+        self.smooth_covariances_ = None
+        both = np.isfinite(predicted).all(axis=1) & np.isfinite(truth).all(axis=1)
+        if both.sum() < self.NOISE_BINS * self.NOISE_MIN_PER_BIN or \
+                np.isfinite(truth).all(axis=1).sum() < self.NOISE_BINS * self.NOISE_MIN_PER_BIN:
+            return self
+        error = predicted[both] - truth[both]
+        if residuals is not None:
+            error = error / np.sqrt(self.noise_scale(np.asarray(residuals, float)[both]))
+        R = np.cov(error.T)
+        F, H = self._matrices()
+        # the log's angles are exact: a tiny observation noise, only so the filter stays solvable
+        kf = KalmanFilter(transition_matrices=F, observation_matrices=H,
+                          transition_covariance=self.transition_covariance_,
+                          observation_covariance=1e-10 * np.eye(3),
+                          initial_state_mean=np.concatenate([_first(_masked(truth)), np.zeros(3)]),
+                          initial_state_covariance=np.diag([1e-4] * 3 + [1e-2] * 3),
+                          em_vars=["transition_covariance"])
+        Q = np.asarray(kf.em(_masked(truth[:em_frames]), n_iter=self.n_iter).transition_covariance)
+        if np.isfinite(Q).all() and np.isfinite(R).all() and (np.linalg.eigvalsh(R) > 0).all():
+            self.smooth_covariances_ = (Q, R)
         return self
 
     def noise_scale(self, residuals):
@@ -201,6 +254,10 @@ class KalmanSmoother:
         if self.noise_scales_ is not None:
             out["noise_by_residual"] = {"residual": self.noise_residuals_.tolist(),
                                         "scale": self.noise_scales_.tolist()}
+        if self.smooth_covariances_ is not None:
+            Q, R = self.smooth_covariances_
+            out["smoothing_noise_from_truth"] = {"transition_covariance": Q.tolist(),
+                                                 "observation_covariance": R.tolist()}
         return out
 
     @classmethod
@@ -213,9 +270,17 @@ class KalmanSmoother:
             if noise is not None:
                 model.noise_residuals_ = np.asarray(noise["residual"], dtype=float)
                 model.noise_scales_ = np.asarray(noise["scale"], dtype=float)
+            truth = data.get("smoothing_noise_from_truth")  # saved before it was learned: none
+            if truth is not None:
+                model.smooth_covariances_ = (
+                    np.asarray(truth["transition_covariance"], dtype=float),
+                    np.asarray(truth["observation_covariance"], dtype=float))
         except (KeyError, TypeError, ValueError) as exc:
             raise SmootherError(f"malformed smoother parameters ({exc})") from None
-        if model.transition_covariance_.shape != (6, 6) or model.observation_covariance_.shape != (3, 3):
+        shapes = [(model.transition_covariance_, model.observation_covariance_)]
+        if model.smooth_covariances_ is not None:
+            shapes.append(model.smooth_covariances_)
+        if any(Q.shape != (6, 6) or R.shape != (3, 3) for Q, R in shapes):
             raise SmootherError("malformed smoother parameters (covariance shapes)")
         if model.noise_scales_ is not None and (
                 model.noise_residuals_.ndim != 1

@@ -161,3 +161,42 @@ def test_the_tracking_loop_gives_the_smoother_each_estimates_residual(rng, arm):
     with_residuals, without = model.online(), model.online()
     assert lost_error([filtered(r, with_residuals, arm) for r in results]) < \
         0.5 * lost_error([filtered(r, without, arm) for r in blind])
+
+
+def _lasting_errors(rng, truth, noise=0.01, keep=0.8):
+    """Errors that last a few frames, as a fit's that follows the pose: AR(1), ``noise`` rad
+    per angle, each frame keeping ``keep`` of the last frame's error."""
+    errors = np.zeros_like(truth)
+    errors[0] = rng.normal(0, noise, 3)
+    for i in range(1, len(truth)):
+        errors[i] = keep * errors[i - 1] + rng.normal(0, noise * np.sqrt(1 - keep ** 2), 3)
+    return errors
+
+
+def test_noise_learned_from_the_truth_smooths_lasting_errors_better_than_em(rng, tmp_path):
+    truth, _ = _run(rng, n=600)
+    measured = truth + _lasting_errors(rng, truth)
+    model = KalmanSmoother(dt=1 / 6).fit(measured)
+    online = model.filter(measured)
+    model.learn_from_truth(measured, truth)
+    Q, R = model.smooth_covariances_
+    # the observation noise is the errors' own: 0.01 rad per angle
+    np.testing.assert_allclose(np.sqrt(np.diag(R)), 0.01, rtol=0.25)
+    np.testing.assert_array_equal(model.filter(measured), online)  # the online filter keeps EM's
+
+    # a run it was not learned on: the same arm's motion, other errors
+    test_truth, _ = _run(rng, n=600)
+    test = test_truth + _lasting_errors(rng, test_truth)
+    learned = np.abs(model.smooth(test) - test_truth).mean()
+    model.smooth_covariances_ = None
+    by_em = np.abs(model.smooth(test) - test_truth).mean()
+    assert learned < 0.9 * by_em
+
+    # kept with the smoother, and a smoother saved without it smooths with EM's noise
+    model.learn_from_truth(measured, truth)
+    model.save(tmp_path / "kalman.json")
+    loaded = KalmanSmoother.load(tmp_path / "kalman.json")
+    np.testing.assert_allclose(loaded.smooth(test), model.smooth(test))
+    # too few frames with a truth: nothing learned
+    assert KalmanSmoother(dt=1 / 6).fit(measured).learn_from_truth(
+        measured[:100], truth[:100]).smooth_covariances_ is None
