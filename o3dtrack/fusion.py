@@ -261,7 +261,9 @@ def fit_fused_graph(model, runs, poses, *, members=None, **fit_options):
     rec, _, truth = runs[0]
     views = ([c for _, cs, _ in runs for c in cs], np.concatenate([t for _, _, t in runs]),
              np.concatenate([np.tile(p[:3, 3], (len(cs), 1)) for p, (_, cs, _) in zip(poses, runs)]))
-    model.fit(fused, truth, timestamps=rec.timestamps, viewpoint=np.array([p[:3, 3] for p in poses]),
+    # no timestamps: the smoother of the fused fit alone would be replaced by that of the
+    # combined estimates below, unused
+    model.fit(fused, truth, viewpoint=np.array([p[:3, 3] for p in poses]),
               views=views, **fit_options)
     if members is None:
         log = fit_options.get("log") or (lambda line: None)
