@@ -210,8 +210,8 @@ class Thresholds:
         (:func:`divergence_tail`), in degrees and in mm, where the model measured it."""
         if measure not in ("error", "tail"):
             raise ValueError(f"Expected measure 'error' or 'tail', got {measure!r}")
+        tail = model_tail(model)
         if measure == "tail":
-            tail = model_tail(model)
             if tail is None:
                 raise MonitorError("the model's manifest holds no divergence tail (a graph model "
                                    "trained by this release has one); use the mean error or give "
@@ -228,7 +228,6 @@ class Thresholds:
             derived_mm = np.radians(derived_deg) * reach_mm
             basis = (f"{factor:g} x the model's {where} mean angle error {error:.2f} deg; the tool "
                      f"distance that makes at the arm's {reach_mm:.0f} mm reach")
-            tail = model_tail(model)
             if tail is not None:
                 basis += (f"; its training run's {TAIL_PERCENTILE:g}th-percentile divergence: "
                           f"{tail[0]:.2f} deg / {tail[1]:.1f} mm")
@@ -259,7 +258,7 @@ def model_tail(model):
 
 def divergence_tail(arm, predicted, truth, timestamps, smoother=None, residuals=None):
     """The divergence a model's estimate kept under over its training run, as the monitor judges
-    it (``predicted`` :func:`screened_run` first, where the monitor screens the estimates): the
+    it (``predicted`` as the monitor trusts it, :func:`screened_run`, where it screens): the
     :data:`TAIL_PERCENTILE`-th percentile of the largest joint difference (degrees) and
     of the tool distance (mm) between the estimate and the truth. The estimate is the online
     Kalman filter's (``smoother``'s, each prediction trusted by its residual, as the tracker

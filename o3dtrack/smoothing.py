@@ -173,8 +173,7 @@ class KalmanSmoother:
         predicted, truth = np.asarray(predicted, float), np.asarray(truth, float)
         self.smooth_covariances_ = None
         both = np.isfinite(predicted).all(axis=1) & np.isfinite(truth).all(axis=1)
-        if both.sum() < self.NOISE_BINS * self.NOISE_MIN_PER_BIN or \
-                np.isfinite(truth).all(axis=1).sum() < self.NOISE_BINS * self.NOISE_MIN_PER_BIN:
+        if both.sum() < self.NOISE_BINS * self.NOISE_MIN_PER_BIN:
             return self
         error = predicted[both] - truth[both]
         if residuals is not None:
