@@ -13,6 +13,9 @@ merged in the robot frame, tracked as one cloud.
   model also holds one model per camera; each camera's own cloud is tracked with its own, and
   the estimates are combined with the fused one (:func:`combine_estimates`). The fits' errors
   differ from one another more than they agree: on two tuning pairs their correlation was 0.1-0.5.
+  Each counts by its error near the pose (:func:`combine_at_pose`), learned from its training
+  run (``o3dtrack.errormap``): a camera the arm points at reads the arm's reach poorly, and the
+  fits of the cameras that see it side-on then count more.
 """
 
 from __future__ import annotations
@@ -213,28 +216,46 @@ def fused_run(runs, poses):
     return fused, [int((m >= 0).sum()) for m in matches]
 
 
-#: an estimate this many of its own spreads from the median of a moment's estimates is left out
-#: of their combination: about 3 standard deviations, which a fit that is merely noisy seldom
-#: reaches and a lost one does
+#: an estimate this many standard deviations of its difference from the median of a moment's
+#: estimates away from it is left out of their combination: a fit that is merely noisy seldom
+#: gets so far, and a lost one does
 OUTLIER_SPREADS = 3.0
 
 
 def combine_estimates(estimates, spreads):
     """One estimate of several of the same moment, angle by angle: the mean of those within
-    ``OUTLIER_SPREADS`` of their own spread from the median, each weighted by one over its
-    spread squared (all of them where none is within).
+    ``OUTLIER_SPREADS`` of the median, each weighted by one over its spread squared (all of them
+    where none is within).
+
+    An estimate's distance from the median is measured in the spread of that difference: its
+    own spread and the median's (the middle estimate's, or that of the mean of the middle two),
+    added in quadrature. So a fit far better than the others is not left out for differing from
+    them by their errors, and two fits that disagree are both kept: which of them is wrong, two
+    cannot tell.
 
     Parameters
     ----------
     estimates : ndarray, shape (k, 3)
     spreads : ndarray, shape (k, 3)
-        Each estimate's typical error per angle (``GraphModel.spread``).
+        Each estimate's typical error per angle (``GraphModel.spread_at``).
     """
     estimates, spreads = np.asarray(estimates, float), np.asarray(spreads, float)
-    keep = np.abs(estimates - np.median(estimates, axis=0)) <= OUTLIER_SPREADS * spreads
+    order = np.argsort(estimates, axis=0)
+    middle = np.take_along_axis(spreads, order[[(len(order) - 1) // 2, len(order) // 2]], axis=0)
+    centre_spread = np.hypot(*middle) / 2 if len(order) % 2 == 0 else middle[0]
+    off = np.abs(estimates - np.median(estimates, axis=0))
+    keep = off <= OUTLIER_SPREADS * np.hypot(spreads, centre_spread)
     keep |= ~keep.any(axis=0)
     weights = keep / np.maximum(spreads, 1e-9) ** 2  # a spread of 0: a floor, not a division by 0
     return (weights * estimates).sum(axis=0) / weights.sum(axis=0)
+
+
+def combine_at_pose(estimates, models):
+    """:func:`combine_estimates` of the estimates (k, 3) of ``models``, each weighed by its
+    spread near the pose they put the arm in (their median; ``spread_at``)."""
+    estimates = np.asarray(estimates, float)
+    pose = np.median(estimates, axis=0)
+    return combine_estimates(estimates, [m.spread_at(pose) for m in models])
 
 
 def _nearest_assignment(positions, targets):
@@ -302,13 +323,13 @@ def _combined_run(model, predicted, frames):
     """The fused tracker's estimates of a training run's frames: the fused model's and each
     member's predictions (``predicted``: the fused clouds', then each camera's own frames'),
     picked by ``frames`` (:func:`_run_frames`) and combined, NaN where none was made."""
-    spreads = [model.spread] + [m.spread for m in model.members_]
+    models = [model] + list(model.members_)
     combined = np.full((len(frames[0]), 3), np.nan)
     for i in range(len(combined)):
-        here = [(p[f[i]], s) for p, f, s in zip(predicted, frames, spreads)
+        here = [(p[f[i]], m) for p, f, m in zip(predicted, frames, models)
                 if 0 <= f[i] < len(p) and np.isfinite(p[f[i]]).all()]
         if here:
-            combined[i] = combine_estimates(*zip(*here))
+            combined[i] = combine_at_pose(*zip(*here))
     return combined
 
 
@@ -394,16 +415,16 @@ class FusedTracker:
     def _combined(self, fused, clouds, used):
         """The fused estimate combined with each contributing camera's own."""
         own = dict(zip((c.name for c in used), clouds))
-        results = [(fused, self.model.spread)]
+        results = [(fused, self.model)]
         for camera, member in zip(self.cameras, self.members):
             if camera.name not in own:
                 member.reset()  # its warm start is of a frame long gone
                 continue
-            results.append((member.estimate(own[camera.name]), member.model.spread))
-        ok = [(r.angles, spread) for r, spread in results if r.status == "ok"]
+            results.append((member.estimate(own[camera.name]), member.model))
+        ok = [(r.angles, model) for r, model in results if r.status == "ok"]
         if not ok:
             return fused
-        return TrackResult.from_angles(combine_estimates(*zip(*ok)), self.arm, fused.residual)
+        return TrackResult.from_angles(combine_at_pose(*zip(*ok)), self.arm, fused.residual)
 
 
 def bench_fusion(recordings, calibs, single_models, fused_model, arm, *, pointing_deg=5.0,

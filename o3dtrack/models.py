@@ -21,6 +21,7 @@ import numpy as np
 from o3dtrack import __version__
 from o3dtrack.cloud import MIN_ARM_POINTS
 from o3dtrack.correction import CORRECTIONS, load_correction
+from o3dtrack.errormap import ErrorMap
 from o3dtrack.errors import O3dTrackError, check_fitted
 from o3dtrack.graphfit import SURFACE_SAMPLES, GraphFitter, fit_run
 
@@ -28,6 +29,7 @@ MANIFEST = "manifest.json"
 SMOOTHER = "kalman.json"
 CORRECTION = "correction.npz"
 SHAPE = "shape.npz"
+ERROR_MAP = "errors.npz"
 #: the folder of a fused model's per-camera models (see ``GraphModel.members_``)
 MEMBERS = "members"
 WEIGHTS = "weights.safetensors"
@@ -138,6 +140,24 @@ def _mae_deg(predicted, truth):
     return np.degrees(np.abs(predicted - truth).mean(axis=0)).round(3).tolist()
 
 
+def _spread_at(model, pose):
+    """``model.spread_at``: its error map's spread near ``pose`` where it has one, else its
+    spread over all poses."""
+    return model.spread if model.error_map_ is None else model.error_map_.spread(pose)
+
+
+def _save_error_map(model, path):
+    if model.error_map_ is not None:
+        model.error_map_.save(path / ERROR_MAP)
+    elif (path / ERROR_MAP).exists():
+        (path / ERROR_MAP).unlink()
+
+
+def _load_error_map(path):
+    # a model saved before the error map was learned weighs its fits by the spread alone
+    return ErrorMap.load(path / ERROR_MAP) if (path / ERROR_MAP).is_file() else None
+
+
 def _spread_deg(error):
     """1.4826 x the median absolute error per angle, degrees: the spread of the errors that a
     fit lost now and then does not inflate."""
@@ -175,6 +195,9 @@ class GraphModel:
     metrics_ : dict
         Training frames and MAE per angle (degrees), raw and corrected, and the corrected
         errors' robust spread.
+    error_map_ : o3dtrack.errormap.ErrorMap or None
+        The corrected fits' errors over the training poses, by which a fused tracker weighs
+        this model's estimate at each pose (``spread_at``).
     members_ : list of GraphModel or None
         A model of fused clouds: one model per training camera, each fitted on that camera's
         own clouds; the fused tracker gives each camera the one trained nearest where it stands
@@ -203,7 +226,7 @@ class GraphModel:
         self.surface_samples = surface_samples
         self.shape = shape
         self.shape_, self.graph_radii_, self.viewpoint_ = None, None, None
-        self.seen_scale_, self.members_ = None, None
+        self.seen_scale_, self.members_, self.error_map_ = None, None, None
 
     @property
     def config(self):
@@ -323,6 +346,7 @@ class GraphModel:
                          "train_mae_deg_corrected":
                              _mae_deg(self.train_predicted_[use], angles[use]),
                          "train_spread_deg": _spread_deg(error)}
+        self.error_map_ = ErrorMap.fit(angles[use], error)
         self.set_divergence_tail(self.train_predicted_, angles, timestamps, self.train_residual_,
                                  clouds)
         self.members_ = None
@@ -348,6 +372,11 @@ class GraphModel:
         spread = self.metrics_.get("train_spread_deg")
         return None if spread is None else np.radians(np.asarray(spread, float))
 
+    def spread_at(self, pose):
+        """The corrected fit's typical error per angle (3,), radians, near ``pose`` (3,): the
+        error map's of the training run where the model has one, else ``spread``."""
+        return _spread_at(self, pose)
+
     def correct(self, angles):
         """Corrected angles (3,), radians, of one raw fit."""
         check_fitted(self, "correction_")
@@ -360,6 +389,7 @@ class GraphModel:
         self.correction_.save(path / CORRECTION)
         if self.smoother_ is not None:
             self.smoother_.save(path / SMOOTHER)
+        _save_error_map(self, path)
         config = dict(self.config)
         if self.shape_ is not None:
             self.shape_.save(path / SHAPE)
@@ -405,6 +435,7 @@ class GraphModel:
             raise ModelError(f"{path}: no {CORRECTION}{_other_kind(path, WEIGHTS, 'CNN')}")
         model.correction_ = load_correction(path / CORRECTION)
         model.smoother_ = _load_smoother(path)
+        model.error_map_ = _load_error_map(path)
         model.metrics_ = manifest.get("training", {})
         model.members_ = [cls.load(path / member, arm) for member in config.get("members", [])]
         return model
@@ -438,6 +469,12 @@ class CnnModel:
         A model of fused clouds: a network of the cameras' own clouds once per training camera,
         each with that camera's position and its errors there (:meth:`for_camera`); the fused
         tracker combines their estimates with its own, as a fused graph model's.
+    error_map_ : o3dtrack.errormap.ErrorMap or None
+        The validation frames' errors over their poses (a member's: its camera's frames), by
+        which a fused tracker weighs the network's estimate at each pose (``spread_at``).
+    source_error_maps_ : list of ErrorMap or None
+        After ``fit`` with ``sources``: each training camera's, for :meth:`for_camera` (not
+        saved).
     """
 
     kind = "cnn"
@@ -445,6 +482,7 @@ class CnnModel:
     def __init__(self, arm, *, config=None):
         self.arm, self.config = arm, config
         self.viewpoint_, self.members_, self._spread_deg = None, None, None
+        self.error_map_, self.source_error_maps_ = None, None
 
     def fit(self, clouds, angles, *, run=None, sources=None, links=None, progress=None,
             log=None):
@@ -477,14 +515,19 @@ class CnnModel:
         self.training_ = {"history": result.history, "best_epoch": result.best_epoch,
                           "best_val_mae_deg": result.best_val_mae_deg, "stopped": result.stopped,
                           "bend_deg": result.bend_deg}
+        self.error_map_, self.source_error_maps_ = None, None
         if result.val_predicted is not None:
-            error = result.val_predicted - np.asarray(angles)[result.val_index]
+            truth = np.asarray(angles)[result.val_index]
+            error = result.val_predicted - truth
             self.training_["val_spread_deg"] = _spread_deg(error)
+            self.error_map_ = ErrorMap.fit(truth, error)
             if sources is not None:
                 of = np.asarray(sources)[result.val_index]
+                cameras = range(int(np.max(sources)) + 1)
                 self.training_["val_spread_deg_by_source"] = [
-                    _spread_deg(error[of == k]) if (of == k).any() else None
-                    for k in range(int(np.max(sources)) + 1)]
+                    _spread_deg(error[of == k]) if (of == k).any() else None for k in cameras]
+                self.source_error_maps_ = [ErrorMap.fit(truth[of == k], error[of == k])
+                                           for k in cameras]
         self.smoother_ = None
         if run is not None:
             self.smoother_ = fit_smoother(self.predict_run(run[0][:SMOOTHER_FRAMES]), run[1])
@@ -499,6 +542,12 @@ class CnnModel:
             self.training_.get("val_spread_deg")
         return None if spread is None else np.radians(np.asarray(spread, float))
 
+    def spread_at(self, pose):
+        """The network's typical error per angle (3,), radians, near ``pose`` (3,): the error
+        map of its validation frames (a member's: of its camera's) where it has one, else
+        ``spread``."""
+        return _spread_at(self, pose)
+
     def for_camera(self, source, viewpoint):
         """This network as a fused model's member for training camera ``source`` (see ``fit``'s
         ``sources``), which stands at ``viewpoint`` (3,), robot frame."""
@@ -509,6 +558,9 @@ class CnnModel:
         member = copy.copy(self)
         member._spread_deg, member.viewpoint_ = by_source[source], np.asarray(viewpoint, float)
         member.members_, member.smoother_ = None, None
+        maps = self.source_error_maps_ or []
+        member.error_map_ = maps[source] if source < len(maps) else None
+        member.source_error_maps_ = None
         return member
 
     def predict_run(self, clouds):
@@ -537,6 +589,7 @@ class CnnModel:
                   str(path / WEIGHTS))
         if self.smoother_ is not None:
             self.smoother_.save(path / SMOOTHER)
+        _save_error_map(self, path)
         serves = {}
         if self.viewpoint_ is not None:
             serves = {"viewpoint_mm": (self.viewpoint_ * 1000).round(3).tolist(),
@@ -579,6 +632,7 @@ class CnnModel:
                 from None
         model.net_ = net.eval()
         model.smoother_ = _load_smoother(path)
+        model.error_map_ = _load_error_map(path)
         model.training_ = {k: manifest.get(k) for k in TRAINING_FIELDS if k in manifest}
         try:
             if "viewpoint_mm" in manifest:

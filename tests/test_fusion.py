@@ -110,9 +110,42 @@ def test_estimates_combine_by_their_spreads_and_a_lost_one_is_left_out():
     # angle 1: the third is 30 spreads off the median (0): the other two, weighted
     assert combined[1] == pytest.approx(0.0)
     assert combined[2] == pytest.approx(5.0)
+    # a fit far better than the other, off the median by half their difference: kept
+    assert combine_estimates([[0.0] * 3, [2.0] * 3], [[0.3] * 3, [1.5] * 3]) == \
+        pytest.approx([2.0 / 2.25 / (1 / 0.09 + 1 / 2.25)] * 3)
     # two that disagree beyond their spreads: both kept, weighted
     assert combine_estimates([[0.0] * 3, [10.0] * 3], [[1.0] * 3, [1.0] * 3]) == \
         pytest.approx([5.0] * 3)
+
+
+def test_each_estimate_counts_by_its_error_near_the_pose(rng):
+    from types import SimpleNamespace
+
+    from o3dtrack.errormap import ErrorMap
+    from o3dtrack.fusion import combine_at_pose
+
+    def sweep(n):
+        return np.stack([np.linspace(0.3, 2.8, n), rng.uniform(0.6, 2.2, n),
+                         rng.uniform(0.0, 1.2, n)], axis=1)
+
+    def seen(poses):
+        # one camera errs 0.3 degrees where the base angle is small, 1.5 where it is large;
+        # the other the other way round
+        low = (poses[:, 0] < 1.5)[:, None]
+        scale = [np.where(low, 0.3, 1.5), np.where(low, 1.5, 0.3)]
+        return [poses + np.radians(s) * rng.standard_normal(poses.shape) for s in scale]
+
+    train = sweep(3000)
+    models = [SimpleNamespace(spread_at=ErrorMap.fit(train, fits - train).spread)
+              for fits in seen(train)]
+    test = sweep(1000)
+    fits = np.stack(seen(test), axis=1)
+    by_pose = np.array([combine_at_pose(f, models) for f in fits])
+    # the same two fits by their overall spreads, the same for both
+    overall = [m.spread_at([50.0] * 3) for m in models]
+    by_run = np.array([combine_estimates(f, overall) for f in fits])
+    # inverse-variance weights by pose: 0.29 degrees; equal weights: 0.76
+    assert np.degrees(np.abs(by_pose - test).mean()) < 0.6 * np.degrees(np.abs(by_run - test).mean())
 
 
 def test_a_fused_graph_model_keeps_a_model_per_camera_and_combines_them(rig_runs, left_model,
@@ -125,10 +158,12 @@ def test_a_fused_graph_model_keeps_a_model_per_camera_and_combines_them(rig_runs
     model_dir = tmp_path / "fused"
     _, stdout, _ = run_cli("train", "graph", "--train", train / "left", "--train", train / "right",
                            "--calib", calib, "--calib", right_calib, "-o", model_dir)
-    assert "with a model per camera (members/0-1)" in stdout
+    assert "with a model per camera (members/0-1)" in stdout and "its error by pose" in stdout
     model = load_model(model_dir, arm)
     assert len(model.members_) == 2 and model.spread is not None
     assert all(m.spread is not None and not m.members_ for m in model.members_)
+    # each weighs its estimates by the errors of its own training fits at the pose
+    assert model.error_map_ is not None and all(m.error_map_ is not None for m in model.members_)
     # each camera's model learned from that camera alone
     assert not np.allclose(model.members_[0].viewpoint_, model.members_[1].viewpoint_)
     out = tmp_path / "fused.csv"
@@ -232,6 +267,9 @@ def test_a_cnn_keeps_its_validation_spread_per_camera_for_its_members(arm, rng, 
     np.testing.assert_allclose(np.degrees(far.spread), 2.0, rtol=0.25)
     assert 0.5 < np.degrees(model.spread).mean() < 2.0
     assert near.viewpoint_.tolist() == [1.0, 0, 0] and model.viewpoint_ is None
+    # and each camera's map of its errors over the poses: the same noise at every pose
+    for member, sigma in ((near, 0.5), (far, 2.0)):
+        np.testing.assert_allclose(np.degrees(member.spread_at(truth[0])), sigma, rtol=0.3)
     with pytest.raises(ModelError, match="no validation frames of training camera 3"):
         model.for_camera(2, [0, 0, 1.0])
 
@@ -266,7 +304,11 @@ def test_a_fused_cnn_runs_the_cameras_network_on_each_camera_and_combines(rig_ru
                                model.members_[1].predict([cloud]), atol=1e-6)
     assert not np.allclose(model.predict([cloud]), model.members_[0].predict([cloud]))
 
-    # each step: the fused network's estimate combined with each camera's network's, by spread
+    # each step: the fused network's estimate combined with each camera's network's, by their
+    # validation errors near the pose
+    assert model.error_map_ is not None and all(m.error_map_ is not None for m in model.members_)
+    from o3dtrack.fusion import combine_at_pose
+
     tracker = FusedTracker(model, cameras)
     fused_alone = make_tracker(model, cameras[0])
     own = [make_tracker(m, c) for m, c in zip(model.members_, cameras)]
@@ -276,8 +318,8 @@ def test_a_fused_cnn_runs_the_cameras_network_on_each_camera_and_combines(rig_ru
         clouds = [c.cloud(f) for c, f in zip(cameras, step.frames)]
         estimates = [fused_alone.estimate(points).angles] + \
             [t.estimate(c).angles for t, c in zip(own, clouds)]
-        spreads = [model.spread] + [m.spread for m in model.members_]
-        np.testing.assert_allclose(result.angles, combine_estimates(estimates, spreads),
+        np.testing.assert_allclose(result.angles,
+                                   combine_at_pose(estimates, [model] + model.members_),
                                    atol=1e-6)
     # the sources in the other order: each camera still gets its own spread
     swapped = FusedTracker(model, cameras[::-1])

@@ -114,6 +114,8 @@ def graph(train_paths, calib, output, n_kmeans, n_graph, surface_samples, correc
     m = model.metrics_
     click.echo(f"{output}: trained on {m['frames']} frames; training MAE per angle "
                f"{m['train_mae_deg_raw']} deg raw, {m['train_mae_deg_corrected']} deg corrected")
+    if model.error_map_ is not None:
+        click.echo(model.error_map_.describe())
     if model.members_:
         click.echo(f"with a model per camera ({MEMBERS}/0-{len(model.members_) - 1}); the "
                    f"estimates combined: {m['train_mae_deg_combined']} deg")

@@ -171,7 +171,7 @@ def test_train_track_evaluate_plot_chain(rig_runs, left_model, tmp_path):
     """Graph model directory, SPEC CSV, Table 3 metrics and plots, on the short rig runs."""
     calib, model = left_model
     assert {p.name for p in model.iterdir()} == {"manifest.json", "correction.npz", "kalman.json",
-                                                 "shape.npz"}
+                                                 "shape.npz", "errors.npz"}
     _, out, _ = run_cli("track", rig_runs / "test" / "left", "--calib", calib, "--model", model,
                         "-o", tmp_path / "out.csv", "--json-lines", "--snapshots",
                         tmp_path / "snaps", "--every", 5)
@@ -232,7 +232,8 @@ def test_train_cnn_and_track_with_it(rig_runs, left_model, arm, tmp_path):
     _, out, err = run_cli("train", "cnn", "--train", rig_runs / "train" / "left", "--calib", calib,
                           "-o", model, "--epochs", 2, "--batch-size", 8, "--max-minutes", 2)
     assert "best epoch" in out and "epoch 2/2" in err
-    assert {p.name for p in model.iterdir()} == {"manifest.json", "weights.safetensors", "kalman.json"}
+    assert {p.name for p in model.iterdir()} == {"manifest.json", "weights.safetensors", "kalman.json",
+                                                 "errors.npz"}
     manifest = json.loads((model / "manifest.json").read_text())
     assert manifest["kind"] == "cnn" and len(manifest["history"]) == 2
     # the frames trained on are those the tracker accepts
