@@ -1,6 +1,6 @@
 """How large a fit's error is at each pose, learned from a run whose true angles are known.
 
-A fit's error depends on the pose: a camera the arm points at sees it end-on and reads its reach
+A fit's error depends on the pose: a camera the arm points at sees it end-on and reads it
 poorly, a link hidden behind another leaves its angle to the rest. Where several fits of one
 moment are combined (``o3dtrack.fusion.combine_estimates``), each should count by how good it
 is at that pose, not on average. :class:`ErrorMap` gives each angle's mean absolute error at a

@@ -14,8 +14,8 @@ merged in the robot frame, tracked as one cloud.
   the estimates are combined with the fused one (:func:`combine_estimates`). The fits' errors
   differ from one another more than they agree: on two tuning pairs their correlation was 0.1-0.5.
   Each counts by its error near the pose (:func:`combine_at_pose`), learned from its training
-  run (``o3dtrack.errormap``): a camera the arm points at reads the arm's reach poorly, and the
-  fits of the cameras that see it side-on then count more.
+  run (``o3dtrack.errormap``): a camera the arm points at sees it end-on and reads it poorly,
+  and the fits of the cameras that see it side-on then count more.
 """
 
 from __future__ import annotations
