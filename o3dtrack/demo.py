@@ -2,8 +2,9 @@
 
 The same library calls a user makes, in the paper's order: simulate the training (grid), test
 (squares) and calibration (hold) runs from both cameras; fit each camera's background subtractor
-and calibrate it; train a graph model per camera and one CNN on both cameras' clouds (they share
-the robot frame); track the training and test runs with both models, smoothed by the models'
+and calibrate it (the full plan refines it over the training run, as ``calibrate --refine``);
+train a graph model per camera and one CNN on both cameras' clouds (they share the robot frame);
+track the training and test runs with both models, smoothed by the models'
 Kalman filters; print Table 3 (camera x model x run) and Table 4 (ms per stage), and write the
 CSVs, plots, snapshots and a report.
 """
@@ -24,7 +25,7 @@ from o3dtrack.io.sources import FolderSource
 from o3dtrack.metrics import result_errors
 from o3dtrack.models import CnnModel, GraphModel
 from o3dtrack.pipeline import (Camera, bending_links, calibrate_camera, clouds_from_recording,
-                               make_tracker, training_set)
+                               make_tracker, refine_calibration, training_set)
 from o3dtrack.robot import ArmModel
 from o3dtrack.sim.simulate import azimuth_deg, default_rig, simulate_run
 from o3dtrack.tracking import track_source
@@ -64,10 +65,13 @@ class DemoPlan:
     cnn_minutes: float
     cnn_every: int
     minutes: str
+    #: refine each camera's calibration over its training run (``calibrate --refine``): minutes of
+    #: work that needs a long run (on runs of about a hundred frames it did worse than the holds)
+    refine: bool = False
 
 
 PLANS = {"quick": DemoPlan(10.0, 4.0, 6.0, 8, 1.5, 1, "3-5"),
-         "full": DemoPlan(1.0, 1.0, 6.0, 30, 15.0, 2, "30-40")}
+         "full": DemoPlan(1.0, 1.0, 6.0, 30, 15.0, 2, "30-40", refine=True)}
 
 
 class Demo:
@@ -125,9 +129,23 @@ class Demo:
         self._step("fit the background subtractors and calibrate each camera")
         self.cameras, self.calib_rows, self.background_rows = {}, [], []
         for cam in CAMERAS:
-            rec = Recording(self._recording("calib", cam))
+            rec, train = Recording(self._recording("calib", cam)), self._recording("train", cam)
             calib = calibrate_camera([rec], self.arm, self.out / "calib" / f"{cam}.json",
-                                     background=self._recording("train", cam))
+                                     background=train, training=train if self.plan.refine else None)
+            if self.plan.refine:
+                rot, _, workspace = pose_error(calib.cam2robot, rec.cam2robot)
+                bar = None
+
+                def progress(done, total, cam=cam):
+                    nonlocal bar
+                    bar = bar or self._bar(f"refine {cam}: read frames", total)
+                    bar(done)
+
+                calib, _ = refine_calibration(calib.path, Recording(train), self.arm,
+                                              progress=progress)
+                self.log(f"   {cam}: refined over {calib.details['refined']['frames']} training "
+                         f"frames (the holds with 12 of them: {rot:.2f} deg, {workspace * 1000:.1f} "
+                         "mm at worst in the working space)")
             camera = self.cameras[cam] = Camera.load(calib.path, self.arm)
             rot, origin, workspace = pose_error(calib.cam2robot, rec.cam2robot)
             self.calib_rows.append([cam, f"{calib.residual_mm:.2f}", f"{rot:.2f}",
@@ -276,7 +294,8 @@ class Demo:
             + "\nk-means alone: the per-pixel subtractor's mask. learnable: pixels the training "
             "run showed free of the arm at least a fifth of the time; no per-pixel model can know "
             "the others (the turret on the base, which looks the same at every B)",
-            "Calibration (3 poses, against the simulator's camera_pose.json)\n"
+            f"Calibration (3 poses{', refined over the training run' if self.plan.refine else ''}, "
+            "against the simulator's camera_pose.json)\n"
             + _table(CALIBRATION_HEADER, self.calib_rows),
             "Table 3: errors (deg, mm) after Kalman smoothing (offline)\n" + table3,
             f"Test run, arm pointing at the left camera (B within {POINTING_DEG:g} deg of its "
