@@ -91,6 +91,17 @@ class Demo:
     def _bar(self, desc, total):
         return self.progress(desc, total) if self.progress else (lambda done, *_: None)
 
+    def _bar_on_first_call(self, desc):
+        """A ``progress(done, total)`` for calls that tell the total only as they report: the
+        bar opens at the first one."""
+        bar = None
+
+        def progress(done, total):
+            nonlocal bar
+            bar = bar or self._bar(desc, total)
+            bar(done)
+        return progress
+
     def _step(self, name):
         self.log(f"== {name}")
         self._t0 = time.monotonic()
@@ -112,15 +123,9 @@ class Demo:
             if all((folder / c / "frames.csv").is_file() for c in CAMERAS):
                 self.log(f"   {folder}: already there, kept")
                 continue
-            bar = None
-
-            def progress(done, total, split=split):
-                nonlocal bar
-                bar = bar or self._bar(f"simulate {split}", total)
-                bar(done)
-
             report = simulate_run(folder, kind, self.arm, speed=speed, fps=fps,
-                                  seed=self.seed + seed, cameras=CAMERAS, progress=progress)
+                                  seed=self.seed + seed, cameras=CAMERAS,
+                                  progress=self._bar_on_first_call(f"simulate {split}"))
             self.log(f"   {folder}: {report.frames} frames x 2 cameras, "
                      f"{report.frames_per_second:.0f} frames/s per camera")
         self._done("simulate")
@@ -134,15 +139,9 @@ class Demo:
                                      background=train, training=train if self.plan.refine else None)
             if self.plan.refine:
                 rot, _, workspace = pose_error(calib.cam2robot, rec.cam2robot)
-                bar = None
-
-                def progress(done, total, cam=cam):
-                    nonlocal bar
-                    bar = bar or self._bar(f"refine {cam}: read frames", total)
-                    bar(done)
-
-                calib, _ = refine_calibration(calib.path, Recording(train), self.arm,
-                                              progress=progress)
+                calib, _ = refine_calibration(
+                    calib.path, Recording(train), self.arm,
+                    progress=self._bar_on_first_call(f"refine {cam}: read frames"))
                 self.log(f"   {cam}: refined over {calib.details['refined']['frames']} training "
                          f"frames (the holds with 12 of them: {rot:.2f} deg, {workspace * 1000:.1f} "
                          "mm at worst in the working space)")
@@ -152,7 +151,7 @@ class Demo:
                                     f"{origin * 1000:.1f}", f"{workspace * 1000:.1f}"])
             test = Recording(self._recording("test", cam))
             frames = [test.frame(i) for i in range(0, len(test), MASK_EVERY)]
-            learnable = learnable_pixels(Recording(self._recording("train", cam)))
+            learnable = learnable_pixels(Recording(train))
             _, alone = mask_scores(camera.mask.subtractor, frames, learnable)
             _, score = mask_scores(camera.mask, frames, learnable)
             self.background_rows.append([cam, f"{alone['iou']:.3f}", f"{score['iou']:.3f}",
