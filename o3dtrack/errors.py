@@ -3,6 +3,7 @@
 The CLI turns any :class:`O3dTrackError` into a one-line message and a non-zero exit.
 """
 
+import _thread
 import signal
 import sys
 import threading
@@ -147,6 +148,43 @@ class HeldImports:
                     spec.loader = _HeldLoader(spec.loader)
                 return spec
         return None
+
+
+class InterruptsKept:
+    """A ``sys.unraisablehook`` under which no Ctrl-C or SIGTERM is lost.
+
+    Python cannot raise an exception out of a weakref callback or a ``__del__``: it prints it and
+    drops it. A signal whose handler runs there is lost, and the command runs on; the import
+    system's module-lock callback is such a place, so a signal as a command loads can land there.
+    This hook delivers such an interrupt to the main thread again, to be raised at its next step
+    (or held, where a hold is on), and hands anything else to the hook it replaced."""
+
+    #: How long after the drop the interrupt is sent again, seconds: long enough for the main
+    #: thread to have left the callback, and if it has not, the interrupt comes back here.
+    resend_s = 0.01
+
+    def __init__(self, previous):
+        self.previous = previous
+
+    @classmethod
+    def install(cls):
+        if not isinstance(sys.unraisablehook, cls):
+            sys.unraisablehook = cls(sys.unraisablehook)
+
+    def __call__(self, unraisable):
+        kind = unraisable.exc_type
+        if not (isinstance(kind, type) and issubclass(kind, KeyboardInterrupt)):
+            self.previous(unraisable)
+            return
+        signum = signal.SIGTERM if issubclass(kind, Terminated) else signal.SIGINT
+        # sent from another thread a moment later: sent now, it would be raised in this hook,
+        # where it is dropped again
+        again = threading.Timer(self.resend_s, _thread.interrupt_main, (signum,))
+        again.daemon = True
+        try:
+            again.start()
+        except RuntimeError:  # the interpreter is shutting down: nothing is left to stop
+            pass
 
 
 def stopped(interrupt):

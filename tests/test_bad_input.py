@@ -836,6 +836,71 @@ def test_a_signal_waits_for_native_threads_that_write_into_python_arrays():
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
 
 
+def test_an_interrupt_python_drops_in_a_weakref_callback_is_raised_at_the_next_step():
+    """A signal's handler can run inside a weakref callback or a ``__del__`` (the import
+    system's module-lock callback, as a command loads), where Python can only print what it
+    raises and drop it: the command ran on. Kept, the interrupt is raised again at the main
+    thread's next step, and whatever else such a callback raises goes to the previous hook."""
+    import sys
+    import weakref
+
+    from o3dtrack.errors import InterruptsKept, Terminated
+
+    class Node:
+        pass
+
+    def raise_in_a_callback(exc):
+        node = Node()
+        ref = weakref.ref(node, lambda _: (_ for _ in ()).throw(exc))
+        del node  # the callback runs here, and what it raised is unraisable
+        return ref
+
+    def terminate(signum, frame):
+        raise Terminated()
+
+    passed_on, steps = [], []
+    previous_hook, previous = sys.unraisablehook, signal.signal(signal.SIGTERM, terminate)
+    sys.unraisablehook = InterruptsKept(lambda unraisable: passed_on.append(unraisable.exc_type))
+    try:
+        for exc, caught in [(KeyboardInterrupt(), KeyboardInterrupt), (Terminated(), Terminated)]:
+            with pytest.raises(caught):
+                raise_in_a_callback(exc)
+                for step in range(50):
+                    steps.append(step)
+                    time.sleep(0.01)
+        raise_in_a_callback(ValueError("not an interrupt"))
+    finally:
+        sys.unraisablehook = previous_hook
+        signal.signal(signal.SIGTERM, previous)
+    assert len(steps) < 40, "the interrupt was raised late"
+    assert passed_on == [ValueError]
+
+
+@pytest.mark.parametrize("interrupt", ["KeyboardInterrupt", "Terminated"])
+def test_an_interrupt_as_the_options_are_parsed_is_not_clicks_abort(monkeypatch, capsys,
+                                                                     interrupt):
+    """Outside a command (as click parses the options) click itself would make an interrupt its
+    own "Aborted!", status 1: the entry point raises it, to end in its own line and status.
+    A usage error keeps click's message and status 2."""
+    import sys
+
+    from o3dtrack import errors
+    from o3dtrack.cli import _run
+    from o3dtrack.cli.main import cli
+
+    def interrupted(*args, **kwargs):
+        raise getattr(errors, interrupt, KeyboardInterrupt)()
+
+    monkeypatch.setattr(sys, "argv", ["o3dtrack", "info", "x"])
+    with monkeypatch.context() as patch:
+        patch.setattr(cli, "make_context", interrupted)
+        with pytest.raises(KeyboardInterrupt) as raised:
+            _run()
+    assert type(raised.value).__name__ == interrupt
+    monkeypatch.setattr(sys, "argv", ["o3dtrack", "info", "--no-such-option"])
+    assert _run() == 2 and "No such option '--no-such-option'" in capsys.readouterr().err
+
+
 def test_a_signal_while_numba_compiles_waits_for_the_compiler():
     """LLVM calls back into Python while Numba compiles, and an interrupt raised in that
     callback is swallowed (a lost Ctrl-C, or a crash): the kernels hold the signal while the
