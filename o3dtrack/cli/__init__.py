@@ -55,12 +55,10 @@ def main():
     status = None
     try:
         status = _run()
-    except KeyboardInterrupt as exc:  # while the commands loaded, or outside any command
-        message, status = stopped(exc)
-        print(message, file=sys.stderr)
-    except Exception as exc:
-        # an interrupt that lands in code Python runs for a class statement (__set_name__) or a
-        # compiled module comes out as that code's error, with the interrupt as its cause
+    except (KeyboardInterrupt, Exception) as exc:
+        # an interrupt while the commands loaded or outside any command; one that lands in code
+        # Python runs for a class statement (__set_name__) or a compiled module comes out as that
+        # code's error, with the interrupt as its cause
         stop = interruption(exc)
         if stop is None:
             raise
