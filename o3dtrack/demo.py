@@ -198,9 +198,9 @@ class Demo:
         links, _ = bending_links(self.arm, clouds, truth, poses, sources,
                                  log=lambda line: self.log(f"   {line}"))
         bar = self._bar("train cnn (epochs)", config.epochs)
-        rec, run_clouds, _ = self.train["left"]
+        rec, run_clouds, run_truth = self.train["left"]
         model = CnnModel(self.arm, config=config).fit(
-            clouds, truth, run=(run_clouds, rec.timestamps), links=links,
+            clouds, truth, run=(run_clouds, rec.timestamps, run_truth), links=links,
             progress=lambda epoch, step, steps, *_: bar(epoch + 1 if step == steps else epoch),
             log=lambda line: self.log(f"   {line}"))
         model.save(self.out / "models" / "cnn",

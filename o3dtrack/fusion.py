@@ -338,11 +338,11 @@ def fit_fused_cnn(model, runs, poses, members, *, every=1, shape=None, progress=
     """Train a CnnModel on several cameras' clouds fused (:func:`fused_run`), with ``members``,
     the network of the cameras' own clouds once per camera (``CnnModel.for_camera``, in the
     order of ``runs``), whose estimates the fused tracker combines with its own. The Kalman
-    smoother is fitted on the combined estimates of the training run. With ``shape`` (an
-    ArmShape, see ``pipeline.bending_links``) the fused clouds are bent in training.
-    ``progress`` and ``log`` go to ``CnnModel.fit``. Returns the model and the matched-frame
-    counts."""
-    from o3dtrack.models import SMOOTHER_FRAMES, fit_smoother
+    smoother is fitted on the combined estimates of the training run, and the divergence tail
+    the monitor's thresholds may take is measured on them. With ``shape`` (an ArmShape, see
+    ``pipeline.bending_links``) the fused clouds are bent in training. ``progress`` and ``log``
+    go to ``CnnModel.fit``. Returns the model and the matched-frame counts."""
+    from o3dtrack.models import fit_smoother
     from o3dtrack.pipeline import bending_links, training_set
 
     fused, matched = fused_run(runs, poses)
@@ -351,12 +351,16 @@ def fit_fused_cnn(model, runs, poses, members, *, every=1, shape=None, progress=
     links = None if shape is None else bending_links(model.arm, clouds, angles, shape=shape)[0]
     model.fit(clouds, angles, links=links, progress=progress, log=log)
     model.members_ = list(members)
-    frames = _run_frames(runs, min(len(fused), SMOOTHER_FRAMES))
-    # each camera's frames up to the last one matched to those the smoother is fitted on
+    if log is not None:
+        log("the combined estimates of the training run, for the smoother and the monitor")
+    frames = _run_frames(runs, len(fused))
+    # each camera's frames up to the last one matched to the run's
     own = [m.predict_run(clouds[:f.max(initial=-1) + 1])
            for m, (_, clouds, _), f in zip(members, runs, frames[1:])]
-    combined = _combined_run(model, [model.predict_run(fused[:len(frames[0])])] + own, frames)
+    combined = _combined_run(model, [model.predict_run(fused)] + own, frames)
     model.smoother_ = fit_smoother(combined, rec.timestamps)
+    # the monitor judges the combined estimate, not the fused network alone
+    model.set_divergence_tail(combined, truth, rec.timestamps, fused)
     return model, matched
 
 

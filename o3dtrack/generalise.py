@@ -179,11 +179,11 @@ def _train_cnn(arm, runs, plan, poses, log):
             f"{t['best_epoch']}, validation {np.mean(t['best_val_mae_deg']):.2f} deg")
         return model
 
-    rec, first_clouds, _ = next(iter(runs.values()))
+    rec, first_clouds, first_truth = next(iter(runs.values()))
     clouds, truth, sources = training_set([(c, t) for _, c, t in runs.values()], sources=True)
     links, shape = bending_links(arm, clouds, truth, poses, sources, log=log)
     model = report(CnnModel(arm, config=config).fit(
-        clouds, truth, run=(first_clouds, rec.timestamps), sources=sources, links=links), "cnn")
+        clouds, truth, run=(first_clouds, rec.timestamps, first_truth), sources=sources, links=links), "cnn")
     models = {("cnn", cam): model for cam in runs}
     if len(runs) > 1:  # as the fused tracker sees the run
         members = [model.for_camera(k, pose[:3, 3]) for k, pose in enumerate(poses)]

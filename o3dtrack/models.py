@@ -146,6 +146,23 @@ def _spread_at(model, pose):
     return model.spread if model.error_map_ is None else model.error_map_.spread(pose)
 
 
+def _divergence_tail(model, predicted, angles, timestamps, residuals, clouds):
+    """The divergence the estimate the tracker gives (``predicted`` over the training run of
+    ``clouds``, screened as the monitor screens it and filtered by the model's smoother where
+    it has one) kept under, for the monitor's thresholds (``o3dtrack.monitor.divergence_tail``;
+    None for a run too short to tell)."""
+    from o3dtrack.monitor import divergence_tail, screened_run
+
+    trusted = screened_run(model.arm, predicted, residuals, clouds)
+    return divergence_tail(model.arm, trusted, angles, timestamps, model.smoother_, residuals)
+
+
+def _keep_tail(measured, tail):
+    measured.pop("train_divergence_tail", None)
+    if tail is not None:
+        measured["train_divergence_tail"] = tail
+
+
 def _save_error_map(model, path):
     if model.error_map_ is not None:
         model.error_map_.save(path / ERROR_MAP)
@@ -353,17 +370,10 @@ class GraphModel:
         return self
 
     def set_divergence_tail(self, predicted, angles, timestamps, residuals, clouds):
-        """Measure the divergence the estimate the tracker gives (``predicted`` over the training
-        run of ``clouds``, screened as the monitor screens it and filtered by the smoother where
-        there is one) kept under, for the monitor's thresholds
-        (``o3dtrack.monitor.divergence_tail``)."""
-        from o3dtrack.monitor import divergence_tail, screened_run
-
-        trusted = screened_run(self.arm, predicted, residuals, clouds)
-        tail = divergence_tail(self.arm, trusted, angles, timestamps, self.smoother_, residuals)
-        self.metrics_.pop("train_divergence_tail", None)
-        if tail is not None:
-            self.metrics_["train_divergence_tail"] = tail
+        """Measure the divergence tail of the estimate the tracker gives over the training run
+        (:func:`_divergence_tail`), kept in ``metrics_``."""
+        _keep_tail(self.metrics_, _divergence_tail(self, predicted, angles, timestamps,
+                                                   residuals, clouds))
 
     @property
     def spread(self):
@@ -443,7 +453,7 @@ class GraphModel:
 
 #: what a CNN model's manifest keeps of its training
 TRAINING_FIELDS = ("history", "best_epoch", "best_val_mae_deg", "stopped", "val_spread_deg",
-                   "val_spread_deg_by_source", "bend_deg")
+                   "val_spread_deg_by_source", "bend_deg", "train_divergence_tail")
 
 
 class CnnModel:
@@ -493,9 +503,11 @@ class CnnModel:
         clouds : list of ndarray (n_i, 3), robot frame
             Training clouds, of one or several cameras of a rig.
         angles : ndarray, shape (n, 3), radians
-        run : (clouds, timestamps), optional
-            Consecutive frames of a training run: a Kalman smoother is fitted on the network's
-            predictions over them.
+        run : (clouds, timestamps, angles), optional
+            Consecutive frames of a training run and their true angles (radians, NaN where
+            none): a Kalman smoother is fitted on the network's predictions over them, and the
+            divergence tail the monitor's thresholds may take is measured over the whole run
+            (``training_['train_divergence_tail']``, :meth:`set_divergence_tail`).
         sources : ndarray of int, shape (n,), optional
             The camera each cloud came from (0, 1, ...): the validation errors' spread is also
             kept per camera, so that the model can serve as a fused model's members.
@@ -530,8 +542,19 @@ class CnnModel:
                                            for k in cameras]
         self.smoother_ = None
         if run is not None:
-            self.smoother_ = fit_smoother(self.predict_run(run[0][:SMOOTHER_FRAMES]), run[1])
+            run_clouds, timestamps, run_angles = run
+            predicted = self.predict_run(run_clouds)
+            self.smoother_ = fit_smoother(predicted, timestamps)
+            self.set_divergence_tail(predicted, run_angles, timestamps, run_clouds)
         return self
+
+    def set_divergence_tail(self, predicted, angles, timestamps, clouds):
+        """Measure the divergence tail of the estimate the tracker gives over a training run
+        (``predicted``, radians, of its consecutive ``clouds``; :func:`_divergence_tail`), kept
+        in ``training_``. The validation frames are not told apart: every fifth block of the
+        training frames, each between blocks it was trained on, errs about as those do."""
+        _keep_tail(self.training_, _divergence_tail(self, predicted, angles, timestamps, None,
+                                                    clouds))
 
     @property
     def spread(self):

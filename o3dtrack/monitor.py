@@ -15,8 +15,9 @@ tool's distance, mm) and a status:
   miss (for the Kalman filter too) and counts towards ``blind``.
 - ``robot_silent``: the robot's log has no state near the frame.
 
-The thresholds default to a multiple of the model's own measured mean angle error, or of the
-divergence its estimate kept under over its training run (:meth:`Thresholds.for_model`).
+The thresholds default to a multiple of the model's own measured mean angle error, or, for a
+CNN, of the divergence its estimate kept under over its training run
+(:meth:`Thresholds.for_model`, :func:`default_measure`).
 """
 
 from __future__ import annotations
@@ -48,6 +49,8 @@ TAIL_FACTOR = 1.5
 #: Fewer frames than this with an estimate and a true state tell no tail: the percentile
 #: would be the largest divergence of the run.
 TAIL_MIN_FRAMES = 100
+#: What the thresholds may be a multiple of (:meth:`Thresholds.for_model`).
+MEASURES = ("auto", "error", "tail")
 #: A fit whose residual is this many times the run's typical (median) residual does not explain
 #: its cloud; normal fits stay within about 1.5 times it.
 OCCLUDED_FACTOR = 2.0
@@ -201,19 +204,22 @@ class Thresholds:
     basis: str = "given"
 
     @classmethod
-    def for_model(cls, model, arm, *, measure="error", factor=None, deg=None, mm=None, **kwargs):
+    def for_model(cls, model, arm, *, measure="auto", factor=None, deg=None, mm=None, **kwargs):
         """Thresholds from the model's own measured error; ``deg`` or ``mm`` override either.
 
         ``measure`` 'error': ``factor`` (default :data:`FACTOR`) times the model's mean angle
         error, and the tool distance that error makes at the arm's reach. 'tail': ``factor``
         (default :data:`TAIL_FACTOR`) times the divergence tail of its training run
-        (:func:`divergence_tail`), in degrees and in mm, where the model measured it."""
-        if measure not in ("error", "tail"):
-            raise ValueError(f"Expected measure 'error' or 'tail', got {measure!r}")
+        (:func:`divergence_tail`), in degrees and in mm, where the model measured it. 'auto':
+        the tail for a CNN that measured one, else the mean error (:func:`default_measure`)."""
+        if measure not in MEASURES:
+            raise ValueError(f"Expected measure in {MEASURES}, got {measure!r}")
         tail = model_tail(model)
+        if measure == "auto":
+            measure = default_measure(model)
         if measure == "tail":
             if tail is None:
-                raise MonitorError("the model's manifest holds no divergence tail (a graph model "
+                raise MonitorError("the model's manifest holds no divergence tail (a model "
                                    "trained by this release has one); use the mean error or give "
                                    "--max-deg and --max-mm")
             factor = TAIL_FACTOR if factor is None else factor
@@ -239,6 +245,22 @@ class Thresholds:
     def describe(self):
         return (f"alarm above {self.deg:.2f} deg or {self.mm:.1f} mm for {self.confirm_s:g} s; "
                 f"blind after {self.blind_s:g} s without an estimate ({self.basis})")
+
+
+def default_measure(model):
+    """What a model's thresholds are a multiple of by default: 'tail' for a CNN that measured
+    its divergence tail, else 'error'.
+
+    A CNN's mean error is its network's on the validation frames, and for a fused model that of
+    the fused network alone, while the monitor judges the estimate combined with each camera's
+    network's, which errs less; 5 times that mean stood well above what a normal run's estimate
+    held, and slips of 3 degrees were caught late, where 1.5 times the tail of the judged
+    estimate caught them (README, the monitor). A graph model's tail, over the run its
+    correction was fitted on, was looser than its mean error's multiple where the training run
+    was harder than the runs watched."""
+    if getattr(model, "kind", None) == "cnn" and model_tail(model) is not None:
+        return "tail"
+    return "error"
 
 
 def _measured(model):
@@ -280,9 +302,11 @@ def divergence_tail(arm, predicted, truth, timestamps, smoother=None, residuals=
     """
     estimate = np.asarray(predicted, float)
     truth = np.asarray(truth, float)
+    # the monitor judges only frames with an estimate: not those the filter coasts over
+    use = np.isfinite(estimate).all(axis=1) & np.isfinite(truth).all(axis=1)
     if smoother is not None:
         estimate = smoother.filter(estimate, np.asarray(timestamps, float), residuals)
-    use = np.isfinite(estimate).all(axis=1) & np.isfinite(truth).all(axis=1)
+        use &= np.isfinite(estimate).all(axis=1)
     if use.sum() < TAIL_MIN_FRAMES:
         return None
     estimate = np.clip(estimate[use], arm.limits[:, 0], arm.limits[:, 1])  # as TrackResult
@@ -296,11 +320,13 @@ def divergence_tail(arm, predicted, truth, timestamps, smoother=None, residuals=
 def screened_run(arm, predicted, residuals, clouds):
     """A run's raw estimates (n, 3), radians, as the monitor trusts them (:meth:`Monitor.screen`,
     over the run in order): NaN where it would take the estimate for an occluded miss.
-    ``residuals`` (n,) metres, NaN where none; ``clouds``: each estimate's cloud."""
+    ``residuals`` (n,) metres, NaN where none (None: a model that has none, a CNN);
+    ``clouds``: each estimate's cloud."""
     from o3dtrack.pipeline import TrackResult
 
     screen = Monitor(arm, None, None)
     out = np.array(predicted, dtype=float)
+    residuals = np.full(len(out), np.nan) if residuals is None else residuals
     for i, (angles, residual, points) in enumerate(zip(out, residuals, clouds)):
         if not np.isfinite(angles).all():
             continue

@@ -276,13 +276,17 @@ def test_a_cnn_keeps_its_validation_spread_per_camera_for_its_members(arm, rng, 
 
 def test_a_fused_cnn_runs_the_cameras_network_on_each_camera_and_combines(rig_runs, left_model,
                                                                          right_calib, tmp_path,
-                                                                         arm):
+                                                                         arm, monkeypatch):
+    from o3dtrack import monitor
     from o3dtrack.fusion import FusedTracker, MatchedSources
     from o3dtrack.io.sources import FolderSource
     from o3dtrack.models import load_model
     from o3dtrack.pipeline import Camera, make_tracker
 
     pytest.importorskip("torch")
+    # the short training run, less the frames the barely trained network's screening drops, is
+    # fewer frames than a tail needs
+    monkeypatch.setattr(monitor, "TAIL_MIN_FRAMES", 50)
     calib, _ = left_model
     train, test = rig_runs / "train", rig_runs / "test"
     model_dir = tmp_path / "fused"
@@ -324,3 +328,26 @@ def test_a_fused_cnn_runs_the_cameras_network_on_each_camera_and_combines(rig_ru
     # the sources in the other order: each camera still gets its own spread
     swapped = FusedTracker(model, cameras[::-1])
     assert [t.model for t in swapped.members] == model.members_[::-1]
+
+    # the divergence tail the monitor's thresholds may take: that of the combined estimates the
+    # tracker gives over the training run, online-filtered, against the robot's log
+    from o3dtrack.faults import run_steps, run_tracker
+
+    tail = model.training_["train_divergence_tail"]
+    recordings = [Recording(train / "left"), Recording(train / "right")]
+    results, _ = run_tracker(tracker, run_steps(recordings), model.smoother_,
+                             monitor.Monitor(arm, None, None))
+    truth = np.radians(recordings[0].state_at()[0])
+    largest = np.array([np.degrees(np.abs(r.angles - t)).max() if r.status == "ok" else np.nan
+                        for r, t in zip(results, truth)])
+    largest = largest[np.isfinite(largest)]
+    assert abs(tail["frames"] - len(largest)) <= 2
+    # (the clouds the tracker makes may differ from the training's by a point or two)
+    assert tail["deg"] == pytest.approx(np.percentile(largest, tail["percentile"]), rel=0.1)
+    # and the monitor's thresholds default to it for a CNN
+    code, _, stderr = run_cli("monitor", test / "left", test / "right", "--calib", calib, "--calib",
+                              right_calib, "--model", model_dir, "-o", tmp_path / "watch.csv",
+                              "--robot", test / "left" / "robot_state.csv", "--max-frames", "2",
+                              check=False)
+    assert code == 0, stderr
+    assert f"alarm above {monitor.TAIL_FACTOR * tail['deg']:.2f} deg" in stderr

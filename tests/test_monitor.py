@@ -148,6 +148,7 @@ def test_the_divergence_tail_is_a_percentile_of_the_estimates_error_in_angle_and
 
 def test_thresholds_come_from_the_models_measured_error(arm):
     class Tailed:
+        kind = "graph"
         metrics_ = {"train_mae_deg_corrected": [0.2, 0.4, 0.6],
                     "train_divergence_tail": {"percentile": 99.0, "deg": 0.8, "mm": 3.0}}
 
@@ -159,10 +160,20 @@ def test_thresholds_come_from_the_models_measured_error(arm):
     assert by_error.deg == pytest.approx(FACTOR * 0.4)
     assert "0.80 deg / 3.0 mm" in by_error.describe()
 
+    class Network:  # a CNN: the tail of the estimate the monitor judges, where it has one
+        kind = "cnn"
+        training_ = {"best_val_mae_deg": [0.2, 0.4, 0.6],
+                     "train_divergence_tail": {"percentile": 99.0, "deg": 0.5, "mm": 2.0}}
+
+    by_default = Thresholds.for_model(Network(), arm)
+    assert (by_default.deg, by_default.mm) == pytest.approx((TAIL_FACTOR * 0.5, TAIL_FACTOR * 2.0))
+    assert Thresholds.for_model(Network(), arm, measure="error").deg == pytest.approx(FACTOR * 0.4)
+
     class Model:
+        kind = "cnn"
         metrics_ = {"best_val_mae_deg": [0.2, 0.4, 0.6]}
 
-    derived = Thresholds.for_model(Model(), arm, factor=5.0)
+    derived = Thresholds.for_model(Model(), arm, factor=5.0)  # no tail: the mean error
     assert derived.deg == pytest.approx(2.0)
     reach = 1000 * (arm.lower_arm + arm.forearm)
     assert derived.mm == pytest.approx(np.radians(2.0) * reach)
@@ -375,7 +386,8 @@ def test_a_graph_model_keeps_its_training_runs_divergence_tail_for_the_threshold
     calib, model = left_model
     fitted = load_model(model, arm)
     tail = fitted.metrics_["train_divergence_tail"]
-    assert tail["frames"] == fitted.metrics_["frames"]
+    # every frame with an estimate, less the few the screening takes for occluded
+    assert 0.9 * fitted.metrics_["frames"] <= tail["frames"] <= fitted.metrics_["frames"]
     # the largest joint error of nearly every frame is above each joint's mean error
     assert max(fitted.metrics_["train_mae_deg_corrected"]) < tail["deg"]
     thresholds = Thresholds.for_model(fitted, arm, measure="tail")

@@ -21,15 +21,16 @@ arm_option = click.option(
     help="Arm description: a TOML, or a URDF whose links have meshes (see `export-urdf`) "
          "[default: the bundled uArm Swift Pro].")
 
-#: ``--thresholds error|tail``: what the monitor's default thresholds are a multiple of
+#: ``--thresholds auto|error|tail``: what the monitor's default thresholds are a multiple of
 #: (``o3dtrack.monitor.Thresholds.for_model``'s ``measure``).
 thresholds_option = click.option(
-    "--thresholds", "thresholds", type=click.Choice(["error", "tail"]), default="error",
+    "--thresholds", "thresholds", type=click.Choice(["auto", "error", "tail"]), default="auto",
     show_default=True,
     help="What the thresholds are a multiple of: the model's mean angle error (a CNN's "
          "validation error, a graph model's corrected training-run error), or the tail of the "
          "divergence its estimate kept under over its training run (the 99th percentile, in "
-         "degrees and in mm; graph models trained by this release).")
+         "degrees and in mm; models trained by this release). auto: the tail for a CNN that "
+         "measured one, else the mean error.")
 
 
 def calib_option(*, multiple=False, required=True, help=None):

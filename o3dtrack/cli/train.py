@@ -215,7 +215,7 @@ def cnn(train_paths, calib, output, epochs, every, max_minutes, batch_size, lr, 
             progress_bar.write("the network of each camera's own clouds", file=sys.stderr)
         log = lambda line: progress_bar.write(line, file=sys.stderr)  # noqa: E731
         model = CnnModel(arm, config=config).fit(
-            clouds, truth, run=None if fused else (runs[0][1], runs[0][0].timestamps),
+            clouds, truth, run=None if fused else (runs[0][1], runs[0][0].timestamps, runs[0][2]),
             sources=sources, links=links, progress=progress, log=log)
     if fused and model.training_["stopped"].startswith("interrupted"):
         raise KeyboardInterrupt  # half the model, and not the half that tracks fused clouds

@@ -9,6 +9,7 @@ from o3dtrack.cloud import arm_cloud
 from o3dtrack.cnn.train import pose_gap_deg
 from o3dtrack.cnn.voxels import VoxelGrid, heading_of_cloud, rotate_about_z
 from o3dtrack.io import Recording
+from o3dtrack.monitor import TAIL_FACTOR, TAIL_MIN_FRAMES, Thresholds
 
 
 def _skeleton_cloud(arm, angles, rng, n=600, noise=0.003):
@@ -60,10 +61,14 @@ def test_a_small_network_learns_a_short_run(rig_runs, arm, tmp_path):
                 clouds.append(arm_cloud(frame, frame.mask == 255, rec.cam2robot))
                 truth.append(np.radians(angles[frame.index]))
     truth = np.array(truth)
+    left = Recording(rig_runs / "train" / "left")  # its run, in order, for the smoother
+    angles, inside = left.state_at()
+    run = ([arm_cloud(f, f.mask == 255, left.cam2robot) for f in left], left.timestamps,
+           np.where(inside[:, None], np.radians(angles), np.nan))
     config = TrainConfig(epochs=12, batch_size=8, lr=3e-3, channels=(8, 16, 16, 16), block=10,
                          patience=12)
     torch.set_num_threads(2)
-    model = CnnModel(arm, config=config).fit(clouds, truth)
+    model = CnnModel(arm, config=config).fit(clouds, truth, run=run)
     predicted = model.predict(clouds)
     mae = np.degrees(np.abs(predicted - truth).mean(axis=0))
     guess = np.degrees(np.abs(truth - truth.mean(axis=0)).mean(axis=0))  # always the mean state
@@ -76,6 +81,17 @@ def test_a_small_network_learns_a_short_run(rig_runs, arm, tmp_path):
     manifest = json.loads((tmp_path / "cnn" / "manifest.json").read_text())
     assert manifest["kind"] == "cnn" and manifest["history"] and manifest["training"]["frames"]
     np.testing.assert_allclose(loaded.predict(clouds[:5]), predicted[:5], atol=1e-4)  # float32
+    # the run's divergence tail, for the monitor: the largest joint error of the online-filtered
+    # estimates against the robot's log, near the top of its frames
+    tail = loaded.training_["train_divergence_tail"]
+    assert tail == model.training_["train_divergence_tail"] == manifest["train_divergence_tail"]
+    filtered = model.smoother_.filter(model.predict_run(run[0]), run[1])
+    largest = np.degrees(np.abs(filtered - run[2]).max(axis=1))
+    largest = largest[np.isfinite(largest)]
+    assert TAIL_MIN_FRAMES <= tail["frames"] <= len(largest)  # less any the screening drops
+    assert np.percentile(largest, 95) <= tail["deg"] <= largest.max()
+    assert Thresholds.for_model(loaded, arm, measure="tail").deg == pytest.approx(
+        TAIL_FACTOR * tail["deg"])
     # weights of another network shape are refused, with the model named
     manifest["network"]["channels"] = [8, 16, 16, 24]
     (tmp_path / "cnn" / "manifest.json").write_text(json.dumps(manifest))
