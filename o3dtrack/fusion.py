@@ -337,9 +337,13 @@ def fit_fused_cnn(model, runs, poses, members, *, every=1, shape=None, progress=
                   log=None):
     """Train a CnnModel on several cameras' clouds fused (:func:`fused_run`), with ``members``,
     the network of the cameras' own clouds once per camera (``CnnModel.for_camera``, in the
-    order of ``runs``), whose estimates the fused tracker combines with its own. The Kalman
-    smoother is fitted on the combined estimates of the training run, and the divergence tail
-    the monitor's thresholds may take is measured on them. With ``shape`` (an ArmShape, see
+    order of ``runs``), whose estimates the fused tracker combines with its own.
+
+    The fused network starts from the members' trained network: it learns the same arm from
+    one cloud per moment where that one learnt from one per camera and moment, and trained from
+    scratch on the demo's runs it came out no better than a single camera. The Kalman smoother is
+    fitted on the combined estimates of the training run, and the divergence tail the monitor's
+    thresholds may take is measured on them. With ``shape`` (an ArmShape, see
     ``pipeline.bending_links``) the fused clouds are bent in training. ``progress`` and ``log``
     go to ``CnnModel.fit``. Returns the model and the matched-frame counts."""
     from o3dtrack.models import fit_smoother
@@ -349,7 +353,7 @@ def fit_fused_cnn(model, runs, poses, members, *, every=1, shape=None, progress=
     rec, _, truth = runs[0]
     clouds, angles = training_set([(fused, truth)], every=every)
     links = None if shape is None else bending_links(model.arm, clouds, angles, shape=shape)[0]
-    model.fit(clouds, angles, links=links, progress=progress, log=log)
+    model.fit(clouds, angles, links=links, initial=members[0].net_, progress=progress, log=log)
     model.members_ = list(members)
     if log is not None:
         log("the combined estimates of the training run, for the smoother and the monitor")

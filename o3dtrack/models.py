@@ -494,8 +494,8 @@ class CnnModel:
         self.viewpoint_, self.members_, self._spread_deg = None, None, None
         self.error_map_, self.source_error_maps_ = None, None
 
-    def fit(self, clouds, angles, *, run=None, sources=None, links=None, progress=None,
-            log=None):
+    def fit(self, clouds, angles, *, run=None, sources=None, links=None, initial=None,
+            progress=None, log=None):
         """Train the network on clouds (robot frame) and their true angles.
 
         Parameters
@@ -511,7 +511,7 @@ class CnnModel:
         sources : ndarray of int, shape (n,), optional
             The camera each cloud came from (0, 1, ...): the validation errors' spread is also
             kept per camera, so that the model can serve as a fused model's members.
-        links, progress, log : see ``o3dtrack.cnn.train.train_cnn``
+        links, initial, progress, log : see ``o3dtrack.cnn.train.train_cnn``
             (``links``: ``o3dtrack.pipeline.bending_links``)
 
         Returns
@@ -522,7 +522,7 @@ class CnnModel:
 
         self.config = self.config or TrainConfig()
         result = train_cnn(clouds, angles, self.arm, links=links, config=self.config,
-                           progress=progress, log=log)
+                           initial=initial, progress=progress, log=log)
         self.net_, self.coder_ = result.net, result.coder
         self.training_ = {"history": result.history, "best_epoch": result.best_epoch,
                           "best_val_mae_deg": result.best_val_mae_deg, "stopped": result.stopped,

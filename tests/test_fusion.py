@@ -287,6 +287,16 @@ def test_a_fused_cnn_runs_the_cameras_network_on_each_camera_and_combines(rig_ru
     # the short training run, less the frames the barely trained network's screening drops, is
     # fewer frames than a tail needs
     monkeypatch.setattr(monitor, "TAIL_MIN_FRAMES", 50)
+    from o3dtrack.cnn import train as cnn_train
+
+    started, train_cnn = [], cnn_train.train_cnn
+
+    def spy(clouds, angles, arm, *, initial=None, **options):
+        started.append(None if initial is None else
+                       {k: v.numpy().copy() for k, v in initial.state_dict().items()})
+        return train_cnn(clouds, angles, arm, initial=initial, **options)
+
+    monkeypatch.setattr(cnn_train, "train_cnn", spy)
     calib, _ = left_model
     train, test = rig_runs / "train", rig_runs / "test"
     model_dir = tmp_path / "fused"
@@ -307,6 +317,11 @@ def test_a_fused_cnn_runs_the_cameras_network_on_each_camera_and_combines(rig_ru
     np.testing.assert_allclose(model.members_[0].predict([cloud]),
                                model.members_[1].predict([cloud]), atol=1e-6)
     assert not np.allclose(model.predict([cloud]), model.members_[0].predict([cloud]))
+    # the fused network started from the members' network as trained
+    members_call, fused_call = started
+    assert members_call is None
+    for name, weight in model.members_[0].net_.state_dict().items():
+        np.testing.assert_array_equal(fused_call[name], weight.numpy(), err_msg=name)
 
     # each step: the fused network's estimate combined with each camera's network's, by their
     # validation errors near the pose

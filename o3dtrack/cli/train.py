@@ -164,8 +164,8 @@ def _epoch_bar():
               help="The --train recordings are one run seen by the cameras of one rig: train a "
                    "network on their clouds fused frame by frame (track with several sources) "
                    "after the network of the cameras' own clouds, which the fused tracker runs "
-                   "on each camera to combine their estimates. Two trainings, each up to "
-                   "--max-minutes.")
+                   "on each camera to combine their estimates. The fused network starts from "
+                   "that one. Two trainings, each up to --max-minutes.")
 @arm_option
 def cnn(train_paths, calib, output, epochs, every, max_minutes, batch_size, lr, seed, patch,
         channels, bend_deg, fused, arm):

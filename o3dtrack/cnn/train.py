@@ -164,7 +164,8 @@ def predict_angles(net, coder, clouds, batch_size=32):
     return np.concatenate(out) if out else np.empty((0, 3))
 
 
-def train_cnn(clouds, angles, arm, *, links=None, config=None, progress=None, log=None):
+def train_cnn(clouds, angles, arm, *, links=None, config=None, initial=None, progress=None,
+              log=None):
     """Train an ArmNet on clouds (robot frame) and their true angles.
 
     Parameters
@@ -178,6 +179,10 @@ def train_cnn(clouds, angles, arm, *, links=None, config=None, progress=None, lo
         poses' :func:`pose_gap_deg`, the farthest a pose lies from the nearest of a regular
         grid's, whether of lines or of points); without them the clouds are not bent.
     config : TrainConfig
+    initial : ArmNet, optional
+        A trained network of the same shape to start from (its weights are copied): the
+        network of the cameras' own clouds, for the one of their clouds fused, which sees the
+        same arm with fewer training clouds.
     progress : callable(epoch, step, steps, loss, planned_epochs) or None
     log : callable(str) or None
         Receives one line per epoch.
@@ -209,6 +214,13 @@ def train_cnn(clouds, angles, arm, *, links=None, config=None, progress=None, lo
             log(f"clouds bent at the shoulder and the elbow by up to {bend_deg:g} deg"
                 + (" (twice the training poses' gap)" if config.bend_deg is None else ""))
     net = ArmNet(coder.grid.size, config.channels, patch=config.patch)
+    if initial is not None:
+        if (initial.channels, initial.patch, initial.dense_shape) != \
+                (net.channels, net.patch, net.dense_shape):
+            raise TrainingError(f"the network to start from has stages {list(initial.channels)} "
+                                f"and patch {initial.patch}; this training's are "
+                                f"{list(net.channels)} and {net.patch}")
+        net.load_state_dict(initial.state_dict())
     optimiser = torch.optim.AdamW(net.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     steps = len(train_idx) // config.batch_size
     planned = config.epochs  # the schedule's length, cut to what the time limit lets finish

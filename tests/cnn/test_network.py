@@ -141,3 +141,14 @@ def test_the_bending_reach_is_the_gap_between_the_runs_poses(arm):
     # lines twice as far apart, twice the gap
     assert pose_gap_deg(angles[np.isin(angles[:, 1], lines[::2])], arm) == \
         pytest.approx(5.0, abs=0.5)
+
+
+def test_a_network_to_start_from_must_be_of_the_trainings_shape(arm, rng):
+    from o3dtrack.cnn.network import ArmNet, CloudCoder
+    from o3dtrack.cnn.train import TrainConfig, TrainingError, train_cnn
+
+    clouds = [rng.uniform(0.1, 0.2, (300, 3)) for _ in range(64)]
+    angles = np.tile(np.radians([90.0, 60.0, 30.0]), (64, 1))
+    other = ArmNet(CloudCoder.for_arm(arm).grid.size, (8, 16, 16, 16))
+    with pytest.raises(TrainingError, match=r"stages \[8, 16, 16, 16\] .* \[16, 32, 48, 32\]"):
+        train_cnn(clouds, angles, arm, config=TrainConfig(epochs=1), initial=other)
