@@ -215,11 +215,13 @@ def train_cnn(clouds, angles, arm, *, links=None, config=None, initial=None, pro
                 + (" (twice the training poses' gap)" if config.bend_deg is None else ""))
     net = ArmNet(coder.grid.size, config.channels, patch=config.patch)
     if initial is not None:
-        if (initial.channels, initial.patch, initial.dense_shape) != \
-                (net.channels, net.patch, net.dense_shape):
-            raise TrainingError(f"the network to start from has stages {list(initial.channels)} "
-                                f"and patch {initial.patch}; this training's are "
-                                f"{list(net.channels)} and {net.patch}")
+        def shape(n):
+            return (f"stages {list(n.channels)} and patch {n.patch}, a head over "
+                    f"{'x'.join(map(str, n.dense_shape))} cells")
+
+        if shape(initial) != shape(net):
+            raise TrainingError(f"the network to start from has {shape(initial)}; this "
+                                f"training's has {shape(net)}")
         net.load_state_dict(initial.state_dict())
     optimiser = torch.optim.AdamW(net.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     steps = len(train_idx) // config.batch_size
