@@ -341,7 +341,9 @@ def fit_fused_cnn(model, runs, poses, members, *, every=1, shape=None, progress=
 
     The fused network starts from the members' trained network: it learns the same arm from
     one cloud per moment where that one learnt from one per camera and moment, and trained from
-    scratch on the demo's runs it came out no better than a single camera. The Kalman smoother is
+    scratch on the demo's runs it came out no better than a single camera. It goes on at a
+    share of the peak rate (``TrainConfig.start_lr_share``), which keeps more of what the
+    members' network learnt than the full rate's warm-up does. The Kalman smoother is
     fitted on the combined estimates of the training run, and the divergence tail the monitor's
     thresholds may take is measured on them. With ``shape`` (an ArmShape, see
     ``pipeline.bending_links``) the fused clouds are bent in training. ``progress`` and ``log``

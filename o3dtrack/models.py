@@ -453,7 +453,7 @@ class GraphModel:
 
 #: what a CNN model's manifest keeps of its training
 TRAINING_FIELDS = ("history", "best_epoch", "best_val_mae_deg", "stopped", "val_spread_deg",
-                   "val_spread_deg_by_source", "bend_deg", "train_divergence_tail")
+                   "val_spread_deg_by_source", "bend_deg", "peak_lr", "train_divergence_tail")
 
 
 class CnnModel:
@@ -526,7 +526,7 @@ class CnnModel:
         self.net_, self.coder_ = result.net, result.coder
         self.training_ = {"history": result.history, "best_epoch": result.best_epoch,
                           "best_val_mae_deg": result.best_val_mae_deg, "stopped": result.stopped,
-                          "bend_deg": result.bend_deg}
+                          "bend_deg": result.bend_deg, "peak_lr": result.peak_lr}
         self.error_map_, self.source_error_maps_ = None, None
         if result.val_predicted is not None:
             truth = np.asarray(angles)[result.val_index]

@@ -322,6 +322,12 @@ def test_a_fused_cnn_runs_the_cameras_network_on_each_camera_and_combines(rig_ru
     assert members_call is None
     for name, weight in model.members_[0].net_.state_dict().items():
         np.testing.assert_array_equal(fused_call[name], weight.numpy(), err_msg=name)
+    # and went on at a share of the peak rate
+    from o3dtrack.cnn.train import TrainConfig
+
+    assert model.members_[0].training_["peak_lr"] == pytest.approx(TrainConfig().lr)
+    assert model.training_["peak_lr"] == pytest.approx(TrainConfig().start_lr_share *
+                                                       TrainConfig().lr)
 
     # each step: the fused network's estimate combined with each camera's network's, by their
     # validation errors near the pose

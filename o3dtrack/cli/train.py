@@ -146,7 +146,9 @@ def _epoch_bar():
 @click.option("--max-minutes", type=click.FloatRange(min=0, min_open=True), default=15.0,
               show_default=True, help="Stop after this long and keep the best weights.")
 @click.option("--batch-size", type=click.IntRange(min=1), default=16, show_default=True)
-@click.option("--lr", type=click.FloatRange(min=0, min_open=True), default=2e-3, show_default=True)
+@click.option("--lr", type=click.FloatRange(min=0, min_open=True), default=2e-3, show_default=True,
+              help="The one-cycle schedule's peak learning rate (with --fused, the fused "
+                   "network's is a quarter of it).")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--patch", type=click.Choice(["2", "4", "8", "16"]), default=None,
               help="Footprint (voxels) of the first strided conv, the finest level the network "
@@ -165,7 +167,7 @@ def _epoch_bar():
                    "network on their clouds fused frame by frame (track with several sources) "
                    "after the network of the cameras' own clouds, which the fused tracker runs "
                    "on each camera to combine their estimates. The fused network starts from "
-                   "that one. Two trainings, each up to --max-minutes.")
+                   "that one, at a quarter of --lr. Two trainings, each up to --max-minutes.")
 @arm_option
 def cnn(train_paths, calib, output, epochs, every, max_minutes, batch_size, lr, seed, patch,
         channels, bend_deg, fused, arm):

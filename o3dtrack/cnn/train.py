@@ -30,7 +30,9 @@ class TrainConfig:
 
     epochs: int = 30
     batch_size: int = 16
-    lr: float = 2e-3
+    lr: float = 2e-3             # the one-cycle schedule's peak rate
+    start_lr_share: float = 0.25  # its share of it for a network that starts trained (initial):
+                                  # the full rate's warm-up undoes much of what it knew
     weight_decay: float = 1e-5
     patience: int = 5
     max_minutes: float = 15.0
@@ -60,6 +62,7 @@ class TrainResult:
     val_index: np.ndarray | None = None       # the validation frames
     val_predicted: np.ndarray | None = None   # the best network's angles of them, radians
     bend_deg: float | None = None             # the bending augmentation's reach (None: none)
+    peak_lr: float | None = None              # the schedule's peak rate
 
 
 def validation_split(n, block=50, every=5):
@@ -180,9 +183,10 @@ def train_cnn(clouds, angles, arm, *, links=None, config=None, initial=None, pro
         grid's, whether of lines or of points); without them the clouds are not bent.
     config : TrainConfig
     initial : ArmNet, optional
-        A trained network of the same shape to start from (its weights are copied): the
-        network of the cameras' own clouds, for the one of their clouds fused, which sees the
-        same arm with fewer training clouds.
+        A trained network of the same shape to start from (its weights are copied), trained
+        on at ``config.start_lr_share`` of the peak rate: the network of the cameras' own
+        clouds, for the one of their clouds fused, which sees the same arm with fewer training
+        clouds.
     progress : callable(epoch, step, steps, loss, planned_epochs) or None
     log : callable(str) or None
         Receives one line per epoch.
@@ -223,10 +227,14 @@ def train_cnn(clouds, angles, arm, *, links=None, config=None, initial=None, pro
             raise TrainingError(f"the network to start from has {shape(initial)}; this "
                                 f"training's has {shape(net)}")
         net.load_state_dict(initial.state_dict())
-    optimiser = torch.optim.AdamW(net.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    peak = config.lr if initial is None else config.start_lr_share * config.lr
+    if initial is not None and log is not None:
+        log(f"from the given network, at a peak rate of {peak:.3g} ({config.start_lr_share:g} "
+            "of the rate from scratch)")
+    optimiser = torch.optim.AdamW(net.parameters(), lr=peak, weight_decay=config.weight_decay)
     steps = len(train_idx) // config.batch_size
     planned = config.epochs  # the schedule's length, cut to what the time limit lets finish
-    result = TrainResult(net, coder, val_index=val_idx, bend_deg=bend_deg)
+    result = TrainResult(net, coder, val_index=val_idx, bend_deg=bend_deg, peak_lr=peak)
     best_state, best, waited = None, math.inf, 0
     started = time.monotonic()
     val_clouds = [clouds[i] for i in val_idx]
@@ -238,7 +246,7 @@ def train_cnn(clouds, angles, arm, *, links=None, config=None, initial=None, pro
             losses = []
             for step in range(steps):
                 for group in optimiser.param_groups:
-                    group["lr"] = one_cycle_lr((epoch + step / steps) / planned, config.lr)
+                    group["lr"] = one_cycle_lr((epoch + step / steps) / planned, peak)
                 chosen = order[step * config.batch_size:(step + 1) * config.batch_size]
                 batch = [augment(clouds[i], angles[i], arm.limits, rng, config, arm=arm,
                                  links=None if links is None else links[i], bend_deg=bend_deg)

@@ -1,6 +1,7 @@
 """Voxels, the heading the network is turned to, and a small network that learns a short run."""
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -92,6 +93,16 @@ def test_a_small_network_learns_a_short_run(rig_runs, arm, tmp_path):
     assert np.percentile(largest, 95) <= tail["deg"] <= largest.max()
     assert Thresholds.for_model(loaded, arm, measure="tail").deg == pytest.approx(
         TAIL_FACTOR * tail["deg"])
+    # trained on from the trained network, at its share of the peak rate, it keeps what it knew:
+    # its validation error stays near its start's (at the full rate, the warm-up's steps took it
+    # to 1.3 times that here, and the fused network's on the demo's runs to twice its first epoch's)
+    from o3dtrack.cnn.train import train_cnn
+
+    again = train_cnn(clouds, truth, arm, config=replace(config, epochs=3), initial=loaded.net_)
+    assert again.peak_lr == pytest.approx(config.start_lr_share * config.lr)
+    start = np.mean(model.training_["best_val_mae_deg"])
+    worst = max(np.mean(epoch["val_mae_deg"]) for epoch in again.history)
+    assert worst < 1.2 * start, (again.history, start)
     # weights of another network shape are refused, with the model named
     manifest["network"]["channels"] = [8, 16, 16, 24]
     (tmp_path / "cnn" / "manifest.json").write_text(json.dumps(manifest))
