@@ -80,7 +80,7 @@ class MatchedSources:
 
     @property
     def ended(self):
-        reasons = [s.ended for s in self.sources if s.ended]
+        reasons = dict.fromkeys(s.ended for s in self.sources if s.ended)  # each reason once
         return "; ".join(reasons) or None
 
     def __iter__(self):

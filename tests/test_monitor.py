@@ -414,3 +414,65 @@ def test_monitor_takes_its_thresholds_from_the_tail_or_says_in_one_line_the_mode
     (old / "manifest.json").write_text(json.dumps(manifest))
     code, _, stderr = run_cli(*args, "--model", old, check=False)
     assert code == 1 and "no divergence tail" in stderr and "Traceback" not in stderr
+
+
+def test_the_virtual_rig_runs_live_and_a_slip_put_into_its_arm_is_alarmed_in_time(left_model,
+                                                                                   tmp_path):
+    """The whole chain live: the virtual uArm holding its calibration poses on its own, polled
+    over its pseudo-terminal through the serial code, the simulator's left camera drawing where
+    its links are, the tracker and the monitor. Two seconds in, its L link falls 10 degrees
+    behind its motor (lost steps): the monitor alarms on L within half a second, and not before.
+    The model is trained on a short run and errs 2-3 degrees here, so the threshold is given (its
+    own, 5 times its 1.9 degree training error, would be 9.5)."""
+    calib, model = left_model
+    code, stdout, stderr = run_cli(
+        "monitor", "sim:left", "--calib", calib, "--model", model, "-o", tmp_path / "live.csv",
+        "--robot", "virtual", "--motion", "hold", "--fault", "slip:L:10@2", "--max-deg", "5",
+        "--max-mm", "100", "--json-lines", "--exit-on-alarm", check=False)
+    assert code == 3, stderr
+    assert "virtual arm: slip of 10 deg in L at 2 s" in stderr
+    events = [json.loads(line) for line in stdout.splitlines() if '"event"' in line]
+    assert [e["event"] for e in events] == ["diverged"], events
+    assert events[0]["joint"] == 1 and 2.0 <= events[0]["timestamp_s"] <= 2.5, events
+    index, stamps, angles, _, ok = read_track(tmp_path / "live.csv")
+    # the frames before the slip: the estimate holds the first calibration pose
+    from o3dtrack.robot import ArmModel
+
+    pose = np.degrees(ArmModel.load().reference_poses[0])
+    before = ok & (stamps < 2.0)
+    assert before.sum() >= 6, stamps
+    assert np.abs(angles[before] - pose).max() < 4.0, (angles[before], pose)
+
+
+def test_faults_are_put_into_the_virtual_arm_only_and_say_how_they_are_written(left_model,
+                                                                               tmp_path):
+    calib, model = left_model
+    common = ["--calib", calib, "--model", model, "-o", tmp_path / "x.csv"]
+    for source, robot, fault, expected in [
+            ("sim:left", "virtual", "slip:Q:3@1", "expected collision@SECONDS or slip:JOINT"),
+            ("sim:left", tmp_path / "log.csv", "collision@1", "the virtual arm only"),
+            (tmp_path, "virtual", "collision@1", "the simulator's cameras only")]:
+        code, _, stderr = run_cli("monitor", source, *common, "--robot", robot, "--fault", fault,
+                                  check=False)
+        assert code != 0 and expected in stderr and "Traceback" not in stderr, stderr
+
+
+def test_the_virtual_arms_faults_part_its_links_from_the_motors_that_report(arm):
+    from o3dtrack.sim.virtual_arm import VirtualArm
+
+    now = [0.0]
+    virtual = VirtualArm(arm, start_deg=(90.0, 60.0, 30.0), backlash_deg=0.0,
+                         clock=lambda: now[0])
+    virtual.move_to((120.0, 60.0, 30.0))
+    end = virtual.moving_until()
+    assert end > 0.3
+    now[0] = 0.3
+    virtual.fault("slip", joint=2, deg=4.0)  # R's link falls 4 degrees behind its motor
+    np.testing.assert_allclose(virtual.true_deg(), virtual.motor_deg() - [0, 0, 4.0])
+    now[0] = 0.3 + 0.5 * (end - 0.3)
+    virtual.fault("collision")  # the links stop; the motors go on to the target
+    stopped = virtual.true_deg()
+    now[0] = end + 1.0
+    np.testing.assert_allclose(virtual.motor_deg(), [120.0, 60.0, 30.0])
+    np.testing.assert_allclose(virtual.true_deg(), stopped)
+    assert 90.0 < stopped[0] < 120.0 and stopped[2] == pytest.approx(26.0)

@@ -15,7 +15,18 @@ ALARM_STATUS = 3
 @source_options
 @click.option("--robot", required=True,
               help="The robot's reported state: its robot_state.csv (on the frames' clock) or the "
-                   "uArm's serial port, polled as the frames come.")
+                   "uArm's serial port, polled as the frames come; or 'virtual': the simulated "
+                   "uArm going through --motion on its own, polled through the same serial code, "
+                   "watched by SOURCEs sim:left and sim:right (the simulator's cameras, drawing it "
+                   "at 6 FPS as its links really are).")
+@click.option("--motion", type=click.Choice(["squares", "grid", "hold"]), default="squares",
+              show_default=True,
+              help="With --robot virtual: the motion of `simulate` the virtual arm goes through; "
+                   "the run ends after it.")
+@click.option("--fault", "faults", multiple=True, metavar="FAULT",
+              help="With --robot virtual: collision@SECONDS (the links stop, the motors go on) or "
+                   "slip:JOINT:DEG@SECONDS (JOINT's link falls DEG behind its motor: lost steps), "
+                   "seconds after the motion starts. Repeat for several.")
 @click.option("--smooth", type=click.Choice(["online", "none"]), default="online",
               show_default=True, help="Kalman filter of the estimates (no look-ahead).")
 @thresholds_option
@@ -35,8 +46,8 @@ ALARM_STATUS = 3
               help=f"Stop at the first 'diverged' alarm and exit with status {ALARM_STATUS} (the "
                    "rows so far are kept).")
 def command(sources, calib, model, output, json_lines, max_frames, size, fps, queue, cnn_backend,
-            rate, arm, robot, smooth, thresholds, factor, max_deg, max_mm, confirm, blind,
-            exit_on_alarm):
+            rate, arm, robot, motion, faults, smooth, thresholds, factor, max_deg, max_mm, confirm,
+            blind, exit_on_alarm):
     """Watch the arm in SOURCE (several: fused, as with `track`) against the state the robot
     reports.
 
@@ -52,6 +63,16 @@ def command(sources, calib, model, output, json_lines, max_frames, size, fps, qu
     from o3dtrack.monitor import Monitor, Thresholds, open_robot
 
     check_pairs(sources, calib, "source")
+    virtual = robot == "virtual"
+    try:
+        from o3dtrack.sim.live import Fault
+
+        faults = [Fault.parse(f) for f in faults]
+    except ValueError as exc:
+        raise click.BadParameter(str(exc), param_hint="--fault") from None
+    if faults and not virtual:
+        raise click.BadParameter("faults are put into the virtual arm only (--robot virtual)",
+                                 param_hint="--fault")
     fitted, tracker = load_tracker(model, calib, arm, cnn_backend, smooth)
     thresholds = Thresholds.for_model(fitted, arm, measure=thresholds, factor=factor,
                                       deg=max_deg, mm=max_mm, confirm_s=confirm, blind_s=blind)
@@ -67,6 +88,11 @@ def command(sources, calib, model, output, json_lines, max_frames, size, fps, qu
         return exit_on_alarm and any(e["event"] == "diverged" for e in run.events[-1:])
 
     with ExitStack() as stack:
+        if virtual:
+            from o3dtrack.sim.live import virtual_rig
+
+            robot, sources = virtual_rig(stack, sources, arm, motion=motion, faults=faults,
+                                         log=lambda line: click.echo(line, err=True))
         watch = Monitor(arm, open_robot(robot, rate_hz=rate, stack=stack), thresholds)
         run = run_tracking(stack, sources, fitted, tracker, output, smooth=smooth,
                            json_lines=json_lines, max_frames=max_frames, size=size, fps=fps,

@@ -67,12 +67,14 @@ def run_tracking(stack, sources, fitted, tracker, output, *, smooth, json_lines,
     track them into ``output`` (``o3dtrack.tracking.track_source``), with a progress bar (a
     rate line for a live camera) and bad frames told on stderr."""
     from o3dtrack.fusion import MatchedSources
-    from o3dtrack.io.sources import open_source
+    from o3dtrack.io.sources import Source, open_source
     from o3dtrack.render import SnapshotWriter
     from o3dtrack.tracking import track_source
 
     width, height = (int(v) for v in size.split("x"))
-    opened = [stack.enter_context(open_source(s, width=width, height=height, fps=fps, queue=queue))
+    # a source may come opened (the virtual rig's cameras)
+    opened = [s if isinstance(s, Source) else
+              stack.enter_context(open_source(s, width=width, height=height, fps=fps, queue=queue))
               for s in sources]
     src = opened[0] if len(opened) == 1 else MatchedSources(opened)
     total = src.length if max_frames is None or src.length is None else min(src.length, max_frames)

@@ -88,6 +88,7 @@ class VirtualArm:
         self.attached = True
         self._first = None
         self._lock = threading.Lock()
+        self._stalled, self._slips = None, []  # faults: see fault()
 
     # ------------------------------------------------------------------ state
     def motor_deg(self, t=None):
@@ -98,8 +99,44 @@ class VirtualArm:
 
     def true_deg(self, t=None):
         """Where the links are, degrees (3,): the motors' angle less half the backlash, against
-        the way each last turned."""
-        return self.motor_deg(t) - 0.5 * self.backlash * self._direction
+        the way each last turned, and less what the faults put in (:meth:`fault`)."""
+        t = self.clock() if t is None else t
+        with self._lock:
+            stalled, slips = self._stalled, list(self._slips)
+        if stalled is not None and t >= stalled[0]:
+            return stalled[1].copy()
+        links = self.motor_deg(t) - 0.5 * self.backlash * self._direction
+        for since, offset in slips:
+            if t >= since:
+                links = links + offset
+        return links
+
+    def fault(self, kind, *, joint=None, deg=0.0):
+        """From now on the links part from the motors, which report on as they are told:
+        'collision', the links stop where they are; 'slip', ``joint``'s link falls ``deg``
+        behind its motor (steps lost)."""
+        now = self.clock()
+        if kind == "collision":
+            here = self.true_deg(now)
+            with self._lock:
+                self._stalled = (now, here)
+        elif kind == "slip":
+            offset = np.zeros(3)
+            offset[joint] = -float(deg)
+            with self._lock:
+                self._slips.append((now, offset))
+        else:
+            raise ValueError(f"unknown fault {kind!r} (collision, slip)")
+
+    def move_to(self, target_deg, duration=None):
+        """Start every joint toward ``target_deg``, all arriving together no sooner than
+        ``duration``: the arm's own program moving it, where a command would come by the port."""
+        self._go(np.asarray(target_deg, float), duration)
+
+    def moving_until(self):
+        """When the last joint's move ends, on the arm's clock."""
+        with self._lock:
+            return max(m.t0 + m.duration for m in self._moves)
 
     def _go(self, target_deg, duration=None):
         """Start the joints given in ``target_deg`` (NaN: carries on as it was) toward it; with
