@@ -15,6 +15,11 @@ tool's distance, mm) and a status:
   miss (for the Kalman filter too) and counts towards ``blind``.
 - ``robot_silent``: the robot's log has no state near the frame.
 
+Where the estimate is the online Kalman filter's, the robot's state it is judged against is
+put through the same filter steps (:class:`o3dtrack.smoothing.FilterStep`): the filter lags
+the arm where it starts, stops or turns, and would otherwise be judged for that lag as if the
+arm were elsewhere. A fault shows in the divergence as it did, through the filter.
+
 The thresholds default to a multiple of the model's own measured mean angle error, or, for a
 CNN, of the divergence its estimate kept under over its training run
 (:meth:`Thresholds.for_model`, :func:`default_measure`).
@@ -284,7 +289,8 @@ def divergence_tail(arm, predicted, truth, timestamps, smoother=None, residuals=
     :data:`TAIL_PERCENTILE`-th percentile of the largest joint difference (degrees) and
     of the tool distance (mm) between the estimate and the truth. The estimate is the online
     Kalman filter's (``smoother``'s, each prediction trusted by its residual, as the tracker
-    filters it) where one is given. The manifest's ``train_divergence_tail``.
+    filters it) where one is given, and the truth is then put through the same filter steps,
+    as the monitor puts the robot's state. The manifest's ``train_divergence_tail``.
 
     Parameters
     ----------
@@ -305,13 +311,15 @@ def divergence_tail(arm, predicted, truth, timestamps, smoother=None, residuals=
     # the monitor judges only frames with an estimate: not those the filter coasts over
     use = np.isfinite(estimate).all(axis=1) & np.isfinite(truth).all(axis=1)
     if smoother is not None:
-        estimate = smoother.filter(estimate, np.asarray(timestamps, float), residuals)
-        use &= np.isfinite(estimate).all(axis=1)
+        estimate, truth = smoother.filter_echoed(estimate, truth, np.asarray(timestamps, float),
+                                                 residuals)
+        use &= np.isfinite(estimate).all(axis=1) & np.isfinite(truth).all(axis=1)
     if use.sum() < TAIL_MIN_FRAMES:
         return None
-    estimate = np.clip(estimate[use], arm.limits[:, 0], arm.limits[:, 1])  # as TrackResult
-    deg = np.degrees(np.abs(estimate - truth[use])).max(axis=1)
-    mm = 1000 * np.linalg.norm(arm.tool_from_angles(estimate) - arm.tool_from_angles(truth[use]),
+    # clipped to the arm's limits as TrackResult and the monitor clip them
+    estimate, truth = (np.clip(a[use], arm.limits[:, 0], arm.limits[:, 1]) for a in (estimate, truth))
+    deg = np.degrees(np.abs(estimate - truth)).max(axis=1)
+    mm = 1000 * np.linalg.norm(arm.tool_from_angles(estimate) - arm.tool_from_angles(truth),
                                axis=1)
     return {"percentile": TAIL_PERCENTILE, "deg": round(float(np.percentile(deg, TAIL_PERCENTILE)), 4),
             "mm": round(float(np.percentile(mm, TAIL_PERCENTILE)), 3), "frames": int(use.sum())}
@@ -381,6 +389,7 @@ class Monitor:
 
     def reset(self):
         self._above_since = None   # when the divergence went above the thresholds
+        self._echo = None          # the robot's state through the estimate's filter (6,)
         self._blind_since = None
         self.diverged = self.blind = self.silent = self.occluded = False
         self.events = []
@@ -422,6 +431,8 @@ class Monitor:
         filter)."""
         t = float(timestamp) if np.isfinite(timestamp) else (arrived or 0.0)
         state, age = self.robot.at(timestamp, arrived)
+        stale = state is not None and age > STALE * self.robot.interval
+        judged = self._filtered_state(result, None if stale else state)
         robot_values = (None,) * 3 if state is None else tuple(float(v) for v in state)
         event = None
         if state is None:
@@ -435,13 +446,14 @@ class Monitor:
             event = self._event("robot_back", index, t)
         seen = result.status == "ok"
         if seen:
-            joints = np.abs(np.degrees(result.angles) - state)
-            tool = self.arm.tool_from_angles(np.radians(state))
+            reference = state if judged is None else judged
+            joints = np.abs(np.degrees(result.angles) - reference)
+            tool = self.arm.tool_from_angles(np.radians(reference))
             deg = float(joints.max())
             mm = float(1000 * np.linalg.norm(np.asarray(result.tool) - tool))
         else:
             deg = mm = None
-        if age > STALE * self.robot.interval:
+        if stale:
             # a state a few polls old is where the arm was, not where it is: not judged
             self._above_since, self._frames_above = None, 0
             return Check("diverged" if self.diverged else None, robot_values + (deg, mm), event)
@@ -476,6 +488,21 @@ class Monitor:
                 event = self._event("recovered", index, t, divergence_deg=round(deg, 3),
                                     divergence_mm=round(mm, 2))
         return Check("diverged" if self.diverged else None, robot_values + (deg, mm), event)
+
+    def _filtered_state(self, result, state):
+        """The robot's state (degrees) put through the online filter's step that gave the
+        estimate (``result.filter_step``, :meth:`o3dtrack.smoothing.FilterStep.echo`), so
+        that the filter's lag behind the motion is in both; None where there is none, and
+        ``state`` itself for an estimate not filtered."""
+        step = result.filter_step
+        if step is None:
+            self._echo = None
+            return state
+        self._echo = step.echo(self._echo, None if state is None else np.radians(state))
+        if self._echo is None:
+            return None
+        # clipped to the arm's limits as the estimate is (TrackResult.from_angles)
+        return np.degrees(np.clip(self._echo[:3], self.arm.limits[:, 0], self.arm.limits[:, 1]))
 
     def _event(self, kind, index, timestamp, **extra):
         event = {"event": kind, "frame": int(index), "timestamp_s": round(float(timestamp), 6),

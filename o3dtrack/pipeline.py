@@ -28,13 +28,16 @@ def camera_mode(intrinsic):
 @dataclass
 class TrackResult:
     """One frame's estimate: angles (3,) radians, tool (3,) metres, or a status other than 'ok';
-    ``cameras`` names the cameras whose clouds it fused ('+'-joined), where it fused several."""
+    ``cameras`` names the cameras whose clouds it fused ('+'-joined), where it fused several;
+    ``filter_step`` is the online filter's step that gave it (``o3dtrack.smoothing.FilterStep``;
+    None for an estimate not filtered), which the monitor puts the robot's state through."""
 
     status: str
     angles: np.ndarray | None = None
     tool: np.ndarray | None = None
     residual: float | None = None
     cameras: str | None = None
+    filter_step: object = field(default=None, compare=False, repr=False)
 
     @classmethod
     def from_angles(cls, angles, arm, residual=None):

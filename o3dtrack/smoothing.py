@@ -18,6 +18,7 @@ carries the motion before and after across it, where a fixed noise would follow 
 from __future__ import annotations
 
 import json
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -236,11 +237,25 @@ class KalmanSmoother:
 
     def filter(self, angles, timestamps=None, residuals=None):
         """Causal: the online filter's output for each frame of a run (n, 3)."""
+        return self.filter_echoed(angles, None, timestamps, residuals)[0]
+
+    def filter_echoed(self, angles, reference, timestamps=None, residuals=None):
+        """The online filter's output for each frame of a run (n, 3), and ``reference`` (n, 3),
+        another signal of the same frames (None: none), put through the same steps
+        (:meth:`FilterStep.echo`; NaN where the filter has no output or the reference none)."""
         online = self.online()
-        stamps = [None] * len(angles) if timestamps is None else timestamps
-        residuals = [None] * len(angles) if residuals is None else residuals
-        return np.array([online.update(a, t, r) for a, t, r in
-                         zip(np.asarray(angles, dtype=float), stamps, residuals)])
+        n = len(angles)
+        stamps = [None] * n if timestamps is None else timestamps
+        residuals = [None] * n if residuals is None else residuals
+        references = [None] * n if reference is None else np.asarray(reference, dtype=float)
+        out, echoed, state = np.full((n, 3), np.nan), np.full((n, 3), np.nan), None
+        for k, (a, t, r) in enumerate(zip(np.asarray(angles, dtype=float), stamps, residuals)):
+            out[k] = online.update(a, t, r)
+            if reference is not None:
+                state = online.step.echo(state, references[k])
+                if state is not None:
+                    echoed[k] = state[:3]
+        return out, (None if reference is None else echoed)
 
     def online(self):
         """An :class:`OnlineFilter` that takes one estimate per frame."""
@@ -302,11 +317,49 @@ class KalmanSmoother:
             raise SmootherError(f"{path}: cannot read smoother ({exc})") from None
 
 
+@dataclass(frozen=True)
+class FilterStep:
+    """What one :meth:`OnlineFilter.update` did, to be done to another signal (:meth:`echo`).
+
+    The filter is linear in its estimates: its gains follow from the frame times and the
+    residuals alone. So a second signal put through the same transitions and gains comes out
+    with the same lag where the motion starts, stops or turns, and the difference of the two
+    outputs is the filter's output for the difference of its inputs. The monitor compares the
+    filtered estimate with the robot's reported state put through it so: what remains is what
+    the cameras saw differ from what the robot reported, not the filter lagging the motion.
+    """
+
+    #: The filter's state (6,) after the step: angles and rates; None where it has no output
+    #: (no estimate yet).
+    mean: np.ndarray | None
+    #: The transition (6, 6) of the step; None where the filter started afresh at this frame.
+    F: np.ndarray | None = None
+    #: The gain (6, 3) of its update; None where the frame had no estimate (a prediction only).
+    K: np.ndarray | None = None
+
+    def echo(self, state, reference):
+        """Another signal's state (6,) after this step: ``state`` its state before (None: none
+        yet), ``reference`` its value at this frame (3,). None where the filter has no output,
+        or the step takes an update and the reference is missing. A signal with no state yet
+        starts at its reference with the filter's rates, as the filter starts at its estimate
+        (with rates of zero, when it starts afresh)."""
+        have = reference is not None and np.isfinite(reference).all()
+        if self.mean is None or (self.K is not None and not have):
+            return None
+        if state is None or self.F is None:
+            return np.concatenate([reference, self.mean[3:]]) if have else None
+        state = self.F @ state
+        if self.K is not None:
+            state = state + self.K @ (np.asarray(reference, float) - state[:3])
+        return state
+
+
 class OnlineFilter:
     """One Kalman update per frame; ``update(None)`` or NaN angles for a frame without estimate.
 
     The same model as the offline smoother, written out in numpy (a predict and an update step)
-    so that a frame costs microseconds, not pykalman's per-call overhead.
+    so that a frame costs microseconds, not pykalman's per-call overhead. ``step`` is the last
+    update's :class:`FilterStep`.
     """
 
     def __init__(self, smoother):
@@ -315,6 +368,7 @@ class OnlineFilter:
         self._H = smoother._matrices()[1]
         self._R = smoother.observation_covariance_
         self._mean = self._cov = self._time = None
+        self.step = FilterStep(None)
 
     def update(self, angles, timestamp=None, residual=None):
         """Filtered angles (3,) after this frame's estimate (3,) radians, or NaN before the first.
@@ -332,19 +386,22 @@ class OnlineFilter:
             self._mean = None  # a gap: start afresh at the next estimate
         if self._mean is None:
             if missing:
+                self.step = FilterStep(None)
                 return np.full(3, np.nan)
             self._mean = np.concatenate([angles, np.zeros(3)])
             self._cov = np.diag([1e-2] * 3 + [1.0] * 3)
-            self._update(angles, residual)
+            K = self._update(angles, residual)
+            self.step = FilterStep(self._mean.copy(), None, K)
             return self._mean[:3].copy()
         F, Q = self.smoother._step(dt)
         self._mean = F @ self._mean
         self._cov = F @ self._cov @ F.T + Q
-        if not missing:
-            self._update(angles, residual)
+        K = None if missing else self._update(angles, residual)
+        self.step = FilterStep(self._mean.copy(), F, K)
         return self._mean[:3].copy()
 
     def _update(self, angles, residual):
+        """The update by one estimate; returns its gain."""
         H, R = self._H, self._R
         if residual is not None and self.smoother.noise_scales_ is not None:
             R = _scaled(R, self.smoother.noise_scale([residual]))[0]
@@ -356,6 +413,7 @@ class OnlineFilter:
         # 90 FPS, until S cannot be solved
         A = np.eye(len(self._mean)) - K @ H
         self._cov = A @ self._cov @ A.T + K @ R @ K.T
+        return K
 
 
 def _interpolated(x, levels, values):

@@ -43,13 +43,15 @@ def _residuals(results):
 
 
 def filtered(result, online, arm, timestamp=None):
-    """Online: one frame's result after the Kalman update (misses update with no observation)."""
+    """Online: one frame's result after the Kalman update (misses update with no observation),
+    with the filter's step."""
     ok = result.status == "ok"
     angles = online.update(result.angles if ok else None, timestamp,
                            result.residual if ok else None)
     if result.status != "ok":
-        return result
-    return replace(TrackResult.from_angles(angles, arm, result.residual), cameras=result.cameras)
+        return replace(result, filter_step=online.step)
+    return replace(TrackResult.from_angles(angles, arm, result.residual), cameras=result.cameras,
+                   filter_step=online.step)
 
 
 def smoothing_mode(smooth, smoother, live):

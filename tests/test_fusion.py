@@ -351,17 +351,18 @@ def test_a_fused_cnn_runs_the_cameras_network_on_each_camera_and_combines(rig_ru
     assert [t.model for t in swapped.members] == model.members_[::-1]
 
     # the divergence tail the monitor's thresholds may take: that of the combined estimates the
-    # tracker gives over the training run, online-filtered, against the robot's log
-    from o3dtrack.faults import run_steps, run_tracker
+    # tracker gives over the training run, online-filtered, as the monitor judges them against
+    # the robot's log
+    from o3dtrack.faults import replay, run_steps, run_tracker
 
     tail = model.training_["train_divergence_tail"]
     recordings = [Recording(train / "left"), Recording(train / "right")]
     results, _ = run_tracker(tracker, run_steps(recordings), model.smoother_,
                              monitor.Monitor(arm, None, None))
-    truth = np.radians(recordings[0].state_at()[0])
-    largest = np.array([np.degrees(np.abs(r.angles - t)).max() if r.status == "ok" else np.nan
-                        for r, t in zip(results, truth)])
-    largest = largest[np.isfinite(largest)]
+    judge = monitor.Monitor(arm, monitor.RobotLog(*recordings[0].robot_state),
+                            monitor.Thresholds(deg=np.inf, mm=np.inf))
+    checks = replay(judge, recordings[0].timestamps, results)
+    largest = np.array([c.values[3] for c in checks if c.values[3] is not None])
     assert abs(tail["frames"] - len(largest)) <= 2
     # (the clouds the tracker makes may differ from the training's by a point or two)
     assert tail["deg"] == pytest.approx(np.percentile(largest, tail["percentile"]), rel=0.1)

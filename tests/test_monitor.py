@@ -61,6 +61,63 @@ def test_lost_steps_of_three_degrees_are_alarmed_within_half_a_second(arm, joint
     assert all(c.status == "diverged" and c.values[3] > 2.0 for c in after[:-1])
 
 
+def _stop_and_go(seconds=30.0, accel=360.0, speed=90.0, move=40.0, dwell=1.0):
+    """A uArm-like program: each joint in turn moves ``move`` degrees (half that in L and R)
+    with ramps of ``accel`` deg/s^2 up to ``speed``, then holds for ``dwell`` s; the times
+    (ms apart) and angles (n, 3), degrees."""
+    ramp = speed / accel
+    total = 2 * ramp + (move - speed * ramp) / speed
+    t = np.arange(0, total, 1e-3)
+    speeds = np.clip(np.minimum.reduce([accel * t, np.full_like(t, speed), accel * (total - t)]),
+                     0, None)
+    steps, sign = [], 1.0
+    for k in range(int(seconds / (total + dwell)) + 1):
+        joint = k % 3
+        step = np.zeros((len(t) + int(1000 * dwell), 3))
+        step[:len(t), joint] = sign * (1.0 if joint == 0 else 0.5) * speeds * 1e-3
+        steps.append(step)
+        sign = -sign if joint == 2 else sign
+    angles = np.array([90.0, 60.0, 30.0]) + np.cumsum(np.concatenate(steps), axis=0)
+    return np.arange(len(angles)) * 1e-3, angles
+
+
+def test_the_filters_lag_where_the_arm_starts_and_stops_is_not_a_divergence(arm, rng):
+    """A filter fitted on smooth motion lags an arm that starts and stops with a motor's
+    ramps by degrees. The robot's state is put through the same filter steps: its lag is not
+    taken for a fault, and a 3-degree slip in the middle of such moves is still alarmed in
+    0.5 s."""
+    from dataclasses import replace
+
+    from o3dtrack.smoothing import KalmanSmoother
+    from o3dtrack.tracking import filtered
+
+    fps = 6.0
+    t = np.arange(0, 150, 1 / fps)
+    smooth = np.stack([90 + 30 * np.sin(0.4 * t), 60 + 15 * np.sin(0.3 * t),
+                       30 + 10 * np.cos(0.5 * t)], axis=1)
+    smoother = KalmanSmoother(dt=1 / fps).fit(np.radians(smooth + rng.normal(0, 0.3, smooth.shape)))
+    times, angles = _stop_and_go()
+    log_t = np.arange(0, times[-1], 1 / 25)
+    robot = RobotLog(log_t, np.stack([np.interp(log_t, times, a) for a in angles.T], axis=1))
+    stamps = np.arange(0.1, times[-1] - 0.1, 1 / fps)
+    truth = np.stack([np.interp(stamps, times, a) for a in angles.T], axis=1)
+    online = smoother.online()
+    results = [filtered(TrackResult.from_angles(np.radians(a), arm, 0.003), online, arm, s)
+               for a, s in zip(truth + rng.normal(0, 0.3, truth.shape), stamps)]
+    monitor, checks = _watch(arm, robot, stamps, results)
+    assert monitor.events == [] and max(c.values[3] for c in checks) < 1.0
+    # judged against the reported state as it is, the filter's lag would be a fault
+    unfiltered = [replace(r, filter_step=None) for r in results]
+    _, checks = _watch(arm, robot, stamps, unfiltered)
+    assert held_divergence(checks, stamps, 0.15, 3) > 3.0
+    for start in np.arange(3.0, 27.0, 1.7):  # at every phase of the moves
+        joint = int(start) % 3
+        monitor, _ = _watch(arm, lost_steps(robot, joint, 3.0, start), stamps, results)
+        alarms = [e for e in monitor.events if e["event"] == "diverged"]
+        assert len(alarms) == 1 and alarms[0]["joint"] == joint
+        assert start <= alarms[0]["timestamp_s"] <= start + 0.5
+
+
 def test_a_short_spike_is_not_an_alarm_and_a_fault_that_ends_is_recovered(arm):
     robot, stamps, results = _run(arm)
     spiked = list(results)

@@ -69,6 +69,30 @@ def test_after_a_gap_in_the_frame_times_the_filter_starts_afresh(rng):
                                                           truth[195:205] + 0.4, truth[195:205]))) < 0.01
 
 
+def test_a_signal_echoed_through_the_filters_steps_differs_from_it_as_the_filtered_difference(
+        rng):
+    """The filter is linear and its gains do not depend on the estimates: another signal put
+    through the same steps (the robot's state, for the monitor) comes out so that the two
+    outputs differ by the filter's output for the two inputs' difference, over misses, a gap
+    and a start afresh. Where the other signal has no value, it starts again at its next."""
+    truth, measured = _run(rng, n=400)
+    model = KalmanSmoother(dt=1 / 6).fit(measured)
+    stamps = np.arange(400) / 6.0
+    stamps[200:] += 10.0
+    reference = truth + np.where(np.arange(400)[:, None] >= 300, 0.05, 0.0)  # a slip at 300
+    out, echoed = model.filter_echoed(measured, reference, stamps)
+    np.testing.assert_array_equal(out, model.filter(measured, stamps))
+    np.testing.assert_allclose(out - echoed, model.filter(measured - reference, stamps),
+                               atol=1e-12)
+    # the echo lags the slip as the filter would: neither at once nor never
+    step = echoed[300:320, 0] - truth[300:320, 0]
+    assert 0.0 < step[0] < 0.04 and abs(step[-1] - 0.05) < 0.005
+    reference[250] = np.nan  # the other signal missing at a frame with an estimate
+    _, echoed = model.filter_echoed(measured, reference, stamps)
+    assert np.isnan(echoed[250]).all()
+    np.testing.assert_allclose(echoed[251], reference[251])
+
+
 def test_stretches_of_one_or_two_frames_pass_through(rng):
     _, measured = _run(rng, n=200)
     model = KalmanSmoother(dt=1 / 6).fit(measured)
