@@ -83,11 +83,11 @@ def test_a_small_network_learns_a_short_run(rig_runs, arm, tmp_path):
     assert manifest["kind"] == "cnn" and manifest["history"] and manifest["training"]["frames"]
     np.testing.assert_allclose(loaded.predict(clouds[:5]), predicted[:5], atol=1e-4)  # float32
     # the run's divergence tail, for the monitor: the largest joint error of the online-filtered
-    # estimates against the robot's log, near the top of its frames
+    # estimates against the robot's log put through the same filter, near the top of its frames
     tail = loaded.training_["train_divergence_tail"]
     assert tail == model.training_["train_divergence_tail"] == manifest["train_divergence_tail"]
-    filtered = model.smoother_.filter(model.predict_run(run[0]), run[1])
-    largest = np.degrees(np.abs(filtered - run[2]).max(axis=1))
+    filtered, echoed = model.smoother_.filter_echoed(model.predict_run(run[0]), run[2], run[1])
+    largest = np.degrees(np.abs(filtered - echoed).max(axis=1))
     largest = largest[np.isfinite(largest)]
     assert TAIL_MIN_FRAMES <= tail["frames"] <= len(largest)  # less any the screening drops
     assert np.percentile(largest, 95) <= tail["deg"] <= largest.max()
