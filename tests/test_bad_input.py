@@ -974,24 +974,32 @@ def test_python_m_keeps_its_status_after_an_exec_saw_ctrl_c(tmp_path):
     assert "o3dtrack" in done.stdout
 
 
-@pytest.mark.parametrize("after_s, sig, code, said", [(0.3, *SIGNALS[0]), (6.0, *SIGNALS[1])],
+@pytest.mark.parametrize("after, sig, code, said", [(0.3, *SIGNALS[0]),
+                                                    ("train graph: fit", *SIGNALS[1])],
                          ids=["starting-Ctrl-C", "fitting-SIGTERM"])
 def test_a_signal_during_train_leaves_no_half_model(rig_runs, left_model, tmp_path, sig, code,
-                                                    said, after_s):
+                                                    said, after):
     """Ctrl-C or SIGTERM while ``train graph`` starts or works: its status, one line, and no
     model directory that looks whole (the manifest, which makes a folder a model, is written
-    last)."""
+    last). ``after``: seconds from the start, or what the progress shows when the fits begin
+    (a fixed time would race a fast machine to the end)."""
     calib, _ = left_model
     out = tmp_path / "graph"
     process = subprocess.Popen(
         [sys.executable, "-m", "o3dtrack", "train", "graph", "--train",
          str(rig_runs / "train" / "left"), "--calib", str(calib), "-o", str(out)],
         stderr=subprocess.PIPE, text=True)
-    # 6 s is past the imports, into the clouds and the fits (the whole takes longer)
-    time.sleep(after_s)
+    shown = ""
+    if isinstance(after, str):
+        deadline = time.monotonic() + 60
+        while after not in shown and process.poll() is None and time.monotonic() < deadline:
+            shown += process.stderr.read(1)
+    else:
+        time.sleep(after)
     assert process.poll() is None, "train ended before it could be stopped"
     process.send_signal(sig)
     _, err = process.communicate(timeout=60)
+    err = shown + err
     assert process.returncode == code, err
     assert "Traceback" not in err and err.strip().splitlines()[-1].endswith(said)
     assert not (out / "manifest.json").exists()

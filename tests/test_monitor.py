@@ -489,8 +489,11 @@ def test_the_virtual_rig_runs_live_and_a_slip_put_into_its_arm_is_alarmed_in_tim
     assert code == 3, stderr
     assert "virtual arm: slip of 10 deg in L at 2 s" in stderr
     events = [json.loads(line) for line in stdout.splitlines() if '"event"' in line]
-    assert [e["event"] for e in events] == ["diverged"], events
-    assert events[0]["joint"] == 1 and 2.0 <= events[0]["timestamp_s"] <= 2.5, events
+    # the frame the link jumps in may be one the fit does not explain (a miss, not an alarm)
+    alarms = [e for e in events if e["event"] != "occluded"]
+    assert [e["event"] for e in alarms] == ["diverged"], events
+    assert alarms[0]["joint"] == 1 and 2.0 <= alarms[0]["timestamp_s"] <= 2.5, events
+    assert all(e["timestamp_s"] >= 2.0 for e in events), events
     index, stamps, angles, _, ok = read_track(tmp_path / "live.csv")
     # the frames before the slip: the estimate holds the first calibration pose
     from o3dtrack.robot import ArmModel
