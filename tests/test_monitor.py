@@ -1,5 +1,6 @@
 """The safety monitor: the estimate against the robot's reported state, its alarms and events."""
 
+import csv
 import json
 
 import numpy as np
@@ -489,12 +490,17 @@ def test_the_virtual_rig_runs_live_and_a_slip_put_into_its_arm_is_alarmed_in_tim
     assert code == 3, stderr
     assert "virtual arm: slip of 10 deg in L at 2 s" in stderr
     events = [json.loads(line) for line in stdout.splitlines() if '"event"' in line]
-    # the frame the link jumps in may be one the fit does not explain (a miss, not an alarm)
+    # the frame the link jumps in may be one the fit does not explain: a miss, not an alarm,
+    # and the slip reaches the filter from the first frame after it that the monitor trusts
     alarms = [e for e in events if e["event"] != "occluded"]
     assert [e["event"] for e in alarms] == ["diverged"], events
-    assert alarms[0]["joint"] == 1 and 2.0 <= alarms[0]["timestamp_s"] <= 2.5, events
     assert all(e["timestamp_s"] >= 2.0 for e in events), events
     index, stamps, angles, _, ok = read_track(tmp_path / "live.csv")
+    with open(tmp_path / "live.csv", newline="") as f:
+        status = np.array([row["status"] for row in csv.DictReader(f)])
+    trusted = stamps[(stamps >= 2.0) & (status != "occluded")][0]
+    assert alarms[0]["joint"] == 1 and 2.0 <= alarms[0]["timestamp_s"] <= trusted + 0.5, (
+        events, trusted)
     # the frames before the slip: the estimate holds the first calibration pose
     from o3dtrack.robot import ArmModel
 
