@@ -1,13 +1,14 @@
 import numpy as np
 import pytest
 
-from o3dtrack.robot import ArmModel
-from o3dtrack.sim.simulate import azimuth_deg, default_rig, make_trajectory, simulate
+from o3dtrack.arm.loader import load_arm
+from o3dtrack.arm.model import azimuth_deg
+from o3dtrack.sim.simulate import default_rig, make_trajectory, simulate
 
 
 @pytest.fixture(scope="session")
 def arm():
-    return ArmModel.load()
+    return load_arm()
 
 
 @pytest.fixture
@@ -38,7 +39,7 @@ def run_cli(*args, check=True):
     from click.testing import CliRunner
     from threadpoolctl import threadpool_limits
 
-    from o3dtrack.cli import cli
+    from o3dtrack.cli.main import cli
 
     torch_threads = _torch_threads()
     with threadpool_limits(limits=None):

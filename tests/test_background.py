@@ -1,20 +1,19 @@
 import numpy as np
 import pytest
 
-from o3dtrack.background import (
+from o3dtrack.errors import BackgroundModelError, NotFittedError
+from o3dtrack.io.recording import Recording
+from o3dtrack.vision.background import (
     ArmMask,
     ArmReach,
     ArmZone,
-    BackgroundModelError,
     KMeansBackground,
     MOG2Background,
     background_depth,
     mask_iou,
     two_means,
 )
-from o3dtrack.cloud import points_from_depth, robot_from_camera
-from o3dtrack.errors import NotFittedError
-from o3dtrack.io import Recording
+from o3dtrack.vision.cloud import points_from_depth, robot_from_camera
 
 
 def test_two_means_finds_both_clusters_per_pixel(rng):
@@ -69,7 +68,7 @@ def test_kmeans_with_depth_finds_the_arm(fitted, rig_runs):
 
 def test_kmeans_gets_the_pixels_it_can_learn(fitted, rig_runs):
     """On pixels the training run showed free of the arm, the mask matches the simulator's."""
-    from o3dtrack.bench import learnable_pixels, mask_scores
+    from o3dtrack.experiments.bench import learnable_pixels, mask_scores
 
     train, test = (Recording(rig_runs / run / "left") for run in ("train", "test"))
     learnable = learnable_pixels(train)
@@ -126,7 +125,7 @@ def test_arm_zone_is_the_space_above_the_base(arm, rig_runs):
 
 def test_arm_mask_completes_what_no_pixel_can_learn(arm, fitted, rig_runs):
     """With the calibration's zone, the mask reaches the turret the per-pixel model misses."""
-    from o3dtrack.bench import mask_scores
+    from o3dtrack.experiments.bench import mask_scores
 
     test = Recording(rig_runs / "test" / "left")
     alone = mask_scores(fitted["depth"], test, None)[1]["iou"]

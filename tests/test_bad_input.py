@@ -22,7 +22,6 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-
 from conftest import run_cli
 
 
@@ -178,12 +177,12 @@ def kind_of_another(i):
     i.edit_json(i.model / "manifest.json", lambda d: d.update(kind="cnn"))
 
 
-def newer_release(i):
-    i.edit_json(i.model / "manifest.json", lambda d: d.update(o3dtrack_version="99.1.0"))
+def newer_format(i):
+    i.edit_json(i.model / "manifest.json", lambda d: d.update(format=99, o3dtrack_version="99.1.0"))
 
 
 def _arm(i, edit):
-    from o3dtrack.robot import default_arm_path
+    from o3dtrack.arm.loader import default_arm_path
 
     text = edit(default_arm_path().read_text())
     (i.rec.parent / "arm.toml").write_text(text)
@@ -240,8 +239,9 @@ REFUSED = [
     ("npz tampered", npz_tampered, r"model/shape\.npz: unreadable shape file"),
     ("manifest of another kind", kind_of_another,
      r"model: no weights\.safetensors; it holds a graph model's correction\.npz"),
-    ("model of a newer o3dtrack", newer_release,
-     r"model: made by o3dtrack 99\.1\.0, newer than this o3dtrack .*; upgrade"),
+    ("model of a newer format", newer_format,
+     r"model: model format 99 \(made by o3dtrack 99\.1\.0\), newer than the formats up to 1 "
+     r"this o3dtrack .* reads; upgrade"),
     ("arm TOML missing a key", arm_missing_key, r"arm\.toml: missing or malformed entry 'forearm'"),
     ("arm TOML negative length", arm_negative_length,
      r"arm\.toml: dimensions_mm\.lower_arm = -142\.07 \(a link's length must be positive\)"),
@@ -293,8 +293,8 @@ def untrained_cnn(arm, path):
     """A CNN model directory with an untrained small network (what loading and running cost,
     without minutes of training)."""
     pytest.importorskip("torch")
-    from o3dtrack.cnn.network import ArmNet, CloudCoder
-    from o3dtrack.models import CnnModel
+    from o3dtrack.estimators.cnn.network import ArmNet, CloudCoder
+    from o3dtrack.tracking.models import CnnModel
 
     model = CnnModel(arm)
     model.coder_ = CloudCoder.for_arm(arm)
@@ -662,7 +662,7 @@ def test_resume_after_sigkill_loses_no_frame_and_repeats_none(rig_runs, left_mod
         assert out.read_text().splitlines()[1: len(before) + 1] == before
     # the resumed run tracks about as well as one that was never stopped (each resume starts
     # the fit cold, from its coarse search)
-    from o3dtrack.metrics import evaluate_track
+    from o3dtrack.report.metrics import evaluate_track
 
     whole = tmp_path / "whole.csv"
     run_cli("track", rig_runs / "train" / "left", "--calib", left_model[0], "--model",
@@ -788,9 +788,10 @@ def test_a_live_camera_that_stalls_then_is_unplugged(rig_runs, left_model, arm, 
     ends the run cleanly, every row in the file."""
 
     from o3dtrack.io.recording import Recording
-    from o3dtrack.models import load_model
-    from o3dtrack.pipeline import Camera, make_tracker
-    from o3dtrack.tracking import track_source
+    from o3dtrack.tracking.loop import track_source
+    from o3dtrack.tracking.models import load_model
+    from o3dtrack.tracking.trackers import make_tracker
+    from o3dtrack.vision.camera import Camera
 
     frames = list(Recording(rig_runs / "test" / "left"))
     script = ([("frame", f) for f in frames[:4]] + [("stall", 3.0)]
@@ -812,7 +813,7 @@ def test_a_live_camera_that_stalls_then_is_unplugged(rig_runs, left_model, arm, 
 def test_a_signal_waits_for_native_threads_that_write_into_python_arrays():
     """Inside ``signals_held`` a signal is held until the block ends, then raised as it would
     have been (a parallel KD-tree query's threads otherwise outlive their arrays: a segfault)."""
-    from o3dtrack.errors import Terminated, signals_held
+    from o3dtrack.runtime.signals import Terminated, signals_held
 
     def terminate(signum, frame):
         raise Terminated()
@@ -844,7 +845,7 @@ def test_an_interrupt_python_drops_in_a_weakref_callback_is_raised_at_the_next_s
     import sys
     import weakref
 
-    from o3dtrack.errors import InterruptsKept, Terminated
+    from o3dtrack.runtime.signals import InterruptsKept, Terminated
 
     class Node:
         pass
@@ -884,12 +885,12 @@ def test_an_interrupt_as_the_options_are_parsed_is_not_clicks_abort(monkeypatch,
     A usage error keeps click's message and status 2."""
     import sys
 
-    from o3dtrack import errors
     from o3dtrack.cli import _run
     from o3dtrack.cli.main import cli
+    from o3dtrack.runtime import signals
 
     def interrupted(*args, **kwargs):
-        raise getattr(errors, interrupt, KeyboardInterrupt)()
+        raise getattr(signals, interrupt, KeyboardInterrupt)()
 
     monkeypatch.setattr(sys, "argv", ["o3dtrack", "info", "x"])
     with monkeypatch.context() as patch:
@@ -907,7 +908,7 @@ def test_a_signal_while_numba_compiles_waits_for_the_compiler():
     compiler lock is held, and raise it once the lock is let go."""
     from numba.core import event
 
-    import o3dtrack.kernels  # noqa: F401  (registers the hold)
+    import o3dtrack.arm.kernels  # noqa: F401  (registers the hold)
 
     event.start_event("numba:compiler_lock")
     event.start_event("numba:compiler_lock")  # the lock is re-entered as functions compile
@@ -924,7 +925,7 @@ def test_a_signal_inside_a_compiled_dependency_import_waits_for_the_import(tmp_p
     """An interrupt raised inside a pybind11 module's initialisation leaves it half made, and its
     teardown then changes the exit status: under the command line's import hook the package
     imports to its end, and the interrupt is raised after."""
-    from o3dtrack.errors import HeldImports
+    from o3dtrack.runtime.signals import HeldImports
 
     package = tmp_path / "slowdep"
     package.mkdir()

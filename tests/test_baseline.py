@@ -3,10 +3,10 @@ o3dtrack's fit against."""
 
 import numpy as np
 
-from o3dtrack.baseline import PaperGraphFitter, angles_from_nodes, paper_run
-from o3dtrack.cloud import arm_cloud
-from o3dtrack.io import Recording
+from o3dtrack.estimators.paper import PaperGraphFitter, angles_from_nodes, paper_run
+from o3dtrack.io.recording import Recording
 from o3dtrack.sim.simulate import default_rig, make_trajectory, simulate
+from o3dtrack.vision.cloud import arm_cloud
 
 
 def test_angles_read_off_the_nodes_are_the_kinematics_inverse(arm, rng):

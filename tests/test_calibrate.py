@@ -2,16 +2,16 @@
 import numpy as np
 import pytest
 
-from o3dtrack.background import KMeansBackground
-from o3dtrack.calibrate import (
+from o3dtrack.errors import CalibrationError
+from o3dtrack.io.recording import Recording
+from o3dtrack.vision.background import KMeansBackground
+from o3dtrack.vision.calibration import (
     Calibration,
-    CalibrationError,
     calibrate,
     pose_error,
     still_segments,
     still_view,
 )
-from o3dtrack.io import Recording
 
 
 @pytest.fixture(scope="module")

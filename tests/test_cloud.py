@@ -2,10 +2,10 @@ import numpy as np
 import open3d as o3d
 import pytest
 
-from o3dtrack.cloud import arm_cloud, check_transform, mean_distance, points_from_depth
-from o3dtrack.io import Recording
+from o3dtrack.io.recording import Recording
 from o3dtrack.sim.scene import ArmSurface
 from o3dtrack.sim.simulate import make_trajectory
+from o3dtrack.vision.cloud import arm_cloud, check_transform, mean_distance, points_from_depth
 
 
 def test_points_from_depth_inverts_the_pinhole(rng):

@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from o3dtrack.correction import CORRECTIONS, CorrectionError, HuberNystroem, load_correction
-from o3dtrack.errors import NotFittedError
+from o3dtrack.errors import CorrectionError, NotFittedError
+from o3dtrack.estimators.correction import CORRECTIONS, HuberNystroem, load_correction
 
 
 @pytest.mark.parametrize("kind", sorted(CORRECTIONS))

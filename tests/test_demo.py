@@ -5,9 +5,9 @@ import json
 
 import pytest
 
-from o3dtrack.demo import CAMERAS, MODELS, Demo, DemoPlan
-from o3dtrack.io import Recording
+from o3dtrack.experiments.demo import CAMERAS, MODELS, Demo, DemoPlan
 from o3dtrack.io.output import read_track
+from o3dtrack.io.recording import Recording
 
 
 def test_the_demo_runs_through_and_reports(tmp_path):

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from o3dtrack.errormap import BANDWIDTHS, ErrorMap
+from o3dtrack.estimators.errormap import BANDWIDTHS, ErrorMap
 
 
 def _errors(rng, poses, scale_deg):
@@ -42,7 +42,7 @@ def test_errors_that_do_not_depend_on_the_pose_give_the_same_spread_everywhere(r
 
 
 def test_too_few_frames_give_no_map_and_a_bad_file_a_clear_error(tmp_path):
-    from o3dtrack.models import ModelError
+    from o3dtrack.errors import ModelError
 
     assert ErrorMap.fit(np.zeros((5, 3)), np.ones((5, 3))) is None
     bad = tmp_path / "errors.npz"

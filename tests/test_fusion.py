@@ -4,11 +4,13 @@ import shutil
 
 import numpy as np
 import pytest
-
 from conftest import run_cli
-from o3dtrack.fusion import MatchedSources, combine_estimates, fuse_clouds, match_times
+
+from o3dtrack.estimators.combine import combine_estimates
+from o3dtrack.io.matching import MatchedSources, match_times
 from o3dtrack.io.recording import Frame, Recording
 from o3dtrack.io.sources import Source
+from o3dtrack.vision.cloud import fuse_clouds
 
 
 def test_times_match_to_the_nearest_within_half_an_interval():
@@ -121,8 +123,8 @@ def test_estimates_combine_by_their_spreads_and_a_lost_one_is_left_out():
 def test_each_estimate_counts_by_its_error_near_the_pose(rng):
     from types import SimpleNamespace
 
-    from o3dtrack.errormap import ErrorMap
-    from o3dtrack.fusion import combine_at_pose
+    from o3dtrack.estimators.combine import combine_at_pose
+    from o3dtrack.estimators.errormap import ErrorMap
 
     def sweep(n):
         return np.stack([np.linspace(0.3, 2.8, n), rng.uniform(0.6, 2.2, n),
@@ -151,7 +153,7 @@ def test_each_estimate_counts_by_its_error_near_the_pose(rng):
 def test_a_fused_graph_model_keeps_a_model_per_camera_and_combines_them(rig_runs, left_model,
                                                                         right_calib, tmp_path,
                                                                         arm):
-    from o3dtrack.models import load_model
+    from o3dtrack.tracking.models import load_model
 
     calib, _ = left_model
     train, test = rig_runs / "train", rig_runs / "test"
@@ -176,8 +178,8 @@ def test_a_fused_graph_model_keeps_a_model_per_camera_and_combines_them(rig_runs
     # frames 10 s apart from a model of a 40x-fast grid, as in the single-camera loop test
     assert np.abs(angles - truth).mean() < 5.0
     # the sources in the other order: each camera still gets the model trained from it
-    from o3dtrack.fusion import FusedTracker
-    from o3dtrack.pipeline import Camera
+    from o3dtrack.tracking.trackers import FusedTracker
+    from o3dtrack.vision.camera import Camera
 
     swapped = FusedTracker(model, [Camera.load(right_calib, arm), Camera.load(calib, arm)])
     assert [t.model for t in swapped.members] == model.members_[::-1]
@@ -201,8 +203,8 @@ def test_a_cross_check_sees_a_camera_shifted_off_its_calibration(rig_runs, left_
                                                                   right_calib, tmp_path, arm):
     import json
 
-    from o3dtrack.fusion import cross_check
-    from o3dtrack.pipeline import Camera
+    from o3dtrack.vision.camera import Camera
+    from o3dtrack.vision.cross_check import cross_check
 
     calib, _ = left_model
     recs = [Recording(rig_runs / "test" / name) for name in ("left", "right")]
@@ -245,8 +247,9 @@ def test_bench_fusion_scores_each_camera_and_the_fused_cloud(rig_runs, left_mode
 
 
 def test_a_cnn_keeps_its_validation_spread_per_camera_for_its_members(arm, rng, monkeypatch):
-    from o3dtrack.cnn import train
-    from o3dtrack.models import CnnModel, ModelError
+    from o3dtrack.errors import ModelError
+    from o3dtrack.estimators.cnn import train
+    from o3dtrack.tracking.models import CnnModel
 
     n = 2000
     truth = rng.uniform(-1.0, 1.0, (n, 3))
@@ -277,17 +280,18 @@ def test_a_cnn_keeps_its_validation_spread_per_camera_for_its_members(arm, rng, 
 def test_a_fused_cnn_runs_the_cameras_network_on_each_camera_and_combines(rig_runs, left_model,
                                                                          right_calib, tmp_path,
                                                                          arm, monkeypatch):
-    from o3dtrack import monitor
-    from o3dtrack.fusion import FusedTracker, MatchedSources
+    from o3dtrack.io.matching import MatchedSources
     from o3dtrack.io.sources import FolderSource
-    from o3dtrack.models import load_model
-    from o3dtrack.pipeline import Camera, make_tracker
+    from o3dtrack.tracking import monitor
+    from o3dtrack.tracking.models import load_model
+    from o3dtrack.tracking.trackers import FusedTracker, make_tracker
+    from o3dtrack.vision.camera import Camera
 
     pytest.importorskip("torch")
     # the short training run, less the frames the barely trained network's screening drops, is
     # fewer frames than a tail needs
     monkeypatch.setattr(monitor, "TAIL_MIN_FRAMES", 50)
-    from o3dtrack.cnn import train as cnn_train
+    from o3dtrack.estimators.cnn import train as cnn_train
 
     started, train_cnn = [], cnn_train.train_cnn
 
@@ -323,7 +327,7 @@ def test_a_fused_cnn_runs_the_cameras_network_on_each_camera_and_combines(rig_ru
     for name, weight in model.members_[0].net_.state_dict().items():
         np.testing.assert_array_equal(fused_call[name], weight.numpy(), err_msg=name)
     # and went on at a share of the peak rate
-    from o3dtrack.cnn.train import TrainConfig
+    from o3dtrack.estimators.cnn.train import TrainConfig
 
     assert model.members_[0].training_["peak_lr"] == pytest.approx(TrainConfig().lr)
     assert model.training_["peak_lr"] == pytest.approx(TrainConfig().start_lr_share *
@@ -332,7 +336,7 @@ def test_a_fused_cnn_runs_the_cameras_network_on_each_camera_and_combines(rig_ru
     # each step: the fused network's estimate combined with each camera's network's, by their
     # validation errors near the pose
     assert model.error_map_ is not None and all(m.error_map_ is not None for m in model.members_)
-    from o3dtrack.fusion import combine_at_pose
+    from o3dtrack.estimators.combine import combine_at_pose
 
     tracker = FusedTracker(model, cameras)
     fused_alone = make_tracker(model, cameras[0])
@@ -353,7 +357,7 @@ def test_a_fused_cnn_runs_the_cameras_network_on_each_camera_and_combines(rig_ru
     # the divergence tail the monitor's thresholds may take: that of the combined estimates the
     # tracker gives over the training run, online-filtered, as the monitor judges them against
     # the robot's log
-    from o3dtrack.faults import replay, run_steps, run_tracker
+    from o3dtrack.experiments.faults import replay, run_steps, run_tracker
 
     tail = model.training_["train_divergence_tail"]
     recordings = [Recording(train / "left"), Recording(train / "right")]

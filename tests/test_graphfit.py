@@ -1,9 +1,9 @@
 import numpy as np
 import pytest
 
-from o3dtrack.cloud import arm_cloud
-from o3dtrack.graphfit import GraphFitter, kmeans, moving_segments
-from o3dtrack.io import Recording
+from o3dtrack.estimators.graphfit import GraphFitter, kmeans, moving_segments
+from o3dtrack.io.recording import Recording
+from o3dtrack.vision.cloud import arm_cloud
 
 
 def test_kmeans_finds_separated_clusters(rng):
@@ -43,8 +43,8 @@ def test_a_link_the_cloud_hides_from_the_camera_is_not_taken_for_missing(arm, le
     """The learned arm posed, its lower arm in the cloud, its forearm and effector not: once
     with nothing before them (the arm is not where the pose says), once behind a plate of points
     nearer the camera (a hand before them). Only the first counts against the pose."""
-    from o3dtrack.models import GraphModel
-    from o3dtrack.robot import LINKS
+    from o3dtrack.arm.model import LINKS
+    from o3dtrack.tracking.models import GraphModel
 
     model = GraphModel.load(left_model[1], arm)
     angles = np.radians([90.0, 60.0, 40.0])
@@ -90,8 +90,8 @@ def test_a_graph_model_fits_with_the_surface_samples_it_was_trained_with(arm, le
     import json
     import shutil
 
-    from o3dtrack.graphfit import GAP_SAMPLES, SURFACE_SAMPLES
-    from o3dtrack.models import OLD_SURFACE_SAMPLES, GraphModel
+    from o3dtrack.estimators.graphfit import GAP_SAMPLES, SURFACE_SAMPLES
+    from o3dtrack.tracking.models import FORMAT0_SURFACE_SAMPLES, GraphModel
 
     def saved_with(count):
         path = tmp_path / str(count)
@@ -112,7 +112,7 @@ def test_a_graph_model_fits_with_the_surface_samples_it_was_trained_with(arm, le
     def per_link(samples):
         return np.bincount(samples[2], minlength=len(sizes))
 
-    for count, expected in ((3 * GAP_SAMPLES, 3 * GAP_SAMPLES), (None, OLD_SURFACE_SAMPLES),
+    for count, expected in ((3 * GAP_SAMPLES, 3 * GAP_SAMPLES), (None, FORMAT0_SURFACE_SAMPLES),
                             (GAP_SAMPLES // 2, GAP_SAMPLES // 2)):
         fitter = saved_with(count)
         np.testing.assert_array_equal(per_link(fitter._samples), np.minimum(sizes, expected))

@@ -5,9 +5,9 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.spatial import cKDTree
 
-from o3dtrack import kernels
-from o3dtrack.graphfit import SEGMENT_ENDS, robust_least_squares
-from o3dtrack.robot import distance_to_segments
+from o3dtrack.arm import kernels
+from o3dtrack.arm.model import distance_to_segments
+from o3dtrack.estimators.graphfit import SEGMENT_ENDS, robust_least_squares
 
 
 def test_arm_motion_is_the_arm_models_kinematics(arm, rng):

@@ -1,8 +1,8 @@
 import numpy as np
 
 from o3dtrack.io.output import TrackWriter, read_track
-from o3dtrack.metrics import tracking_errors
-from o3dtrack.pipeline import TrackResult
+from o3dtrack.io.result import TrackResult
+from o3dtrack.report.metrics import tracking_errors
 
 
 def test_errors_against_known_offsets(arm, rng, tmp_path):

@@ -5,14 +5,22 @@ import json
 
 import numpy as np
 import pytest
-
 from conftest import run_cli
-from o3dtrack.faults import held_divergence, lost_steps, occluded
+
+from o3dtrack.arm.loader import load_arm
+from o3dtrack.errors import MonitorError
+from o3dtrack.experiments.faults import held_divergence, lost_steps, occluded
 from o3dtrack.io.output import read_track
 from o3dtrack.io.recording import Recording
-from o3dtrack.monitor import (FACTOR, TAIL_FACTOR, Monitor, MonitorError, RobotLog, Thresholds,
-                              divergence_tail)
-from o3dtrack.pipeline import TrackResult
+from o3dtrack.io.result import TrackResult
+from o3dtrack.tracking.monitor import (
+    FACTOR,
+    TAIL_FACTOR,
+    Monitor,
+    RobotLog,
+    Thresholds,
+    divergence_tail,
+)
 
 FPS = 30.0
 
@@ -89,8 +97,8 @@ def test_the_filters_lag_where_the_arm_starts_and_stops_is_not_a_divergence(arm,
     0.5 s."""
     from dataclasses import replace
 
-    from o3dtrack.smoothing import KalmanSmoother
-    from o3dtrack.tracking import filtered
+    from o3dtrack.estimators.smoothing import KalmanSmoother
+    from o3dtrack.tracking.loop import filtered
 
     fps = 6.0
     t = np.arange(0, 150, 1 / fps)
@@ -293,8 +301,8 @@ def test_a_robot_on_its_port_is_polled_beside_the_frames_until_it_falls_silent(a
     import time
 
     from o3dtrack.io.uarm import UArm
-    from o3dtrack.monitor import LiveRobot
     from o3dtrack.sim.virtual_arm import VirtualArm, pty_port
+    from o3dtrack.tracking.monitor import LiveRobot
 
     virtual = VirtualArm(arm, start_deg=(80.0, 55.0, 25.0), noise_deg=0.0, backlash_deg=0.0,
                          silent_after_s=1.0)
@@ -314,8 +322,7 @@ def test_a_robot_on_its_port_is_polled_beside_the_frames_until_it_falls_silent(a
 
 
 def test_the_unexplained_share_is_the_part_of_a_cloud_off_the_posed_arm(arm, rng):
-    from o3dtrack.graphfit import SEGMENT_EDGE, moving_segments
-    from o3dtrack.pipeline import unexplained
+    from o3dtrack.estimators.graphfit import SEGMENT_EDGE, moving_segments, unexplained
 
     angles = np.radians([90.0, 60.0, 30.0])
     segments = moving_segments(arm, angles)
@@ -351,8 +358,8 @@ def test_a_frame_that_waited_in_the_camera_queue_is_judged_at_its_arrival(arm, r
     import time
 
     from o3dtrack.io.sources import PacedSource
-    from o3dtrack.monitor import RobotColumns
-    from o3dtrack.tracking import track_source
+    from o3dtrack.tracking.loop import track_source
+    from o3dtrack.tracking.monitor import RobotColumns
 
     fps = 20
 
@@ -395,7 +402,7 @@ def test_a_frame_that_waited_in_the_camera_queue_is_judged_at_its_arrival(arm, r
 
 def test_faults_injected_into_fused_cameras_stop_every_camera_and_cover_only_the_first(arm,
                                                                                        tmp_path):
-    from o3dtrack.faults import bench_monitor
+    from o3dtrack.experiments.faults import bench_monitor
     from o3dtrack.sim.simulate import make_trajectory, simulate
 
     simulate(tmp_path, make_trajectory("squares", arm, duration=10.0), fps=6.0, seed=4, clutter=0)
@@ -439,7 +446,7 @@ def test_faults_injected_into_fused_cameras_stop_every_camera_and_cover_only_the
 
 
 def test_a_graph_model_keeps_its_training_runs_divergence_tail_for_the_thresholds(arm, left_model):
-    from o3dtrack.models import load_model
+    from o3dtrack.tracking.models import load_model
 
     calib, model = left_model
     fitted = load_model(model, arm)
@@ -502,9 +509,8 @@ def test_the_virtual_rig_runs_live_and_a_slip_put_into_its_arm_is_alarmed_in_tim
     assert alarms[0]["joint"] == 1 and 2.0 <= alarms[0]["timestamp_s"] <= trusted + 0.5, (
         events, trusted)
     # the frames before the slip: the estimate holds the first calibration pose
-    from o3dtrack.robot import ArmModel
 
-    pose = np.degrees(ArmModel.load().reference_poses[0])
+    pose = np.degrees(load_arm().reference_poses[0])
     before = ok & (stamps < 2.0)
     assert before.sum() >= 6, stamps
     assert np.abs(angles[before] - pose).max() < 4.0, (angles[before], pose)

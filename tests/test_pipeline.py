@@ -3,14 +3,17 @@
 import numpy as np
 import pytest
 
-from o3dtrack.cloud import MIN_ARM_POINTS
-from o3dtrack.errors import NotFittedError
-from o3dtrack.io import Recording
+from o3dtrack.errors import ModelError, NotFittedError
 from o3dtrack.io.output import read_track
+from o3dtrack.io.recording import Recording
+from o3dtrack.io.result import TrackResult
 from o3dtrack.io.sources import BadFrame, Source
-from o3dtrack.models import GraphModel, ModelError, load_model
-from o3dtrack.pipeline import Camera, TrackResult, make_tracker, training_frames, training_set
-from o3dtrack.tracking import smoothing_mode, track_source
+from o3dtrack.tracking.loop import smoothing_mode, track_source
+from o3dtrack.tracking.models import GraphModel, load_model
+from o3dtrack.tracking.trackers import make_tracker
+from o3dtrack.tracking.training import training_frames, training_set
+from o3dtrack.vision.camera import Camera
+from o3dtrack.vision.cloud import MIN_ARM_POINTS
 
 
 def test_a_result_from_angles_is_clipped_to_the_limits_with_its_tool(arm):

@@ -5,13 +5,12 @@ import errno
 
 import numpy as np
 import pytest
-
 from conftest import run_cli
-from o3dtrack.calibrate import Calibration, pose_error, workspace_error
-from o3dtrack.io import Recording
-from o3dtrack.io.recording import Frame, RecordingWriter
-from o3dtrack.record import CameraStats, LiveCamera, record_run
+
+from o3dtrack.io.recording import Frame, Recording, RecordingWriter
+from o3dtrack.rig.record import CameraStats, LiveCamera, record_run
 from o3dtrack.sim.virtual_arm import VirtualArm
+from o3dtrack.vision.calibration import Calibration, pose_error, workspace_error
 
 pytest.importorskip("serial")
 
@@ -125,7 +124,7 @@ def test_a_full_disk_ends_the_run_and_keeps_what_was_written(arm, tmp_path, monk
 def test_a_signal_inside_compiled_code_still_halts_the_arm(arm, tmp_path, monkeypatch):
     """Ctrl-C that lands in compiled code reaches Python as that code's SystemError: the run
     must still take it for Ctrl-C (the arm halted, the recording kept), not for a crash."""
-    from o3dtrack.record import Recorder
+    from o3dtrack.rig.record import Recorder
 
     real, halted = Recorder.dwell, []
 

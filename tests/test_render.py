@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from o3dtrack.cloud import arm_cloud
-from o3dtrack.io import Recording
-from o3dtrack.render import SKELETON_RGB, SnapshotRenderer
+from o3dtrack.io.recording import Recording
+from o3dtrack.report.snapshots import SKELETON_RGB, SnapshotRenderer
+from o3dtrack.vision.cloud import arm_cloud
 
 
 def _marker_pixel(renderer, point):
@@ -38,7 +38,7 @@ def test_snapshot_shows_cloud_and_skeleton_where_the_arm_is(rig_runs, arm, tmp_p
 
 def test_plots_are_written(tmp_path, rng):
     pytest.importorskip("matplotlib")
-    from o3dtrack.plots import plot_run
+    from o3dtrack.report.plots import plot_run
 
     t = np.arange(100) / 6
     truth = np.stack([90 + 20 * np.sin(t / 3), 60 + 5 * t / 16, 30 + 0 * t], axis=1)

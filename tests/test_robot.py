@@ -1,8 +1,9 @@
 import numpy as np
 import pytest
 
+from o3dtrack.arm.loader import default_arm_path, load_arm
+from o3dtrack.arm.model import EDGES
 from o3dtrack.errors import ConfigError, JointLimitError
-from o3dtrack.robot import EDGES, ArmModel, default_arm_path
 
 
 def random_states(arm, rng, n):
@@ -87,22 +88,22 @@ def test_shape_guard(arm):
 
 def test_bad_arm_file(tmp_path):
     with pytest.raises(ConfigError, match="not found"):
-        ArmModel.load(tmp_path / "none.toml")
+        load_arm(tmp_path / "none.toml")
     bad = tmp_path / "bad.toml"
     bad.write_text("[dimensions_mm]\nlower_arm = 1\n")
     with pytest.raises(ConfigError, match="forearm"):
-        ArmModel.load(bad)
+        load_arm(bad)
 
 
 def test_base_is_optional(arm, tmp_path):
-    from o3dtrack.background import ArmZone
+    from o3dtrack.vision.background import ArmZone
 
     assert arm.base_radius == pytest.approx(0.070) and arm.base_height == pytest.approx(0.075)
     text = default_arm_path().read_text()
     start = text.index("[base_mm]")
     plain = tmp_path / "no_base.toml"
     plain.write_text(text[:start] + text[text.index("[surface_mm]"):])
-    other = ArmModel.load(plain)
+    other = load_arm(plain)
     assert other.base_radius is None and ArmZone.for_arm(other, np.eye(4)) is None
     assert not other.in_base_zone(np.zeros((3, 3))).any()
 

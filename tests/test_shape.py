@@ -5,17 +5,19 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from o3dtrack.calibrate import pose_error, workspace_error
-from o3dtrack.cloud import arm_cloud
-from o3dtrack.graphfit import GraphFitter, fit_run
-from o3dtrack.io import Recording
-from o3dtrack.models import GraphModel, ModelError
-from o3dtrack.refine import refine_pose
-from o3dtrack.robot import LINKS
-from o3dtrack.shape import ArmShape, ShapeError
+from o3dtrack.arm.loader import load_arm
+from o3dtrack.arm.model import LINKS
+from o3dtrack.arm.shape import ArmShape
+from o3dtrack.errors import ModelError, ShapeError
+from o3dtrack.estimators.graphfit import GraphFitter, fit_run
+from o3dtrack.io.recording import Recording
 from o3dtrack.sim.scene import ArmSurface
 from o3dtrack.sim.simulate import default_rig, make_trajectory, simulate
 from o3dtrack.sim.variants import detailed_parts
+from o3dtrack.tracking.models import GraphModel
+from o3dtrack.vision.calibration import pose_error, workspace_error
+from o3dtrack.vision.cloud import arm_cloud
+from o3dtrack.vision.refine import refine_pose
 
 
 @pytest.fixture(scope="module")
@@ -113,7 +115,7 @@ def _distance_to_arm_mm(surface, points, angles):
 def test_a_cloud_bent_with_its_learned_links_is_the_arm_at_the_bent_pose(detailed, shape, arm):
     """The CNN's bending augmentation: each point of a cloud carried with the link the learned
     shape gives it lands on the true (detailed) arm posed at the bent angles."""
-    from o3dtrack.cnn.train import bend
+    from o3dtrack.estimators.cnn.train import bend
 
     surface = ArmSurface(arm, detailed_parts(arm))
     _, (_, clouds, angles) = detailed
@@ -204,12 +206,11 @@ def test_points_off_the_arm_do_not_drag_the_learned_fit(detailed, graph_models, 
 def test_a_urdf_arms_meshes_are_a_shape_and_where_learning_starts(detailed, graph_models, arm,
                                                                  tmp_path):
     pytest.importorskip("yourdfpy")
-    from o3dtrack.robot import ArmModel
-    from o3dtrack.urdf import write_urdf
+    from o3dtrack.arm.urdf import write_urdf
 
     (rec, clouds, angles), (_, test_clouds, test_angles) = detailed
     surface = ArmSurface(arm, detailed_parts(arm))
-    cad = ArmModel.load(write_urdf(tmp_path / "arm.urdf", arm, dict(zip(LINKS, surface.parts)),
+    cad = load_arm(write_urdf(tmp_path / "arm.urdf", arm, dict(zip(LINKS, surface.parts)),
                                    surface.base))
     raw = {}
     for shape in ("mesh", "learn"):
@@ -314,7 +315,7 @@ def test_a_rejected_step_is_retried_shorter_so_the_fit_spends_fewer_evaluations(
     is nearly the same step again, for up to a dozen evaluations. Retried at least at a damping of
     the normal matrix's own diagonal (about half the step), the fits end at the same poses in
     fewer evaluations."""
-    from o3dtrack import graphfit
+    from o3dtrack.estimators import graphfit
 
     _, (_, test_clouds, test_angles) = detailed
     # stray points make the fit's nearest partners jump from step to step, and steps overshoot
@@ -344,7 +345,7 @@ def test_a_step_along_the_last_is_tried_longer_so_the_fit_spends_fewer_evaluatio
     """On the learned surface the accepted steps run down a valley, each much like the one
     before and shorter than the way left. Trying the next step twice as long, after two that
     agree, reaches the minimum in fewer evaluations, and no farther from the truth."""
-    from o3dtrack import graphfit
+    from o3dtrack.estimators import graphfit
 
     _, (_, test_clouds, test_angles) = detailed
     test_clouds = _with_stray_points(test_clouds)

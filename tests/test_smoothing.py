@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from o3dtrack.errors import NotFittedError
-from o3dtrack.smoothing import KalmanSmoother, SmootherError
+from o3dtrack.errors import NotFittedError, SmootherError
+from o3dtrack.estimators.smoothing import KalmanSmoother
 
 
 def _run(rng, n=900, noise=0.01):
@@ -169,8 +169,8 @@ def test_too_few_training_estimates_leave_the_noise_fixed(rng):
 def test_the_tracking_loop_gives_the_smoother_each_estimates_residual(rng, arm):
     from dataclasses import replace
 
-    from o3dtrack.pipeline import TrackResult
-    from o3dtrack.tracking import filtered, smoothed
+    from o3dtrack.io.result import TrackResult
+    from o3dtrack.tracking.loop import filtered, smoothed
 
     truth, measured, residuals, _ = _lost_run(rng)
     model = KalmanSmoother(dt=1 / 6).fit(measured).learn_noise(measured, truth, residuals)

@@ -5,11 +5,11 @@ import xml.etree.ElementTree as ET
 
 import numpy as np
 import pytest
-
 from conftest import run_cli
+
+from o3dtrack.arm.loader import load_arm
 from o3dtrack.errors import ConfigError
-from o3dtrack.io import Recording
-from o3dtrack.robot import ArmModel
+from o3dtrack.io.recording import Recording
 from o3dtrack.sim.scene import ArmSurface
 from o3dtrack.sim.simulate import simulate_run
 from o3dtrack.sim.variants import detailed_parts
@@ -33,7 +33,7 @@ def posed_vertices(surface, angles):
 
 
 def test_an_exported_urdf_reads_back_as_the_arm_it_came_from(exported, arm, rng):
-    loaded = ArmModel.load(exported)
+    loaded = load_arm(exported)
     for name in DIMENSIONS:
         assert getattr(loaded, name) == pytest.approx(getattr(arm, name), abs=1e-9)
     np.testing.assert_allclose(loaded.limits, arm.limits, atol=1e-9)
@@ -107,7 +107,7 @@ def _relative_chain(exported, path):
 
 
 def test_a_urdf_in_other_conventions_reads_as_the_same_arm(exported, arm, rng):
-    loaded = ArmModel.load(_relative_chain(exported, exported.parent / "relative.urdf"))
+    loaded = load_arm(_relative_chain(exported, exported.parent / "relative.urdf"))
     for name in DIMENSIONS:
         assert getattr(loaded, name) == pytest.approx(getattr(arm, name), abs=1e-9)
     # B and L are limited by their joints, the elbow by the relative joint's range, and R only
@@ -118,7 +118,7 @@ def test_a_urdf_in_other_conventions_reads_as_the_same_arm(exported, arm, rng):
     np.testing.assert_allclose(np.degrees(loaded.limits[2]), [29.0 - 135.6, 170.0 + 4.0], atol=1e-6)
     # without an <o3dtrack> element the calibration poses are derived, and lie within the limits
     assert len(loaded.reference_poses) == 3 and loaded.within_limits(loaded.reference_poses).all()
-    truth = ArmSurface(ArmModel.load(exported))
+    truth = ArmSurface(load_arm(exported))
     read = ArmSurface(loaded)
     for angles in rng.uniform(arm.limits[:, 0], arm.limits[:, 1], (5, 3)):
         np.testing.assert_allclose(posed_vertices(read, angles), posed_vertices(truth, angles),
@@ -130,21 +130,21 @@ def test_a_urdf_in_other_conventions_reads_as_the_same_arm(exported, arm, rng):
 
 def test_simulating_a_urdf_arm_draws_its_meshes(exported, arm, tmp_path):
     common = dict(frames=2, noise="none", cameras=("left",), clutter=0)
-    simulate_run(tmp_path / "urdf", "hold", ArmModel.load(exported), **common)
+    simulate_run(tmp_path / "urdf", "hold", load_arm(exported), **common)
     simulate_run(tmp_path / "toml", "hold", arm, arm_variant="detailed", **common)
     a, b = Recording(tmp_path / "urdf" / "left"), Recording(tmp_path / "toml" / "left")
     for i in range(2):
         assert (a.frame(i).mask == 255).sum() > 1000
         np.testing.assert_array_equal(a.frame(i).depth, b.frame(i).depth)
     with pytest.raises(ConfigError, match="own meshes"):
-        simulate_run(tmp_path / "v", "hold", ArmModel.load(exported), arm_variant="random",
+        simulate_run(tmp_path / "v", "hold", load_arm(exported), arm_variant="random",
                      **common)
 
 
 def test_bench_generalise_puts_a_urdf_arm_on_each_rig_and_reports_its_meshes():
     """`bench generalise --arm robot.urdf`: each pair's rig once, with the URDF's own arm, and the
     fit on its meshes in a column of its own (the chain itself runs in tests/cli)."""
-    from o3dtrack.generalise import HEADER, TUNING, PairResult, summary_rows, urdf_pairs
+    from o3dtrack.experiments.generalise import HEADER, TUNING, PairResult, summary_rows, urdf_pairs
 
     pairs = urdf_pairs(TUNING)
     assert all(variant == "default" for variant, *_ in pairs)
@@ -178,7 +178,7 @@ def test_a_urdf_unlike_a_uarm_is_refused_in_one_line(exported, tmp_path, edit, m
     path = exported.parent / f"bad-{message.split()[0]}.urdf"
     tree.write(path)
     with pytest.raises(ConfigError, match=message):
-        ArmModel.load(path)
+        load_arm(path)
     code, _, err = run_cli("simulate", tmp_path / "out", "--arm", path, check=False)
     assert code == 1 and len(err.strip().splitlines()) == 1 and message in err
 

@@ -4,14 +4,14 @@
 # matplotlib for plots, pyrealsense2 for .db3 files and cameras, yourdfpy for URDF arms,
 # pyserial for the uArm's serial port).
 # Usage: tools/setup.sh [--test]
-#   --test    also install the test tools
+#   --test    also install the test tools, the import linter and the docs builder
 # Environment: PYTHON (default python3), O3DTRACK_OPEN3D=cpu|full (default: cpu on Linux x86-64).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
 system_packages=(libusb-1.0-0 libegl1 libgl1 libegl-mesa0 libgl1-mesa-dri)
 extras=""
-[ "${1:-}" = "--test" ] && extras=",test"
+[ "${1:-}" = "--test" ] && extras=",test,docs"
 
 if command -v dpkg-query >/dev/null 2>&1; then
     missing=()

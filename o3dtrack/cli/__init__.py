@@ -12,7 +12,7 @@ raise it.
 import signal
 import sys
 
-from o3dtrack.errors import HeldImports, InterruptsKept, Terminated, interruption, stopped
+from o3dtrack.runtime.signals import HeldImports, InterruptsKept, Terminated, interruption, stopped
 
 __all__ = ["cli", "main"]
 

@@ -7,8 +7,8 @@ import click
 import numpy as np
 
 from o3dtrack.cli.options import (
+    StepBars,
     arm_option,
-    bar,
     calib_option,
     clouds_with_bar,
     model_option,
@@ -17,15 +17,15 @@ from o3dtrack.cli.options import (
 
 
 def _tracker(model_path, camera, arm):
-    from o3dtrack.models import load_model
-    from o3dtrack.pipeline import make_tracker
+    from o3dtrack.tracking.models import load_model
+    from o3dtrack.tracking.trackers import make_tracker
 
     return make_tracker(load_model(model_path, arm), camera)
 
 
 def _trackers(models, calib, arm):
     """One tracker per model directory for the camera of ``calib``, named by kind and folder."""
-    from o3dtrack.pipeline import Camera
+    from o3dtrack.vision.camera import Camera
 
     camera = Camera.load(calib, arm)
     trackers = {}
@@ -57,11 +57,12 @@ def command(ctx, test_path, calib, model, frames, arm):
         if test_path or calib or model:
             raise click.UsageError("Table 4 needs --test, --calib and at least one --model")
         return
-    from o3dtrack.bench import one_thread, stage_table
+    from o3dtrack.experiments.bench import one_thread, stage_table
     from o3dtrack.io.recording import Recording
 
     one_thread()
-    click.echo(stage_table(Recording(test_path), _trackers(model, calib, arm), frames=frames))
+    table = stage_table(Recording(test_path), _trackers(model, calib, arm), frames=frames)
+    click.echo(f"{table.text()}\n\n{table.note}")
 
 
 @command.command("background")
@@ -79,10 +80,10 @@ def background(train, test, every, calib, arm):
     TRAIN fits each subtractor; TEST (a simulated recording, with masks/) scores it. Also times the
     point cloud made from the k-means mask.
     """
-    from o3dtrack.background import ArmReach, ArmZone, KMeansBackground, MOG2Background
-    from o3dtrack.bench import background_table
-    from o3dtrack.calibrate import Calibration
+    from o3dtrack.experiments.bench import background_table
     from o3dtrack.io.recording import Recording
+    from o3dtrack.vision.background import ArmReach, ArmZone, KMeansBackground, MOG2Background
+    from o3dtrack.vision.calibration import Calibration
 
     test_rec = Recording(test)
     if test_rec.mask_files is None:
@@ -119,9 +120,9 @@ def graph(train_path, test_path, calib, sweep_frames, baseline, arm):
     With --baseline paper, then: o3dtrack's tracker against the paper's method on the same
     clouds, speed and accuracy side by side (the paper's Powell fit takes some 50 ms a frame,
     so the training run takes minutes)."""
-    from o3dtrack.bench import correction_table, graph_sweep_table, one_thread
+    from o3dtrack.experiments.bench import correction_table, graph_sweep_table, one_thread
     from o3dtrack.io.recording import Recording
-    from o3dtrack.pipeline import Camera
+    from o3dtrack.vision.camera import Camera
 
     one_thread()
     camera = Camera.load(calib, arm)
@@ -133,22 +134,10 @@ def graph(train_path, test_path, calib, sweep_frames, baseline, arm):
     click.echo(f"\nCorrection regressors (Fig. 7): fit on {train_path}, scored on {test_path}\n")
     click.echo(correction_table(arm, train, test))
     if baseline == "paper":
-        from o3dtrack.bench import baseline_table
+        from o3dtrack.experiments.bench import baseline_table
 
-        bars = {}
-
-        def progress(label, done, total):  # a bar for each step
-            if label not in bars:
-                for other in bars.values():
-                    other.close()
-                bars[label] = bar(f"bench graph: {label}", total)
-            bars[label].update(done - bars[label].n)
-
-        try:
+        with StepBars("bench graph") as progress:
             table = baseline_table(arm, train, test, camera.cam2robot[:3, 3], progress=progress)
-        finally:
-            for b in bars.values():
-                b.close()
         click.echo(f"\no3dtrack against the paper's graph method: trained on {train_path}, "
                    f"tested on {test_path}\n")
         click.echo(table)
@@ -164,11 +153,11 @@ def graph(train_path, test_path, calib, sweep_frames, baseline, arm):
 def cnn(test_path, calib, model, frames, arm):
     """The CNN's layers, one thread: native sparse layers, spconv with the same weights (if
     installed), and dense Conv3d at the network's patch size."""
-    from o3dtrack.bench import cnn_table, one_thread
-    from o3dtrack.cloud import MIN_ARM_POINTS
+    from o3dtrack.experiments.bench import cnn_table, one_thread
     from o3dtrack.io.recording import Recording
-    from o3dtrack.models import CnnModel
-    from o3dtrack.pipeline import Camera
+    from o3dtrack.tracking.models import CnnModel
+    from o3dtrack.vision.camera import Camera
+    from o3dtrack.vision.cloud import MIN_ARM_POINTS
 
     one_thread()
     fitted = CnnModel.load(model, arm)
@@ -207,7 +196,7 @@ def live(test_path, calib, model, fps, seconds, core, queues, arm):
     frame queue, each tracker keeping up or the queue dropping its oldest frames."""
     import os
 
-    from o3dtrack.bench import live_table, one_thread
+    from o3dtrack.experiments.bench import live_table, one_thread
     from o3dtrack.io.recording import Recording
 
     if core not in os.sched_getaffinity(0):
@@ -229,7 +218,7 @@ def soak(test_path, calib, model, frames, every, arm):
     """A long run: each model tracks --frames frames of a looped recording through the tracking
     loop (CSV written, filtered online), with its memory and time per frame every --every
     frames; then the growth after warm-up and the drift of the time per frame."""
-    from o3dtrack.bench import one_thread, soak_table
+    from o3dtrack.experiments.bench import one_thread, soak_table
     from o3dtrack.io.recording import Recording
 
     one_thread()
@@ -260,12 +249,12 @@ def monitor(test_paths, calib, model, faults, thresholds, factor, seed, arm):
     in the images while the log moves on, a hand over the arm), with the time to each alarm.
     Several --test recordings of one run are tracked fused, as `monitor SOURCE...` does; the
     hand then stands in front of the first camera only."""
-    from o3dtrack.bench import _table
     from o3dtrack.cli.options import check_pairs
     from o3dtrack.cli.track import load_tracker
-    from o3dtrack.faults import FAULT_DEG, FAULT_MM, bench_monitor
+    from o3dtrack.experiments.faults import FAULT_DEG, FAULT_MM, bench_monitor
     from o3dtrack.io.recording import Recording
-    from o3dtrack.monitor import Thresholds
+    from o3dtrack.report.tables import text_table
+    from o3dtrack.tracking.monitor import Thresholds
 
     check_pairs(test_paths, calib, "--test recording")
     recordings = [Recording(p) for p in test_paths]
@@ -280,7 +269,7 @@ def monitor(test_paths, calib, model, faults, thresholds, factor, seed, arm):
         rows.extend(monitor_rows(path.name, result, limits))
     click.echo(f"Monitor on {' + '.join(str(p) for p in test_paths)} (faults of {FAULT_DEG:g} deg "
                f"or {FAULT_MM:g} mm and more are due to be alarmed within 0.5 s)\n")
-    click.echo(_table(["model", "case", "cases", "alarmed", "in 0.5 s", "delay median / worst s",
+    click.echo(text_table(["model", "case", "cases", "alarmed", "in 0.5 s", "delay median / worst s",
                        "note"], rows))
 
 
@@ -323,11 +312,11 @@ def monitor_rows(name, result, thresholds):
 def fusion(test_paths, calib, model, fused_path, arm):
     """Fused cameras against each camera alone, on one test run: Table 3's errors (offline
     smoothed), the frames where the arm points at each camera, and ms per frame."""
-    from o3dtrack.bench import _table
     from o3dtrack.cli.options import check_pairs
-    from o3dtrack.fusion import bench_fusion
+    from o3dtrack.experiments.bench import bench_fusion
     from o3dtrack.io.recording import Recording
-    from o3dtrack.models import load_model
+    from o3dtrack.report.tables import text_table
+    from o3dtrack.tracking.models import load_model
 
     check_pairs(test_paths, calib, "--test recording")
     check_pairs(test_paths, model, "--test recording")
@@ -343,7 +332,7 @@ def fusion(test_paths, calib, model, fused_path, arm):
     fused = runs[-1]["errors"]
     click.echo(f"Fusion on {', '.join(str(p) for p in test_paths)} (Kalman smoothed; ms per "
                "frame include reading)\n")
-    click.echo(_table(header, rows))
+    click.echo(text_table(header, rows))
     click.echo(f"\nfused / better single camera ({best['cameras']}): err_alpha "
                f"{fused['err_alpha_deg'] / best['errors']['err_alpha_deg']:.2f}, err_pos "
                f"{fused['err_pos_mm'] / best['errors']['err_pos_mm']:.2f} (target 0.8)")
@@ -390,10 +379,8 @@ def generalise(out, pairs, grid_frames, test_frames, cnn_pairs, cnn_minutes, cal
     means. With the defaults it takes about an hour on two cores. With --arm a URDF, that arm
     (its own meshes) stands on each pair's rig, and its meshes are fitted as they are too.
     """
-    from o3dtrack.bench import _table
     from o3dtrack.errors import O3dTrackError
-    from o3dtrack.generalise import (
-        HEADER,
+    from o3dtrack.experiments.generalise import (
         HELD_OUT,
         REFERENCE,
         TUNING,
@@ -401,9 +388,10 @@ def generalise(out, pairs, grid_frames, test_frames, cnn_pairs, cnn_minutes, cal
         Plan,
         pair_name,
         run_pair,
-        summary_rows,
+        tables,
         urdf_pairs,
     )
+    from o3dtrack.report.results import RESULTS, write_results
 
     plan = Plan(grid_frames=grid_frames, test_frames=test_frames, cnn_pairs=cnn_pairs,
                 cnn_minutes=cnn_minutes, calibration_only=calibration_only)
@@ -431,7 +419,36 @@ def generalise(out, pairs, grid_frames, test_frames, cnn_pairs, cnn_minutes, cal
         f"test {test_frames} frames, CNN on {max(min(cnn_pairs, len(chosen)) - skip, 0)} pairs "
         f"({cnn_minutes:g} min each)")
     arm_line = f"arm {arm.name} (URDF), " if arm.meshes is not None else ""
-    click.echo(f"\nGeneralisation: {arm_line}{pairs} {which} pairs, grid {grid_frames} frames, "
-               f"{runs}; calibration against the true camera pose, tracking Kalman-smoothed (offline), "
-               "both cameras averaged\n")
-    click.echo(_table(HEADER, summary_rows(results)))
+    description = (f"{arm_line}{pairs} {which} pairs, grid {grid_frames} frames, {runs}")
+    summary, headline = tables(results, which, description)
+    click.echo(f"\n{summary.title}; calibration against the true camera pose, tracking "
+               "Kalman-smoothed (offline), both cameras averaged\n")
+    click.echo(summary.text())
+    write_results(out, "generalise", [summary, headline], which=which)
+    click.echo(f"\n{out / RESULTS}: the tables, for `o3dtrack bench report`", err=True)
+
+
+@command.command("report")
+@click.argument("folders", metavar="DIR...", nargs=-1, required=True,
+                type=click.Path(file_okay=False, path_type=Path))
+@click.option("-o", "--output", type=click.Path(file_okay=False, path_type=Path),
+              default=Path("docs/results"), show_default=True,
+              help="Folder of the results pages to write.")
+@click.option("--readme", type=click.Path(dir_okay=False, exists=True, path_type=Path),
+              help="Also put the headline table between this README's results markers.")
+def report(folders, output, readme):
+    """Write the results pages from what `demo` and `bench generalise` measured.
+
+    Each DIR is the output folder of `o3dtrack demo` or `o3dtrack bench generalise`, with its
+    results.json. The pages (accuracy, calibration, held-out arms and rigs, speed, and an index
+    with the headline table) start with the command that measured them, its commit, date and
+    machine; a page whose run is not among the DIRs is left as it is.
+    """
+    from o3dtrack.report.results import HEADLINE_START, read_results, update_readme, write_pages
+
+    sources = [read_results(folder) for folder in folders]
+    for path in write_pages(sources, output):
+        click.echo(f"{path}")
+    if readme is not None and not update_readme(readme, sources):
+        raise click.ClickException(f"{readme}: no headline markers ({HEADLINE_START} ...) to "
+                                   "write the table between")

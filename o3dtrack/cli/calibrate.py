@@ -42,7 +42,7 @@ def command(recordings, poses, background, output, frames, max_residual, refine_
     beside it (<camera>.background.npz), where `track` and `cloud` find it.
     """
     from o3dtrack.io.recording import Recording
-    from o3dtrack.pipeline import calibrate_camera
+    from o3dtrack.vision.calibration import calibrate_camera
 
     if checks:
         _check(checks, recordings, frames, arm)
@@ -65,7 +65,7 @@ def command(recordings, poses, background, output, frames, max_residual, refine_
                f"{calib.reference_pose_deg}")
     _report(calib, recs[0], arm, "held poses")
     if refine_path is not None:
-        from o3dtrack.pipeline import refine_calibration
+        from o3dtrack.vision.refine import refine_calibration
 
         train = Recording(refine_path)
         with bar("calibrate: read training frames") as b:
@@ -83,9 +83,9 @@ def command(recordings, poses, background, output, frames, max_residual, refine_
 
 def _check(calibs, recordings, frames, arm):
     """``--check A.json --check B.json RA RB``: the two cameras' clouds against each other."""
-    from o3dtrack.fusion import cross_check
     from o3dtrack.io.recording import Recording
-    from o3dtrack.pipeline import Camera
+    from o3dtrack.vision.camera import Camera
+    from o3dtrack.vision.cross_check import cross_check
 
     if len(calibs) != 2 or len(recordings) != 2:
         raise click.BadParameter(f"give --check twice and two recordings, one per camera ("
@@ -98,7 +98,7 @@ def _check(calibs, recordings, frames, arm):
 
 def _report(calib, recording, arm, label):
     """The calibration's error against the simulator's camera_pose.json, where there is one."""
-    from o3dtrack.calibrate import pose_error, workspace_error
+    from o3dtrack.vision.calibration import pose_error, workspace_error
 
     if recording.cam2robot is not None:
         rot, origin, _ = pose_error(calib.cam2robot, recording.cam2robot)

@@ -25,9 +25,9 @@ def command(recordings, calib, index, output, all_points, arm):
 
     import numpy as np
 
-    from o3dtrack.cloud import mean_distance, write_cloud
     from o3dtrack.io.recording import Recording
-    from o3dtrack.pipeline import Camera
+    from o3dtrack.vision.camera import Camera
+    from o3dtrack.vision.cloud import mean_distance, write_cloud
 
     check_pairs(recordings, calib)
     clouds = []

@@ -14,7 +14,7 @@ from o3dtrack.cli.options import arm_option
 @arm_option
 def command(track_csv, truth, arm):
     """Compare a tracker CSV with the robot log: the paper's Table 3 metrics."""
-    from o3dtrack.metrics import evaluate_track
+    from o3dtrack.report.metrics import evaluate_track
 
     m = evaluate_track(track_csv, truth, arm)
     log = truth / "robot_state.csv"

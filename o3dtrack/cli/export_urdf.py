@@ -23,11 +23,11 @@ def command(out, arm_variant, variant_seed, arm, overwrite):
     the surface from its meshes. It shows the form a URDF of your own arm takes (three actuated
     joints, a level end effector on mimic joints, a tool link).
     """
+    from o3dtrack.arm.model import LINKS
+    from o3dtrack.arm.urdf import write_urdf
     from o3dtrack.errors import ConfigError
-    from o3dtrack.robot import LINKS
     from o3dtrack.sim.scene import ArmSurface
     from o3dtrack.sim.variants import arm_parts
-    from o3dtrack.urdf import write_urdf
 
     if out.suffix.lower() != ".urdf":
         raise ConfigError(f"{out}: the file name must end in .urdf")

@@ -10,8 +10,9 @@ import os
 
 import click
 
-from o3dtrack import __version__
-from o3dtrack.errors import O3dTrackError, interruption, stopped
+from o3dtrack.errors import O3dTrackError
+from o3dtrack.runtime.signals import interruption, stopped
+from o3dtrack.runtime.version import VERSION
 
 _SYSTEM_LIBRARIES = {"libusb-1.0": "libusb-1.0-0", "libEGL": "libegl1 libegl-mesa0",
                      "libGL": "libgl1 libgl1-mesa-dri"}
@@ -62,7 +63,7 @@ class O3dTrackGroup(click.Group):
 
 
 @click.group(cls=O3dTrackGroup, context_settings={"help_option_names": ["-h", "--help"]})
-@click.version_option(__version__, prog_name="o3dtrack")
+@click.version_option(VERSION, prog_name="o3dtrack")
 def cli():
     """Track a 3-DOF robot arm's joint angles from RGB-D cameras (Open3D)."""
 

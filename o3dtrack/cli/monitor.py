@@ -62,12 +62,12 @@ def command(sources, calib, model, output, json_lines, max_frames, size, fps, qu
     from contextlib import ExitStack
 
     from o3dtrack.cli.options import check_pairs
-    from o3dtrack.monitor import Monitor, Thresholds, open_robot
+    from o3dtrack.tracking.monitor import Monitor, Thresholds, open_robot
 
     check_pairs(sources, calib, "source")
     virtual = robot == "virtual"
     try:
-        from o3dtrack.sim.live import Fault
+        from o3dtrack.rig.live import Fault
 
         faults = [Fault.parse(f) for f in faults]
     except ValueError as exc:
@@ -91,7 +91,7 @@ def command(sources, calib, model, output, json_lines, max_frames, size, fps, qu
 
     with ExitStack() as stack:
         if virtual:
-            from o3dtrack.sim.live import virtual_rig
+            from o3dtrack.rig.live import virtual_rig
 
             robot, sources = virtual_rig(stack, sources, arm, motion=motion, faults=faults,
                                          log=lambda line: click.echo(line, err=True))

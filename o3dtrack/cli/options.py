@@ -7,11 +7,12 @@ from pathlib import Path
 
 import click
 
+from o3dtrack.arm.loader import load_arm
+
 
 def _load_arm(ctx, param, value):
-    from o3dtrack.robot import ArmModel
 
-    return ArmModel.load(value)
+    return load_arm(value)
 
 
 #: ``--arm FILE.toml|FILE.urdf``: the command receives the loaded ``ArmModel`` (the bundled uArm
@@ -22,7 +23,7 @@ arm_option = click.option(
          "[default: the bundled uArm Swift Pro].")
 
 #: ``--thresholds auto|error|tail``: what the monitor's default thresholds are a multiple of
-#: (``o3dtrack.monitor.Thresholds.for_model``'s ``measure``).
+#: (``o3dtrack.tracking.monitor.Thresholds.for_model``'s ``measure``).
 thresholds_option = click.option(
     "--thresholds", "thresholds", type=click.Choice(["auto", "error", "tail"]), default="auto",
     show_default=True,
@@ -106,6 +107,30 @@ def bar(desc, total=None, unit="frame", **kwargs):
     return tqdm(total=total, desc=desc, unit=unit, file=sys.stderr, **kwargs)
 
 
+class StepBars:
+    """A ``progress(description, done, total)`` callback with a bar per step: a step's first
+    report opens its bar and closes the one before. Use it as a context manager, so that the
+    last bar closes too."""
+
+    def __init__(self, prefix):
+        self.prefix, self.bars = prefix, {}
+
+    def __call__(self, description, done, total):
+        if description not in self.bars:
+            for other in self.bars.values():
+                other.close()
+            self.bars[description] = bar(f"{self.prefix}: {description}", total)
+        current = self.bars[description]
+        current.update(done - current.n)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        for b in self.bars.values():
+            b.close()
+
+
 def updater(progress_bar):
     """A ``progress(done, ...)`` callback that sets the bar to ``done``."""
 
@@ -116,7 +141,7 @@ def updater(progress_bar):
 
 def clouds_with_bar(recording, camera, label):
     """The recording's arm clouds and angles, with a progress bar."""
-    from o3dtrack.pipeline import clouds_from_recording
+    from o3dtrack.tracking.training import clouds_from_recording
 
     with bar(f"{label}: clouds of {recording.path.name}", len(recording)) as b:
         return clouds_from_recording(recording, camera, progress=updater(b))

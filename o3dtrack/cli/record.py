@@ -44,7 +44,7 @@ def command(out, cameras, names, robot, kind, poses, hold_seconds, duration, fps
     polls its state into every recording's robot_state.csv and writes frames as they come:
     Ctrl-C stops the arm, then the recording, and keeps everything written.
     """
-    from o3dtrack.record import record_run
+    from o3dtrack.rig.record import record_run
 
     if names and len(names) != len(cameras):
         raise click.BadParameter(f"give one --name per --camera ({len(cameras)} cameras, "

@@ -24,9 +24,10 @@ def command(recording, calib, model, logged, index, output, size, arm):
     import numpy as np
 
     from o3dtrack.io.recording import Recording
-    from o3dtrack.models import load_model
-    from o3dtrack.pipeline import Camera, make_tracker
-    from o3dtrack.render import SnapshotRenderer
+    from o3dtrack.report.snapshots import SnapshotRenderer
+    from o3dtrack.tracking.models import load_model
+    from o3dtrack.tracking.trackers import make_tracker
+    from o3dtrack.vision.camera import Camera
 
     camera = Camera.load(calib, arm)
     rec = Recording(recording)

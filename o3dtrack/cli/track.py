@@ -41,10 +41,10 @@ def source_options(function):
 
 def load_tracker(model, calibs, arm, cnn_backend, smooth):
     """The fitted model and its tracker on the calibrated camera, or on several cameras fused
-    (``o3dtrack.fusion.FusedTracker``)."""
-    from o3dtrack.fusion import FusedTracker
-    from o3dtrack.models import load_model
-    from o3dtrack.pipeline import Camera, make_tracker
+    (``o3dtrack.tracking.trackers.tracker_for``)."""
+    from o3dtrack.tracking.models import load_model
+    from o3dtrack.tracking.trackers import tracker_for
+    from o3dtrack.vision.camera import Camera
 
     fitted = load_model(model, arm)
     cameras = [Camera.load(calib, arm) for calib in calibs]
@@ -52,8 +52,7 @@ def load_tracker(model, calibs, arm, cnn_backend, smooth):
     if len(set(names)) != len(names):
         raise click.BadParameter(f"two calibrations name the same camera ({', '.join(names)})",
                                  param_hint="--calib")
-    tracker = (make_tracker(fitted, cameras[0], cnn_backend=cnn_backend) if len(cameras) == 1
-               else FusedTracker(fitted, cameras, cnn_backend=cnn_backend))
+    tracker = tracker_for(fitted, cameras, cnn_backend=cnn_backend)
     if smooth in ("offline", "online") and fitted.smoother_ is None:
         raise click.ClickException(f"{model} has no Kalman smoother (kalman.json); retrain it or "
                                    "use --smooth none")
@@ -63,20 +62,20 @@ def load_tracker(model, calibs, arm, cnn_backend, smooth):
 def run_tracking(stack, sources, fitted, tracker, output, *, smooth, json_lines, max_frames, size,
                  fps, queue=None, monitor=None, snapshots=None, every=30, on_event=None, stop=None,
                  resume=False):
-    """Open the sources (several: matched in time, ``o3dtrack.fusion.MatchedSources``) and
-    track them into ``output`` (``o3dtrack.tracking.track_source``), with a progress bar (a
+    """Open the sources (several: matched in time, ``o3dtrack.io.matching.MatchedSources``) and
+    track them into ``output`` (``o3dtrack.tracking.loop.track_source``), with a progress bar (a
     rate line for a live camera) and bad frames told on stderr."""
-    from o3dtrack.fusion import MatchedSources
+    from o3dtrack.io.matching import source_for
     from o3dtrack.io.sources import Source, open_source
-    from o3dtrack.render import SnapshotWriter
-    from o3dtrack.tracking import track_source
+    from o3dtrack.report.snapshots import SnapshotWriter
+    from o3dtrack.tracking.loop import track_source
 
     width, height = (int(v) for v in size.split("x"))
     # a source may come opened (the virtual rig's cameras)
     opened = [s if isinstance(s, Source) else
               stack.enter_context(open_source(s, width=width, height=height, fps=fps, queue=queue))
               for s in sources]
-    src = opened[0] if len(opened) == 1 else MatchedSources(opened)
+    src = source_for(opened)
     total = src.length if max_frames is None or src.length is None else min(src.length, max_frames)
     progress_bar = stack.enter_context(bar(Path(str(sources[0])).name or "track", total,
                                            disable=src.live))
@@ -155,7 +154,7 @@ def command(sources, calib, model, output, json_lines, max_frames, size, fps, qu
     from contextlib import ExitStack
 
     from o3dtrack.cli.options import check_pairs
-    from o3dtrack.monitor import RobotColumns, open_robot
+    from o3dtrack.tracking.monitor import RobotColumns, open_robot
 
     check_pairs(sources, calib, "source")
     if resume and any(str(s).startswith("realsense") for s in sources):

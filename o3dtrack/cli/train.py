@@ -6,11 +6,11 @@ from pathlib import Path
 import click
 
 from o3dtrack.cli.options import (
+    StepBars,
     arm_option,
     bar,
     calib_option,
     check_pairs,
-    clouds_with_bar,
     output_option,
     updater,
 )
@@ -22,32 +22,17 @@ def command():
 
 
 def _runs(train_paths, calib_paths, arm, label):
-    """(recording, clouds, angles) of each training recording, through its camera; angles NaN
-    where the log cannot be trusted (outside the joint limits, or in a gap of the log)."""
-    import numpy as np
-
-    from o3dtrack.io.recording import Recording
-    from o3dtrack.pipeline import Camera
+    """The calibrated cameras and their training runs (``o3dtrack.tracking.chain.training_runs``),
+    with a bar per recording and the frames not trained on told on stderr."""
+    from o3dtrack.tracking.chain import training_runs
+    from o3dtrack.vision.camera import Camera
 
     check_pairs(train_paths, calib_paths, "--train recording")
     cameras = [Camera.load(c, arm) for c in calib_paths]  # a bad calibration fails before minutes
-    runs = []
-    for path, camera in zip(train_paths, cameras):
-        rec = Recording(path)
-        clouds, angles = clouds_with_bar(rec, camera, label)
-        logged = np.isfinite(angles).all(axis=1)
-        outside = logged & ~arm.within_limits(np.nan_to_num(angles))
-        if outside.any():
-            # a log that says the arm was where it cannot be would teach the model a wrong pose
-            angles[outside] = np.nan
-            click.echo(f"{path / 'robot_state.csv'}: {int(outside.sum())} frames' states lie "
-                       "outside the arm's joint limits; not trained on", err=True)
-        gaps = int(rec.in_log_gaps().sum())
-        if gaps:
-            click.echo(f"{path / 'robot_state.csv'}: {gaps} frames fall in gaps of the log "
-                       f"(over {rec.log_gap_s():.2f} s without a row); not trained on", err=True)
-        runs.append((rec, clouds, angles))
-    return runs
+    with StepBars(label) as progress:
+        runs = training_runs(train_paths, cameras, arm, progress=progress,
+                             log=lambda line: click.echo(line, err=True))
+    return cameras, runs
 
 
 def _report_matches(train_paths, matched, frames):
@@ -69,7 +54,7 @@ def _report_matches(train_paths, matched, frames):
 @click.option("--surface-samples", type=click.IntRange(min=8), default=None,
               help="Samples of each link's learned surface the fit scores against the cloud: "
                    "fewer fit faster and err more. Default: the fitter's "
-                   "(o3dtrack.graphfit.SURFACE_SAMPLES).")
+                   "(o3dtrack.estimators.graphfit.SURFACE_SAMPLES).")
 @click.option("--correction", type=click.Choice(["huber", "sgd", "mlp"]), default="huber",
               show_default=True,
               help="Regressor that corrects the fit (huber = Huber on Nyström features).")
@@ -86,26 +71,17 @@ def graph(train_paths, calib, output, n_kmeans, n_graph, surface_samples, correc
     With several --train recordings (one per camera of a rig, the same run), the shape is
     learned from each camera's clouds and the graph fitted to their clouds fused frame by frame.
     """
-    from o3dtrack.calibrate import Calibration
-    from o3dtrack.fusion import fit_fused_graph
-    from o3dtrack.models import MEMBERS, GraphModel
+    from o3dtrack.tracking.chain import train_graph
+    from o3dtrack.tracking.models import MEMBERS
 
-    runs = _runs(train_paths, calib, arm, "train graph")
-    poses = [Calibration.load(c).cam2robot for c in calib]
-    rec, clouds, truth = runs[0]
+    cameras, runs = _runs(train_paths, calib, arm, "train graph")
     samples = {} if surface_samples is None else {"surface_samples": surface_samples}
-    model = GraphModel(arm, n_kmeans=n_kmeans, n_graph=n_graph, correction=correction, shape=shape,
-                       **samples)
-    with bar("train graph: fit", len(clouds)) as b:
-        options = dict(progress=updater(b),
-                       log=lambda line: b.set_description_str(f"train graph: {line}"))
-        if len(runs) > 1:
-            _, matched = fit_fused_graph(model, runs, poses, **options)
-        else:
-            model.fit(clouds, truth, timestamps=rec.timestamps, viewpoint=poses[0][:3, 3],
-                      **options)
+    with bar("train graph: fit", len(runs[0].clouds)) as b:
+        model = train_graph(runs, cameras, arm, n_kmeans=n_kmeans, n_graph=n_graph,
+                            correction=correction, shape=shape, **samples, progress=updater(b),
+                            log=lambda line: b.set_description_str(f"train graph: {line}"))
     if len(runs) > 1:
-        _report_matches(train_paths, matched, len(rec))
+        _report_matches(train_paths, model.metrics_["matched_frames"], len(runs[0].recording))
     training = {"recording": str(train_paths[0]), "calibration": str(calib[0])}
     if len(runs) > 1:
         training = {"recordings": [str(p) for p in train_paths],
@@ -122,12 +98,16 @@ def graph(train_paths, calib, output, n_kmeans, n_graph, surface_samples, correc
 
 
 def _epoch_bar():
-    """A bar over training steps that shows the epoch as a whole number and the loss."""
+    """A bar over training steps that shows the epoch as a whole number and the loss; a
+    training that starts after another starts it again."""
     progress_bar = bar("train cnn", unit="step")
 
     def progress(epoch, step, steps, loss, planned):
+        done = epoch * steps + step
+        if done < progress_bar.n:
+            progress_bar.reset()
         progress_bar.total = planned * steps  # the schedule, cut to what the time limit allows
-        progress_bar.update(epoch * steps + step - progress_bar.n)
+        progress_bar.update(done - progress_bar.n)
         progress_bar.set_postfix_str(f"epoch {epoch + 1}/{planned}, loss {loss:.4f}",
                                      refresh=False)
     return progress_bar, progress
@@ -176,11 +156,10 @@ def cnn(train_paths, calib, output, epochs, every, max_minutes, batch_size, lr, 
     Ctrl-C stops training and keeps the best weights so far (with --fused: during the
     fused network's training; before it, nothing is written).
     """
-    from o3dtrack.calibrate import Calibration
-    from o3dtrack.cnn.network import WIDTHS, check_widths
-    from o3dtrack.cnn.train import TrainConfig
-    from o3dtrack.models import MEMBERS, CnnModel
-    from o3dtrack.pipeline import bending_links, training_set
+    from o3dtrack.estimators.cnn.network import WIDTHS, check_widths
+    from o3dtrack.estimators.cnn.train import TrainConfig
+    from o3dtrack.tracking.chain import train_cnn
+    from o3dtrack.tracking.models import MEMBERS
 
     network = {}
     if patch is not None:
@@ -201,38 +180,17 @@ def cnn(train_paths, calib, output, epochs, every, max_minutes, batch_size, lr, 
     if fused and len(train_paths) < 2:
         raise click.BadParameter("--fused needs two or more --train recordings",
                                  param_hint="--fused")
-    runs = _runs(train_paths, calib, arm, "train cnn")
-    clouds, truth, sources = training_set([(clouds, truth) for _, clouds, truth in runs],
-                                          every=every, sources=True)
-    poses = [Calibration.load(c).cam2robot for c in calib]
-    links = shape = None
-    if bend_deg != 0:
-        click.echo("learning the arm's shape from the training clouds, to bend them "
-                   "(--bend-deg)", err=True)
-        links, shape = bending_links(arm, clouds, truth, poses, sources,
-                                     log=lambda line: click.echo(line, err=True))
+    cameras, runs = _runs(train_paths, calib, arm, "train cnn")
     progress_bar, progress = _epoch_bar()
     with progress_bar:
-        if fused:
-            progress_bar.write("the network of each camera's own clouds", file=sys.stderr)
-        log = lambda line: progress_bar.write(line, file=sys.stderr)  # noqa: E731
-        model = CnnModel(arm, config=config).fit(
-            clouds, truth, run=None if fused else (runs[0][1], runs[0][0].timestamps, runs[0][2]),
-            sources=sources, links=links, progress=progress, log=log)
-    if fused and model.training_["stopped"].startswith("interrupted"):
-        raise KeyboardInterrupt  # half the model, and not the half that tracks fused clouds
+        trained = train_cnn(runs, cameras, arm, config, every=every, fused=fused,
+                            smoother=not fused, progress=progress,
+                            log=lambda line: progress_bar.write(line, file=sys.stderr))
+    model = trained.model
     training = {"recordings": [str(p) for p in train_paths],
-                "calibrations": [str(p) for p in calib], "frames": len(clouds), "fused": fused}
+                "calibrations": [str(p) for p in calib], "frames": trained.frames, "fused": fused}
     if fused:
-        from o3dtrack.fusion import fit_fused_cnn
-
-        members = [model.for_camera(k, pose[:3, 3]) for k, pose in enumerate(poses)]
-        progress_bar, progress = _epoch_bar()
-        with progress_bar:
-            progress_bar.write("the network of the clouds fused", file=sys.stderr)
-            model, matched = fit_fused_cnn(CnnModel(arm, config=config), runs, poses, members,
-                                           every=every, shape=shape, progress=progress, log=log)
-        _report_matches(train_paths, matched, len(runs[0][0]))
+        _report_matches(train_paths, model.training_["matched_frames"], len(runs[0].recording))
     model.save(output, training=training)
     if fused:
         click.echo(f"with the network of the cameras' own clouds as a member per camera "

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from o3dtrack.errors import OutputError, RecordingError
+from o3dtrack.io.result import TrackResult
 
 COLUMNS = ("frame", "timestamp_s", "alpha0_deg", "alpha1_deg", "alpha2_deg", "x_mm", "y_mm", "z_mm",
            "status", "residual_mm")
@@ -155,7 +156,6 @@ def resume_point(path, columns, arm):
         If the file's header is not ``columns`` (another kind of run), or a row is malformed
         before the last.
     """
-    from o3dtrack.pipeline import TrackResult
 
     path = Path(path)
     if not path.exists():

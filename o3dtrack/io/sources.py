@@ -15,12 +15,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from o3dtrack.errors import RecordingError
+from o3dtrack.errors import RecordingError, SourceError
 from o3dtrack.io.recording import Frame, Recording
-
-
-class SourceError(RecordingError):
-    """A source cannot be opened: a missing file, no camera, an unknown kind of source."""
 
 
 @dataclass

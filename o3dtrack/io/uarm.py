@@ -16,17 +16,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from o3dtrack.errors import O3dTrackError
+from o3dtrack.errors import RobotError
 
 BAUD = 115200
 #: The firmware's error codes (uArm Swift Pro developer guide).
 ERRORS = {20: "no such command", 21: "bad parameter", 22: "out of range",
           23: "command buffer full", 24: "power lost", 25: "operation failed"}
 _STATE = re.compile(r"B(-?\d+(?:\.\d*)?)\s+L(-?\d+(?:\.\d*)?)\s+R(-?\d+(?:\.\d*)?)")
-
-
-class RobotError(O3dTrackError, RuntimeError):
-    """The robot cannot be reached, stopped answering, or refused a command."""
 
 
 @dataclass(frozen=True)

@@ -9,6 +9,7 @@ import open3d as o3d
 
 from o3dtrack.sim.camera import depth_image, standard_normal
 from o3dtrack.sim.scene import BACKGROUND, MOVING, PLASTER, STATIC_BASE, WOOD, Mesh
+
 _LIGHT = np.array([0.3, 0.2, 1.0]) / np.linalg.norm([0.3, 0.2, 1.0])
 _AMBIENT, _DIFFUSE, _HEADLIGHT = 0.3, 0.55, 0.2
 _SENSOR_NOISE = 1.5  # 8-bit levels RMS

@@ -11,6 +11,9 @@ from dataclasses import dataclass
 import numpy as np
 import open3d as o3d
 
+from o3dtrack.arm.model import LINKS
+from o3dtrack.errors import ConfigError
+
 #: Mask labels (SPEC): moving arm parts, the static base, anything else.
 MOVING, STATIC_BASE, BACKGROUND = 255, 128, 0
 #: Textures drawn over a triangle's albedo.
@@ -88,22 +91,20 @@ JOINT_ALBEDO = (0.55, 0.56, 0.58)
 
 class ArmSurface:
     """The arm's outer surface in parts, each rigid in its link's frame
-    (``o3dtrack.robot.ArmModel.link_frames``), plus the static base.
+    (``o3dtrack.arm.model.ArmModel.link_frames``), plus the static base.
 
     Parameters
     ----------
-    arm : o3dtrack.robot.ArmModel
+    arm : o3dtrack.arm.model.ArmModel
         Its base_radius and base_height give the static base; its ``surface`` dictionary the
         default parts' widths and radii (metres). An arm read from a URDF brings its own
         meshes, base included.
     parts : dict of str to Mesh, optional
-        A mesh for each of ``o3dtrack.robot.LINKS`` in that link's frame (default: boxes and
+        A mesh for each of ``o3dtrack.arm.model.LINKS`` in that link's frame (default: boxes and
         cylinders sized by ``arm.surface``; ``o3dtrack.sim.variants`` makes others).
     """
 
     def __init__(self, arm, parts=None):
-        from o3dtrack.errors import ConfigError
-        from o3dtrack.robot import LINKS
 
         self.arm = arm
         if arm.meshes is not None:  # a URDF's surfaces

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
+from o3dtrack.arm.model import azimuth_deg
 from o3dtrack.errors import RecordingError
 from o3dtrack.io.recording import RecordingWriter
 from o3dtrack.sim import trajectory as trajectories
@@ -41,12 +42,6 @@ def make_rig(kind="default", seed=0):
     if kind == "random":
         return random_rig(seed)
     raise ValueError(f"unknown rig {kind!r}; expected {', '.join(RIGS)}")
-
-
-def azimuth_deg(camera):
-    """Base angle B (degrees) at which the arm points at ``camera``."""
-    x, y = camera.cam2robot[:2, 3]
-    return float(np.degrees(np.arctan2(y, x)) + 90.0)
 
 
 @dataclass
@@ -166,7 +161,7 @@ def simulate_run(out, kind, arm, *, pose_deg=None, frames=None, speed=1.0, fps=6
     out : str or Path
         Gets one recording per camera, ``out/<camera>``.
     kind : {'grid', 'squares', 'hold'}
-    arm : o3dtrack.robot.ArmModel
+    arm : o3dtrack.arm.model.ArmModel
     pose_deg : list of (3,) or None
         The poses of a 'hold' run, degrees (default: the arm's reference poses).
     frames : int or None

@@ -25,7 +25,7 @@ class Trajectory:
         Joint angles (radians) if ``space`` is 'joint', tool positions (metres) if 'tool'.
     times : ndarray, shape (k,), seconds, starting at 0
     space : {'joint', 'tool'}
-    arm : o3dtrack.robot.ArmModel
+    arm : o3dtrack.arm.model.ArmModel
     """
 
     knots: np.ndarray

@@ -57,7 +57,7 @@ class VirtualArm:
 
     Parameters
     ----------
-    arm : o3dtrack.robot.ArmModel
+    arm : o3dtrack.arm.model.ArmModel
         Its limits bound every command (E22 beyond them).
     start_deg : (3,)
         Where the joints start.

@@ -7,13 +7,12 @@ import sys
 
 import numpy as np
 import pytest
-
-from o3dtrack.calibrate import Calibration, pose_error, workspace_error
-from o3dtrack.robot import ArmModel
-from o3dtrack.io import Recording
-from o3dtrack.io.output import read_track
-
 from conftest import run_cli
+
+from o3dtrack.arm.loader import load_arm
+from o3dtrack.io.output import read_track
+from o3dtrack.io.recording import Recording
+from o3dtrack.vision.calibration import Calibration, pose_error, workspace_error
 
 COMMANDS = (["simulate"], ["info"], ["calibrate"], ["cloud"], ["train"], ["train", "graph"],
             ["train", "cnn"], ["track"], ["snapshot"], ["plot"], ["evaluate"], ["bench"],
@@ -130,7 +129,7 @@ def test_calibrate_refines_over_the_training_run(rig_runs, left_model, tmp_path)
     # and too few to pin it: distances that differ from those in the last bit (compiled, not
     # NumPy) gave 0.07 deg, 8.0 mm. tests/test_shape.py and `bench generalise` measure it on runs
     # long enough
-    assert rotation < 0.5 and workspace_error(refined.cam2robot, truth, ArmModel.load()) < 0.011
+    assert rotation < 0.5 and workspace_error(refined.cam2robot, truth, load_arm()) < 0.011
     code, _, err = run_cli("calibrate", rig_runs / "hold" / "left", "-o", tmp_path / "n.json",
                            "--refine", rig_runs / "train" / "left", check=False)
     assert code == 2 and "refining needs the arm's mask: give --background too" in err
@@ -237,7 +236,8 @@ def test_train_cnn_and_track_with_it(rig_runs, left_model, arm, tmp_path):
     manifest = json.loads((model / "manifest.json").read_text())
     assert manifest["kind"] == "cnn" and len(manifest["history"]) == 2
     # the frames trained on are those the tracker accepts
-    from o3dtrack.pipeline import Camera, clouds_from_recording, training_frames
+    from o3dtrack.tracking.training import clouds_from_recording, training_frames
+    from o3dtrack.vision.camera import Camera
 
     clouds, truth = clouds_from_recording(Recording(rig_runs / "train" / "left"),
                                           Camera.load(calib, arm))

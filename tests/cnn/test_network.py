@@ -6,11 +6,11 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from o3dtrack.cloud import arm_cloud
-from o3dtrack.cnn.train import pose_gap_deg
-from o3dtrack.cnn.voxels import VoxelGrid, heading_of_cloud, rotate_about_z
-from o3dtrack.io import Recording
-from o3dtrack.monitor import TAIL_FACTOR, TAIL_MIN_FRAMES, Thresholds
+from o3dtrack.estimators.cnn.train import pose_gap_deg
+from o3dtrack.estimators.cnn.voxels import VoxelGrid, heading_of_cloud, rotate_about_z
+from o3dtrack.io.recording import Recording
+from o3dtrack.tracking.monitor import TAIL_FACTOR, TAIL_MIN_FRAMES, Thresholds
+from o3dtrack.vision.cloud import arm_cloud
 
 
 def _skeleton_cloud(arm, angles, rng, n=600, noise=0.003):
@@ -50,8 +50,9 @@ def test_heading_of_cloud_follows_the_base_angle(arm, rng, b_deg):
 def test_a_small_network_learns_a_short_run(rig_runs, arm, tmp_path):
     torch = pytest.importorskip("torch")
     pytest.importorskip("safetensors")
-    from o3dtrack.cnn.train import TrainConfig
-    from o3dtrack.models import CnnModel, ModelError
+    from o3dtrack.errors import ModelError
+    from o3dtrack.estimators.cnn.train import TrainConfig
+    from o3dtrack.tracking.models import CnnModel
 
     clouds, truth = [], []
     for camera in ("left", "right"):
@@ -96,7 +97,7 @@ def test_a_small_network_learns_a_short_run(rig_runs, arm, tmp_path):
     # trained on from the trained network, at its share of the peak rate, it keeps what it knew:
     # its validation error stays near its start's (at the full rate, the warm-up's steps took it
     # to 1.3 times that here, and the fused network's on the demo's runs to twice its first epoch's)
-    from o3dtrack.cnn.train import train_cnn
+    from o3dtrack.estimators.cnn.train import train_cnn
 
     again = train_cnn(clouds, truth, arm, config=replace(config, epochs=3), initial=loaded.net_)
     assert again.peak_lr == pytest.approx(config.start_lr_share * config.lr)
@@ -115,7 +116,7 @@ def test_the_head_reads_only_active_cells_as_the_dense_head_would(patch, channel
     """ArmNet's first head layer sums the active 64 mm cells' weight columns; the flattened dense
     grid through the same Linear must give the same outputs and gradients."""
     torch = pytest.importorskip("torch")
-    from o3dtrack.cnn.network import ArmNet, input_from_voxels
+    from o3dtrack.estimators.cnn.network import ArmNet, input_from_voxels
 
     grid_size = (200, 130, 150)
     net = ArmNet(grid_size, channels, patch=patch).double()
@@ -155,8 +156,9 @@ def test_the_bending_reach_is_the_gap_between_the_runs_poses(arm):
 
 
 def test_a_network_to_start_from_must_be_of_the_trainings_shape(arm, rng):
-    from o3dtrack.cnn.network import ArmNet, CloudCoder
-    from o3dtrack.cnn.train import TrainConfig, TrainingError, train_cnn
+    from o3dtrack.errors import TrainingError
+    from o3dtrack.estimators.cnn.network import ArmNet, CloudCoder
+    from o3dtrack.estimators.cnn.train import TrainConfig, train_cnn
 
     clouds = [rng.uniform(0.1, 0.2, (300, 3)) for _ in range(64)]
     angles = np.tile(np.radians([90.0, 60.0, 30.0]), (64, 1))

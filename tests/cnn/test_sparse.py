@@ -4,8 +4,7 @@ import numpy as np
 import pytest
 
 torch = pytest.importorskip("torch")
-from o3dtrack.cnn.sparse import (SparseConv3d, SparseMaxPool3d, SparseTensor,  # noqa: E402
-                                 SubMConv3d)
+from o3dtrack.estimators.cnn.sparse import SparseConv3d, SparseMaxPool3d, SparseTensor, SubMConv3d  # noqa: E402
 
 SHAPE = (12, 8, 16)  # multiples of 4, so the dense stride-2 layers cover every voxel
 
@@ -93,7 +92,7 @@ def test_max_pool_matches_dense_max_pool_over_active_voxels():
 
 def test_hashed_and_windowed_neighbour_tables_agree():
     """The window is a buffer kept between calls: what earlier tensors left in it must not count."""
-    from o3dtrack.cnn import sparse
+    from o3dtrack.estimators.cnn import sparse
 
     for seed, batch, n in [(4, 3, 200), (7, 1, 900), (8, 2, 40)]:
         x = _random_sparse(np.random.default_rng(seed), batch=batch, n=n)
@@ -105,7 +104,7 @@ def test_hashed_and_windowed_neighbour_tables_agree():
 
 def test_downsampling_through_the_window_and_by_sorting_agree(monkeypatch):
     """A huge box falls back to sorted keys: the same coarse voxels, inputs and footprint cells."""
-    from o3dtrack.cnn import sparse
+    from o3dtrack.estimators.cnn import sparse
 
     x = _random_sparse(np.random.default_rng(9), batch=3, n=300)
     windowed = sparse._Downsampled(x.coords, 2)
@@ -136,8 +135,8 @@ def test_a_sample_gives_the_same_output_in_any_batch():
 
 def test_spconv_backend_gives_the_same_outputs():
     pytest.importorskip("spconv.pytorch")
-    from o3dtrack.cnn.network import ArmNet
-    from o3dtrack.cnn.spconv_backend import SpconvArmNet
+    from o3dtrack.estimators.cnn.network import ArmNet
+    from o3dtrack.estimators.cnn.spconv_backend import SpconvArmNet
 
     rng = np.random.default_rng(6)
     torch.manual_seed(6)

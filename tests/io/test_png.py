@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from o3dtrack.errors import RecordingError
-from o3dtrack.io import Recording, RecordingWriter
 from o3dtrack.io.png import decode_depth_png
+from o3dtrack.io.recording import Recording, RecordingWriter
 from o3dtrack.sim.camera import d435_K
 
 

@@ -6,7 +6,7 @@ import open3d as o3d
 import pytest
 
 from o3dtrack.errors import RecordingError
-from o3dtrack.io import Recording, RecordingWriter
+from o3dtrack.io.recording import Recording, RecordingWriter
 from o3dtrack.sim.camera import d435_K
 
 W, H = 64, 48

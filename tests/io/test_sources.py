@@ -4,11 +4,11 @@ import json
 
 import numpy as np
 import pytest
-
-from o3dtrack.io import Recording
-from o3dtrack.io.sources import BadFrame, FolderSource, SourceError, open_source
-
 from conftest import run_cli
+
+from o3dtrack.errors import SourceError
+from o3dtrack.io.recording import Recording
+from o3dtrack.io.sources import BadFrame, FolderSource, open_source
 
 pytest.importorskip("pyrealsense2")
 

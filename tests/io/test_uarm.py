@@ -6,7 +6,8 @@ import time
 import numpy as np
 import pytest
 
-from o3dtrack.io.uarm import RobotError, StateLogger, UArm
+from o3dtrack.errors import RobotError
+from o3dtrack.io.uarm import StateLogger, UArm
 from o3dtrack.sim.virtual_arm import ACCEL_DEG_S2, MAX_SPEED_DEG_S, VirtualArm, pty_port
 
 pytest.importorskip("serial")

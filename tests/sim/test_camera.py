@@ -3,7 +3,13 @@ import open3d as o3d
 import pytest
 
 from o3dtrack.sim.camera import (
-    D435_BASELINE, D435_FX, D435_SUBPIXEL, DepthCamera, NoiseModel, depth_image, look_at,
+    D435_BASELINE,
+    D435_FX,
+    D435_SUBPIXEL,
+    DepthCamera,
+    NoiseModel,
+    depth_image,
+    look_at,
 )
 
 

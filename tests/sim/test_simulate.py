@@ -4,10 +4,11 @@ import numpy as np
 import open3d as o3d
 import pytest
 
-from o3dtrack.io import Recording, RecordingWriter
+from o3dtrack.arm.model import azimuth_deg
+from o3dtrack.io.recording import Recording, RecordingWriter
 from o3dtrack.sim.camera import NoiseModel
 from o3dtrack.sim.scene import ArmSurface
-from o3dtrack.sim.simulate import LOG_PERIOD, _write_log, azimuth_deg, default_rig, make_trajectory, simulate
+from o3dtrack.sim.simulate import LOG_PERIOD, _write_log, default_rig, make_trajectory, simulate
 
 
 @pytest.fixture(scope="module")

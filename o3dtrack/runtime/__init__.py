@@ -1,0 +1,1 @@
+"""The running program: its version, and how Ctrl-C and SIGTERM are held and delivered."""
