@@ -1,7 +1,7 @@
 """Compiled inner loops of the graph fit with a learned shape.
 
 Each of the fit's residual evaluations looks up a few hundred points in the learned distance grids
-and poses a few hundred surface samples. Written as NumPy array expressions, that took most of a
+and poses a few hundred surface samples. As NumPy array expressions, that costs most of a
 millisecond, spent in some forty small temporary arrays rather than in arithmetic; compiled by
 Numba, one loop over the points does it. The compiled code is cached beside this file (or in
 Numba's user cache where that is read-only), so only the first run on a machine compiles.
@@ -569,7 +569,7 @@ def learned_residuals(angles, dims, weights, centres, radius, grids, fit_cloud, 
                       samples, cells, viewpoints, zone, scale, seen_weight, fit_weight, elbow,
                       width, outlier):
     """All of a learned-shape fit's residuals at ``angles`` and their Jacobian, in one call (the
-    fit evaluates them some fifty times a frame, and each Python step between the kernels cost
+    fit evaluates them some fifty times a frame, and each Python step between the kernels costs
     as much as a kernel): the graph points' hinge beyond their ``radius`` of the ``centres``
     (:func:`graph_terms`), the surface samples' saturated gaps to the cloud (:func:`seen_terms`,
     weighed by ``seen_weight``), the fit points' signed distances to their links' surfaces

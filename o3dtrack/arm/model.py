@@ -28,8 +28,8 @@ from o3dtrack.errors import ConfigError, JointLimitError
 #: Skeleton edges between nodes P0 base, P1 shoulder, P2 elbow, P3 wrist, P4 tool.
 EDGES = np.array([[0, 1], [1, 2], [2, 3], [3, 4]])
 #: The arm's key points, in the order :meth:`ArmModel.key_points` gives them: the skeleton's nodes
-#: and the end effector's corner, where it turns down from the wrist toward the tool (SPEC:
-#: P4 = P3 + forward u - down z).
+#: and the end effector's corner, where it turns down from the wrist toward the tool
+#: (P4 = P3 + forward u - down z).
 KEY_POINTS = ("base", "shoulder", "elbow", "wrist", "corner", "tool")
 #: Where the skeleton's nodes P0..P4 stand among the key points.
 NODES = np.array([0, 1, 2, 3, 5])

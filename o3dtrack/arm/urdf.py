@@ -36,7 +36,7 @@ from o3dtrack.errors import ConfigError, JointLimitError
 
 #: Names a tool frame goes by in URDFs.
 TOOL_NAMES = ("tool", "tcp", "tool0", "tip")
-#: Part names of the meshes an ``ArmModel`` carries: the static base and ``robot.LINKS``.
+#: Part names of the meshes an ``ArmModel`` carries: the static base and ``o3dtrack.arm.model.LINKS``.
 BASE = "base"
 #: Agreement asked of lengths and poses measured at several configurations (metres, radians).
 _TOL = 1e-5
@@ -419,14 +419,14 @@ def write_urdf(path, arm, parts, base, *, name=None):
 
     The chain is base -B-> turret -L-> lower -> elbow (a level frame on a mimic of L) -R-> fore
     -> effector (level again, on a mimic of R) -> tool, so that each actuated joint's value is
-    the SPEC's angle (B less 90 degrees) and its limits are the arm's; the elbow's coupled limit
+    the arm model's angle (B less 90 degrees) and its limits are the arm's; the elbow's coupled limit
     and the calibration poses go in the ``<o3dtrack>`` element.
 
     Parameters
     ----------
     arm : o3dtrack.arm.model.ArmModel
     parts : dict of str to o3dtrack.sim.scene.Mesh
-        A mesh for each of ``robot.LINKS`` in that link's frame.
+        A mesh for each of ``o3dtrack.arm.model.LINKS`` in that link's frame.
     base : o3dtrack.sim.scene.Mesh
         The static base, robot frame.
     """

@@ -41,7 +41,8 @@ def _trackers(models, calib, arm):
 @calib_option(required=False)
 @model_option(multiple=True, required=False,
               help="Model directories (graph and/or CNN); repeat for several.")
-@click.option("--frames", type=click.IntRange(min=1), default=200, show_default=True)
+@click.option("--frames", type=click.IntRange(min=1), default=200, show_default=True,
+              help="Frames of --test timed, from its start.")
 @arm_option
 @click.pass_context
 def command(ctx, test_path, calib, model, frames, arm):
@@ -148,7 +149,8 @@ def graph(train_path, test_path, calib, sweep_frames, baseline, arm):
               help="Recording whose clouds are fed to the network.")
 @calib_option()
 @model_option(help="A CNN model directory.")
-@click.option("--frames", type=click.IntRange(min=3), default=100, show_default=True)
+@click.option("--frames", type=click.IntRange(min=3), default=100, show_default=True,
+              help="Frames of --test whose clouds are timed, from its start.")
 @arm_option
 def cnn(test_path, calib, model, frames, arm):
     """The CNN's layers, one thread: native sparse layers, spconv with the same weights (if
@@ -183,8 +185,10 @@ def _played(help):
 
 @command.command("live")
 @_played("Recording whose frames play as a live camera's.")
-@click.option("--fps", type=click.FloatRange(min=1), default=90.0, show_default=True)
-@click.option("--seconds", type=click.FloatRange(min=1), default=60.0, show_default=True)
+@click.option("--fps", type=click.FloatRange(min=1), default=90.0, show_default=True,
+              help="The rate the frames are offered at.")
+@click.option("--seconds", type=click.FloatRange(min=1), default=60.0, show_default=True,
+              help="How long the frames are offered for, per model and queue.")
 @click.option("--core", type=click.IntRange(min=0), default=0, show_default=True,
               help="The CPU the whole benchmark runs on.")
 @click.option("--queue", "queues", type=click.IntRange(min=1), multiple=True,
@@ -210,7 +214,8 @@ def live(test_path, calib, model, fps, seconds, core, queues, arm):
 
 @command.command("soak")
 @_played("Recording whose frames are looped for as long as asked.")
-@click.option("--frames", type=click.IntRange(min=100), default=100_000, show_default=True)
+@click.option("--frames", type=click.IntRange(min=100), default=100_000, show_default=True,
+              help="Frames each model tracks, the recording looped.")
 @click.option("--every", type=click.IntRange(min=1), default=10_000, show_default=True,
               help="Print RSS and ms/frame every N frames.")
 @arm_option
@@ -241,7 +246,8 @@ def soak(test_path, calib, model, frames, every, arm):
 @click.option("--factor", type=click.FloatRange(min=0, min_open=True),
               help="Thresholds as this multiple of the measure --thresholds names [default: as "
                    "`monitor --factor`].")
-@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--seed", type=int, default=0, show_default=True,
+              help="Seeds where and when the faults are injected.")
 @arm_option
 def monitor(test_paths, calib, model, faults, thresholds, factor, seed, arm):
     """The safety monitor on a recorded run: false alarms on the run as it is, and faults
@@ -269,8 +275,8 @@ def monitor(test_paths, calib, model, faults, thresholds, factor, seed, arm):
         rows.extend(monitor_rows(path.name, result, limits))
     click.echo(f"Monitor on {' + '.join(str(p) for p in test_paths)} (faults of {FAULT_DEG:g} deg "
                f"or {FAULT_MM:g} mm and more are due to be alarmed within 0.5 s)\n")
-    click.echo(text_table(["model", "case", "cases", "alarmed", "in 0.5 s", "delay median / worst s",
-                       "note"], rows))
+    click.echo(text_table(["model", "case", "cases", "alarmed", "in 0.5 s",
+                           "delay median / worst s", "note"], rows))
 
 
 def monitor_rows(name, result, thresholds):
@@ -369,7 +375,7 @@ def _pointing(errors):
 @arm_option
 def generalise(out, pairs, grid_frames, test_frames, cnn_pairs, cnn_minutes, calibration_only,
                skip, which, arm):
-    """The README chain on arms and rigs the trackers were not built on.
+    """The whole chain on arms and rigs the trackers were not built on.
 
     For each pair (a detailed or random arm variant, a random or the default rig; seeds kept
     out of all tuning): simulate the hold, grid and squares runs into OUT/<pair>, calibrate both

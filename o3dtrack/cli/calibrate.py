@@ -35,11 +35,12 @@ def command(recordings, poses, background, output, frames, max_residual, refine_
 
     Hold the arm still in several poses (the arm file's reference poses, 45,60,30 90,60,30
     135,60,30, are the default of `simulate --trajectory hold`) and log its state; each still
-    stretch of robot_state.csv becomes one pose of a joint fit. Three headings give about 0.4 deg
-    and 1 mm on the simulator, one pose about 1-2 deg.
+    stretch of robot_state.csv becomes one pose of a joint fit. Poses at several headings (B)
+    pin the rotation down; a single pose leaves it loose by a degree or more.
 
-    Writes the SPEC calibration JSON; with --background, also the fitted background subtractor
-    beside it (<camera>.background.npz), where `track` and `cloud` find it.
+    Writes the calibration JSON (its fields: docs/formats.md); with --background, also the
+    fitted background subtractor beside it (<camera>.background.npz), where `track` and
+    `cloud` find it.
     """
     from o3dtrack.io.recording import Recording
     from o3dtrack.vision.calibration import calibrate_camera

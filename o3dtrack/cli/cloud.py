@@ -10,7 +10,8 @@ from o3dtrack.cli.options import arm_option, calib_option, check_pairs, output_o
 @click.command("cloud")
 @click.argument("recordings", nargs=-1, required=True, type=click.Path(path_type=Path))
 @calib_option(multiple=True)
-@click.option("--frame", "index", type=click.IntRange(min=0), default=0, show_default=True)
+@click.option("--frame", "index", type=click.IntRange(min=0), default=0, show_default=True,
+              help="The frame of each recording to bring over, by its index (from 0).")
 @output_option(required=False, help="Write the cloud(s), in the robot frame, to this .ply / .pcd "
                                     "file.")
 @click.option("--all-points", is_flag=True,

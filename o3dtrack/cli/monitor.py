@@ -51,13 +51,14 @@ def command(sources, calib, model, output, json_lines, max_frames, size, fps, qu
     """Watch the arm in SOURCE (several: fused, as with `track`) against the state the robot
     reports.
 
-    Each row (the SPEC CSV) gets the robot's angles and the divergence of the estimate from them
-    (the robot's angles put through the estimate's Kalman filter, so that the filter's lag where
-    the arm starts or stops is not a divergence). A divergence above the thresholds for
-    --confirm seconds is an alarm: the rows' status is 'diverged' (the estimate stays in its
-    columns) and one JSON event line goes to stderr, and to stdout with --json-lines. 'blind'
-    (no estimate for --blind seconds) and 'robot_silent' (no robot state near a frame) are
-    events too; a frame without an estimate alone is not an alarm.
+    Each row of the output CSV (as `track` writes it) gets the robot's angles and the
+    divergence of the estimate from them (the robot's angles put through the estimate's Kalman
+    filter, so that the filter's lag where the arm starts or stops is not a divergence). A
+    divergence above the thresholds for --confirm seconds is an alarm: the rows' status is
+    'diverged' (the estimate stays in its columns) and one JSON event line goes to stderr, and
+    to stdout with --json-lines. 'blind' (no estimate for --blind seconds) and 'robot_silent'
+    (no robot state near a frame) are events too; a frame without an estimate alone is not an
+    alarm.
     """
     from contextlib import ExitStack
 

@@ -30,8 +30,8 @@ thresholds_option = click.option(
     help="What the thresholds are a multiple of: the model's mean angle error (a CNN's "
          "validation error, a graph model's corrected training-run error), or the tail of the "
          "divergence its estimate kept under over its training run (the 99th percentile, in "
-         "degrees and in mm; models trained by this release). auto: the tail for a CNN that "
-         "measured one, else the mean error.")
+         "degrees and in mm; a model directory of format 0 may lack it). auto: the tail for a "
+         "CNN that measured one, else the mean error.")
 
 
 def calib_option(*, multiple=False, required=True, help=None):

@@ -55,8 +55,8 @@ def command(out, kind, poses, frames, speed, fps, noise, cameras, clutter, seed,
             arm_variant, variant_seed, rig, rig_seed, size, arm, overwrite):
     """Simulate the arm seen by two D435-like cameras; write OUT/left and OUT/right.
 
-    Each is an Open3D frame folder (SPEC.md) with robot_state.csv logged at 5 Hz, the true
-    camera_pose.json and ground-truth masks/.
+    Each is a recording folder (an Open3D frame folder) with robot_state.csv logged at 5 Hz,
+    the true camera_pose.json and ground-truth masks/; docs/formats.md describes the files.
     """
     from o3dtrack.sim.simulate import simulate_run
 

@@ -13,7 +13,8 @@ from o3dtrack.cli.options import arm_option, calib_option, output_option, size_o
 @click.option("--model", type=click.Path(file_okay=False, path_type=Path),
               help="Draw this model's estimate of the frame (graph or CNN).")
 @click.option("--logged", is_flag=True, help="Draw the robot log's state at the frame instead.")
-@click.option("--frame", "index", type=click.IntRange(min=0), default=0, show_default=True)
+@click.option("--frame", "index", type=click.IntRange(min=0), default=0, show_default=True,
+              help="The frame to render, by its index (from 0).")
 @output_option(help="PNG to write.")
 @size_option("800x600", "Image size, WxH.")
 @arm_option

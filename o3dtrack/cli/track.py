@@ -16,7 +16,8 @@ def source_options(function):
                      help="The calibration of each SOURCE, in order (its background subtractor "
                           "beside it)."),
         model_option(),
-        output_option(help="Output CSV (SPEC), one row per frame, flushed as it goes."),
+        output_option(help="Output CSV, one row per frame, flushed as it goes (its columns: "
+                           "docs/formats.md)."),
         click.option("--json-lines", is_flag=True,
                      help="Also write each row to stdout as a JSON object."),
         click.option("--max-frames", type=click.IntRange(min=1), help="Stop after N frames."),
@@ -141,7 +142,7 @@ def summarise(run, output, *, err, sources=()):
                    "one.")
 def command(sources, calib, model, output, json_lines, max_frames, size, fps, queue, cnn_backend,
             rate, arm, smooth, snapshots, every, robot, resume):
-    """Track the arm in SOURCE and write the SPEC CSV.
+    """Track the arm in SOURCE and write its joint angles to a CSV, one row per frame.
 
     SOURCE is a recording folder, a RealSense .bag (ROS1) or .db3 (ROS2) file, or
     realsense[:SERIAL] for a live camera. A frame that cannot be read or holds no arm is a row with
@@ -150,6 +151,8 @@ def command(sources, calib, model, output, json_lines, max_frames, size, fps, qu
     Several SOURCEs, each with its --calib, are one observer: their frames are matched to the
     first's times (within half its frame interval), their arm clouds merged in the robot frame
     and tracked as one; a `cameras` column names the cameras in each row.
+
+    The CSV's columns are on the docs' file formats page (docs/formats.md).
     """
     from contextlib import ExitStack
 

@@ -49,8 +49,12 @@ def _report_matches(train_paths, matched, frames):
                    "clouds fused (track with several sources).")
 @calib_option(multiple=True)
 @output_option(folder=True, help="Model directory to write.")
-@click.option("--n-kmeans", type=click.IntRange(min=4), default=40, show_default=True)
-@click.option("--n-graph", type=click.IntRange(min=1), default=4, show_default=True)
+@click.option("--n-kmeans", type=click.IntRange(min=4), default=40, show_default=True,
+              help="Centres each frame's arm cloud is reduced to by k-means before the graph is "
+                   "fitted to it (the paper: 20, 40, 60).")
+@click.option("--n-graph", type=click.IntRange(min=1), default=4, show_default=True,
+              help="Points spaced along each skeleton edge, besides its nodes, in the graph "
+                   "fitted to the cloud (the paper: 3 to 6).")
 @click.option("--surface-samples", type=click.IntRange(min=8), default=None,
               help="Samples of each link's learned surface the fit scores against the cloud: "
                    "fewer fit faster and err more. Default: the fitter's "
@@ -120,16 +124,22 @@ def _epoch_bar():
                    "are in the robot frame, so one network serves them all).")
 @calib_option(multiple=True, help="Calibration of each --train recording, in the same order.")
 @output_option(folder=True, help="Model directory to write.")
-@click.option("--epochs", type=click.IntRange(min=1), default=30, show_default=True)
+@click.option("--epochs", type=click.IntRange(min=1), default=30, show_default=True,
+              help="Passes over the training frames, the learning-rate schedule's length; "
+                   "early stopping or --max-minutes may end training sooner (the time limit "
+                   "also shortens the schedule).")
 @click.option("--every", type=click.IntRange(min=1), default=1, show_default=True,
               help="Use every N-th training frame.")
 @click.option("--max-minutes", type=click.FloatRange(min=0, min_open=True), default=15.0,
               show_default=True, help="Stop after this long and keep the best weights.")
-@click.option("--batch-size", type=click.IntRange(min=1), default=16, show_default=True)
+@click.option("--batch-size", type=click.IntRange(min=1), default=16, show_default=True,
+              help="Training clouds (each a random augmented draw) per optimiser step.")
 @click.option("--lr", type=click.FloatRange(min=0, min_open=True), default=2e-3, show_default=True,
               help="The one-cycle schedule's peak learning rate (with --fused, the fused "
                    "network's is a quarter of it).")
-@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--seed", type=int, default=0, show_default=True,
+              help="Seeds the network's initial weights, the order of the training frames and "
+                   "the augmentation's random draws.")
 @click.option("--patch", type=click.Choice(["2", "4", "8", "16"]), default=None,
               help="Footprint (voxels) of the first strided conv, the finest level the network "
                    "sees.  [default: 8]")

@@ -10,6 +10,9 @@ shape, where the previous frames' fits say the arm is going: the last pose moved
 frame-to-frame changes averaged; a moving arm's next pose is nearer that than the last pose, so
 fewer steps are needed and fewer fits are left short of the minimum); with no previous frame, or
 after a poor fit, a coarse search over the whole joint space starts it.
+
+:func:`fit_run` fits a run's clouds one after another; :func:`unexplained` is the share of a
+cloud that lies off the arm where an estimate puts it (the safety monitor's occlusion test).
 """
 
 from __future__ import annotations
@@ -30,7 +33,7 @@ from o3dtrack.arm.model import KEY_POINTS, distance_to_segments
 #: last the base P0-P1, which does not move (background subtraction removes it, and the block
 #: turning on it is left out of the cloud by ``GraphFitter.link_points``).
 SEGMENT_ENDS = np.array([[1, 2], [2, 3], [3, 4], [4, 5], [0, 1]])
-#: The SPEC edge whose tube radius each moving segment takes.
+#: The skeleton edge (``o3dtrack.arm.model.EDGES``) whose tube radius each moving segment takes.
 SEGMENT_EDGE = np.array([1, 2, 3, 3])
 _MOVING = len(SEGMENT_EDGE)
 #: Cell edge (metres) of the grid that finds each surface sample's nearest cloud point: a few cells
@@ -41,7 +44,7 @@ CELL = 0.015
 
 #: Iterations each coarse-search start gets before the best of them (and the warm fit) goes on to
 #: the full solve: the starts differ by whole basins, which a few steps already tell apart, and
-#: three full solves made a restart cost two camera frames.
+#: three full solves would make a restart cost two camera frames.
 SCREEN_ITER = 12
 # The least damping after a step that raised the cost. The damping scales the normal matrix's
 # diagonal, so below about 1 the retried step is nearly the rejected one again, and from the
@@ -49,22 +52,22 @@ SCREEN_ITER = 12
 REJECTED_DAMPING = 1.0
 # How much longer than the Gauss-Newton step the next trial goes once two accepted steps in a row
 # point the same way. On the learned surface, where the warm start is far from the minimum (fast
-# motion), the fit walks down a long valley in steps of a few tenths of a degree, each much like
-# the last (successive steps' median cosine 0.8-0.9 on the demos' test runs): the local model is
-# stiffer than the valley. A longer trial that raises the cost falls back to the plain step.
+# motion), the fit walks down a long valley in steps of a few tenths of a degree, each pointing
+# nearly the way the last did: the local model is stiffer than the valley. A longer trial that
+# raises the cost falls back to the plain step.
 STEP_GROWTH = 2.0
 #: Evaluations the last solve with the outliers' pull saturated gets (``GraphFitter``'s
-#: ``outlier_scale``): it starts at the converged fit, which a few steps move by the outliers'
-#: pull (measured: about four evaluations on the frames that have outliers).
+#: ``outlier_scale``): it starts at the converged fit, which the outliers' pull moves in a few
+#: steps (some four evaluations), so this leaves a margin.
 OUTLIER_ITER = 10
 #: Samples of each link's learned surface that the fit scores against the cloud
 #: (``train graph --surface-samples``). The samples stand in for the whole surface, and which of
 #: them face the camera changes as the arm turns, so few leave an error that follows the pose
-#: from frame to frame, which the Kalman filter cannot average out. 192 a link erred less on seven
-#: of eight tuning cameras (README, More surface samples) for 1.4-3.4 ms more a frame, but the
-#: monitor's thresholds, a multiple of the training run's mean error, then fell faster than the
-#: tail they have to clear, and a fused model raised a false alarm on a normal run; until the
-#: thresholds follow the tail, the default stays where those thresholds were measured.
+#: from frame to frame, which the Kalman filter cannot average out. More samples err less, for a
+#: few milliseconds more a frame, but they lower the training run's mean error faster than the
+#: tail of a normal run's divergence, and the monitor's default thresholds, a multiple of that
+#: mean error, would then alarm on normal runs. This count keeps those thresholds clear of the
+#: tail.
 SURFACE_SAMPLES = 64
 #: Samples of each link that :meth:`GraphFitter.surface_gap` takes the median gap of: a median
 #: needs no more to be placed, and every fit is judged by it, some of them several times.
@@ -154,8 +157,8 @@ class GraphFitter:
         With ``shape``: a point of the cloud farther than this from the converged fit's surface
         is taken for something other than the arm (a shadow the mask let in, clutter, a cable),
         and a last few steps are taken with every point's pull saturating at this distance.
-        At the true pose, up to 4% of the points of a random rig's cloud lie that far off the
-        arm, some over half a metre, and under the linear tail of the soft L1 loss those few
+        At the true pose a few percent of a cloud's points can lie that far off the arm, some
+        over half a metre, and under the linear tail of the soft L1 loss those few
         outweigh the hundreds on it. The fit gets there with the linear pull first: a fit lost
         by tens of millimetres is drawn back by the points of the arm it left, which a
         saturated pull no longer reaches.
@@ -258,7 +261,7 @@ class GraphFitter:
                 self._seen_weight, self._fit_weight, self._elbow, self._sight, self._outlier)
         key, dkey, frames, omega, offset = kernels.arm_motion(angles, self._dims)
         to_cloud, j_cloud, _ = kernels.graph_terms(self._graph_weights, key, dkey, centres,
-                                                self._radius, False)
+                                                   self._radius, False)
 
         seg = key[SEGMENT_ENDS]  # (5, 2, 3)
         dseg = dkey[SEGMENT_ENDS]  # (5, 2, 3, 3)
@@ -463,7 +466,7 @@ def robust_least_squares(evaluate, start, bounds, f_scale, max_iter, *, xtol=1e-
     ``bounds`` by Levenberg-Marquardt on the residuals reweighted by the loss's derivative.
 
     With three unknowns a step is a 3x3 solve, so a general solver's bookkeeping (SciPy's
-    ``least_squares`` spent more time on it than on the residuals) is the cost to avoid. The
+    ``least_squares`` spends more time on it than on the residuals) is the cost to avoid. The
     weights ρ'(z) = 1/sqrt(1 + z) make a fixed point meet the soft-L1 problem's own stationarity
     condition. A step is clipped to the bounds; a step that raises the cost is retried with ten
     times the damping, and at least ``REJECTED_DAMPING`` (about half its length). ``max_iter``
@@ -553,7 +556,6 @@ def unexplained(arm, points, angles):
     """The share of a cloud (robot frame, less the base zone) farther from the posed arm's
     moving links than twice the link's tube radius: points that are not on the arm where the
     estimate puts it (a hand over the arm, a wrong fit)."""
-
     zone = arm.base_zone()
     return float(off_tubes(np.asarray(points), max(1, len(points) // UNEXPLAINED_POINTS),
                            moving_segments(arm, angles), arm.link_radii[SEGMENT_EDGE],

@@ -24,7 +24,8 @@ from o3dtrack.estimators.graphfit import GraphFitter
 
 def angles_from_nodes(nodes):
     """(B, L, R), radians, read off skeleton nodes (5, 3): B from the heading of the shoulder
-    to the wrist, L the lower arm's elevation, R the forearm's depression (SPEC kinematics)."""
+    to the wrist, L the lower arm's elevation, R the forearm's depression (as
+    ``o3dtrack.arm.model`` defines them)."""
     reach = nodes[3, :2] - nodes[1, :2]
     u = np.array([*reach / max(np.linalg.norm(reach), 1e-12), 0.0])
     b = np.arctan2(u[1], u[0]) + np.pi / 2

@@ -276,11 +276,11 @@ class KalmanSmoother:
             model = cls(dt=float(data["dt_s"]), n_iter=int(data["n_iter"]))
             model.transition_covariance_ = np.asarray(data["transition_covariance"], dtype=float)
             model.observation_covariance_ = np.asarray(data["observation_covariance"], dtype=float)
-            noise = data.get("noise_by_residual")  # a smoother saved before it was learned has none
+            noise = data.get("noise_by_residual")  # a file without it learned no residual noise
             if noise is not None:
                 model.noise_residuals_ = np.asarray(noise["residual"], dtype=float)
                 model.noise_scales_ = np.asarray(noise["scale"], dtype=float)
-            truth = data.get("smoothing_noise_from_truth")  # saved before it was learned: none
+            truth = data.get("smoothing_noise_from_truth")  # a file without it learned none from truth
             if truth is not None:
                 model.smooth_covariances_ = (
                     np.asarray(truth["transition_covariance"], dtype=float),

@@ -148,7 +148,7 @@ def graph_sweep_table(arm, clouds, truth, *, n_kmeans=(20, 40, 60), n_graph=(3, 
             rows.append([str(k), str(g), f"{timed.mean():.2f}", f"{np.median(timed):.2f}",
                          *(f"{m:.2f}" for m in mae), f"{mae.mean():.2f}"])
     return text_table(["N_kmeans", "N_graph", "ms mean", "ms median", "MAE B", "MAE L", "MAE R",
-                   "mean"], rows)
+                       "mean"], rows)
 
 
 def correction_table(arm, train, test, *, config=None, kinds=("huber", "sgd", "mlp")):
@@ -183,8 +183,8 @@ def correction_table(arm, train, test, *, config=None, kinds=("huber", "sgd", "m
         ms = 1000 * (time.perf_counter() - t0) / min(len(x), 200)
         rows.append(row(kind, model.predict(x), f"{fit_s:.1f}", f"{ms:.3f}"))
     return text_table(["correction", "fit s", "ms/frame", "MAE B", "MAE L", "MAE R", "err_alpha",
-                   "err_pos mm"], rows) + (f"\n\ntrained on {use_train.sum()} frames, tested on "
-                                           f"{use_test.sum()} frames")
+                       "err_pos mm"], rows) + (f"\n\ntrained on {use_train.sum()} frames, tested on "
+                                               f"{use_test.sum()} frames")
 
 
 def baseline_table(arm, train, test, viewpoint, *, progress=None):
@@ -238,7 +238,7 @@ def baseline_table(arm, train, test, viewpoint, *, progress=None):
                      f"{tool:.1f}"])
     ours, theirs = list(scores)
     table = text_table(["graph method", "k-means ms", "fit ms", "ms/frame", "raw MAE",
-                    "MAE B", "MAE L", "MAE R", "MAE mean", "tool mm"], rows)
+                        "MAE B", "MAE L", "MAE R", "MAE mean", "tool mm"], rows)
     return (f"{table}\n\nspeed-up {totals[theirs] / totals[ours]:.1f}x; corrected error "
             f"{errors[ours][0] / errors[theirs][0]:.2f} of the paper's in angle, "
             f"{errors[ours][1] / errors[theirs][1]:.2f} in tool position\n"
@@ -403,7 +403,7 @@ def live_table(recording, trackers, *, fps=90.0, seconds=60.0, frames=150, core=
                              f"{busy.max():.2f}", f"{1000 * source.clock_late_s:.1f}"])
     where = f"core {core}" if core is not None else f"{len(os.sched_getaffinity(0))} cores"
     return (text_table(["model", "queue", "offered", "tracked", "dropped", "in host stalls",
-                    "ms median", "ms p99", "ms worst", "clock late, ms"], rows)
+                        "ms median", "ms p99", "ms worst", "clock late, ms"], rows)
             + f"\n\n{fps:g} FPS for {seconds:g} s on {where}: the first {len(decoded)} frames of "
               f"{recording.path} ({decoded[0].depth.shape[1]}x{decoded[0].depth.shape[0]}), "
               "forward and back;\nqueue: the frames the camera holds while the tracker is busy "
@@ -476,7 +476,7 @@ def soak_table(recording, trackers, *, frames=100_000, every=10_000, window=1000
                          f"{blocks[-1][1] - warm:+.0f}", f"{first:.2f}", f"{last:.2f}",
                          f"{last / first:.2f}"])
     return (text_table(["model", "frames", "RSS MB after warm-up", "RSS MB at the end", "growth MB",
-                    f"ms/frame first {window}", f"ms/frame last {window}", "last / first"], rows)
+                        f"ms/frame first {window}", f"ms/frame last {window}", "last / first"], rows)
             + f"\n\nwarm-up: the first {min(every, frames)} frames; the frames are the first "
               f"{len(decoded)} of {recording.path}, forward and back; every frame tracked, "
               "filtered online and written, one thread")

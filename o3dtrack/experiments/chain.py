@@ -180,7 +180,7 @@ class SimulatedRig:
         return self.calibrations
 
     def training_runs(self, run="train"):
-        """Each calibrated camera's training run (``tracking.chain.training_runs``), read once."""
+        """Each calibrated camera's training run (``o3dtrack.tracking.chain.training_runs``), read once."""
         if run not in self._runs:
             cams = list(self.calibrations)
             self._runs[run] = dict(zip(cams, training_runs(
@@ -192,14 +192,14 @@ class SimulatedRig:
         return [self.calibrations[c].camera for c in cams]
 
     def train_graph(self, cams, *, members=None, progress=None, **options):
-        """A graph model of one camera, or of several fused (``tracking.chain.train_graph``)."""
+        """A graph model of one camera, or of several fused (``o3dtrack.tracking.chain.train_graph``)."""
         runs = self.training_runs()
         return train_graph([runs[c] for c in cams], self._cameras(cams), self.arm,
                            members=members, progress=progress, **options)
 
     def train_cnn(self, cams, config, *, every=1, fused=False, progress=None):
         """The CNN of the cameras' clouds, and with ``fused`` of their clouds fused
-        (``tracking.chain.train_cnn``)."""
+        (``o3dtrack.tracking.chain.train_cnn``)."""
         runs = self.training_runs()
         return train_cnn([runs[c] for c in cams], self._cameras(cams), self.arm, config,
                          every=every, fused=fused, progress=progress,

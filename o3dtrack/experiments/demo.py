@@ -74,7 +74,7 @@ class DemoPlan:
     cnn_every: int
     minutes: str
     #: refine each camera's calibration over its training run (``calibrate --refine``): minutes of
-    #: work that needs a long run (on runs of about a hundred frames it did worse than the holds)
+    #: work, and a short run holds too few poses to improve on the holds
     refine: bool = False
 
 
@@ -86,7 +86,8 @@ class Demo:
     """The demo's steps, writing into ``out``, with the quick or the full plan (or ``plan``).
 
     ``log`` receives one line per step; ``progress(description, total)``, if given, returns a
-    callable that takes the count done.
+    callable that takes the count done; ``command`` is the command line its results.json is
+    headed by (default: this process's).
     """
 
     def __init__(self, out, *, quick=False, plan=None, seed=0, log=print, progress=None,
@@ -96,6 +97,7 @@ class Demo:
         self.plan = plan or PLANS["quick" if quick else "full"]
         self.quick, self.seed, self.log, self.progress = quick, seed, log, progress
         self.arm = load_arm()
+        self._bars = {}
         self.rig = SimulatedRig(self.out, self.arm, cameras=CAMERAS, log=log,
                                 progress=self._bar_on_first_call)
         self.times = {}
@@ -106,10 +108,9 @@ class Demo:
     def _bar_on_first_call(self, desc, done, total):
         """A ``progress(description, done, total)`` for calls that tell the total only as they
         report: a step's bar opens at its first report."""
-        bars = self.__dict__.setdefault("_bars", {})
-        if desc not in bars:
-            bars[desc] = self._bar(desc, total)
-        bars[desc](done)
+        if desc not in self._bars:
+            self._bars[desc] = self._bar(desc, total)
+        self._bars[desc](done)
 
     def _step(self, name):
         self.log(f"== {name}")

@@ -10,8 +10,9 @@ robot's reported state and the images disagree, as they would on a real rig:
 - **occlusion**: a hand-sized object 15 cm in front of the arm covers part of it for a while
   (no fault: the monitor should not alarm, and may go blind).
 
-A fault is due once the difference it makes reaches the issue's size (3 degrees in a joint or
-15 mm at the tool), and is detected by the first alarm at or after its start.
+A fault is due once the difference it makes reaches the size the monitor must catch (3 degrees
+in a joint or 15 mm at the tool, :data:`FAULT_DEG` and :data:`FAULT_MM`), and is detected by the
+first alarm at or after its start.
 
 With several cameras' recordings of the run, each time step is the first camera's frame with the
 others' nearest in time (a fused tracker's step). A collision stops the arm in every camera; the
@@ -29,7 +30,7 @@ from o3dtrack.io.matching import FusedItem, match_times
 from o3dtrack.tracking.loop import filtered
 from o3dtrack.tracking.monitor import Monitor, RobotLog
 
-#: The fault size the monitor must catch (the issue's target): degrees in a joint, mm at the tool.
+#: The fault size the monitor must catch, its detection target: degrees in a joint, mm at the tool.
 FAULT_DEG, FAULT_MM = 3.0, 15.0
 #: Seconds tracked before a collision, so that the tracker and its filter have warmed up.
 WARM_S = 3.0

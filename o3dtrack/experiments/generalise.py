@@ -1,4 +1,4 @@
-"""``o3dtrack bench generalise``: the README's chain on arms and rigs the trackers were not built on.
+"""``o3dtrack bench generalise``: the whole chain on arms and rigs the trackers were not built on.
 
 Each pair (arm variant, rig) is simulated and run as a user would: hold the reference poses,
 calibrate each camera with the background subtractor and refine it over the training run, train a
@@ -140,7 +140,7 @@ def _train_cnn(rig, cams, plan, log):
 
 
 def summary_rows(results):
-    """Rows of the README table: one per pair, then the means and worst over the pairs."""
+    """Rows of the summary table: one per pair, then the means and worst over the pairs."""
     rows = []
     for r in results:
         if r.failed is not None:

@@ -1,4 +1,5 @@
-"""The tracker's output CSV (SPEC): one row per frame, written and flushed as the frame is done."""
+"""The tracker's output CSV: one row per frame, written and flushed as the frame is done. Its
+columns are on the docs' file formats page (``docs/formats.md``)."""
 
 from __future__ import annotations
 
@@ -17,7 +18,7 @@ COLUMNS = ("frame", "timestamp_s", "alpha0_deg", "alpha1_deg", "alpha2_deg", "x_
 
 
 def track_columns(extra=(), *, cameras=False):
-    """A tracker CSV's columns: the SPEC's, then ``cameras`` (several cameras fused), then the
+    """A tracker CSV's columns: :data:`COLUMNS`, then ``cameras`` (several cameras fused), then the
     extra ones."""
     return COLUMNS + (("cameras",) if cameras else ()) + tuple(extra)
 
@@ -46,7 +47,8 @@ class TrackWriter:
 
     @property
     def columns(self):
-        """The SPEC columns, then ``cameras`` (several cameras fused), then the extra ones."""
+        """The output CSV's own columns (:data:`COLUMNS`), then ``cameras`` (several cameras
+        fused), then the extra ones."""
         return track_columns(self.extra, cameras=self.cameras)
 
     def write(self, index, timestamp, result, *, status=None, values=()):

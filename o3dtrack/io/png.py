@@ -1,8 +1,8 @@
 """Depth PNGs decoded fast.
 
-A recording's depth PNG (16-bit grey, SPEC) is most of a frame's read: libpng, through OpenCV,
-takes about 3.5 ms for 640x480, and most of that is zlib's inflate. ISA-L's inflate (``isal``)
-does the same in less than half the time, and undoing PNG's row filters is one compiled loop.
+A recording's depth PNG (16-bit grey) is most of a frame's read, and most of libpng's time
+(through OpenCV) is zlib's inflate. ISA-L's inflate (``isal``) is the faster of the two, and
+undoing PNG's row filters is one compiled loop.
 A PNG of another kind (interlaced, 8-bit, colour, an unknown critical chunk) is left to OpenCV,
 and so is one that does not decode here, so that its error is OpenCV's.
 """

@@ -1,4 +1,5 @@
-"""The Open3D frame folder of SPEC.md: read it, write it, and interpolate the robot log to frames.
+"""The recording folder (an Open3D frame folder): read it, write it, and interpolate the robot log
+to frames. Each file's contents are on the docs' file formats page (``docs/formats.md``).
 
 Layout (what ``o3d.t.io.RSBagReader.save_frames`` writes, plus two CSVs)::
 
@@ -17,7 +18,6 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import open3d as o3d
 
 from o3dtrack.errors import RecordingError
 from o3dtrack.io.png import decode_depth_png
@@ -116,6 +116,8 @@ class Frame:
     @property
     def rgbd(self):
         """The frame as an ``open3d.t.geometry.RGBDImage``."""
+        import open3d as o3d  # only here: the rest of the io layer does without Open3D
+
         return o3d.t.geometry.RGBDImage(o3d.t.geometry.Image(np.ascontiguousarray(self.color)),
                                         o3d.t.geometry.Image(np.ascontiguousarray(self.depth)))
 
@@ -422,7 +424,7 @@ def check_depth_scale(frame, where):
 
 
 def read_robot_log(path):
-    """A robot_state.csv (SPEC): times (n,), seconds, increasing, and angles (n, 3), degrees."""
+    """A recording's robot_state.csv: times (n,), seconds, increasing, and angles (n, 3), degrees."""
     rows = _read_csv(path, STATE_COLUMNS)
     if len(rows) < 2:
         raise RecordingError(f"{path}: needs at least two rows to interpolate")
@@ -573,7 +575,7 @@ class RecordingWriter:
         if T.shape != (4, 4):
             raise ValueError(f"Expected (4, 4) transform, got {T.shape}")
         (self.path / "camera_pose.json").write_text(json.dumps({"cam2robot": T.tolist()}, indent=4)
-                                                     + "\n")
+                                                    + "\n")
 
     def close(self):
         """Finish pending writes, close the CSVs and record the stream length in intrinsic.json."""

@@ -403,7 +403,7 @@ class _PipelineSource(Source):
         if color:
             c = color[0].as_video_stream_profile().get_intrinsics()
             same = (c.width, c.height, c.fx, c.fy, c.ppx, c.ppy) == (k.width, k.height, k.fx, k.fy,
-                                                                        k.ppx, k.ppy)
+                                                                     k.ppx, k.ppy)
             self._align = None if same else rs.align(rs.stream.depth)
 
     def _frames(self, stop, *, rewound=False):
@@ -746,7 +746,7 @@ def write_db3(path, frames, fps=30, *, streams=("depth", "color")):
                 out.depth_units = units
             sensor.on_video_frame(out)
             keep.append(image)
-        time.sleep(0.005)  # the recorder writes on its own thread; a busy machine lost a frame at 2 ms
+        time.sleep(0.005)  # the recorder writes on its own thread: a shorter pause loses frames
     time.sleep(0.5)
     for sensor in sensors:
         sensor.stop()

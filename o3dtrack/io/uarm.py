@@ -1,4 +1,5 @@
-"""The uArm Swift Pro over its serial port (SPEC: the protocol subset), and a log of its state.
+"""The uArm Swift Pro over its serial port (the few commands o3dtrack sends), and a log of its
+state.
 
 Every command goes out numbered (``#n P2200``) and waits for its own reply (``$n ok ...`` or
 ``$n E<code> ...``); event lines (``@...``) are kept apart, replies to commands that timed out
@@ -178,7 +179,7 @@ class StateLogger:
         Called with every sample, on the logger's thread (for example, a row of
         robot_state.csv for each recording).
     rate_hz : float
-        Polls per second (SPEC: 5 Hz or more).
+        Polls per second (5 Hz or more: the log is interpolated linearly to the frames' times).
 
     Attributes
     ----------

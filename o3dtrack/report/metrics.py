@@ -1,4 +1,4 @@
-"""The paper's Table 3 metrics (SPEC): per-angle MAE, per-axis tool MAE, err_alpha, err_pos."""
+"""The paper's Table 3 metrics: per-angle MAE, per-axis tool MAE, err_alpha, err_pos."""
 
 from __future__ import annotations
 

@@ -89,13 +89,17 @@ def _section(table):
     return "\n".join(parts)
 
 
-def page(name, source):
-    """The Markdown of results page ``name`` from one results file's data."""
+def page(name, sources):
+    """The Markdown of results page ``name`` from the results files' data of its kind: each
+    run's tables under its own header (one run for the demo's pages; the held-out pairs and
+    the reference pair of ``bench generalise`` side by side)."""
     title, intro, _, wanted = PAGES[name]
-    tables = {t.name: t for t in source["tables"]}
     parts = [f"# {title}", "", "<!-- written by `o3dtrack bench report`: edit the command, not "
-             "this page -->", "", header(source), "", intro]
-    parts += ["", *["\n\n".join(_section(tables[n]) for n in wanted if n in tables)]]
+             "this page -->", "", intro]
+    for source in sources:
+        tables = {t.name: t for t in source["tables"]}
+        parts += ["", header(source), ""]
+        parts += ["\n\n".join(_section(tables[n]) for n in wanted if n in tables)]
     return "\n".join(parts).rstrip() + "\n"
 
 
@@ -120,7 +124,7 @@ def write_pages(sources, out):
     written = []
     by_kind = {}
     for source in sources:
-        by_kind.setdefault(source["kind"], source)
+        by_kind.setdefault(source["kind"], []).append(source)
     for name, (_, _, kind, _) in PAGES.items():
         if kind in by_kind:
             path = out / f"{name}.md"

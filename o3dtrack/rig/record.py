@@ -3,8 +3,8 @@
 One thread per camera takes its frames and writes them (rows flushed as they come, so an
 interrupted run keeps what it recorded); a logger thread polls the robot's state into every
 recording's ``robot_state.csv``; the calling thread drives the arm through the motion. Frames and
-robot samples are timed on one host clock from the start of the run (SPEC), a robot sample at the
-middle of its request and reply.
+robot samples are timed on one host clock from the start of the run (the recording folder's
+timestamps, ``docs/formats.md``), a robot sample at the middle of its request and reply.
 """
 
 from __future__ import annotations

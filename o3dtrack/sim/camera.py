@@ -1,6 +1,6 @@
 """A simulated Intel RealSense D435: pinhole rays cast with Open3D, and the D435 depth noise model.
 
-The noise model follows SPEC.md (Intel's documentation): disparity noise of ``subpixel`` pixels, so
+The noise model follows Intel's documentation of the D435: disparity noise of ``subpixel`` pixels, so
 the depth RMS grows as Z^2 * s / (f * B); stereo occlusion (the shadow beside near objects and the
 invalid band on the left edge, about B * f / Z pixels wide), holes and flying pixels at depth edges,
 dropouts on grazing surfaces and at random, a minimum range of f * B / 126, and 1 mm quantisation.

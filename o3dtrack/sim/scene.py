@@ -14,7 +14,8 @@ import open3d as o3d
 from o3dtrack.arm.model import LINKS
 from o3dtrack.errors import ConfigError
 
-#: Mask labels (SPEC): moving arm parts, the static base, anything else.
+#: Mask labels, as a recording's ``masks/`` images hold them: moving arm parts, the static base,
+#: anything else.
 MOVING, STATIC_BASE, BACKGROUND = 255, 128, 0
 #: Textures drawn over a triangle's albedo.
 PLAIN, WOOD, PLASTER = 0, 1, 2

@@ -1,4 +1,5 @@
-"""``o3dtrack simulate``: write one SPEC recording per simulated camera."""
+"""``o3dtrack simulate``: write one recording folder per simulated camera (its files as the docs'
+file formats page, ``docs/formats.md``, describes them)."""
 
 from __future__ import annotations
 

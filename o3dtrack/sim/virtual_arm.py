@@ -1,4 +1,5 @@
-"""A uArm that lives in memory and speaks the SPEC's protocol subset, on a pseudo-terminal.
+"""A uArm that lives in memory and answers the serial commands o3dtrack sends a real one
+(``o3dtrack.io.uarm``), on a pseudo-terminal.
 
 Each joint moves on a trapezoidal speed profile (accelerate, cruise, brake) to the target of the
 last command, as the stepper drivers do. What the arm reports is what its motors were told, not

@@ -151,7 +151,7 @@ def train_cnn(runs, cameras, arm, config=None, *, every=1, fused=False, smoother
     arm : o3dtrack.arm.model.ArmModel
     config : o3dtrack.estimators.cnn.train.TrainConfig, optional
         With ``bend_deg`` other than 0, the clouds are bent in training about the links of an arm
-        shape learned from them (``tracking.training.bending_links``).
+        shape learned from them (``o3dtrack.tracking.training.bending_links``).
     every : int
         Train on every ``every``-th usable frame.
     fused : bool

@@ -1,21 +1,10 @@
-"""Several calibrated cameras as one observer: their frames matched in time and their arm clouds
-merged in the robot frame, tracked as one cloud.
-
-- :class:`MatchedSources` walks the first source's frames and, for each, takes from every other
-  source its frame nearest in time within a tolerance (default: half the first source's frame
-  interval). A source that ends or has no frame near a time leaves the others running.
-- :func:`fuse_clouds` merges the clouds on a voxel grid at the coarsest camera's pixel spacing,
-  so that what two cameras both see counts once and the cost stays flat. In each voxel the
-  points are averaged with weights of one over each camera's depth variance there (a D435's
-  noise grows as Z^2), so the nearer camera counts more.
-- :class:`FusedTracker` tracks the merged cloud with one model. The graph fit learns which
-  surface samples can be seen from the positions of the cameras that contributed. A fused graph
-  model also holds one model per camera; each camera's own cloud is tracked with its own, and
-  the estimates are combined with the fused one (:func:`combine_estimates`). The fits' errors
-  differ from one another more than they agree: on two tuning pairs their correlation was 0.1-0.5.
-  Each counts by its error near the pose (:func:`combine_at_pose`), learned from its training
-  run (``o3dtrack.estimators.errormap``): a camera the arm points at sees it end-on and reads it poorly,
-  and the fits of the cameras that see it side-on then count more.
+"""Models for several calibrated cameras as one observer: a training run's frames matched in time
+(``o3dtrack.io.matching.match_times``) and their arm clouds fused in the robot frame
+(``o3dtrack.vision.cloud.fuse_clouds``), a graph model or a CNN fitted on the fused clouds, and one
+model per camera on its own clouds, whose estimates the fused tracker
+(``o3dtrack.tracking.trackers.FusedTracker``) combines with the fused one. The Kalman smoother and
+the monitor's divergence tail are fitted on those combined estimates of the training run, as the
+tracker makes them.
 """
 
 from __future__ import annotations
@@ -67,7 +56,6 @@ def fit_fused_graph(model, runs, poses, *, members=None, **fit_options):
     run, as the fused tracker makes them. ``fit_options`` go to ``GraphModel.fit`` (progress,
     log). Returns the model; ``metrics_['matched_frames']`` holds how many of the first camera's
     frames each other camera had a frame for (:func:`fused_run`)."""
-
     fused, matched = fused_run(runs, poses)
     rec, _, truth = runs[0]
     views = ([c for _, cs, _ in runs for c in cs], np.concatenate([t for _, _, t in runs]),
@@ -131,16 +119,15 @@ def fit_fused_cnn(model, runs, poses, members, *, every=1, shape=None, progress=
     order of ``runs``), whose estimates the fused tracker combines with its own.
 
     The fused network starts from the members' trained network: it learns the same arm from
-    one cloud per moment where that one learnt from one per camera and moment, and trained from
-    scratch on the demo's runs it came out no better than a single camera. It goes on at a
-    share of the peak rate (``TrainConfig.start_lr_share``), which keeps more of what the
-    members' network learnt than the full rate's warm-up does. The Kalman smoother is
-    fitted on the combined estimates of the training run, and the divergence tail the monitor's
-    thresholds may take is measured on them. With ``shape`` (an ArmShape, see
-    ``tracking.training.bending_links``) the fused clouds are bent in training. ``progress`` and ``log``
-    go to ``CnnModel.fit``. Returns the model; ``training_['matched_frames']`` holds how many
-    of the first camera's frames each other camera had a frame for (:func:`fused_run`)."""
-
+    one cloud per moment where that one learnt from one per camera and moment, and those fewer
+    clouds alone train it no better than a single camera's. It goes on at a share of the peak
+    rate (``TrainConfig.start_lr_share``), which keeps more of what the members' network learnt
+    than the full rate's warm-up does. The Kalman smoother is fitted on the combined estimates
+    of the training run, and the divergence tail the monitor's thresholds may take is measured
+    on them. With ``shape`` (an ArmShape, see ``o3dtrack.tracking.training.bending_links``) the
+    fused clouds are bent in training. ``progress`` and ``log`` go to ``CnnModel.fit``. Returns
+    the model; ``training_['matched_frames']`` holds how many of the first camera's frames each
+    other camera had a frame for (:func:`fused_run`)."""
     fused, matched = fused_run(runs, poses)
     rec, _, truth = runs[0]
     clouds, angles = training_set([(fused, truth)], every=every)
@@ -159,5 +146,3 @@ def fit_fused_cnn(model, runs, poses, members, *, every=1, shape=None, progress=
     model.set_divergence_tail(combined, truth, rec.timestamps, fused)
     model.training_["matched_frames"] = matched
     return model
-
-

@@ -1,4 +1,4 @@
-"""The tracking loop: frames from a source -> tracker -> Kalman filter -> the SPEC CSV.
+"""The tracking loop: frames from a source -> tracker -> Kalman filter -> the output CSV.
 
 :func:`track_source` is the one loop behind ``o3dtrack track`` and the demo. Each row is written
 and flushed as its frame is done, so an interruption loses none; a frame that cannot be read, has
@@ -70,7 +70,7 @@ def smoothing_mode(smooth, smoother, live):
 def _frozen_heap(enabled):
     """What is alive before a live stream left out of Python's cyclic collections during it. A
     full collection walks every object alive, the libraries' included (torch and numba hold
-    hundreds of thousands): 150-200 ms with every thread stopped, a dozen camera frames dropped.
+    hundreds of thousands) with every thread stopped, long enough to drop a dozen camera frames.
     What exists before the stream is not its garbage."""
     if not enabled:
         yield
@@ -84,7 +84,7 @@ def _frozen_heap(enabled):
 
 
 def _resume(run, source, output, columns, arm, online, hold, keep, monitor):
-    """Take up what an interrupted ``output`` holds (``io.output.resume_point``): its rows
+    """Take up what an interrupted ``output`` holds (``o3dtrack.io.output.resume_point``): its rows
     counted and in ``run`` as a run's own are (``hold``: the frames and raw results, ``keep``:
     the written ones too); the online filter run over their angles; the source started after
     their last frame. Returns the Resumed rows (None: no file, start afresh)."""
@@ -180,7 +180,7 @@ class TrackRun:
 def track_source(source, tracker, output, *, smoother=None, smooth="auto", max_frames=None,
                  monitor=None, on_row=None, on_event=None, on_frame=None, on_bad_frame=None,
                  progress=None, stop=None, keep=True, resume=False):
-    """Track every frame of ``source`` and write the SPEC CSV.
+    """Track every frame of ``source`` and write the output CSV (``o3dtrack.io.output``).
 
     Parameters
     ----------

@@ -1,4 +1,5 @@
-"""Models: what is learned from a training run, and the model directory that stores it (SPEC).
+"""Models: what is learned from a training run, and the model directory that stores it (its files
+are on the docs' file formats page, ``docs/formats.md``).
 
 A model directory holds ``manifest.json`` (kind, o3dtrack version, configuration, training
 metrics), the Kalman model of the angles in ``kalman.json``, and the kind's weights: a graph model

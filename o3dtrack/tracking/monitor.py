@@ -40,7 +40,7 @@ from o3dtrack.io.recording import read_robot_log
 from o3dtrack.io.result import TrackResult
 from o3dtrack.io.uarm import StateLogger, UArm
 
-#: The columns a monitor run adds (SPEC), and those ``track --robot`` adds.
+#: The columns a monitor run adds to the output CSV, and those ``track --robot`` adds.
 ROBOT_COLUMNS = ("robot_alpha0_deg", "robot_alpha1_deg", "robot_alpha2_deg")
 MONITOR_COLUMNS = ROBOT_COLUMNS + ("divergence_deg", "divergence_mm")
 
@@ -97,8 +97,7 @@ class RobotLog:
 
     @classmethod
     def from_csv(cls, path, **kwargs):
-        """A robot_state.csv (SPEC)."""
-
+        """A recording's robot_state.csv."""
         return cls(*read_robot_log(path), name=str(path), **kwargs)
 
     def at(self, timestamp, arrived=None):
@@ -223,8 +222,9 @@ class Thresholds:
         if measure == "tail":
             if tail is None:
                 raise MonitorError("the model's manifest holds no divergence tail (a model "
-                                   "trained by this release has one); use the mean error or give "
-                                   "--max-deg and --max-mm")
+                                   "directory of format 0 may lack it, as may one trained on too "
+                                   "short a run); use the mean error or give --max-deg and "
+                                   "--max-mm")
             factor = TAIL_FACTOR if factor is None else factor
             derived_deg, derived_mm = factor * tail[0], factor * tail[1]
             basis = (f"{factor:g} x the {TAIL_PERCENTILE:g}th percentile of the divergence of the "
@@ -256,11 +256,11 @@ def default_measure(model):
 
     A CNN's mean error is its network's on the validation frames, and for a fused model that of
     the fused network alone, while the monitor judges the estimate combined with each camera's
-    network's, which errs less; 5 times that mean stood well above what a normal run's estimate
-    held, and slips of 3 degrees were caught late, where 1.5 times the tail of the judged
-    estimate caught them (README, the monitor). A graph model's tail, over the run its
-    correction was fitted on, was looser than its mean error's multiple where the training run
-    was harder than the runs watched."""
+    network's, which errs less: a multiple of that mean lies well above what a normal run's
+    estimate holds, and catches a slip late, where a multiple of the judged estimate's own tail
+    does not. A graph model's tail is measured over the run its correction was fitted on, and
+    is looser than its mean error's multiple where the training run is harder than the runs
+    watched."""
     if getattr(model, "kind", None) == "cnn" and model_tail(model) is not None:
         return "tail"
     return "error"

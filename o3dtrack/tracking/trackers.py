@@ -1,9 +1,19 @@
-"""The trackers: a calibrated camera's arm mask -> cloud in the robot frame -> a fitted model's
-estimate (graph fit + correction, or the sparse CNN).
+"""The trackers: a calibrated camera's arm cloud in the robot frame
+(``o3dtrack.vision.camera.Camera``) -> a fitted model's estimate (graph fit + correction, or the
+sparse CNN), from one camera or several as one observer.
 
-A :class:`Camera` is what a calibration gives: cam2robot and the arm mask. A tracker binds a
-fitted model (``o3dtrack.tracking.models``) to a camera; :func:`make_tracker` picks the tracker of the
-model's kind.
+A tracker binds a fitted model (``o3dtrack.tracking.models``) to a camera; :func:`make_tracker`
+picks the tracker of the model's kind, :func:`tracker_for` the one for one camera or several.
+
+:class:`FusedTracker` tracks the clouds of a time step's frames (``o3dtrack.io.matching``) merged
+into one (``o3dtrack.vision.cloud.fuse_clouds``) with one model; the graph fit learns which
+surface samples can be seen from the positions of the cameras that contributed. A fused model
+also holds one model per camera (``o3dtrack.tracking.fusion`` fits them): each camera's own cloud
+is tracked with its own, and the estimates are combined with the fused one. The fits' errors
+differ from one another more than they agree, and each counts by its error near the pose
+(``o3dtrack.estimators.combine.combine_at_pose``), learned from its training run
+(``o3dtrack.estimators.errormap``): a camera the arm points at sees it end-on and reads it poorly,
+and the fits of the cameras that see it side-on then count more.
 """
 
 from __future__ import annotations
@@ -134,7 +144,6 @@ class FusedTracker:
     """
 
     def __init__(self, model, cameras, *, cnn_backend="native"):
-
         self.model, self.cameras, self.arm = model, list(cameras), model.arm
         self.tracker = make_tracker(model, self.cameras[0], cnn_backend=cnn_backend)
         self.names = [c.name for c in self.cameras]

@@ -299,7 +299,7 @@ class KMeansBackground:
 
     def _rarely_ranged(self):
         """Pixels without depth in a fifth of the training frames or more, at native size; None
-        for a model without depth, or fitted before ``depth_valid_`` was kept."""
+        for a model without depth, or one whose file holds no ``depth_valid_``."""
         if not self.use_depth or getattr(self, "depth_valid_", None) is None:
             return None
         return self._native((self.depth_valid_ <= 1 - BLANK_SHARE).astype(np.uint8)).view(bool)
@@ -325,7 +325,7 @@ class KMeansBackground:
         surface was learnt, and the pixel had no depth in a fifth of the training frames or
         more (a far wall, a window, a black surface; a still surface would have shown its
         depth), so its depths came from what moved in front; None for a model without depth,
-        or fitted before this was kept. A fifth, as a surface that showed in a fifth of the
+        or one whose file holds no ``depth_valid_``. A fifth, as a surface that showed in a fifth of the
         run is learnt (``known``)."""
         rare = self._rarely_ranged()
         if rare is None:

@@ -1,6 +1,6 @@
 """Camera calibration: fit the arm's skeleton in a known pose to the cloud, and solve cam2robot.
 
-The robot frame has its origin on the table plane at the base axis, z up (SPEC). A calibration
+The robot frame has its origin on the table plane at the base axis, z up. A calibration
 takes one or more recordings of the arm held still in known poses and:
 
 1. averages each recording's depth over its frames (the per-pixel median), which brings the D435
@@ -36,7 +36,8 @@ from o3dtrack.vision.cloud import check_transform, depth_noise, drop_flying_pixe
 
 @dataclass
 class Calibration:
-    """The contents of ``calib/<camera>.json`` (SPEC), in library units.
+    """The contents of ``calib/<camera>.json``, in library units (the file's fields are on the
+    docs' file formats page, ``docs/formats.md``).
 
     Attributes
     ----------

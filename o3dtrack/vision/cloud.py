@@ -1,4 +1,11 @@
-"""Depth to point cloud, flying-pixel removal, and the move into the robot frame."""
+"""Depth to point cloud, flying-pixel removal, the move into the robot frame, and several
+cameras' arm clouds fused into one.
+
+:func:`fuse_clouds` merges the clouds on a voxel grid at the coarsest camera's pixel spacing, so
+that what two cameras both see counts once and the cost stays flat. In each voxel the points are
+averaged with weights of one over each camera's depth variance there (a D435's noise grows as
+Z^2), so the nearer camera counts more.
+"""
 
 from __future__ import annotations
 
@@ -153,7 +160,6 @@ def fuse_clouds(clouds, cameras, focal):
     focal : list of float, pixels
         Each camera's focal length.
     """
-
     clouds = [np.asarray(c, float) for c in clouds]
     if len(clouds) == 1:
         return clouds[0]

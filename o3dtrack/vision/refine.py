@@ -313,7 +313,7 @@ def refine_calibration(calib_path, recording, arm, *, output=None, frames=REFINE
     result = refine_pose(arm, clouds, np.radians(truth[index]), camera.cam2robot[:3, 3],
                          table=table, frames=len(index), max_points=REFINE_POINTS)
     refined = result.correction @ camera.cam2robot
-    U, _, Vt = np.linalg.svd(refined[:3, :3])  # orthonormal to 1e-9, as the SPEC asks
+    U, _, Vt = np.linalg.svd(refined[:3, :3])  # a calibration file's rotation is orthonormal to 1e-9
     refined[:3, :3] = U @ Vt
     check_transform(refined)
     depth = np.median(np.concatenate([(c - refined[:3, 3]) @ refined[:3, :3] for c in clouds

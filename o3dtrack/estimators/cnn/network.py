@@ -7,8 +7,8 @@ averaged away) starts at 8 mm; stride-2 stages (sparse conv, max pool, sparse co
 to 64 mm, with submanifold convs between; the 64 mm grid becomes a dense tensor (a few hundred
 cells over the box the arm reaches) that two dense layers turn into the outputs. At 1 m a D435
 samples the arm every 2-3 mm, so finer levels find few neighbours: a 4 mm start (``patch=4``,
-which older model directories hold) fills 1.4 cells in 64 with 1 mm voxels, and its 4 mm level
-costs time without adding accuracy (the README gives the figures).
+which a model directory of format 0 holds, ``o3dtrack.tracking.models.FORMAT``) fills 1.4 cells
+in 64 with 1 mm voxels, and its 4 mm level costs time without adding accuracy.
 
 The cloud arrives turned so that the arm's heading points along +x; the outputs are B's
 remainder from that heading, and L and R normalised to [-1, 1] over their limits (see
@@ -31,7 +31,7 @@ from o3dtrack.estimators.cnn.sparse import (
 )
 from o3dtrack.estimators.cnn.voxels import VoxelGrid, heading_of_cloud, rotate_about_z
 
-#: Stage widths by patch size (the 4-voxel network is the one older model directories hold).
+#: Stage widths by patch size (the 4-voxel network is the one of a format-0 model directory).
 WIDTHS = {4: (16, 32, 64, 96, 32), 8: (16, 32, 48, 32)}
 DEFAULT_PATCH = 8
 DEFAULT_CHANNELS = WIDTHS[DEFAULT_PATCH]
