@@ -22,6 +22,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+
 from conftest import run_cli
 
 
@@ -473,6 +474,7 @@ def test_a_1280x720_recording_is_read_at_its_depth_size(rig_runs, left_model, tm
     assert "frame 0 is 1280x720, fx=768.0" in lines[0]
 
 
+@pytest.mark.slow
 def test_colour_of_another_size_is_aligned_to_depth(rig_runs, left_model, tmp_path):
     """Colour recorded at twice the depth's size is reprojected onto the depth: where there is
     depth it is the colour of the same run recorded at the depth's size, and the tracker tracks
@@ -599,6 +601,7 @@ def test_a_signal_at_any_point_of_track_keeps_every_row(rig_runs, left_model, tm
         assert len(rows) >= {"tracking": 3, "finishing": frames - 1}.get(point, 0)
 
 
+@pytest.mark.slow
 def test_soak_holds_its_memory(rig_runs, left_model, arm, tmp_path):
     """1000 frames of a looped run through the tracking loop with both kinds of model: every
     frame tracked and a line every 250, and the memory after warm-up grows by less than 50 MB
@@ -624,6 +627,7 @@ def _track_process(rig_runs, left_model, out, *extra):
         stderr=subprocess.PIPE, text=True)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("smooth", ["none", "offline"])
 def test_resume_after_sigkill_loses_no_frame_and_repeats_none(rig_runs, left_model, arm,
                                                                tmp_path, smooth):

@@ -7,12 +7,13 @@ import sys
 
 import numpy as np
 import pytest
-from conftest import run_cli
 
 from o3dtrack.arm.loader import load_arm
 from o3dtrack.io.output import read_track
 from o3dtrack.io.recording import Recording
 from o3dtrack.vision.calibration import Calibration, pose_error, workspace_error
+
+from conftest import run_cli
 
 COMMANDS = (["simulate"], ["info"], ["calibrate"], ["cloud"], ["train"], ["train", "graph"],
             ["train", "cnn"], ["track"], ["snapshot"], ["plot"], ["evaluate"], ["bench"],
@@ -44,8 +45,9 @@ def test_the_entry_point_runs_as_a_module():
 
 
 def test_without_open3d_it_says_what_to_install(tmp_path):
+    # simulate draws the scene with Open3D (info reads a recording without it)
     code = ("import sys; sys.modules['open3d'] = None; from o3dtrack.cli import main; "
-            f"sys.argv = ['o3dtrack', 'info', {str(tmp_path)!r}]; main()")
+            f"sys.argv = ['o3dtrack', 'simulate', {str(tmp_path / 'run')!r}, '--frames', '1']; main()")
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert result.returncode == 1 and "Traceback" not in result.stderr
     assert "Open3D is not installed: pip install 'o3dtrack[cpu]'" in result.stderr
@@ -114,6 +116,7 @@ def test_calibrate_writes_the_calibration_and_its_background(rig_runs, left_mode
     assert rotation < 1.0 and origin < 0.005  # 6 frames a pose of the short run: looser than 30
 
 
+@pytest.mark.slow
 def test_calibrate_refines_over_the_training_run(rig_runs, left_model, tmp_path):
     calib_path, _ = left_model
     _, out, _ = run_cli("calibrate", rig_runs / "hold" / "left", "--background",
@@ -124,11 +127,10 @@ def test_calibrate_refines_over_the_training_run(rig_runs, left_model, tmp_path)
     assert refined.details["training_views"] > 0  # the run's frames joined the holds
     truth = Recording(rig_runs / "hold" / "left").cam2robot
     rotation, origin, _ = pose_error(refined.cam2robot, truth)
-    # this run's 107 frames are too few for the refinement to beat the holds (measured 0.09 deg,
-    # 6.1 mm mean over the working space; the holds with the run's frames 3.6 mm, alone 2.0 mm),
-    # and too few to pin it: distances that differ from those in the last bit (compiled, not
-    # NumPy) gave 0.07 deg, 8.0 mm. tests/test_shape.py and `bench generalise` measure it on runs
-    # long enough
+    # this run's 107 frames are too few for the refinement to beat the holds (about 0.1 deg and
+    # 6 mm mean over the working space, against 2-4 mm from the holds), and too few to pin it:
+    # distances that differ in the last bit move it by about 2 mm. tests/arm/test_shape.py and
+    # `bench generalise` hold it to the truth on runs long enough
     assert rotation < 0.5 and workspace_error(refined.cam2robot, truth, load_arm()) < 0.011
     code, _, err = run_cli("calibrate", rig_runs / "hold" / "left", "-o", tmp_path / "n.json",
                            "--refine", rig_runs / "train" / "left", check=False)
@@ -167,7 +169,7 @@ def test_cloud_of_two_cameras_lies_on_one_arm(rig_runs, left_model, tmp_path):
 
 
 def test_train_track_evaluate_plot_chain(rig_runs, left_model, tmp_path):
-    """Graph model directory, SPEC CSV, Table 3 metrics and plots, on the short rig runs."""
+    """Graph model directory, the track CSV, Table 3 metrics and plots, on the short rig runs."""
     calib, model = left_model
     assert {p.name for p in model.iterdir()} == {"manifest.json", "correction.npz", "kalman.json",
                                                  "shape.npz", "errors.npz"}
@@ -219,6 +221,7 @@ def test_snapshot_draws_the_estimate(rig_runs, left_model, tmp_path):
     assert red.sum() > 50
 
 
+@pytest.mark.slow
 def test_train_cnn_and_track_with_it(rig_runs, left_model, arm, tmp_path):
     """The CNN through the commands: a model directory (weights, manifest, Kalman), then track."""
     pytest.importorskip("torch")
@@ -272,6 +275,7 @@ def test_train_cnn_and_track_with_it(rig_runs, left_model, arm, tmp_path):
     assert code == 1 and "do not match" in err and len(err.strip().splitlines()) == 1
 
 
+@pytest.mark.slow
 def test_bench_graph_prints_table_2_and_the_corrections(rig_runs, left_model):
     calib, _ = left_model
     _, out, _ = run_cli("bench", "graph", "--train", rig_runs / "train" / "left", "--test",
@@ -310,6 +314,7 @@ def test_train_graph_with_the_arm_files_tubes(rig_runs, left_model, tmp_path):
     assert float(out.split("err_alpha")[1].split()[0]) < 5.0
 
 
+@pytest.mark.slow
 def test_bench_generalise_runs_the_chain_on_another_arm(tmp_path):
     """One tuning pair (the detailed arm, the default rig) on runs far too short for accuracy:
     the chain and its table, with calibration errors against the true camera poses."""

@@ -4,11 +4,12 @@ import json
 
 import numpy as np
 import pytest
-from conftest import run_cli
 
 from o3dtrack.errors import SourceError
 from o3dtrack.io.recording import Recording
 from o3dtrack.io.sources import BadFrame, FolderSource, open_source
+
+from conftest import run_cli
 
 pytest.importorskip("pyrealsense2")
 

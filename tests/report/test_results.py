@@ -9,7 +9,6 @@ from pathlib import Path
 
 import pytest
 
-from conftest import run_cli
 from o3dtrack.report.results import (
     HEADLINE_END,
     HEADLINE_START,
@@ -19,6 +18,8 @@ from o3dtrack.report.results import (
     write_results,
 )
 from o3dtrack.report.tables import Table
+
+from conftest import run_cli
 
 REPO = Path(__file__).resolve().parents[2]
 

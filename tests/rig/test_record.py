@@ -5,12 +5,13 @@ import errno
 
 import numpy as np
 import pytest
-from conftest import run_cli
 
 from o3dtrack.io.recording import Frame, Recording, RecordingWriter
 from o3dtrack.rig.record import CameraStats, LiveCamera, record_run
 from o3dtrack.sim.virtual_arm import VirtualArm
 from o3dtrack.vision.calibration import Calibration, pose_error, workspace_error
+
+from conftest import run_cli
 
 pytest.importorskip("serial")
 
@@ -35,6 +36,8 @@ def _log_error(text):
     return tuple(float(part.split()[0]) for part in line.split(", "))
 
 
+@pytest.mark.slow
+@pytest.mark.xdist_group("recorded")
 def test_the_virtual_rig_records_a_run_on_one_clock(recorded):
     out, text = recorded
     rec = Recording(out / "train" / "left")
@@ -52,6 +55,8 @@ def test_the_virtual_rig_records_a_run_on_one_clock(recorded):
     assert np.all(np.ptp(states[:, 1:], axis=0) > 15.0)
 
 
+@pytest.mark.slow
+@pytest.mark.xdist_group("recorded")
 def test_calibrate_train_track_evaluate_on_a_recorded_run(recorded, arm, tmp_path):
     out, _ = recorded
     calib = tmp_path / "left.json"
@@ -200,6 +205,8 @@ def test_a_camera_unplugged_mid_run_ends_its_stream_with_the_reason():
     assert stats.dropped == 2  # the device's clock skipped two frames between 2 and 3
 
 
+@pytest.mark.slow
+@pytest.mark.xdist_group("recorded")
 def test_a_db3_plays_as_a_live_camera_through_the_realsense_sdk(recorded, arm, tmp_path):
     """The RealSense SDK's code path: a .db3 played back by pyrealsense2 as a camera, in real
     time, while the (virtual) robot is logged; the file's end ends the run, keeping it all."""
@@ -272,6 +279,7 @@ def test_a_signal_as_record_starts_is_one_line(tmp_path, sig, code, said):
     assert not (tmp_path / "rec" / "left" / "frames.csv").exists()
 
 
+@pytest.mark.slow
 def test_two_cameras_record_into_their_named_folders_on_one_clock(tmp_path):
     run_cli("record", tmp_path, "--camera", "sim:left", "--camera", "sim:right", "--name", "a",
             "--name", "b", "--robot", "virtual", "--trajectory", "hold", "--hold-seconds", "0.5")

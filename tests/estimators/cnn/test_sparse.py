@@ -152,7 +152,7 @@ def test_spconv_backend_gives_the_same_outputs():
     with torch.no_grad():
         native, twin = net(x), SpconvArmNet(net)(x)
         exact = net.double()(SparseTensor(x.features.double(), x.coords, 3)).float()
-    # the native layers are float32-exact; spconv's CPU kernels were measured 2e-5 to 1.2e-4 off
+    # the native layers are float32-exact; spconv's CPU kernels are 2e-5 to 1.2e-4 off
     # on outputs of about 0.05 (over torch seeds), so they are held to 5e-4
     np.testing.assert_allclose(native.numpy(), exact.numpy(), atol=1e-6)
     np.testing.assert_allclose(twin.numpy(), exact.numpy(), atol=5e-4)

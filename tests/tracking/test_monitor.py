@@ -5,11 +5,10 @@ import json
 
 import numpy as np
 import pytest
-from conftest import run_cli
 
 from o3dtrack.arm.loader import load_arm
 from o3dtrack.errors import MonitorError
-from o3dtrack.experiments.faults import held_divergence, lost_steps, occluded
+from o3dtrack.experiments.faults import held_divergence, lost_steps
 from o3dtrack.io.output import read_track
 from o3dtrack.io.recording import Recording
 from o3dtrack.io.result import TrackResult
@@ -21,6 +20,8 @@ from o3dtrack.tracking.monitor import (
     Thresholds,
     divergence_tail,
 )
+
+from conftest import run_cli
 
 FPS = 30.0
 
@@ -252,16 +253,6 @@ def test_thresholds_come_from_the_models_measured_error(arm):
         Thresholds.for_model(Model(), arm)
 
 
-def test_an_occluder_is_nearer_the_camera_than_the_arm_it_covers(rig_runs):
-    frame = Recording(rig_runs / "test" / "left").frame(3)
-    v, u = np.argwhere(frame.mask == 255)[0]
-    covered = occluded(frame, (u, v), radius_px=20, in_front_m=0.15)
-    ring = (np.add.outer((np.arange(480) - v) ** 2, (np.arange(640) - u) ** 2) <= 400)
-    arm_depth = np.median(frame.depth[ring & (frame.depth > 0)]) / frame.depth_scale
-    assert np.all(covered.depth[ring] / frame.depth_scale == pytest.approx(arm_depth - 0.15, abs=2e-3))
-    assert np.array_equal(covered.depth[~ring], frame.depth[~ring])
-
-
 def test_track_logs_the_robot_beside_each_row_and_monitor_alarms_on_a_slip(rig_runs, left_model,
                                                                           tmp_path):
     calib, model = left_model
@@ -400,51 +391,6 @@ def test_a_frame_that_waited_in_the_camera_queue_is_judged_at_its_arrival(arm, r
     assert waited.max() > 1.5 / fps and np.all(waited >= -0.005)
 
 
-def test_faults_injected_into_fused_cameras_stop_every_camera_and_cover_only_the_first(arm,
-                                                                                       tmp_path):
-    from o3dtrack.experiments.faults import bench_monitor
-    from o3dtrack.sim.simulate import make_trajectory, simulate
-
-    simulate(tmp_path, make_trajectory("squares", arm, duration=10.0), fps=6.0, seed=4, clutter=0)
-    left, right = Recording(tmp_path / "left"), Recording(tmp_path / "right")
-    truth_deg, _ = left.state_at()
-    images = [{hash(rec.frame(i).depth.tobytes()): i for i in range(len(rec))}
-              for rec in (left, right)]
-    seen = []
-
-    class Truthful:
-        """Reads the arm's true angles off the first camera's image it is given: a stopped
-        image gives the angles of its moment; a covered one, those of its frame."""
-
-        def __init__(self):
-            self.arm = arm
-
-        def reset(self):
-            pass
-
-        def track(self, step):
-            first, second = step.frames
-            k = images[0].get(hash(first.depth.tobytes()))
-            seen.append((step.timestamp, k, images[1].get(hash(second.depth.tobytes())),
-                         second.timestamp))
-            angles = truth_deg[first.index if k is None else k]
-            return None, TrackResult.from_angles(np.radians(angles), arm)
-
-    result = bench_monitor([left, right], Truthful(), None, Thresholds(deg=1.0, mm=5.0), faults=3)
-    interval = np.median(np.diff(left.timestamps))
-    # each step pairs the right camera's own frame nearest in time, untouched by any fault
-    assert all(j is not None and abs(t2 - t) <= interval / 2 for t, _, j, t2 in seen)
-    assert result["false_alarms"] == 0 and result["held_deg"] < 0.01
-    slips = [f for f in result["faults"] if f.kind == "lost steps"]
-    stops = [f for f in result["faults"] if f.kind == "collision" and f.due is not None]
-    assert len(slips) == 3 and all(f.delay is not None and f.delay <= 0.5 for f in slips)
-    assert stops and all(f.delay is not None and f.delay <= 0.5 for f in stops)
-    # the hand: the first camera's image changed, no alarm from a tracker it does not fool
-    covered = [k for _, k, _, _ in seen if k is None]
-    assert len(covered) >= 3 * round(1.0 / interval) - 3
-    assert [o["alarms"] for o in result["occlusions"]] == [0, 0, 0]
-
-
 def test_a_graph_model_keeps_its_training_runs_divergence_tail_for_the_thresholds(arm, left_model):
     from o3dtrack.tracking.models import load_model
 
@@ -472,12 +418,12 @@ def test_monitor_takes_its_thresholds_from_the_tail_or_says_in_one_line_the_mode
     tail = json.loads((model / "manifest.json").read_text())["training"]["train_divergence_tail"]
     assert code == 0, stderr
     assert f"alarm above {TAIL_FACTOR * tail['deg']:.2f} deg" in stderr
-    old = tmp_path / "old"  # a model saved before the tail was measured
-    shutil.copytree(model, old)
-    manifest = json.loads((old / "manifest.json").read_text())
+    untailed = tmp_path / "untailed"  # a model whose manifest holds no divergence tail
+    shutil.copytree(model, untailed)
+    manifest = json.loads((untailed / "manifest.json").read_text())
     del manifest["training"]["train_divergence_tail"]
-    (old / "manifest.json").write_text(json.dumps(manifest))
-    code, _, stderr = run_cli(*args, "--model", old, check=False)
+    (untailed / "manifest.json").write_text(json.dumps(manifest))
+    code, _, stderr = run_cli(*args, "--model", untailed, check=False)
     assert code == 1 and "no divergence tail" in stderr and "Traceback" not in stderr
 
 

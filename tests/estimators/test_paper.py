@@ -28,7 +28,7 @@ def test_the_papers_fit_follows_the_arm_frame_to_frame(tmp_path, arm):
     angles, seconds = paper_run(PaperGraphFitter(arm), clouds)
     errors = np.degrees(np.abs(angles - truth))
     assert np.isfinite(errors).all()
-    # measured: 4.3 deg median and 11 deg at worst, raw: the free nodes sit on the seen surface,
+    # about 4 deg at the median and 11 at worst, raw: the free nodes sit on the seen surface,
     # off the joint axes, the bias the correction learns
     assert np.median(errors) < 6.0
     assert errors.max() < 20.0

@@ -42,9 +42,9 @@ def test_background_depth_is_the_far_surface_where_things_moved(rng):
 
 
 @pytest.fixture(scope="module")
-def fitted(rig_runs):
+def fitted(rig_runs, train_backgrounds):
     train = Recording(rig_runs / "train" / "left")
-    return {"depth": KMeansBackground().fit(train),
+    return {"depth": train_backgrounds["left"],
             "grey": KMeansBackground(use_depth=False).fit(train),
             "mog2": MOG2Background().fit(train)}
 
@@ -204,7 +204,8 @@ def test_arm_mask_takes_depth_within_reach_before_a_background_without_depth(arm
     far_frame = type(frame)(0, 0.0, frame.color, far, frame.K, frame.depth_scale, mask=frame.mask)
     got = mask.predict(far_frame)
     assert not (got & region & (frame.mask != 255)).any()
-    # a subtractor saved before it kept how often each pixel had depth is used as it was
+    # a subtractor whose file holds no share of frames with depth per pixel has no pixels
+    # ranged only at times: the mask is the zone's and the subtractor's alone
     del model.depth_valid_
     model._blank = None
     np.testing.assert_array_equal(mask.predict(frame), plain.predict(frame))

@@ -4,13 +4,14 @@ import shutil
 
 import numpy as np
 import pytest
-from conftest import run_cli
 
 from o3dtrack.estimators.combine import combine_estimates
 from o3dtrack.io.matching import MatchedSources, match_times
 from o3dtrack.io.recording import Frame, Recording
 from o3dtrack.io.sources import Source
 from o3dtrack.vision.cloud import fuse_clouds
+
+from conftest import run_cli
 
 
 def test_times_match_to_the_nearest_within_half_an_interval():
@@ -62,14 +63,6 @@ def test_fused_clouds_count_what_both_see_once_and_trust_the_nearer_camera(rng):
     # weights 1/sigma^2 with sigma ~ Z^2: the near camera (Z = 1 m) counts 16 times the far (2 m)
     expected = depth + (16 * 0.001 - 0.002) / 17
     assert np.median(fused[:, 2]) == pytest.approx(expected, abs=2e-4)
-
-
-@pytest.fixture(scope="module")
-def right_calib(rig_runs, tmp_path_factory):
-    out = tmp_path_factory.mktemp("right") / "right.json"
-    run_cli("calibrate", rig_runs / "hold" / "right", "--background", rig_runs / "train" / "right",
-            "-o", out, "--frames", "6")
-    return out
 
 
 def test_two_cameras_track_as_one_and_a_camera_that_stops_leaves_the_other(rig_runs, left_model,
@@ -277,6 +270,7 @@ def test_a_cnn_keeps_its_validation_spread_per_camera_for_its_members(arm, rng, 
         model.for_camera(2, [0, 0, 1.0])
 
 
+@pytest.mark.slow
 def test_a_fused_cnn_runs_the_cameras_network_on_each_camera_and_combines(rig_runs, left_model,
                                                                          right_calib, tmp_path,
                                                                          arm, monkeypatch):

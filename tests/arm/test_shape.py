@@ -19,6 +19,8 @@ from o3dtrack.vision.calibration import pose_error, workspace_error
 from o3dtrack.vision.cloud import arm_cloud
 from o3dtrack.vision.refine import refine_pose
 
+# the detailed arm's runs and what is learned from them are made once, on one worker
+pytestmark = pytest.mark.xdist_group("detailed_arm")
 
 @pytest.fixture(scope="module")
 def detailed(tmp_path_factory, arm):
@@ -156,15 +158,17 @@ def graph_models(detailed, arm):
     return models, {k: _raw_error_deg(m, test_clouds, test_angles) for k, m in models.items()}
 
 
+@pytest.mark.slow
 def test_graph_fit_with_the_learned_shape_beats_the_tubes(detailed, graph_models, arm):
     _, (_, test_clouds, test_angles) = detailed
     models, raw = graph_models
-    # measured: learned about 0.65 deg, tubes about 2.2 deg (raw fits, before the correction)
+    # the learned shape errs about 0.65 deg here, the tubes about 2.2 deg (raw fits, with no
+    # correction)
     assert raw["learn"] < 0.6 * raw["tubes"]
     assert raw["learn"] < 1.2
     # something hides the elbow (30 mm about it): the surface there faces the camera but has no
-    # points, and its samples must not drag the arm toward what is seen (measured: 0.76 deg with
-    # the learned saturation, 1.17 deg without, against 0.64 deg with the elbow in view)
+    # points, and its samples must not drag the arm toward what is seen (about 0.76 deg with the
+    # learned saturation, 1.17 deg without, against 0.64 deg with the elbow in view)
     hidden = [p[np.linalg.norm(p - arm.key_points(a)[2], axis=1) > 0.03]
               for p, a in zip(test_clouds, test_angles)]
     learned = models["learn"]
@@ -179,6 +183,7 @@ def test_graph_fit_with_the_learned_shape_beats_the_tubes(detailed, graph_models
     assert occluded[learned.seen_scale_] < 0.9 * occluded[None]
 
 
+@pytest.mark.slow
 def test_points_off_the_arm_do_not_drag_the_learned_fit(detailed, graph_models, arm, rng):
     _, (_, test_clouds, test_angles) = detailed
     models, raw = graph_models
@@ -198,11 +203,12 @@ def test_points_off_the_arm_do_not_drag_the_learned_fit(detailed, graph_models, 
         fitter.outlier_scale = scale
         fits = fit_run(fitter, shadowed).angles
         error[scale] = np.degrees(np.abs(fits - test_angles).mean())
-    # measured: 0.55 deg with the saturated steps, 2.9 deg without, 0.49 deg with no shadow
+    # about 0.55 deg with the saturated steps, 2.9 deg without, 0.49 deg with no shadow
     assert error[learned.seen_scale_] < raw["learn"] + 0.2
     assert error[learned.seen_scale_] < 0.8 * error[None]
 
 
+@pytest.mark.slow
 def test_a_urdf_arms_meshes_are_a_shape_and_where_learning_starts(detailed, graph_models, arm,
                                                                  tmp_path):
     pytest.importorskip("yourdfpy")
@@ -217,8 +223,8 @@ def test_a_urdf_arms_meshes_are_a_shape_and_where_learning_starts(detailed, grap
         model = GraphModel(cad, shape=shape).fit(clouds, angles, viewpoint=rec.cam2robot[:3, 3])
         raw[shape] = _raw_error_deg(model, test_clouds, test_angles)
     # the arm's own meshes, exact here, fit better than what one camera's run taught; learning
-    # from them keeps some of that (measured: meshes 0.28 deg, learned from the meshes 0.53,
-    # learned from the motion alone 0.94)
+    # from them keeps some of that (about 0.28 deg on the meshes, 0.53 learned from the meshes,
+    # 0.94 learned from the motion alone)
     learned = graph_models[1]["learn"]
     assert raw["mesh"] < 0.5 * learned
     assert raw["learn"] < 0.85 * learned
@@ -226,6 +232,7 @@ def test_a_urdf_arms_meshes_are_a_shape_and_where_learning_starts(detailed, grap
         GraphModel(arm, shape="mesh")
 
 
+@pytest.mark.slow
 def test_refinement_brings_a_wrong_camera_pose_back_to_the_truth(detailed, arm):
     (rec, clouds, angles), _ = detailed
     fitter = GraphFitter(arm)
@@ -240,9 +247,9 @@ def test_refinement_brings_a_wrong_camera_pose_back_to_the_truth(detailed, arm):
     result = refine_pose(arm, moved, angles, wrong[:3, 3], frames=150)
     refined = result.correction @ wrong
     before, after = workspace_error(wrong, truth, arm), workspace_error(refined, truth, arm)
-    # measured: 5.1 mm -> 0.9 mm mean over the working space
+    # about 5.1 mm -> 1.4 mm mean over the working space
     assert after < 0.3 * before
-    assert pose_error(refined, truth)[0] < 0.3  # measured 1.58 -> 0.17 deg
+    assert pose_error(refined, truth)[0] < 0.3  # about 1.58 -> 0.16 deg
     assert result.history and result.residual < 0.003
 
 
@@ -308,6 +315,7 @@ def _counted_fit_run(model, clouds):
     return fit_run(fitter, clouds).angles, count[0]
 
 
+@pytest.mark.slow
 def test_a_rejected_step_is_retried_shorter_so_the_fit_spends_fewer_evaluations(detailed,
                                                                                graph_models,
                                                                                monkeypatch):
@@ -324,14 +332,12 @@ def test_a_rejected_step_is_retried_shorter_so_the_fit_spends_fewer_evaluations(
     fits, evaluations = {}, {}
     retry = graphfit.REJECTED_DAMPING
     # the rule alone: a longer trial's fallback to the plain step avoids some of the same
-    # rejections (on the demo --quick test run, with both, 12.2 evaluations a frame; without
-    # the retry's least damping 14.2)
+    # rejections, which would hide part of what the retry's least damping saves
     monkeypatch.setattr(graphfit, "STEP_GROWTH", 1.0)
     for damping in (retry, 0.0):
         monkeypatch.setattr(graphfit, "REJECTED_DAMPING", damping)
         fits[damping], evaluations[damping] = _counted_fit_run(model, test_clouds)
-    # measured: 439 evaluations against 473, the same poses in every frame; on the held-out
-    # pair 201's test runs, through the subtractor's masks, 16% and 23% fewer
+    # about 439 evaluations against 473 here, the same poses in every frame
     assert evaluations[retry] < 0.97 * evaluations[0.0]
     error = {k: np.degrees(np.abs(v - test_angles).mean()) for k, v in fits.items()}
     assert error[retry] < error[0.0] + 0.05
@@ -340,6 +346,7 @@ def test_a_rejected_step_is_retried_shorter_so_the_fit_spends_fewer_evaluations(
     assert np.median(np.degrees(np.abs(new - old)).max(axis=1)) < 0.05
 
 
+@pytest.mark.slow
 def test_a_step_along_the_last_is_tried_longer_so_the_fit_spends_fewer_evaluations(
         detailed, graph_models, monkeypatch):
     """On the learned surface the accepted steps run down a valley, each much like the one
@@ -356,7 +363,7 @@ def test_a_step_along_the_last_is_tried_longer_so_the_fit_spends_fewer_evaluatio
     for factor in (growth, 1.0):
         monkeypatch.setattr(graphfit, "STEP_GROWTH", factor)
         fits[factor], evaluations[factor] = _counted_fit_run(model, test_clouds)
-    # measured: 441 evaluations against 454, 0.68 deg against 0.84 deg
+    # about 441 evaluations against 454, 0.68 deg against 0.84 deg
     assert evaluations[growth] < 0.985 * evaluations[1.0]
     error = {k: np.degrees(np.abs(v - test_angles).mean()) for k, v in fits.items()}
     assert error[growth] < error[1.0] + 0.02

@@ -197,6 +197,7 @@ def _lasting_errors(rng, truth, noise=0.01, keep=0.8):
     return errors
 
 
+@pytest.mark.slow
 def test_noise_learned_from_the_truth_smooths_lasting_errors_better_than_em(rng, tmp_path):
     truth, _ = _run(rng, n=600)
     measured = truth + _lasting_errors(rng, truth)

@@ -10,6 +10,7 @@ from o3dtrack.io.output import read_track
 from o3dtrack.io.recording import Recording
 
 
+@pytest.mark.slow
 def test_the_demo_runs_through_and_reports(tmp_path):
     pytest.importorskip("torch")
     pytest.importorskip("matplotlib")
@@ -30,8 +31,8 @@ def test_the_demo_runs_through_and_reports(tmp_path):
             assert m["frames"] == len(test) and m["misses"] == int((~ok).sum())
         # 40x-fast runs and two epochs: a working chain, not the targets; a broken one (wrong
         # frame, wrong camera, untrained correction) is off by tens of degrees
-        assert metrics[f"graph/{cam}/test"]["err_alpha_deg"] < 6.0  # 3.7-3.9 measured
-        assert metrics[f"cnn/{cam}/test"]["err_alpha_deg"] < 15.0  # 8.3 after two epochs
+        assert metrics[f"graph/{cam}/test"]["err_alpha_deg"] < 6.0  # a working chain: about 4
+        assert metrics[f"cnn/{cam}/test"]["err_alpha_deg"] < 15.0  # two epochs: about 8
     calibration = report.split("Calibration (3 poses")[1].split("\n\n")[0].splitlines()[3:]
     for row in calibration:  # the hold run at 1.5 FPS: fewer frames a pose than a real run
         camera, _, rotation, origin, _ = row.split()

@@ -13,7 +13,7 @@ def random_states(arm, rng, n):
     return states[arm.within_limits(states)][:n]
 
 
-def test_spec_check_value(arm):
+def test_the_tool_at_the_check_pose_is_where_the_firmware_puts_it(arm):
     tool = arm.tool_from_angles(np.radians([90.0, 90.0, 0.0]))
     np.testing.assert_allclose(tool * 1000, [228.66, 0.0, 174.92], atol=1e-9)
 

@@ -84,9 +84,9 @@ def test_a_link_the_cloud_hides_from_the_camera_is_not_taken_for_missing(arm, le
 def test_a_graph_model_fits_with_the_surface_samples_it_was_trained_with(arm, left_model,
                                                                          tmp_path):
     """The count of surface samples is part of a model (its correction learned the fits they
-    give); a model saved before the count was kept was trained with 64 a link, and is tracked
-    with 64. The surface's gap to the cloud, a median, takes at most 64 a link whatever the
-    count."""
+    give); a manifest without the count is of format 0, whose models were trained with 64 a
+    link, and is tracked with 64. The surface's gap to the cloud, a median, takes at most 64 a
+    link whatever the count."""
     import json
     import shutil
 

@@ -4,7 +4,6 @@ import pytest
 
 from o3dtrack.errors import CalibrationError
 from o3dtrack.io.recording import Recording
-from o3dtrack.vision.background import KMeansBackground
 from o3dtrack.vision.calibration import (
     Calibration,
     calibrate,
@@ -12,12 +11,6 @@ from o3dtrack.vision.calibration import (
     still_segments,
     still_view,
 )
-
-
-@pytest.fixture(scope="module")
-def backgrounds(rig_runs):
-    return {name: KMeansBackground().fit(Recording(rig_runs / "train" / name))
-            for name in ("left", "right")}
 
 
 def views(rig_runs, camera, background=None, poses=None):
@@ -37,25 +30,27 @@ def test_still_segments_find_the_poses_held(rig_runs, arm):
 
 @pytest.mark.parametrize("camera, use_background", [("left", True), ("right", True),
                                                      ("left", False), ("right", False)])
-def test_calibration_meets_the_target(rig_runs, arm, backgrounds, camera, use_background):
-    rec, still = views(rig_runs, camera, backgrounds[camera] if use_background else None)
+def test_calibration_meets_the_target(rig_runs, arm, train_backgrounds, camera, use_background):
+    rec, still = views(rig_runs, camera, train_backgrounds[camera] if use_background else None)
     calib = calibrate(still, arm, camera=camera)
     assert calib.details["method"] == ("background" if use_background else "pose difference")
     R = calib.cam2robot[:3, :3]
     assert abs(np.linalg.det(R) - 1) < 1e-9 and np.allclose(R.T @ R, np.eye(3), atol=1e-9)
     rotation, origin, workspace = pose_error(calib.cam2robot, rec.cam2robot)
-    # target 0.5 deg and 3 mm; measured 0.2-0.5 deg and 1-2 mm on longer runs; 2 deg or 10 mm fails
+    # the target, 0.5 deg and 3 mm, is for full runs (0.2-0.5 deg and 1-2 mm there); the short
+    # runs' fewer frames a pose allow 0.8 deg, and a broken calibration errs by 2 deg or 10 mm
     assert rotation < 0.8
     assert origin < 0.003
     assert 0 < calib.residual_mm < 8
 
 
-def test_same_files_give_the_same_calibration(rig_runs, arm, backgrounds):
-    _, still = views(rig_runs, "right", backgrounds["right"])
+def test_same_files_give_the_same_calibration(rig_runs, arm, train_backgrounds):
+    _, still = views(rig_runs, "right", train_backgrounds["right"])
     first, second = calibrate(still, arm), calibrate(still, arm)
     np.testing.assert_array_equal(first.cam2robot, second.cam2robot)
 
 
+@pytest.mark.slow
 def test_arm_not_visible_is_refused(rig_runs, arm):
     rec = Recording(rig_runs / "hold" / "left")
     view = still_view(rec, arm.reference_poses[1], frames=4)

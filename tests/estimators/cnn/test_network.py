@@ -12,6 +12,8 @@ from o3dtrack.io.recording import Recording
 from o3dtrack.tracking.monitor import TAIL_FACTOR, TAIL_MIN_FRAMES, Thresholds
 from o3dtrack.vision.cloud import arm_cloud
 
+from conftest import thread_share
+
 
 def _skeleton_cloud(arm, angles, rng, n=600, noise=0.003):
     """Points along the moving links (and a blob for the base), like an arm cloud."""
@@ -47,6 +49,7 @@ def test_heading_of_cloud_follows_the_base_angle(arm, rng, b_deg):
     assert abs(np.degrees(heading_of_cloud(turned, 0.07)) - (b_deg - 10)) < 2.0
 
 
+@pytest.mark.slow
 def test_a_small_network_learns_a_short_run(rig_runs, arm, tmp_path):
     torch = pytest.importorskip("torch")
     pytest.importorskip("safetensors")
@@ -69,7 +72,7 @@ def test_a_small_network_learns_a_short_run(rig_runs, arm, tmp_path):
            np.where(inside[:, None], np.radians(angles), np.nan))
     config = TrainConfig(epochs=12, batch_size=8, lr=3e-3, channels=(8, 16, 16, 16), block=10,
                          patience=12)
-    torch.set_num_threads(2)
+    torch.set_num_threads(thread_share())
     model = CnnModel(arm, config=config).fit(clouds, truth, run=run)
     predicted = model.predict(clouds)
     mae = np.degrees(np.abs(predicted - truth).mean(axis=0))
@@ -95,7 +98,7 @@ def test_a_small_network_learns_a_short_run(rig_runs, arm, tmp_path):
     assert Thresholds.for_model(loaded, arm, measure="tail").deg == pytest.approx(
         TAIL_FACTOR * tail["deg"])
     # trained on from the trained network, at its share of the peak rate, it keeps what it knew:
-    # its validation error stays near its start's (at the full rate, the warm-up's steps took it
+    # its validation error stays near its start's (at the full rate, the warm-up's steps take it
     # to 1.3 times that here, and the fused network's on the demo's runs to twice its first epoch's)
     from o3dtrack.estimators.cnn.train import train_cnn
 
