@@ -26,10 +26,12 @@ from o3dtrack.errors import (
     O3dTrackError,
     RecordingError,
 )
-from o3dtrack.runtime.version import VERSION as __version__
 
-#: Each public name and the module that defines it.
+#: Each public name and the module that defines it. The version too is read when first asked
+#: for: importlib.metadata is slow to import, and the command line takes over Ctrl-C and SIGTERM
+#: only once this package has loaded.
 _EXPORTS = {
+    "__version__": "o3dtrack.runtime.version",
     "ArmModel": "o3dtrack.arm.model",
     "load_arm": "o3dtrack.arm.loader",
     "Recording": "o3dtrack.io.recording",
@@ -62,7 +64,7 @@ def __getattr__(name):
     module = _EXPORTS.get(name)
     if module is None:
         raise AttributeError(f"module 'o3dtrack' has no attribute {name!r}")
-    value = getattr(import_module(module), name)
+    value = getattr(import_module(module), "VERSION" if name == "__version__" else name)
     globals()[name] = value
     return value
 

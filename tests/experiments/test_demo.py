@@ -8,6 +8,7 @@ import pytest
 from o3dtrack.experiments.demo import CAMERAS, MODELS, Demo, DemoPlan
 from o3dtrack.io.output import read_track
 from o3dtrack.io.recording import Recording
+from o3dtrack.report.results import read_results, write_pages
 
 
 @pytest.mark.slow
@@ -41,3 +42,15 @@ def test_the_demo_runs_through_and_reports(tmp_path):
     assert len(list((tmp_path / "snapshots").glob("*.png"))) >= 8
     assert len(list((tmp_path / "plots").glob("*.png"))) == 12
     assert any(line.startswith("== train the CNN") for line in lines)
+    # the results pages carry the run's own figures: the headline is metrics.json's test errors
+    written = write_pages([read_results(tmp_path)], tmp_path / "pages")
+    assert {p.name for p in written} >= {"index.md", "accuracy.md", "speed.md"}
+    index = (tmp_path / "pages" / "index.md").read_text()
+    for cam in CAMERAS:
+        for model in MODELS:
+            m = metrics[f"{model}/{cam}/test"]
+            row = (f"| {model} | quick demo, test run, {cam} camera | {m['err_alpha_deg']:.2f} | "
+                   f"{m['err_pos_mm']:.1f} |")
+            assert row in index, (row, index)
+    accuracy = (tmp_path / "pages" / "accuracy.md").read_text()
+    assert "| measured by |" in accuracy and "## Table 3" in accuracy

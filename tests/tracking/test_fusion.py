@@ -143,6 +143,7 @@ def test_each_estimate_counts_by_its_error_near_the_pose(rng):
     assert np.degrees(np.abs(by_pose - test).mean()) < 0.6 * np.degrees(np.abs(by_run - test).mean())
 
 
+@pytest.mark.slow
 def test_a_fused_graph_model_keeps_a_model_per_camera_and_combines_them(rig_runs, left_model,
                                                                         right_calib, tmp_path,
                                                                         arm):
