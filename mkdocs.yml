@@ -51,6 +51,7 @@ nav:
       - results/accuracy.md
       - results/calibration.md
       - results/held-out.md
+      - results/monitor.md
       - results/speed.md
   - Development:
       - Architecture: architecture.md

@@ -12,6 +12,7 @@ from o3dtrack.cli.options import (
     calib_option,
     clouds_with_bar,
     model_option,
+    nats_option,
     thresholds_option,
 )
 
@@ -243,16 +244,19 @@ def soak(test_path, calib, model, frames, every, arm):
 @click.option("--faults", type=click.IntRange(min=1), default=12, show_default=True,
               help="Faults of each kind injected (lost steps, collisions, occlusions).")
 @thresholds_option
+@nats_option
 @click.option("--factor", type=click.FloatRange(min=0, min_open=True),
-              help="Thresholds as this multiple of the measure --thresholds names [default: as "
-                   "`monitor --factor`].")
+              help="With --thresholds error or tail: the thresholds as this multiple of the "
+                   "measure [default: as `monitor --factor`].")
 @click.option("--seed", type=int, default=0, show_default=True,
               help="Seeds where and when the faults are injected.")
 @arm_option
-def monitor(test_paths, calib, model, faults, thresholds, factor, seed, arm):
+def monitor(test_paths, calib, model, faults, thresholds, nats, factor, seed, arm):
     """The safety monitor on a recorded run: false alarms on the run as it is, and faults
     injected into it (lost steps of 3 and 6 degrees in each joint, collisions that stop the arm
-    in the images while the log moves on, a hand over the arm), with the time to each alarm.
+    in the images while the log moves on, the log frozen as the arm moves off, a drift of 1
+    degree per second, a hand over the arm), with the time to each alarm. `bench alarms`
+    measures the same over an hour of simulated runs.
     Several --test recordings of one run are tracked fused, as `monitor SOURCE...` does; the
     hand then stands in front of the first camera only."""
     from o3dtrack.cli.options import check_pairs
@@ -260,14 +264,14 @@ def monitor(test_paths, calib, model, faults, thresholds, factor, seed, arm):
     from o3dtrack.experiments.faults import FAULT_DEG, FAULT_MM, bench_monitor
     from o3dtrack.io.recording import Recording
     from o3dtrack.report.tables import text_table
-    from o3dtrack.tracking.monitor import Thresholds
+    from o3dtrack.tracking.monitor import alarm_rule
 
     check_pairs(test_paths, calib, "--test recording")
     recordings = [Recording(p) for p in test_paths]
     rows = []
     for path in model:
         fitted, tracker = load_tracker(path, calib, arm, "native", "none")
-        limits = Thresholds.for_model(fitted, arm, measure=thresholds, factor=factor)
+        limits = alarm_rule(fitted, arm, measure=thresholds, factor=factor, nats=nats)
         click.echo(f"{path.name}: {limits.describe()}", err=True)
         result = bench_monitor(recordings, tracker, fitted.smoother_, limits,
                                faults=faults, seed=seed,
@@ -281,11 +285,12 @@ def monitor(test_paths, calib, model, faults, thresholds, factor, seed, arm):
 
 def monitor_rows(name, result, thresholds):
     """The table rows of one model's ``bench_monitor`` result."""
+    rule = (f"held {thresholds.confirm_s:g} s {result['held_deg']:.2f} / "
+            f"{result['held_mm']:.1f} (thresholds {thresholds.deg:.2f} / {thresholds.mm:.1f})"
+            if hasattr(thresholds, "deg") else f"sequential test at {thresholds.nats:g} nats")
     rows = [[name, "normal run", result["frames"], result["false_alarms"], "-", "-",
              f"largest divergence {result['max_deg']:.2f} deg / {result['max_mm']:.1f} mm, "
-             f"held {thresholds.confirm_s:g} s {result['held_deg']:.2f} / {result['held_mm']:.1f} "
-             f"(thresholds {thresholds.deg:.2f} / {thresholds.mm:.1f}); "
-             f"monitor {result['ms']:.3f} ms/frame"]]
+             f"{rule}; monitor {result['ms']:.3f} ms/frame"]]
     groups = {}
     for fault in result["faults"]:
         key = fault.kind + ("" if fault.offset_deg is None else f" {abs(fault.offset_deg):.0f} deg")
@@ -434,6 +439,61 @@ def generalise(out, pairs, grid_frames, test_frames, cnn_pairs, cnn_minutes, cal
     click.echo(f"\n{out / RESULTS}: the tables, for `o3dtrack bench report`", err=True)
 
 
+@command.command("alarms")
+@click.argument("out", type=click.Path(file_okay=False, path_type=Path))
+@click.option("--minutes", type=click.FloatRange(min=0, min_open=True), default=None,
+              help="Held-out clean motion to run, minutes [default: all of it, 61 min].")
+@click.option("--no-tuning", "tuning", flag_value=False, default=True,
+              help="Leave out the tuning runs the default sensitivity is chosen on.")
+@click.option("--workers", type=click.IntRange(min=1), default=None,
+              help="Runs tracked side by side, one process each [default: the cores].")
+@click.option("--pair", default=None, metavar="VARIANT:SEED:RIG:SEED",
+              help="Another arm and rig, as `bench generalise` names its pairs (e.g. "
+                   "detailed:0:random:201) [default: our default arm on the default rig].")
+def alarms(out, minutes, tuning, workers, pair):
+    """The safety monitor's false alarms per hour and detection delays, one camera and two
+    fused, over an hour of clean simulated motion of our default arm and rig.
+
+    Simulates the rig into OUT (hold, grid training run, calibration, a graph model of the left
+    camera and one of both fused; kept where they are there already), then the clean runs
+    (moves between random poses and the squares, at several speeds and seeds), tracks each once
+    and runs the monitor over them at each sensitivity of its sequential test and with fixed
+    thresholds: every alarm on a clean run is false, and faults put into the runs (steps of 2,
+    3 and 6 degrees in a joint, the log frozen, the arm stopped, a drift of 1 degree per second)
+    give the delays. Writes OUT/results.json (for `bench report`) and OUT/plots/alarms.png,
+    the false alarms against the delays. About 45 minutes on two cores.
+    """
+    from o3dtrack.arm.loader import load_arm
+    from o3dtrack.errors import O3dTrackError
+    from o3dtrack.experiments.alarms import bench_alarms, plot_curve
+    from o3dtrack.report.results import RESULTS, write_results
+
+    scene = None
+    if pair is not None:
+        parts = pair.split(":")
+        if len(parts) != 4 or parts[0] not in ("default", "detailed", "random") or \
+                parts[2] not in ("default", "random") or not all(p.isdigit() for p in parts[1::2]):
+            raise click.BadParameter(f"expected VARIANT:SEED:RIG:SEED such as "
+                                     f"detailed:0:random:201, got {pair!r}", param_hint="--pair")
+        scene = {"arm_variant": parts[0], "variant_seed": int(parts[1]), "rig": parts[2],
+                 "rig_seed": int(parts[3])}
+    with StepBars("bench alarms") as progress:
+        tables, figure, chosen = bench_alarms(out, load_arm(), minutes=minutes, tuning=tuning,
+                                              workers=workers, scene=scene, progress=progress,
+                                              log=lambda line: click.echo(line, err=True))
+    for table in tables:
+        click.echo(f"\n{table.title}\n")
+        click.echo(table.text())
+        click.echo(f"\n{table.note}")
+    (out / "plots").mkdir(parents=True, exist_ok=True)
+    try:
+        click.echo(f"{plot_curve(figure, out / 'plots' / 'alarms.png')}", err=True)
+    except O3dTrackError as exc:  # no matplotlib: the tables hold it all
+        click.echo(f"no plot: {exc}", err=True)
+    write_results(out, "alarms", tables, chosen_nats=chosen, figure=figure, pair=pair)
+    click.echo(f"\n{out / RESULTS}: the tables, for `o3dtrack bench report`", err=True)
+
+
 @command.command("report")
 @click.argument("folders", metavar="DIR...", nargs=-1, required=True,
                 type=click.Path(file_okay=False, path_type=Path))
@@ -443,10 +503,11 @@ def generalise(out, pairs, grid_frames, test_frames, cnn_pairs, cnn_minutes, cal
 @click.option("--readme", type=click.Path(dir_okay=False, exists=True, path_type=Path),
               help="Also put the headline table between this README's results markers.")
 def report(folders, output, readme):
-    """Write the results pages from what `demo` and `bench generalise` measured.
+    """Write the results pages from what `demo`, `bench generalise` and `bench alarms` measured.
 
-    Each DIR is the output folder of `o3dtrack demo` or `o3dtrack bench generalise`, with its
-    results.json. The pages (accuracy, calibration, held-out arms and rigs, speed, and an index
+    Each DIR is the output folder of `o3dtrack demo`, `o3dtrack bench generalise` or `o3dtrack
+    bench alarms`, with its results.json. The pages (accuracy, calibration, held-out arms and
+    rigs, speed, the safety monitor, and an index
     with the headline table) start with the command that measured them, its commit, date and
     machine; a page whose run is not among the DIRs is left as it is.
     """

@@ -4,7 +4,7 @@ import json
 
 import click
 
-from o3dtrack.cli.options import thresholds_option
+from o3dtrack.cli.options import fault_deg_option, nats_option, thresholds_option
 from o3dtrack.cli.track import load_tracker, run_tracking, source_options, summarise
 
 #: The exit status of ``--exit-on-alarm`` (1 is bad input, 2 a bug, 130 Ctrl-C).
@@ -30,40 +30,47 @@ ALARM_STATUS = 3
 @click.option("--smooth", type=click.Choice(["online", "none"]), default="online",
               show_default=True, help="Kalman filter of the estimates (no look-ahead).")
 @thresholds_option
+@nats_option
+@fault_deg_option
 @click.option("--factor", type=click.FloatRange(min=0, min_open=True), default=None,
-              help="The thresholds as this multiple of the measure --thresholds names [default: "
-                   "5 of the mean error, 1.5 of the tail].")
+              help="With --thresholds error or tail: the thresholds as this multiple of the "
+                   "measure [default: 5 of the mean error, 1.5 of the tail].")
 @click.option("--max-deg", type=click.FloatRange(min=0, min_open=True),
-              help="Alarm threshold on the largest joint difference, degrees [default: derived "
-                   "from the model].")
+              help="A fixed alarm threshold on the largest joint difference, degrees (instead of "
+                   "the sequential test) [default: derived from the model].")
 @click.option("--max-mm", type=click.FloatRange(min=0, min_open=True),
-              help="Alarm threshold on the tool's distance, mm [default: derived from the model].")
+              help="A fixed alarm threshold on the tool's distance, mm [default: derived from "
+                   "the model].")
 @click.option("--confirm", type=click.FloatRange(min=0), default=0.15, show_default=True,
-              help="Seconds (and at least two frames) above a threshold before the alarm.")
+              help="With fixed thresholds: seconds (and at least two frames) above a threshold "
+                   "before the alarm.")
 @click.option("--blind", type=click.FloatRange(min=0, min_open=True), default=1.0,
               show_default=True, help="Seconds without an estimate before a 'blind' event.")
 @click.option("--exit-on-alarm", is_flag=True,
               help=f"Stop at the first 'diverged' alarm and exit with status {ALARM_STATUS} (the "
                    "rows so far are kept).")
 def command(sources, calib, model, output, json_lines, max_frames, size, fps, queue, cnn_backend,
-            rate, arm, robot, motion, faults, smooth, thresholds, factor, max_deg, max_mm, confirm,
-            blind, exit_on_alarm):
+            rate, arm, robot, motion, faults, smooth, thresholds, nats, fault_deg, factor, max_deg,
+            max_mm, confirm, blind, exit_on_alarm):
     """Watch the arm in SOURCE (several: fused, as with `track`) against the state the robot
     reports.
 
     Each row of the output CSV (as `track` writes it) gets the robot's angles and the
     divergence of the estimate from them (the robot's angles put through the estimate's Kalman
-    filter, so that the filter's lag where the arm starts or stops is not a divergence). A
-    divergence above the thresholds for --confirm seconds is an alarm: the rows' status is
-    'diverged' (the estimate stays in its columns) and one JSON event line goes to stderr, and
-    to stdout with --json-lines. 'blind' (no estimate for --blind seconds) and 'robot_silent'
-    (no robot state near a frame) are events too; a frame without an estimate alone is not an
-    alarm.
+    filter, so that the filter's lag where the arm starts or stops is not a divergence). Each
+    frame's own estimate is judged against the robot's state: by default by a sequential test
+    that weighs the difference against the error the model makes at that pose (learned on
+    training frames it was not fitted on) and adds up the evidence of a slipped joint until it
+    reaches --nats; with --max-deg/--max-mm, or --thresholds error or tail, by fixed
+    thresholds held for --confirm seconds. An alarm sets the rows' status to 'diverged' (the
+    estimate stays in its columns) and sends one JSON event line to stderr, and to stdout with
+    --json-lines. 'blind' (no estimate for --blind seconds) and 'robot_silent' (no robot state
+    near a frame) are events too; a frame without an estimate alone is not an alarm.
     """
     from contextlib import ExitStack
 
     from o3dtrack.cli.options import check_pairs
-    from o3dtrack.tracking.monitor import Monitor, Thresholds, open_robot
+    from o3dtrack.tracking.monitor import Monitor, alarm_rule, open_robot
 
     check_pairs(sources, calib, "source")
     virtual = robot == "virtual"
@@ -77,8 +84,9 @@ def command(sources, calib, model, output, json_lines, max_frames, size, fps, qu
         raise click.BadParameter("faults are put into the virtual arm only (--robot virtual)",
                                  param_hint="--fault")
     fitted, tracker = load_tracker(model, calib, arm, cnn_backend, smooth)
-    thresholds = Thresholds.for_model(fitted, arm, measure=thresholds, factor=factor,
-                                      deg=max_deg, mm=max_mm, confirm_s=confirm, blind_s=blind)
+    thresholds = alarm_rule(fitted, arm, measure=thresholds, factor=factor, deg=max_deg,
+                            mm=max_mm, confirm_s=confirm, blind_s=blind, nats=nats,
+                            fault_deg=fault_deg)
     click.echo(f"monitor: {thresholds.describe()}", err=True)
 
     def on_event(event):

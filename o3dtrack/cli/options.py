@@ -25,13 +25,25 @@ arm_option = click.option(
 #: ``--thresholds auto|error|tail``: what the monitor's default thresholds are a multiple of
 #: (``o3dtrack.tracking.monitor.Thresholds.for_model``'s ``measure``).
 thresholds_option = click.option(
-    "--thresholds", "thresholds", type=click.Choice(["auto", "error", "tail"]), default="auto",
-    show_default=True,
-    help="What the thresholds are a multiple of: the model's mean angle error (a CNN's "
-         "validation error, a graph model's corrected training-run error), or the tail of the "
-         "divergence its estimate kept under over its training run (the 99th percentile, in "
-         "degrees and in mm; a model directory of format 0 may lack it). auto: the tail for a "
-         "CNN that measured one, else the mean error.")
+    "--thresholds", "thresholds", type=click.Choice(["auto", "sequential", "error", "tail"]),
+    default="auto", show_default=True,
+    help="The alarm's rule. sequential: each frame's difference weighed against the error the "
+         "model makes at that pose and fit residual on frames it was not fitted on, the evidence "
+         "of a slip added up over the frames (--nats). error or tail: fixed thresholds at a "
+         "multiple (--factor) of the model's mean angle error, or of the 99th percentile of the "
+         "divergence its estimate kept under over its training run. auto: sequential where the "
+         "model learned its held-out errors (models trained by o3dtrack 0.4 and later), else "
+         "the tail for a CNN that measured one, else the mean error.")
+
+nats_option = click.option(
+    "--nats", type=click.FloatRange(min=0, min_open=True), default=None,
+    help="The sequential test's sensitivity: the evidence (natural log of the likelihood ratio "
+         "of a slip against none) that alarms; lower alarms sooner and falsely more often "
+         "[default: 40, chosen on the curve `bench alarms` measures].")
+
+fault_deg_option = click.option(
+    "--fault-deg", type=click.FloatRange(min=0, min_open=True), default=None,
+    help="The smallest slip in a joint the sequential test looks for, degrees [default: 2].")
 
 
 def calib_option(*, multiple=False, required=True, help=None):

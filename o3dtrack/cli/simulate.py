@@ -9,15 +9,20 @@ from o3dtrack.cli.options import arm_option, bar, pose_option, updater
 
 @click.command("simulate")
 @click.argument("out", type=click.Path(file_okay=False, path_type=Path))
-@click.option("--trajectory", "kind", type=click.Choice(["grid", "squares", "hold"]),
+@click.option("--trajectory", "kind", type=click.Choice(["grid", "squares", "wander", "hold"]),
               default="squares", show_default=True,
               help="grid: sweep the working area (training run); squares: the tool draws squares "
-                   "(test run); hold: stay still at each --pose in turn (calibration).")
+                   "(test run); wander: move between random poses of the working area with "
+                   "rests (drawn from --motion-seed); hold: stay still at each --pose in turn "
+                   "(calibration).")
+@click.option("--motion-seed", type=int, default=0, show_default=True,
+              help="Draws the poses of --trajectory wander.")
 @pose_option("B,L,R in degrees for --trajectory hold; repeat for several poses "
              "[default: the arm's calibration poses 45,60,30 90,60,30 135,60,30].")
 @click.option("--frames", type=click.IntRange(min=1),
               help="Number of frames [default: the whole trajectory: grid 4240, squares 980, "
-                   "hold 30 per pose]. Fewer frames give the start of the same motion.")
+                   "wander 1200, hold 30 per pose]. Fewer frames give the start of the same "
+                   "motion.")
 @click.option("--speed", type=click.FloatRange(min=0, min_open=True), default=1.0,
               show_default=True, help="Play the motion this many times faster.")
 @click.option("--fps", type=click.FloatRange(min=1, max=90), default=6.0, show_default=True,
@@ -51,7 +56,8 @@ from o3dtrack.cli.options import arm_option, bar, pose_option, updater
 @arm_option
 @click.option("--overwrite", is_flag=True,
               help="Replace recordings already in OUT (folders with an intrinsic.json only).")
-def command(out, kind, poses, frames, speed, fps, noise, cameras, clutter, seed, scene_seed,
+def command(out, kind, motion_seed, poses, frames, speed, fps, noise, cameras, clutter, seed,
+            scene_seed,
             arm_variant, variant_seed, rig, rig_seed, size, arm, overwrite):
     """Simulate the arm seen by two D435-like cameras; write OUT/left and OUT/right.
 
@@ -70,7 +76,8 @@ def command(out, kind, poses, frames, speed, fps, noise, cameras, clutter, seed,
 
     try:
         report = simulate_run(out, kind, arm, pose_deg=list(poses) or None, frames=frames,
-                              speed=speed, fps=fps, noise=noise, cameras=names, clutter=clutter,
+                              speed=speed, fps=fps, motion_seed=motion_seed, noise=noise,
+                              cameras=names, clutter=clutter,
                               seed=seed, scene_seed=scene_seed, arm_variant=arm_variant,
                               variant_seed=variant_seed, rig=rig, rig_seed=rig_seed,
                               size=tuple(int(v) for v in size.split("x")), overwrite=overwrite,

@@ -209,3 +209,38 @@ def cnn(train_paths, calib, output, epochs, every, max_minutes, batch_size, lr, 
     t = model.training_
     click.echo(f"{output}: {t['stopped']}; best epoch {t['best_epoch']}, validation MAE per "
                f"angle {t['best_val_mae_deg']} deg")
+
+
+@command.command("monitor")
+@click.option("--model", "model_path", required=True,
+              type=click.Path(file_okay=False, exists=True, path_type=Path),
+              help="The model directory the monitor will watch with (updated in place).")
+@click.option("--run", "run_paths", required=True, multiple=True, type=click.Path(path_type=Path),
+              help="A normal run (no fault) with its robot_state.csv, not the model's training "
+                   "run; repeat with each camera's recording of it for a fused model.")
+@calib_option(multiple=True, help="Calibration of each --run recording, in order.")
+@arm_option
+def monitor(model_path, run_paths, calib, arm):
+    """Learn the error the monitor expects of MODEL from a normal run it was not trained on.
+
+    Tracks the run, compares each trusted estimate with the robot's log, and learns how far off
+    the model is at each pose and fit residual; the monitor's sequential test weighs each frame
+    against that (the model's held_out_errors.npz is replaced; a model holds those of the parts
+    of its training run until then). A run of the motions the arm will make, a few minutes
+    long, gives the monitor's alarms on such runs their footing.
+    """
+    from o3dtrack.cli.track import load_tracker
+    from o3dtrack.io.recording import Recording
+    from o3dtrack.tracking.chain import calibrate_monitor, normal_run_errors
+    from o3dtrack.tracking.models import replace_error_scale
+
+    check_pairs(run_paths, calib, "--run recording")
+    _, tracker = load_tracker(model_path, calib, arm, "native", "none")
+    recordings = [Recording(p) for p in run_paths]
+    with bar("train monitor: track", len(recordings[0])) as b:
+        errors = normal_run_errors(tracker, recordings, arm, progress=updater(b))
+    scale = calibrate_monitor([errors], arm)
+    replace_error_scale(model_path, scale, {"recordings": [str(p) for p in run_paths],
+                                            "frames": int(len(errors[0]))})
+    click.echo(f"{model_path}: the monitor's errors learned from {len(errors[0])} frames of "
+               f"{run_paths[0]}: {scale.describe()}")

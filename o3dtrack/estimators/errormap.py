@@ -128,3 +128,130 @@ class ErrorMap:
                            float(data["prior_frames"]))
         except (OSError, KeyError, ValueError) as exc:
             raise ModelError(f"{path}: unreadable error map ({exc})") from None
+
+
+#: exponents tried for how a fit's error grows with its residual beyond the typical residual;
+#: the held-out likelihood picks one (0: the residual tells nothing)
+RESIDUAL_POWERS = (0.0, 0.5, 1.0, 1.5, 2.0)
+
+#: shares of fits lost to something the pose does not explain (a wrong local minimum, a cloud
+#: cut short) tried for the outlier part of the error's distribution
+OUTLIER_SHARES = (0.0, 1e-5, 1e-4, 3e-4, 1e-3, 3e-3, 1e-2, 3e-2, 0.1)
+
+#: an error beyond this many times its angle's median error is an outlier's, and is cut to it
+#: before the scale by pose is learned
+OUTLIER_MEDIANS = 10.0
+
+
+class ErrorScale:
+    """How far off a fit may be at a pose and a residual, learned from fits held out of what
+    they were corrected by: each angle's error as a Laplace distribution whose scale is the
+    error map's mean absolute error at the pose, times ``(residual / typical) ** power`` where
+    the residual is above the typical one, mixed with a small share of fits that are off
+    anywhere in the joint's range (:meth:`log_density`).
+
+    Parameters
+    ----------
+    error_map : ErrorMap
+        Of the held-out errors.
+    power : float
+        How the scale grows with the fit's residual beyond ``typical_residual``.
+    typical_residual : float or None, metres
+        The median residual of the held-out fits (None: fits without a residual, a CNN's).
+    outlier_share : float
+    ranges : ndarray, shape (3,), radians
+        The joints' ranges, over which an outlier is spread evenly.
+    """
+
+    def __init__(self, error_map, power, typical_residual, outlier_share, ranges, mean_factor=1.0):
+        self.error_map, self.power = error_map, float(power)
+        self.mean_factor = float(mean_factor)
+        self.typical_residual = None if typical_residual is None else float(typical_residual)
+        self.outlier_share = float(outlier_share)
+        self.ranges = np.asarray(ranges, float)
+
+    @classmethod
+    def fit(cls, poses, errors, residuals=None, *, ranges):
+        """The scale of held-out fits' ``errors`` (fit minus truth, radians, NaN where none) at
+        their true ``poses``; ``residuals`` (metres, NaN where none) where the fits have them.
+        None with too few fits (:meth:`ErrorMap.fit`)."""
+        poses, errors = np.asarray(poses, float), np.asarray(errors, float)
+        use = np.isfinite(poses).all(axis=1) & np.isfinite(errors).all(axis=1)
+        residuals = None if residuals is None else np.asarray(residuals, float)
+        if residuals is not None:
+            use &= np.isfinite(residuals) & (residuals > 0)
+        poses, errors = poses[use], np.abs(errors[use])
+        # a lost fit's error belongs to the outliers, not to its pose's scale
+        clipped = np.minimum(errors, OUTLIER_MEDIANS * np.median(errors, axis=0))
+        error_map = ErrorMap.fit(poses, clipped)
+        if error_map is None:
+            return None
+        base = np.maximum(error_map.mean_abs(poses), 1e-9)
+        ranges = np.asarray(ranges, float)
+        typical, ratio = None, np.ones((len(poses), 1))
+        if residuals is not None:
+            typical = float(np.median(residuals[use]))
+            ratio = np.maximum(residuals[use] / typical, 1.0)[:, None]
+        powers = RESIDUAL_POWERS if residuals is not None else (0.0,)
+
+        def cost(choice):
+            power, share = choice
+            # the map's average already holds the run's mean inflation: divided out
+            scale = base * ratio ** power / np.mean(ratio ** power)
+            return -_mixture_log_density(errors, scale, share, ranges).sum()
+
+        power, share = min(((p, s) for p in powers for s in OUTLIER_SHARES), key=cost)
+        return cls(error_map, power, typical, share, ranges, np.mean(ratio ** power))
+
+    def scale(self, pose, residual=None):
+        """Each angle's Laplace scale (3,), radians, at ``pose`` (3,) for a fit of ``residual``
+        (metres; None: the typical residual's)."""
+        base = self.error_map.mean_abs(pose) / self.mean_factor
+        if residual is not None and self.typical_residual and np.isfinite(residual):
+            base = base * max(float(residual) / self.typical_residual, 1.0) ** self.power
+        return base
+
+    def log_density(self, errors, scale):
+        """The log density of ``errors`` (3, ...), radians, one row per angle, under the
+        angles' scales ``scale``: (3,), or shaped to broadcast with ``errors``."""
+        errors, scale = np.asarray(errors, float), np.asarray(scale, float)
+        shape = (3,) + (1,) * (errors.ndim - 1)
+        if scale.ndim == 1:
+            scale = scale.reshape(shape)
+        return _mixture_log_density(np.abs(errors), scale, self.outlier_share,
+                                    self.ranges.reshape(shape))
+
+    def describe(self):
+        told = f"{self.error_map.describe()}; outliers {100 * self.outlier_share:g}%"
+        if self.typical_residual:
+            told += (f"; scale x (residual / {1000 * self.typical_residual:.2f} mm) ^ "
+                     f"{self.power:g} beyond it")
+        return told
+
+    def save(self, path):
+        np.savez(Path(path), poses=self.error_map.poses.astype(np.float32),
+                 errors=self.error_map.errors.astype(np.float32),
+                 bandwidth=self.error_map.bandwidth, prior_frames=self.error_map.prior_frames,
+                 power=self.power, typical_residual=np.nan if self.typical_residual is None
+                 else self.typical_residual, outlier_share=self.outlier_share, ranges=self.ranges,
+                 mean_factor=self.mean_factor)
+
+    @classmethod
+    def load(cls, path):
+        try:
+            with np.load(Path(path)) as data:
+                error_map = ErrorMap(data["poses"], data["errors"], float(data["bandwidth"]),
+                                     float(data["prior_frames"]))
+                typical = float(data["typical_residual"])
+                return cls(error_map, float(data["power"]), typical if np.isfinite(typical)
+                           else None, float(data["outlier_share"]), data["ranges"],
+                           float(data["mean_factor"]))
+        except (OSError, KeyError, ValueError) as exc:
+            raise ModelError(f"{path}: unreadable error scale ({exc})") from None
+
+
+def _mixture_log_density(abs_errors, scale, share, ranges):
+    laplace = -abs_errors / scale - np.log(2 * scale)
+    if share <= 0:
+        return laplace
+    return np.logaddexp(np.log1p(-share) + laplace, np.log(share / ranges))

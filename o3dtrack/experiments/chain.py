@@ -37,7 +37,7 @@ class SimRun:
 
     Attributes
     ----------
-    kind : {'grid', 'squares', 'hold'}
+    kind : {'grid', 'squares', 'wander', 'hold'}
     speed : float
         The motion played this many times faster.
     frames : int or None
@@ -45,6 +45,8 @@ class SimRun:
     fps : float
     seed : int
         Seeds the noise and clock jitter.
+    motion_seed : int
+        Draws the poses of a 'wander' run.
     """
 
     kind: str
@@ -52,6 +54,7 @@ class SimRun:
     frames: int | None = None
     fps: float = 6.0
     seed: int = 0
+    motion_seed: int = 0
 
 
 @dataclass
@@ -133,7 +136,8 @@ class SimulatedRig:
                 self.log(f"   {folder}: already there, kept")
                 continue
             report = simulate_run(folder, run.kind, self.arm, frames=run.frames, speed=run.speed,
-                                  fps=run.fps, seed=run.seed, cameras=self.cameras,
+                                  fps=run.fps, seed=run.seed, motion_seed=run.motion_seed,
+                                  cameras=self.cameras,
                                   overwrite=True, progress=self._report(f"simulate {name}"),
                                   **self.scene)
             self.log(f"   {folder}: {report.frames} frames x {len(self.cameras)} cameras, "

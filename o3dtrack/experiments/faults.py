@@ -7,8 +7,15 @@ robot's reported state and the images disagree, as they would on a real rig:
   robot reports it (the log is shifted, the images are not);
 - **collision**: from a moment on, the arm in the images stops (the frame of that moment repeats
   with the later times) while the robot's log moves on;
+- **frozen log**: from a moment the arm moves off, the robot reports the same state (a stalled
+  controller, a dead port that still answers);
+- **drift**: from a moment on, the reported state of one joint drifts away at 1 degree per
+  second;
 - **occlusion**: a hand-sized object 15 cm in front of the arm covers part of it for a while
   (no fault: the monitor should not alarm, and may go blind).
+
+``o3dtrack bench alarms`` puts the same faults (:func:`faulty_log`, :func:`plan_faults`) into
+hours of simulated runs.
 
 A fault is due once the difference it makes reaches the size the monitor must catch (3 degrees
 in a joint or 15 mm at the tool, :data:`FAULT_DEG` and :data:`FAULT_MM`), and is detected by the
@@ -36,6 +43,88 @@ FAULT_DEG, FAULT_MM = 3.0, 15.0
 WARM_S = 3.0
 #: The radius of the occluding hand, metres.
 HAND_M = 0.06
+
+
+#: The faults put into each run, each ``FAULTS_PER_RUN`` times: (kind, size).
+FAULT_KINDS = (("step", 2.0), ("step", 3.0), ("step", 6.0), ("frozen log", None),
+               ("stopped arm", None), ("drift", 1.0))
+FAULTS_PER_RUN = 2
+#: Seconds after a fault's start an alarm is waited for.
+WINDOW_S = 8.0
+#: A frozen log or a stopped arm starts as the arm moves off: at least this fast (deg/s) for
+#: the next ``MOVING_S`` seconds.
+MOVING_DEG_S, MOVING_S = 10.0, 0.5
+
+
+@dataclass
+class Fault:
+    """A fault put into a run: its kind (one of :data:`FAULT_KINDS`), size (degrees, or
+    degrees per second for a drift), start (seconds, frame clock), and the joint and sign of a
+    step or a drift."""
+
+    kind: str
+    size: float | None
+    start: float
+    joint: int | None = None
+    sign: float = 1.0
+
+    @property
+    def label(self):
+        if self.kind == "step":
+            return f"step {self.size:g} deg"
+        if self.kind == "drift":
+            return f"drift {self.size:g} deg/s"
+        return self.kind
+
+
+def _with_sample(log, t):
+    """A log (times, angles) with a sample just before ``t`` and one at ``t`` (interpolated),
+    so that a fault from ``t`` on starts at ``t`` and not at the log's next sample."""
+    times, angles = log
+    new = np.array([t - 1e-6, t])
+    at = np.stack([np.interp(new, times, angles[:, j]) for j in range(3)], axis=1)
+    order = np.argsort(np.concatenate([times, new]), kind="stable")
+    return np.concatenate([times, new])[order], np.concatenate([angles, at])[order]
+
+
+def faulty_log(log, fault):
+    """The robot's log (times, angles degrees) as it reads with ``fault``: a step or a drift
+    in one joint from its start, or its values frozen from its start; the log as it is for a
+    stopped arm (the images change, not the log)."""
+    times, angles = _with_sample(log, fault.start)
+    angles = angles.copy()
+    after = times >= fault.start
+    if fault.kind == "step":
+        angles[after, fault.joint] += fault.sign * fault.size
+    elif fault.kind == "drift":
+        angles[after, fault.joint] += fault.sign * fault.size * (times[after] - fault.start)
+    elif fault.kind == "frozen log":
+        angles[after] = angles[np.flatnonzero(after)[0]]
+    return times, angles
+
+
+def plan_faults(stamps, log, seed):
+    """The faults of a run, at random moments (a frozen log and a stopped arm as the arm moves
+    off, :data:`MOVING_DEG_S`), each with a random joint and sign where it has them."""
+    rng = np.random.default_rng(seed)
+    times, angles = log
+    low, high = stamps[0] + WARM_S, stamps[-1] - WINDOW_S
+    if high <= low:  # too short a run to warm up and wait for an alarm
+        return []
+    grid = np.arange(low, high, 0.05)
+    speed = np.abs(np.stack([np.gradient(np.interp(grid, times, angles[:, j]), grid)
+                             for j in range(3)], axis=1)).max(axis=1)
+    # moving off: at least this fast for the next MOVING_S
+    ahead = int(round(MOVING_S / 0.05))
+    fast = speed >= MOVING_DEG_S
+    moving = grid[[fast[k:k + ahead].all() for k in range(len(grid))]]
+    faults = []
+    for kind, size in FAULT_KINDS:
+        for _ in range(FAULTS_PER_RUN):
+            pool = moving if kind in ("frozen log", "stopped arm") and len(moving) else grid
+            faults.append(Fault(kind, size, float(rng.choice(pool)), int(rng.integers(3)),
+                                float(rng.choice([-1.0, 1.0]))))
+    return faults
 
 
 @dataclass
@@ -85,12 +174,13 @@ def first_alarm(checks, stamps, after):
 
 
 def held_divergence(checks, stamps, confirm_s, column):
-    """The largest divergence of a run that stayed at or above itself for the monitor's confirm
-    window (two frames or more, spanning ``confirm_s``): the run raises no alarm on that measure
-    with a threshold above it, and does with one below. ``column`` 3 is degrees, 4 millimetres
-    (:data:`o3dtrack.tracking.monitor.MONITOR_COLUMNS`'s order); a frame without one ends a stretch. NaN
-    for a run with no such window."""
-    values = [c.values[column] for c in checks]
+    """The largest divergence of a run, as fixed thresholds judge it (each frame's own
+    estimate, ``Check.judged``), that stayed at or above itself for the monitor's confirm window
+    (two frames or more, spanning ``confirm_s``): the run raises no alarm on that measure with
+    a threshold above it, and does with one below. ``column`` 3 is degrees, 4 millimetres
+    (:data:`o3dtrack.tracking.monitor.MONITOR_COLUMNS`'s order); a frame without one ends a
+    stretch. NaN for a run with no such window."""
+    values = [c.judged[column - 3] for c in checks]
     best = np.nan
     for i, first in enumerate(values):
         if first is None:
@@ -204,12 +294,13 @@ def bench_monitor(recordings, tracker, smoother, thresholds, *, faults=12, seed=
     checks = replay(monitor, stamps, results)
     ms = 1000 * (time.perf_counter() - started + screening) / max(len(checks), 1)
     normal = [c for c in checks if c.values[3] is not None]
+    confirm_s = getattr(thresholds, "confirm_s", 0.15)
     out = {"frames": len(frames), "false_alarms": sum(e["event"] == "diverged"
                                                       for e in monitor.events),
            "max_deg": max((c.values[3] for c in normal), default=np.nan),
            "max_mm": max((c.values[4] for c in normal), default=np.nan), "ms": ms, "faults": [],
-           "held_deg": held_divergence(checks, stamps, thresholds.confirm_s, 3),
-           "held_mm": held_divergence(checks, stamps, thresholds.confirm_s, 4)}
+           "held_deg": held_divergence(checks, stamps, confirm_s, 3),
+           "held_mm": held_divergence(checks, stamps, confirm_s, 4)}
     span = (stamps[0] + WARM_S, stamps[-1] - 3.0)
     period = float(np.median(np.diff(stamps)))
 
@@ -222,6 +313,20 @@ def bench_monitor(recordings, tracker, smoother, thresholds, *, faults=12, seed=
         alarm = first_alarm(checks, stamps, start)
         out["faults"].append(FaultResult("lost steps", start, start, alarm,
                                          f"joint {joint} {offset:+.0f} deg", float(offset)))
+
+    # a frozen log and a drift: the tracked run as it is, against a log that says otherwise
+    log_arrays = (truth.times, truth.angles)
+    planned = [f for f in plan_faults(stamps, log_arrays, seed)
+               if f.kind in ("frozen log", "drift")]
+    for fault in [f for f in planned if f.kind == "frozen log"][:faults] + \
+            [f for f in planned if f.kind == "drift"][:faults]:
+        times, angles = faulty_log(log_arrays, fault)
+        checks = replay(Monitor(arm, RobotLog(times, angles, silent_s=truth.silent_s), thresholds),
+                        stamps, results)
+        alarm = first_alarm(checks, stamps, fault.start)
+        out["faults"].append(FaultResult(fault.label, fault.start, fault.start, alarm,
+                                         "" if fault.joint is None or fault.kind != "drift"
+                                         else f"joint {fault.joint}"))
 
     # collisions: the images stop at `start`, the log moves on
     for _ in range(faults):

@@ -151,3 +151,20 @@ def source_for(sources):
     """The one source, or several sources' frames matched in time (:class:`MatchedSources`)."""
     sources = list(sources)
     return sources[0] if len(sources) == 1 else MatchedSources(sources)
+
+
+def recording_steps(recordings, indices=None):
+    """The time steps of one run's recordings (its cameras), read one at a time: the first
+    recording's frames, or with several a FusedItem each, the others' frames nearest in time
+    (:func:`match_times`; None where a camera has none near). ``indices``: the first
+    recording's frames to give (default: all)."""
+    first = recordings[0]
+    picks = [match_times(first.timestamps, r.timestamps) for r in recordings[1:]]
+    for i in range(len(first)) if indices is None else indices:
+        frame = first.frame(i, mask=False)
+        if not picks:
+            yield frame
+            continue
+        others = [None if p[i] < 0 else r.frame(int(p[i]), mask=False)
+                  for r, p in zip(recordings[1:], picks)]
+        yield FusedItem(frame.index, frame.timestamp, [frame, *others])

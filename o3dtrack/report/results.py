@@ -9,6 +9,7 @@ A measuring command leaves ``results.json`` in its output folder: its kind, its
   and the demo's targets;
 - ``calibration.md``: each camera's calibration against the true pose, and the arm mask;
 - ``held-out.md``: the chain on arms and rigs nothing was tuned on (``bench generalise``);
+- ``monitor.md``: the safety monitor's false alarms and detection delays (``bench alarms``);
 - ``speed.md``: Table 4, ms per stage on one thread;
 - ``index.md``: the headline table, which :func:`update_readme` also puts in the README.
 """
@@ -37,14 +38,18 @@ PAGES = {
     "held-out": ("Held-out arms and rigs", "The whole chain (simulate, calibrate and refine, "
                  "train, track, score) on arm variants and camera rigs that no method was tuned "
                  "on, beside our own default arm and rig.", "generalise", ("generalise",)),
+    "monitor": ("Safety monitor", "The monitor's false alarms per hour over an hour of clean "
+                "simulated motion, and its delay to each kind of fault, with one camera and with "
+                "two fused, at each sensitivity of its sequential test.", "alarms",
+                ("alarms", "curve")),
     "speed": ("Speed", "The paper's Table 4: mean milliseconds per frame of each stage on one "
               "thread, and what a reader thread gives on top.", "demo", ("table4",)),
 }
 
 
 def write_results(folder, kind, tables, *, command=None, **fields):
-    """Write ``folder/results.json``: the ``tables`` a ``kind`` of run ('demo' or
-    'generalise') measured, with where it was measured; ``fields`` are kept beside them.
+    """Write ``folder/results.json``: the ``tables`` a ``kind`` of run ('demo', 'generalise'
+    or 'alarms') measured, with where it was measured; ``fields`` are kept beside them.
     Returns the path."""
     path = Path(folder) / RESULTS
     data = {"kind": kind, "provenance": provenance(command), **fields,
@@ -64,8 +69,9 @@ def read_results(folder):
         if missing:
             raise KeyError(", ".join(missing))
     except FileNotFoundError:
-        raise RecordingError(f"{path}: not found; run `o3dtrack demo` or `o3dtrack bench "
-                             "generalise` into that folder first") from None
+        raise RecordingError(f"{path}: not found; run `o3dtrack demo`, `o3dtrack bench "
+                             "generalise` or `o3dtrack bench alarms` into that folder first") \
+            from None
     except (OSError, ValueError, KeyError, TypeError) as exc:
         raise RecordingError(f"{path}: not a results file ({type(exc).__name__}: {exc})") from None
     return data

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import shutil
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -59,18 +59,19 @@ class SimulationReport:
 
 
 def make_trajectory(kind, arm, *, duration=None, speed=1.0, pose_deg=None, fps=6.0,
-                    toward_deg=60.0):
+                    toward_deg=60.0, motion_seed=0):
     """The named motion with its default length (the paper's runs at ``fps``), played ``speed``
     times faster, unless ``duration`` (seconds) is given.
 
     ``pose_deg`` is one (B, L, R) pose or a list of them, for 'hold' (default: the arm's
-    calibration poses).
+    calibration poses); ``motion_seed`` draws the poses of 'wander'.
     """
     poses = np.degrees(arm.reference_poses) if pose_deg is None else np.atleast_2d(pose_deg)
     frames = {"grid": trajectories.GRID_FRAMES, "squares": trajectories.SQUARES_FRAMES,
+              "wander": trajectories.WANDER_FRAMES,
               "hold": trajectories.HOLD_FRAMES * (len(poses) + (len(poses) - 1) / 2)}
     if kind not in frames:
-        raise ValueError(f"unknown trajectory {kind!r}; expected grid, squares or hold")
+        raise ValueError(f"unknown trajectory {kind!r}; expected grid, squares, wander or hold")
     if not speed > 0:
         raise ValueError(f"Expected a speed > 0, got {speed}")
     duration = frames[kind] / fps / speed if duration is None else duration
@@ -78,6 +79,10 @@ def make_trajectory(kind, arm, *, duration=None, speed=1.0, pose_deg=None, fps=6
         return trajectories.grid(arm, duration)
     if kind == "squares":
         return trajectories.squares(arm, duration, toward_deg=toward_deg)
+    if kind == "wander":
+        # the motion at speed 1 for its whole length, then played faster
+        motion = trajectories.wander(arm, duration * speed, seed=motion_seed)
+        return replace(motion, times=motion.times / speed)
     return trajectories.hold(arm, duration, poses)
 
 
@@ -152,7 +157,7 @@ def simulate(out, trajectory, *, frames=None, fps=6.0, cameras=None, noise=None,
 
 
 def simulate_run(out, kind, arm, *, pose_deg=None, frames=None, speed=1.0, fps=6.0,
-                 noise="d435", cameras=("left", "right"), clutter=6, seed=0, scene_seed=0,
+                 motion_seed=0, noise="d435", cameras=("left", "right"), clutter=6, seed=0, scene_seed=0,
                  arm_variant="default", variant_seed=0, rig="default", rig_seed=0,
                  size=(D435_WIDTH, D435_HEIGHT), overwrite=False, progress=None):
     """Simulate one named run of the default rig: ``simulate --trajectory KIND``.
@@ -169,6 +174,8 @@ def simulate_run(out, kind, arm, *, pose_deg=None, frames=None, speed=1.0, fps=6
         The first ``frames`` frames of the motion (default: all of it).
     speed : float
         Play the motion this many times faster.
+    motion_seed : int
+        Draws the poses of a 'wander' run.
     noise : {'d435', 'none'}
     cameras : sequence of str
         Names of the rig's cameras to render.
@@ -209,7 +216,8 @@ def simulate_run(out, kind, arm, *, pose_deg=None, frames=None, speed=1.0, fps=6
     # squares drawn toward the first camera, as near it as the other squares let the moves
     # between them stay within the arm's reach
     toward = float(np.clip(azimuth_deg(next(iter(rig.values()))), 60.0, 160.0))
-    motion = make_trajectory(kind, arm, speed=speed, pose_deg=pose_deg, fps=fps, toward_deg=toward)
+    motion = make_trajectory(kind, arm, speed=speed, pose_deg=pose_deg, fps=fps, toward_deg=toward,
+                             motion_seed=motion_seed)
     total = frames or int(round(motion.duration * fps)) + 1
     return simulate(out, motion, frames=total, fps=fps, cameras=[rig[n] for n in cameras],
                     noise=NoiseModel.from_name(noise), seed=seed, scene_seed=scene_seed,

@@ -1,4 +1,5 @@
-"""Arm motions for the simulator: a grid over the joint angles, squares drawn by the tool, a hold.
+"""Arm motions for the simulator: a grid over the joint angles, squares drawn by the tool, a
+wander between random poses, a hold.
 
 Each motion is a sequence of moves between knots, as a robot program issues them: every move
 starts and ends at rest with a cosine velocity profile, so the log's 5 Hz samples follow it closely.
@@ -13,6 +14,7 @@ import numpy as np
 from o3dtrack.errors import JointLimitError
 
 GRID_FRAMES, SQUARES_FRAMES, HOLD_FRAMES = 4240, 980, 30  # hold: per pose
+WANDER_FRAMES = 1200
 
 
 @dataclass
@@ -120,6 +122,36 @@ def squares(arm, duration, *, toward_deg=60.0):
     knots.append(rest)
     knots = np.asarray(knots)
     return _checked(Trajectory(knots, _timed(knots, duration, 0.03), "tool", arm))
+
+
+def wander(arm, duration, *, seed=0, speed_deg=30.0, rest_s=(0.0, 1.5), clearance=0.02,
+           base_deg=(20.0, 160.0), lower_deg=(10.0, 134.0), fore_deg=(0.0, 90.0)):
+    """Moves between random poses of the working area (drawn from ``seed``), each at about
+    ``speed_deg`` per second in its largest joint, with a rest of a random length in
+    ``rest_s`` (seconds) after each: motion no run the models were trained on holds.
+
+    The poses are drawn within the grid's ranges of B, L and R (degrees), inside the arm's
+    limits and with the elbow, wrist and tool ``clearance`` (metres) above the table.
+    """
+    rng = np.random.default_rng(seed)
+    low, high = np.radians([base_deg[0], lower_deg[0], fore_deg[0]]), \
+        np.radians([base_deg[1], lower_deg[1], fore_deg[1]])
+
+    def pose():
+        for _ in range(1000):
+            a = rng.uniform(low, high)
+            if arm.within_limits(a) and arm.nodes_from_angles(a)[2:, 2].min() > clearance:
+                return a
+        raise JointLimitError("no pose within the arm's limits above the table in the ranges")
+
+    knots, times = [np.radians([90.0, 60.0, 30.0])], [0.0]
+    while times[-1] < duration:
+        target = pose()
+        move = max(np.degrees(np.abs(target - knots[-1]).max()) / speed_deg, 0.5)
+        rest = rng.uniform(*rest_s)
+        knots += [target, target]
+        times += [times[-1] + move, times[-1] + move + rest]
+    return _checked(Trajectory(np.asarray(knots), np.asarray(times), "joint", arm))
 
 
 def hold(arm, duration, poses_deg):

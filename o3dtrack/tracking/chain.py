@@ -229,3 +229,46 @@ def track_recordings(recordings, model, cameras, output, *, smooth="offline", on
         return track_source(source, tracker_for(model, cameras), output,
                             smoother=model.smoother_, smooth=smooth, on_frame=on_frame,
                             progress=progress)
+
+
+def normal_run_errors(tracker, recordings, arm, *, progress=None):
+    """A model's estimates of a normal run (one recording per camera; no fault), each screened
+    as the monitor screens it, against the run's robot log: the true poses, the errors
+    (estimate minus truth) and the fit residuals (NaN where none), radians and metres, of the
+    frames with a trusted estimate and a state."""
+    from o3dtrack.io.matching import recording_steps
+    from o3dtrack.tracking.monitor import Monitor
+
+    recordings = [r if isinstance(r, Recording) else Recording(r) for r in recordings]
+    truth, _ = recordings[0].state_at()
+    screen = Monitor(arm, None, None)
+    tracker.reset()
+    poses, errors, residuals = [], [], []
+    for k, step in enumerate(recording_steps(recordings)):
+        points, raw = tracker.track(step)
+        raw = screen.screen(raw, points)
+        if progress is not None:
+            progress(k + 1)
+        if raw.status != "ok" or not np.isfinite(truth[k]).all():
+            continue
+        pose = np.radians(truth[k])
+        poses.append(pose)
+        errors.append(np.asarray(raw.angles) - pose)
+        residuals.append(np.nan if raw.residual is None else raw.residual)
+    return np.array(poses).reshape(-1, 3), np.array(errors).reshape(-1, 3), np.array(residuals)
+
+
+def calibrate_monitor(runs, arm):
+    """The error scale (``o3dtrack.estimators.errormap.ErrorScale``) the monitor's sequential
+    test weighs frames against, learned from normal runs' errors (each a
+    :func:`normal_run_errors` triple): a run the model was not trained on, so its errors are
+    those of the runs it will watch."""
+    from o3dtrack.errors import MonitorError
+    from o3dtrack.tracking.models import fit_error_scale
+
+    poses, errors, residuals = (np.concatenate(parts) for parts in zip(*runs))
+    scale = fit_error_scale(arm, poses + errors, poses, residuals)
+    if scale is None:
+        raise MonitorError(f"only {len(poses)} frames of the normal run with a trusted estimate "
+                           "and a robot state; too few to learn the monitor's errors from")
+    return scale

@@ -13,7 +13,7 @@ import numpy as np
 
 from o3dtrack.estimators.combine import combine_at_pose
 from o3dtrack.io.matching import match_times
-from o3dtrack.tracking.models import GraphModel, fit_smoother
+from o3dtrack.tracking.models import GraphModel, fit_error_scale, fit_smoother
 from o3dtrack.tracking.training import bending_links, training_set
 from o3dtrack.vision.cloud import fuse_clouds
 
@@ -85,6 +85,9 @@ def fit_fused_graph(model, runs, poses, *, members=None, **fit_options):
         np.abs(combined[use] - truth[use]).mean(axis=0)).round(3).tolist()
     # the monitor judges the combined estimate, not the fused fit alone
     model.set_divergence_tail(combined, truth, rec.timestamps, model.train_residual_, fused)
+    held_out = _combined_run(model, [getattr(m, "held_out_predicted_", m.train_predicted_)
+                                     for m in [model, *members]], frames)
+    model.error_scale_ = fit_error_scale(model.arm, held_out, truth, model.train_residual_)
     model.metrics_["matched_frames"] = matched
     return model
 

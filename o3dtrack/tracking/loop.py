@@ -51,7 +51,7 @@ def filtered(result, online, arm, timestamp=None):
     if result.status != "ok":
         return replace(result, filter_step=online.step)
     return replace(TrackResult.from_angles(angles, arm, result.residual), cameras=result.cameras,
-                   filter_step=online.step)
+                   filter_step=online.step, observed=result.angles)
 
 
 def smoothing_mode(smooth, smoother, live):

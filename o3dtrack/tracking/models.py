@@ -22,7 +22,7 @@ import numpy as np
 from o3dtrack.arm.shape import ArmShape
 from o3dtrack.errors import ModelError, check_fitted
 from o3dtrack.estimators.correction import CORRECTIONS, load_correction
-from o3dtrack.estimators.errormap import ErrorMap
+from o3dtrack.estimators.errormap import ErrorMap, ErrorScale
 from o3dtrack.estimators.graphfit import SURFACE_SAMPLES, GraphFitter, fit_run
 from o3dtrack.estimators.smoothing import KalmanSmoother
 from o3dtrack.runtime.version import VERSION
@@ -34,6 +34,7 @@ SMOOTHER = "kalman.json"
 CORRECTION = "correction.npz"
 SHAPE = "shape.npz"
 ERROR_MAP = "errors.npz"
+ERROR_SCALE = "held_out_errors.npz"
 #: the folder of a fused model's per-camera models (see ``GraphModel.members_``)
 MEMBERS = "members"
 WEIGHTS = "weights.safetensors"
@@ -46,6 +47,9 @@ MIN_TRAINING_FRAMES = 20
 #: A learned-shape fit's seen samples saturate at this multiple of their median gap to the cloud
 #: at the true pose in training (``GraphFitter(seen_scale=)``).
 SEEN_SCALE = 3.0
+#: contiguous parts of a training run whose fits are each corrected by a correction fitted on
+#: the others, for the errors the monitor expects of fits it was not fitted on
+HELD_OUT_FOLDS = 5
 #: The model directory's format, kept in its manifest as ``format``. A directory of a newer
 #: format may hold what this code would read wrongly, and is refused. A manifest without the
 #: field is of format 0, which may lack a graph model's surface-sample count (it scored
@@ -148,12 +152,12 @@ def _spread_at(model, pose):
 
 def _divergence_tail(model, predicted, angles, timestamps, residuals, clouds):
     """The divergence the estimate the tracker gives (``predicted`` over the training run of
-    ``clouds``, screened as the monitor screens it and filtered by the model's smoother where
-    it has one) kept under, for the monitor's thresholds (``o3dtrack.tracking.monitor.divergence_tail``;
-    None for a run too short to tell)."""
+    ``clouds``, screened as the monitor screens it, before the filter: the monitor judges each
+    frame's own estimate) kept under, for the monitor's thresholds
+    (``o3dtrack.tracking.monitor.divergence_tail``; None for a run too short to tell)."""
 
     trusted = screened_run(model.arm, predicted, residuals, clouds)
-    return divergence_tail(model.arm, trusted, angles, timestamps, model.smoother_, residuals)
+    return divergence_tail(model.arm, trusted, angles, timestamps, None, residuals)
 
 
 def _keep_tail(measured, tail):
@@ -172,6 +176,59 @@ def _save_error_map(model, path):
 def _load_error_map(path):
     # a format-0 model may have none: it weighs its fits by the spread alone
     return ErrorMap.load(path / ERROR_MAP) if (path / ERROR_MAP).is_file() else None
+
+
+def _save_error_scale(model, path):
+    if getattr(model, "error_scale_", None) is not None:
+        model.error_scale_.save(path / ERROR_SCALE)
+    elif (path / ERROR_SCALE).exists():
+        (path / ERROR_SCALE).unlink()
+
+
+def _load_error_scale(path):
+    # a model saved without it has its monitor judge by thresholds
+    return ErrorScale.load(path / ERROR_SCALE) if (path / ERROR_SCALE).is_file() else None
+
+
+def replace_error_scale(path, scale, learned_from):
+    """Put ``scale`` into the model directory ``path`` as its held-out errors, in place of those
+    of its training run; the manifest's ``monitor_errors`` says where they were learned. The
+    file is written beside and moved over the old one, so a stop halfway leaves the model as it
+    was."""
+    path = Path(path)
+    manifest = read_manifest(path)
+    partial = path / f".{ERROR_SCALE}.partial.npz"
+    scale.save(partial)
+    partial.replace(path / ERROR_SCALE)
+    manifest["monitor_errors"] = learned_from
+    partial = path / f".{MANIFEST}.partial"
+    partial.write_text(json.dumps(manifest, indent=2) + "\n")
+    partial.replace(path / MANIFEST)
+
+
+def held_out_predictions(correction, raw, truth, folds=HELD_OUT_FOLDS):
+    """Each fit of a run (``raw``, radians, NaN where none) corrected by a ``correction`` (a key
+    of ``CORRECTIONS``) fitted on the run's other contiguous parts (``truth``: the true angles,
+    NaN where none): the fits as a model trained without them would correct them. NaN where
+    no fit, or where too few frames were left to fit on."""
+    raw, truth = np.asarray(raw, float), np.asarray(truth, float)
+    fitted = np.isfinite(raw).all(axis=1)
+    use = fitted & np.isfinite(truth).all(axis=1)
+    out = np.full_like(raw, np.nan)
+    part = np.arange(len(raw)) * folds // max(len(raw), 1)
+    for k in range(folds):
+        train, held = use & (part != k), fitted & (part == k)
+        if train.sum() < MIN_TRAINING_FRAMES or not held.any():
+            continue
+        out[held] = CORRECTIONS[correction]().fit(raw[train], truth[train]).predict(raw[held])
+    return out
+
+
+def fit_error_scale(arm, predicted, truth, residuals=None):
+    """The :class:`ErrorScale` of held-out estimates ``predicted`` against ``truth`` (radians),
+    or None where too few."""
+    return ErrorScale.fit(truth, np.asarray(predicted, float) - np.asarray(truth, float),
+                          residuals, ranges=arm.limits[:, 1] - arm.limits[:, 0])
 
 
 def _spread_deg(error):
@@ -214,6 +271,10 @@ class GraphModel:
     error_map_ : o3dtrack.estimators.errormap.ErrorMap or None
         The corrected fits' errors over the training poses, by which a fused tracker weighs
         this model's estimate at each pose (``spread_at``).
+    error_scale_ : o3dtrack.estimators.errormap.ErrorScale or None
+        How far off a fit the model was not corrected with may be, by pose and residual:
+        learned from the training run's fits each corrected by a correction fitted on the rest
+        of the run (:func:`held_out_predictions`), for the monitor's sequential test.
     members_ : list of GraphModel or None
         A model of fused clouds: one model per training camera, each fitted on that camera's
         own clouds; the fused tracker gives each camera the one trained nearest where it stands
@@ -224,6 +285,8 @@ class GraphModel:
     train_residual_ : ndarray, shape (n,), metres
         After ``fit``: each training fit's residual (NaN where none), by which the smoother
         learns how far to trust a fit (not saved).
+    held_out_predicted_ : ndarray, shape (n, 3), radians
+        After ``fit``: each training fit corrected without its part of the run (not saved).
     """
 
     kind = "graph"
@@ -243,6 +306,7 @@ class GraphModel:
         self.shape = shape
         self.shape_, self.graph_radii_, self.viewpoint_ = None, None, None
         self.seen_scale_, self.members_, self.error_map_ = None, None, None
+        self.error_scale_ = None
 
     @property
     def config(self):
@@ -362,6 +426,10 @@ class GraphModel:
                              _mae_deg(self.train_predicted_[use], angles[use]),
                          "train_spread_deg": _spread_deg(error)}
         self.error_map_ = ErrorMap.fit(angles[use], error)
+        log("the corrected fits of each part of the run held out of the correction")
+        self.held_out_predicted_ = held_out_predictions(self.correction, raw, angles)
+        self.error_scale_ = fit_error_scale(self.arm, self.held_out_predicted_, angles,
+                                            self.train_residual_)
         self.set_divergence_tail(self.train_predicted_, angles, timestamps, self.train_residual_,
                                  clouds)
         self.members_ = None
@@ -398,6 +466,7 @@ class GraphModel:
         if self.smoother_ is not None:
             self.smoother_.save(path / SMOOTHER)
         _save_error_map(self, path)
+        _save_error_scale(self, path)
         config = dict(self.config)
         if self.shape_ is not None:
             self.shape_.save(path / SHAPE)
@@ -443,6 +512,7 @@ class GraphModel:
         model.correction_ = load_correction(path / CORRECTION)
         model.smoother_ = _load_smoother(path)
         model.error_map_ = _load_error_map(path)
+        model.error_scale_ = _load_error_scale(path)
         model.metrics_ = manifest.get("training", {})
         model.members_ = [cls.load(path / member, arm) for member in config.get("members", [])]
         return model
@@ -480,6 +550,8 @@ class CnnModel:
     error_map_ : o3dtrack.estimators.errormap.ErrorMap or None
         The validation frames' errors over their poses (a member's: its camera's frames), by
         which a fused tracker weighs the network's estimate at each pose (``spread_at``).
+    error_scale_ : o3dtrack.estimators.errormap.ErrorScale or None
+        The validation frames' errors by pose, for the monitor's sequential test.
     source_error_maps_ : list of ErrorMap or None
         After ``fit`` with ``sources``: each training camera's, for :meth:`for_camera` (not
         saved).
@@ -491,6 +563,7 @@ class CnnModel:
         self.arm, self.config = arm, config
         self.viewpoint_, self.members_, self._spread_deg = None, None, None
         self.error_map_, self.source_error_maps_ = None, None
+        self.error_scale_ = None
 
     def fit(self, clouds, angles, *, run=None, sources=None, links=None, initial=None,
             progress=None, log=None):
@@ -531,6 +604,8 @@ class CnnModel:
             error = result.val_predicted - truth
             self.training_["val_spread_deg"] = _spread_deg(error)
             self.error_map_ = ErrorMap.fit(truth, error)
+            # the validation frames were held out of the training
+            self.error_scale_ = fit_error_scale(self.arm, result.val_predicted, truth)
             if sources is not None:
                 of = np.asarray(sources)[result.val_index]
                 cameras = range(int(np.max(sources)) + 1)
@@ -611,6 +686,7 @@ class CnnModel:
         if self.smoother_ is not None:
             self.smoother_.save(path / SMOOTHER)
         _save_error_map(self, path)
+        _save_error_scale(self, path)
         serves = {}
         if self.viewpoint_ is not None:
             serves = {"viewpoint_mm": (self.viewpoint_ * 1000).round(3).tolist(),
@@ -654,6 +730,7 @@ class CnnModel:
         model.net_ = net.eval()
         model.smoother_ = _load_smoother(path)
         model.error_map_ = _load_error_map(path)
+        model.error_scale_ = _load_error_scale(path)
         model.training_ = {k: manifest.get(k) for k in TRAINING_FIELDS if k in manifest}
         try:
             if "viewpoint_mm" in manifest:

@@ -6,8 +6,14 @@ time the frame arrived, the clock ``record`` times frames on). Each frame gets t
 angles, the divergence of the estimate from them (the largest joint difference, degrees, and the
 tool's distance, mm) and a status:
 
-- ``diverged``: the divergence has been above a threshold for ``confirm_s`` (the estimate is
-  kept in its columns). One event starts each episode and a ``recovered`` event ends it.
+- ``diverged``: the cameras and the robot disagree (the estimate is kept in its columns). One
+  event starts each episode and a ``recovered`` event ends it. What counts as disagreeing is
+  the monitor's rule: by default a sequential test (:class:`SequentialTest`), which weighs
+  each frame's difference against the error the model makes at that pose and fit residual on
+  frames it was not fitted on, and adds up the evidence of a slipped joint frame by frame
+  until it is beyond doubt; or fixed thresholds (:class:`Thresholds`), above which the
+  difference must stay for ``confirm_s``. Either judges each frame's own estimate, before the
+  Kalman filter, against the robot's state at the frame: the filter's lag is no evidence.
 - ``blind``: no estimate for ``blind_s`` in a row. A single miss is not an alarm.
 - ``occluded``: the estimate does not explain its cloud (a quarter more of its points lie off
   the posed arm than is typical of the run, or its fit residual is over twice the run's
@@ -15,14 +21,14 @@ tool's distance, mm) and a status:
   miss (for the Kalman filter too) and counts towards ``blind``.
 - ``robot_silent``: the robot's log has no state near the frame.
 
-Where the estimate is the online Kalman filter's, the robot's state it is judged against is
-put through the same filter steps (:class:`o3dtrack.estimators.smoothing.FilterStep`): the filter lags
-the arm where it starts, stops or turns, and would otherwise be judged for that lag as if the
-arm were elsewhere. A fault shows in the divergence as it did, through the filter.
+The divergence columns are those of the output's angles: where they are the online Kalman
+filter's, the robot's state they are compared with is put through the same filter steps
+(:class:`o3dtrack.estimators.smoothing.FilterStep`), since the filter lags the arm where it
+starts, stops or turns.
 
-The thresholds default to a multiple of the model's own measured mean angle error, or, for a
-CNN, of the divergence its estimate kept under over its training run
-(:meth:`Thresholds.for_model`, :func:`default_measure`).
+The rule comes from the model (:func:`alarm_rule`): the sequential test where the model learned
+its held-out errors (``error_scale_``), else thresholds at a multiple of its measured mean
+error or of the divergence its estimate kept under over its training run.
 """
 
 from __future__ import annotations
@@ -44,6 +50,22 @@ from o3dtrack.io.uarm import StateLogger, UArm
 ROBOT_COLUMNS = ("robot_alpha0_deg", "robot_alpha1_deg", "robot_alpha2_deg")
 MONITOR_COLUMNS = ROBOT_COLUMNS + ("divergence_deg", "divergence_mm")
 
+#: The smallest slip in a joint the sequential test looks for, degrees: the size of a lost
+#: step or a slipped belt worth an alarm.
+FAULT_DEG = 2.0
+#: The evidence (natural log of the likelihood ratio of a slip against none) at which the
+#: sequential test alarms: chosen on the curve of false alarms against detection delay that
+#: ``o3dtrack bench alarms`` measures, on seeds kept apart from those it reports.
+ALARM_NATS = 40.0
+#: A single frame gives at most this share of the evidence for an alarm: one fit lost alone
+#: is not a fault.
+FRAME_SHARE = 0.5
+#: The sequential test weighs the frames of the last this many seconds (at least the first
+#: and at most the second of ``EVIDENCE_FRAMES`` of them): a small slip at a pose the model
+#: reads poorly adds up over them, and a fault that ended leaves them.
+EVIDENCE_S, EVIDENCE_FRAMES = 3.0, (8, 90)
+#: The least scale of a frame's error, radians: a pose the model never erred at still gets one.
+LEAST_SCALE = np.radians(0.02)
 #: The default threshold as a multiple of the model's measured mean angle error. A frame's
 #: largest joint error is a few times the mean (the largest of three, and its tail), and a new
 #: run is less accurate than the run the error was measured on.
@@ -59,7 +81,7 @@ TAIL_FACTOR = 1.5
 #: would be the largest divergence of the run.
 TAIL_MIN_FRAMES = 100
 #: What the thresholds may be a multiple of (:meth:`Thresholds.for_model`).
-MEASURES = ("auto", "error", "tail")
+MEASURES = ("auto", "sequential", "error", "tail")
 #: A fit whose residual is this many times the run's typical (median) residual does not explain
 #: its cloud; normal fits stay within about 1.5 times it.
 OCCLUDED_FACTOR = 2.0
@@ -214,8 +236,8 @@ class Thresholds:
         (default :data:`TAIL_FACTOR`) times the divergence tail of its training run
         (:func:`divergence_tail`), in degrees and in mm, where the model measured it. 'auto':
         the tail for a CNN that measured one, else the mean error (:func:`default_measure`)."""
-        if measure not in MEASURES:
-            raise ValueError(f"Expected measure in {MEASURES}, got {measure!r}")
+        if measure not in MEASURES or measure == "sequential":
+            raise ValueError(f"Expected measure in {MEASURES[:1] + MEASURES[2:]}, got {measure!r}")
         tail = model_tail(model)
         if measure == "auto":
             measure = default_measure(model)
@@ -248,6 +270,142 @@ class Thresholds:
     def describe(self):
         return (f"alarm above {self.deg:.2f} deg or {self.mm:.1f} mm for {self.confirm_s:g} s; "
                 f"blind after {self.blind_s:g} s without an estimate ({self.basis})")
+
+
+@dataclass(frozen=True)
+class SequentialTest:
+    """A sequential test of each joint for a slip (a CUSUM of log-likelihood ratios).
+
+    Each frame's difference between the estimate and the robot's state, per joint, is weighed
+    as a draw from the model's held-out error at that pose and fit residual
+    (``o3dtrack.estimators.errormap.ErrorScale``), shifted by a slip of ``fault_deg`` or more
+    against not shifted: the log-likelihood ratio of the slip that best explains the frames
+    since it would have begun, for each frame of the last :data:`EVIDENCE_S` seconds (or
+    :data:`EVIDENCE_FRAMES`) it may have begun at (a generalised likelihood ratio). The test
+    alarms when the evidence reaches ``nats`` and recovers when it is back under half of it.
+    A frame adds at most :data:`FRAME_SHARE` of ``nats``: a small slip at a pose the model
+    reads poorly takes a few frames to show, a large one two, a single lost fit none.
+
+    Attributes
+    ----------
+    scale : o3dtrack.estimators.errormap.ErrorScale
+    nats : float
+        The evidence that alarms (the sensitivity: lower alarms sooner, and falsely more often).
+    fault_deg : float
+        The smallest slip looked for, degrees.
+    blind_s : float
+        How long without an estimate before a ``blind`` event.
+    basis : str
+    """
+
+    scale: object
+    nats: float = ALARM_NATS
+    fault_deg: float = FAULT_DEG
+    blind_s: float = 1.0
+    basis: str = "the model's held-out errors"
+
+    @classmethod
+    def for_model(cls, model, *, nats=None, fault_deg=None, blind_s=1.0):
+        scale = getattr(model, "error_scale_", None)
+        if scale is None:
+            raise MonitorError("the model holds no held-out errors for the sequential test "
+                               "(train it again with this version); use --thresholds error or "
+                               "tail, or give --max-deg and --max-mm")
+        return cls(scale, float(ALARM_NATS if nats is None else nats),
+                   float(FAULT_DEG if fault_deg is None else fault_deg), blind_s,
+                   basis=f"the model's held-out errors: {scale.describe()}")
+
+    def describe(self):
+        return (f"alarm at {self.nats:g} nats of evidence of a slip of {self.fault_deg:g} deg or "
+                f"more in a joint; blind after {self.blind_s:g} s without an estimate "
+                f"({self.basis})")
+
+
+class _Evidence:
+    """The running evidence of a :class:`SequentialTest`: a generalised likelihood ratio over
+    the frames of the last :data:`EVIDENCE_S` seconds, for a slip that began at each of them.
+
+    For each joint and each frame the slip may have begun at, the slip is a step (the median
+    of the differences since, at least the smallest slip looked for, ``fault_deg``) or a slip
+    that grows (the differences' straight line in time since, reaching ``fault_deg`` by now: a
+    frozen log, an arm stopped as it moves, a drift), and the evidence is the sum over those
+    frames of each one's log-likelihood ratio of that slip against none, each capped at
+    :data:`FRAME_SHARE` of the alarm's; the larger of the two counts."""
+
+    def __init__(self, test):
+        self.test = test
+        self.cap = FRAME_SHARE * test.nats
+        self.least = np.radians(test.fault_deg)
+        self.frames = collections.deque()
+
+    def reset(self):
+        self.frames.clear()
+
+    def update(self, timestamp, error, pose, residual):
+        """Add a frame's difference ``error`` (3,) radians at ``pose`` (3,) radians; returns
+        the evidence (nats) and the joint it is largest for."""
+        scale = np.maximum(self.test.scale.scale(pose, residual), LEAST_SCALE)
+        self.frames.append((float(timestamp), np.asarray(error, float), scale))
+        while len(self.frames) > EVIDENCE_FRAMES[1] or (
+                len(self.frames) > EVIDENCE_FRAMES[0] and timestamp - self.frames[0][0] > EVIDENCE_S):
+            self.frames.popleft()
+        times = np.array([f[0] for f in self.frames])
+        errors = np.array([f[1] for f in self.frames]).T      # (3, m)
+        scales = np.array([f[2] for f in self.frames]).T
+        m = errors.shape[1]
+        # since[k, i]: frame i is at or after the slip's start k
+        since = np.arange(m)[None, :] >= np.arange(m)[:, None]
+        density = self.test.scale.log_density
+        null = density(errors, scales)[:, None, :]
+
+        def evidence(shift):
+            """Per joint and start, the capped log-likelihood ratios summed since the start, of
+            the slip ``shift`` (3, k, i) against none."""
+            ratio = density(errors[:, None, :] - shift, scales[:, None, :]) - null
+            return np.where(since[None], np.minimum(ratio, self.cap), 0.0).sum(axis=2)
+
+        # a step: each suffix's median (NaN sorts last, so its n values come first)
+        ordered = np.sort(np.where(since[None], errors[:, None, :], np.nan), axis=2)
+        n = m - np.arange(m)
+        rows = np.arange(m)
+        step = 0.5 * (ordered[:, rows, (n - 1) // 2] + ordered[:, rows, n // 2])   # (3, k)
+        step = np.where(step < 0, -1.0, 1.0) * np.maximum(np.abs(step), self.least)
+        best = evidence(np.broadcast_to(step[:, :, None], (3, m, m)))
+        if m > 2:
+            # a slip that grows (the log frozen or the arm stopped as it moves, a drift): each
+            # suffix's least-squares line in time, where it reaches the least slip by now
+            t = np.where(since, times[None, :] - times[:, None], 0.0)            # (k, i)
+            w = since.astype(float)
+            count, st, stt = w.sum(axis=1), t.sum(axis=1), (t * t).sum(axis=1)
+            se = np.where(since[None], errors[:, None, :], 0.0).sum(axis=2)        # (3, k)
+            ste = np.where(since[None], errors[:, None, :] * t[None], 0.0).sum(axis=2)
+            det = count * stt - st ** 2
+            slope = np.where(det > 0, (count * ste - st * se) / np.where(det > 0, det, 1.0), 0.0)
+            start = (se - slope * st) / count
+            line = start[:, :, None] + slope[:, :, None] * t[None]                  # (3, k, i)
+            now = np.abs(start + slope * t[:, -1][None])
+            ramp = np.where(now >= self.least, evidence(line), 0.0)
+            best = np.maximum(best, ramp)
+        per_joint = np.maximum(best.max(axis=1), 0.0)
+        joint = int(per_joint.argmax())
+        return float(per_joint[joint]), joint
+
+
+def alarm_rule(model, arm, *, measure="auto", factor=None, deg=None, mm=None, confirm_s=0.15,
+               blind_s=1.0, nats=None, fault_deg=None):
+    """The monitor's rule for a model: fixed thresholds where ``deg`` or ``mm`` are given or
+    ``measure`` is 'error' or 'tail' (:meth:`Thresholds.for_model`); else the sequential test
+    (:meth:`SequentialTest.for_model`), which 'auto' takes where the model learned its
+    held-out errors, and the thresholds of :func:`default_measure` where it did not."""
+    if measure not in MEASURES:
+        raise ValueError(f"Expected measure in {MEASURES}, got {measure!r}")
+    given = deg is not None or mm is not None
+    if not given and (measure == "sequential" or (
+            measure == "auto" and getattr(model, "error_scale_", None) is not None)):
+        return SequentialTest.for_model(model, nats=nats, fault_deg=fault_deg, blind_s=blind_s)
+    return Thresholds.for_model(model, arm, measure="auto" if measure == "sequential" else measure,
+                                factor=factor, deg=deg, mm=mm, confirm_s=confirm_s,
+                                blind_s=blind_s)
 
 
 def default_measure(model):
@@ -366,6 +524,10 @@ class Check:
     status: str | None
     values: tuple
     event: dict | None = None
+    #: The frame's own estimate's divergence as the rule judged it (degrees, mm; None where
+    #: not judged) and, with a sequential test, its evidence (nats).
+    judged: tuple = (None, None)
+    evidence: float | None = None
 
 
 class Monitor:
@@ -382,9 +544,12 @@ class Monitor:
 
     def __init__(self, arm, robot, thresholds):
         self.arm, self.robot, self.thresholds = arm, robot, thresholds
+        self._evidence = _Evidence(thresholds) if isinstance(thresholds, SequentialTest) else None
         self.reset()
 
     def reset(self):
+        if self._evidence is not None:
+            self._evidence.reset()
         self._above_since = None   # when the divergence went above the thresholds
         self._echo = None          # the robot's state through the estimate's filter (6,)
         self._blind_since = None
@@ -443,10 +608,7 @@ class Monitor:
         seen = result.status == "ok"
         if seen:
             reference = state if judged is None else judged
-            joints = np.abs(np.degrees(result.angles) - reference)
-            tool = self.arm.tool_from_angles(np.radians(reference))
-            deg = float(joints.max())
-            mm = float(1000 * np.linalg.norm(np.asarray(result.tool) - tool))
+            deg, mm = self._divergence(result.angles, reference, result.tool)
         else:
             deg = mm = None
         if stale:
@@ -467,23 +629,50 @@ class Monitor:
         if self.blind:
             event = self._event("seen", index, t)
         self._blind_since, self.blind, self.occluded = None, False, False
-        above = deg > self.thresholds.deg or mm > self.thresholds.mm
-        if above:
-            self._above_since = t if self._above_since is None else self._above_since
-            self._frames_above += 1
-            if (not self.diverged and self._frames_above >= 2
-                    and t - self._above_since >= self.thresholds.confirm_s):
-                self.diverged = True
-                event = self._event("diverged", index, t, divergence_deg=round(deg, 3),
-                                    divergence_mm=round(mm, 2), joint=int(joints.argmax()),
-                                    since_s=round(self._above_since, 6))
+        # the frame's own estimate against the state at the frame: the filter's lag is not in it
+        own = result.angles if result.observed is None else result.observed
+        if result.observed is None and result.filter_step is None:
+            own_deg, own_mm = deg, mm
         else:
-            self._above_since, self._frames_above = None, 0
-            if self.diverged:
-                self.diverged = False
-                event = self._event("recovered", index, t, divergence_deg=round(deg, 3),
-                                    divergence_mm=round(mm, 2))
-        return Check("diverged" if self.diverged else None, robot_values + (deg, mm), event)
+            own_deg, own_mm = self._divergence(own, state)
+        error = np.radians(np.degrees(own) - state)
+        joint = int(np.abs(error).argmax())
+        evidence = None
+        if self._evidence is not None:
+            evidence, joint = self._evidence.update(t, error, np.radians(state), result.residual)
+            alarm = evidence >= self.thresholds.nats * (1 - 1e-9)
+            clear = evidence < 0.5 * self.thresholds.nats
+            since = None
+        else:
+            above = own_deg > self.thresholds.deg or own_mm > self.thresholds.mm
+            if above:
+                self._above_since = t if self._above_since is None else self._above_since
+                self._frames_above += 1
+            else:
+                self._above_since, self._frames_above = None, 0
+            alarm = (above and self._frames_above >= 2
+                     and t - self._above_since >= self.thresholds.confirm_s)
+            clear, since = not above, self._above_since
+        told = {"divergence_deg": round(deg, 3), "divergence_mm": round(mm, 2),
+                "evidence_nats": None if evidence is None else round(evidence, 2)}
+        if alarm and not self.diverged:
+            self.diverged = True
+            event = self._event("diverged", index, t, **told, joint=joint,
+                                since_s=None if since is None else round(since, 6))
+        elif clear and self.diverged:
+            self.diverged = False
+            event = self._event("recovered", index, t, **told)
+        return Check("diverged" if self.diverged else None, robot_values + (deg, mm), event,
+                     (own_deg, own_mm), evidence)
+
+    def _divergence(self, angles, reference_deg, tool=None):
+        """The largest joint difference (degrees) and the tool's distance (mm) of ``angles``
+        (radians) from ``reference_deg``."""
+        angles = np.clip(angles, self.arm.limits[:, 0], self.arm.limits[:, 1])
+        tool = self.arm.tool_from_angles(angles) if tool is None else np.asarray(tool)
+        deg = float(np.abs(np.degrees(angles) - reference_deg).max())
+        mm = float(1000 * np.linalg.norm(tool - self.arm.tool_from_angles(np.radians(reference_deg))))
+        return deg, mm
 
     def _filtered_state(self, result, state):
         """The robot's state (degrees) put through the online filter's step that gave the

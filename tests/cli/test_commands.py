@@ -172,7 +172,7 @@ def test_train_track_evaluate_plot_chain(rig_runs, left_model, tmp_path):
     """Graph model directory, the track CSV, Table 3 metrics and plots, on the short rig runs."""
     calib, model = left_model
     assert {p.name for p in model.iterdir()} == {"manifest.json", "correction.npz", "kalman.json",
-                                                 "shape.npz", "errors.npz"}
+                                                 "shape.npz", "errors.npz", "held_out_errors.npz"}
     _, out, _ = run_cli("track", rig_runs / "test" / "left", "--calib", calib, "--model", model,
                         "-o", tmp_path / "out.csv", "--json-lines", "--snapshots",
                         tmp_path / "snaps", "--every", 5)

@@ -32,3 +32,27 @@ def test_unfitted_and_bad_shapes(tmp_path):
     (tmp_path / "x.npz").write_bytes(b"junk")
     with pytest.raises(CorrectionError, match="cannot read correction model"):
         HuberNystroem.load(tmp_path / "x.npz")
+
+
+def test_held_out_fits_are_corrected_without_their_own_part_of_the_run(rng):
+    from o3dtrack.tracking.models import HELD_OUT_FOLDS, held_out_predictions
+
+    n = 1000
+    truth = rng.uniform([0.3, 0.2, 0.1], [2.8, 1.8, 1.5], (n, 3))
+    truth = truth[np.argsort(truth[:, 0])]  # the run sweeps B: each part is a range of B
+    raw = truth + 0.02 + rng.normal(0, 0.002, truth.shape)  # a bias every part shares
+    part = np.arange(n) * HELD_OUT_FOLDS // n
+    raw[part == 2] += 0.05  # and one only the third part's poses have: no other part can teach it
+    raw[::97] = np.nan  # no fit
+    held = held_out_predictions("huber", raw, truth)
+    assert np.isnan(held[::97]).all() and np.isfinite(np.delete(held, np.s_[::97], 0)).all()
+    error = np.abs(held - truth)
+    others = (part != 2) & np.isfinite(raw).all(axis=1)
+    # the shared bias is learnt from the other parts, the third part's own is not: held out
+    assert np.nanmean(error[part == 2]) > 0.03
+    assert np.nanmean(error[others]) < 0.4 * np.nanmean(error[part == 2])
+    # corrected by a correction fitted on the whole run, the third part would look fine
+    whole = CORRECTIONS["huber"]().fit(raw[np.isfinite(raw).all(axis=1)],
+                                       truth[np.isfinite(raw).all(axis=1)])
+    third = (part == 2) & np.isfinite(raw).all(axis=1)
+    assert np.abs(whole.predict(raw[third]) - truth[third]).mean() < 0.6 * np.nanmean(error[part == 2])

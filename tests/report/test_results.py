@@ -128,3 +128,20 @@ def test_the_held_out_page_shows_each_generalise_run_under_its_own_header(tmp_pa
         page.index("`o3dtrack bench generalise reference`")
     assert first < page.index("| held-out | 0.61 / 3.2 |") < second < page.index(
         "| reference | 0.22 / 1.3 |")
+
+
+def test_the_monitor_page_comes_from_bench_alarms_and_the_index_links_it(tmp_path):
+    alarms, demo, out = tmp_path / "alarms", tmp_path / "demo", tmp_path / "results"
+    alarms.mkdir(), demo.mkdir()
+    write_results(alarms, "alarms", [
+        Table("alarms", "False alarms and detection delays", ["setup", "false alarms / h"],
+              [["one camera", "0.00 (0)"]], "1.02 hours of clean simulated motion"),
+        Table("curve", "False alarms against delay", ["setup", "nats"], [["one camera", "12"]])],
+        command="o3dtrack bench alarms runs/alarms", chosen_nats=12.0)
+    write_results(demo, "demo", _demo_tables(0.25), command="o3dtrack demo")
+    written = {p.name for p in write_pages([read_results(alarms), read_results(demo)], out)}
+    assert "monitor.md" in written
+    page = (out / "monitor.md").read_text()
+    assert "`o3dtrack bench alarms runs/alarms`" in page and "| one camera | 0.00 (0) |" in page
+    assert page.index("## False alarms and detection delays") < page.index("## False alarms against")
+    assert "(monitor.md)" in (out / "index.md").read_text()

@@ -106,6 +106,25 @@ def test_trajectories_stay_within_limits(arm):
     assert np.ptp(b) >= 120 and np.ptp(l) >= 80 and np.ptp(r) >= 60
 
 
+def test_a_wander_is_drawn_from_its_seed_within_the_limits_and_rests_between_moves(arm):
+    first = make_trajectory("wander", arm, motion_seed=3)
+    assert first.duration == pytest.approx(1200 / 6.0, abs=15.0)
+    t = np.linspace(0, first.duration, 20000)
+    states = first.angles_at(t)
+    assert arm.within_limits(states).all() and arm.nodes_from_angles(states)[:, 2:, 2].min() > 0.02
+    b, l, r = np.degrees(states).T
+    assert np.ptp(b) >= 100 and np.ptp(l) >= 60 and np.ptp(r) >= 50
+    speed = np.degrees(np.abs(np.diff(states, axis=0)).max(axis=1)) / np.diff(t)
+    assert speed.max() < 2.5 * 30.0 and (speed < 0.1).mean() > 0.1  # moves and rests
+    again = make_trajectory("wander", arm, motion_seed=3)
+    np.testing.assert_array_equal(again.knots, first.knots)
+    other = make_trajectory("wander", arm, motion_seed=4)
+    assert np.abs(other.angles_at(t[:500]) - states[:500]).max() > np.radians(5)
+    faster = make_trajectory("wander", arm, motion_seed=3, speed=2.0)
+    assert faster.duration == pytest.approx(first.duration / 2, rel=0.05)
+    np.testing.assert_allclose(faster.angles_at(t[:500] / 2), states[:500], atol=1e-9)
+
+
 def _digest(folder):
     h = hashlib.sha256()
     for path in sorted(p for p in folder.rglob("*") if p.is_file()):

@@ -117,7 +117,7 @@ def test_the_filters_lag_where_the_arm_starts_and_stops_is_not_a_divergence(arm,
     monitor, checks = _watch(arm, robot, stamps, results)
     assert monitor.events == [] and max(c.values[3] for c in checks) < 1.0
     # judged against the reported state as it is, the filter's lag would be a fault
-    unfiltered = [replace(r, filter_step=None) for r in results]
+    unfiltered = [replace(r, filter_step=None, observed=None) for r in results]
     _, checks = _watch(arm, robot, stamps, unfiltered)
     assert held_divergence(checks, stamps, 0.15, 3) > 3.0
     for start in np.arange(3.0, 27.0, 1.7):  # at every phase of the moves
@@ -431,17 +431,18 @@ def test_the_virtual_rig_runs_live_and_a_slip_put_into_its_arm_is_alarmed_in_tim
                                                                                    tmp_path):
     """The whole chain live: the virtual uArm holding its calibration poses on its own, polled
     over its pseudo-terminal through the serial code, the simulator's left camera drawing where
-    its links are, the tracker and the monitor. Two seconds in, its L link falls 10 degrees
-    behind its motor (lost steps): the monitor alarms on L within half a second, and not before.
+    its links are, the tracker and the monitor. Between the frames of 2 and 2.17 seconds, its L
+    link falls 10 degrees behind its motor (lost steps): the monitor alarms on L within half a
+    second of the first frame that shows it, and not before.
     The model is trained on a short run and errs 2-3 degrees here, so the threshold is given (its
     own, 5 times its 1.9 degree training error, would be 9.5)."""
     calib, model = left_model
     code, stdout, stderr = run_cli(
         "monitor", "sim:left", "--calib", calib, "--model", model, "-o", tmp_path / "live.csv",
-        "--robot", "virtual", "--motion", "hold", "--fault", "slip:L:10@2", "--max-deg", "5",
+        "--robot", "virtual", "--motion", "hold", "--fault", "slip:L:10@2.08", "--max-deg", "5",
         "--max-mm", "100", "--json-lines", "--exit-on-alarm", check=False)
     assert code == 3, stderr
-    assert "virtual arm: slip of 10 deg in L at 2 s" in stderr
+    assert "virtual arm: slip of 10 deg in L at 2.08 s" in stderr
     events = [json.loads(line) for line in stdout.splitlines() if '"event"' in line]
     # the frame the link jumps in may be one the fit does not explain: a miss, not an alarm,
     # and the slip reaches the filter from the first frame after it that the monitor trusts
@@ -451,8 +452,9 @@ def test_the_virtual_rig_runs_live_and_a_slip_put_into_its_arm_is_alarmed_in_tim
     index, stamps, angles, _, ok = read_track(tmp_path / "live.csv")
     with open(tmp_path / "live.csv", newline="") as f:
         status = np.array([row["status"] for row in csv.DictReader(f)])
-    trusted = stamps[(stamps >= 2.0) & (status != "occluded")][0]
-    assert alarms[0]["joint"] == 1 and 2.0 <= alarms[0]["timestamp_s"] <= trusted + 0.5, (
+    trusted = stamps[(stamps >= 2.08) & (status != "occluded")][0]
+    # (the events' times are rounded to the microsecond)
+    assert alarms[0]["joint"] == 1 and 2.08 <= alarms[0]["timestamp_s"] <= trusted + 0.5 + 1e-6, (
         events, trusted)
     # the frames before the slip: the estimate holds the first calibration pose
 
@@ -494,3 +496,80 @@ def test_the_virtual_arms_faults_part_its_links_from_the_motors_that_report(arm)
     np.testing.assert_allclose(virtual.motor_deg(), [120.0, 60.0, 30.0])
     np.testing.assert_allclose(virtual.true_deg(), stopped)
     assert 90.0 < stopped[0] < 120.0 and stopped[2] == pytest.approx(26.0)
+
+
+def test_monitor_judges_by_the_sequential_test_of_the_models_held_out_errors_by_default(
+        rig_runs, left_model, tmp_path):
+    """A model trained by this version learned its held-out errors: the monitor weighs each
+    frame against them, raises nothing on the run against its own log, and alarms on a slip of
+    the log; a model without them is told in one line where the test is asked for."""
+    import shutil
+
+    from o3dtrack.tracking.monitor import ALARM_NATS
+
+    calib, model = left_model
+    assert (model / "held_out_errors.npz").is_file()
+    test = rig_runs / "test" / "left"
+    args = ("monitor", test, "--calib", calib, "-o", tmp_path / "mon.csv", "--json-lines")
+    code, stdout, stderr = run_cli(*args, "--model", model, "--robot", test / "robot_state.csv")
+    assert code == 0, stderr
+    assert f"alarm at {ALARM_NATS:g} nats" in stderr and "held-out errors" in stderr
+    assert '"diverged"' not in stdout
+    rec = Recording(test)
+    slipped = lost_steps(RobotLog.from_csv(test / "robot_state.csv"), 0, 25.0,
+                         rec.timestamps[3] - 0.05)
+    path = tmp_path / "slipped.csv"
+    np.savetxt(path, np.column_stack([slipped.times, slipped.angles]), delimiter=",",
+               header="timestamp_s,alpha0_deg,alpha1_deg,alpha2_deg", comments="", fmt="%.6f")
+    code, stdout, stderr = run_cli(*args, "--model", model, "--robot", path, "--exit-on-alarm",
+                                   check=False)
+    events = [json.loads(line) for line in stdout.splitlines() if '"event"' in line]
+    assert code == 3 and events[0]["event"] == "diverged" and events[0]["joint"] == 0, stderr
+    # two frames at the least; the model trained on a short run errs degrees, so a few more
+    assert 4 <= events[0]["frame"] <= 8 and events[0]["evidence_nats"] >= ALARM_NATS * 0.999
+    bare = tmp_path / "bare"
+    shutil.copytree(model, bare)
+    (bare / "held_out_errors.npz").unlink()
+    code, _, stderr = run_cli(*args, "--model", bare, "--robot", test / "robot_state.csv",
+                              "--thresholds", "sequential", check=False)
+    assert code == 1 and "no held-out errors" in stderr and "Traceback" not in stderr
+    code, _, stderr = run_cli(*args, "--model", bare, "--robot", test / "robot_state.csv",
+                              "--max-frames", "2", check=False)
+    assert code == 0 and "alarm above" in stderr  # thresholds, as before
+
+
+def test_train_monitor_learns_the_errors_from_a_normal_run_in_place_of_the_training_runs(
+        rig_runs, left_model, tmp_path):
+    import shutil
+
+    from o3dtrack.estimators.errormap import ErrorScale
+
+    calib, model = left_model
+    copy = tmp_path / "model"
+    shutil.copytree(model, copy)
+    before = ErrorScale.load(copy / "held_out_errors.npz")
+    test = rig_runs / "test" / "left"
+    code, stdout, stderr = run_cli("train", "monitor", "--model", copy, "--run", test,
+                                   "--calib", calib)
+    assert code == 0, stderr
+    after = ErrorScale.load(copy / "held_out_errors.npz")
+    manifest = json.loads((copy / "manifest.json").read_text())
+    rec = Recording(test)
+    assert manifest["monitor_errors"]["recordings"] == [str(test)]
+    assert 0.5 * len(rec) <= manifest["monitor_errors"]["frames"] <= len(rec)
+    # learned from this run's errors: its poses, not the training run's
+    truth, _ = rec.state_at()
+    assert len(after.error_map.poses) == manifest["monitor_errors"]["frames"]
+    assert np.abs(np.degrees(after.error_map.poses) - truth[:, None, :]).max(axis=2).min(
+        axis=0).max() < 1e-3
+    assert len(before.error_map.poses) > 2 * len(after.error_map.poses)
+    code, _, stderr = run_cli("monitor", test, "--calib", calib, "--model", copy, "-o",
+                              tmp_path / "m.csv", "--robot", test / "robot_state.csv")
+    assert code == 0 and "nats" in stderr, stderr
+    # a run the model sees no arm in is refused in one line, the model left as it was
+    empty = rig_runs / "hold" / "left"
+    code, _, stderr = run_cli("train", "monitor", "--model", copy, "--run", tmp_path / "nothing",
+                              "--calib", calib, check=False)
+    assert code != 0 and "Traceback" not in stderr and empty.exists()
+    assert ErrorScale.load(copy / "held_out_errors.npz").error_map.poses.shape == \
+        after.error_map.poses.shape
