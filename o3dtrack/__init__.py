@@ -52,6 +52,8 @@ _EXPORTS = {
     "track_source": "o3dtrack.tracking.loop",
     "Monitor": "o3dtrack.tracking.monitor",
     "Thresholds": "o3dtrack.tracking.monitor",
+    "SequentialTest": "o3dtrack.tracking.monitor",
+    "alarm_rule": "o3dtrack.tracking.monitor",
     "RobotLog": "o3dtrack.tracking.monitor",
     "evaluate_track": "o3dtrack.report.metrics",
 }

@@ -1,4 +1,4 @@
-"""``o3dtrack train graph`` and ``o3dtrack train cnn``."""
+"""``o3dtrack train graph``, ``o3dtrack train cnn`` and ``o3dtrack train monitor``."""
 
 import sys
 from pathlib import Path
@@ -18,7 +18,8 @@ from o3dtrack.cli.options import (
 
 @click.group("train")
 def command():
-    """Train a model on a training recording (with its robot log)."""
+    """Train a model on a training recording (with its robot log), and the monitor's errors on a
+    normal run."""
 
 
 def _runs(train_paths, calib_paths, arm, label):

@@ -178,8 +178,12 @@ class ErrorScale:
         poses, errors = np.asarray(poses, float), np.asarray(errors, float)
         use = np.isfinite(poses).all(axis=1) & np.isfinite(errors).all(axis=1)
         residuals = None if residuals is None else np.asarray(residuals, float)
+        if residuals is not None and not np.any(np.isfinite(residuals) & (residuals > 0)):
+            residuals = None  # fits without a residual (a CNN's)
         if residuals is not None:
             use &= np.isfinite(residuals) & (residuals > 0)
+        if use.sum() < 2 * FOLDS:
+            return None
         poses, errors = poses[use], np.abs(errors[use])
         # a lost fit's error belongs to the outliers, not to its pose's scale
         clipped = np.minimum(errors, OUTLIER_MEDIANS * np.median(errors, axis=0))
@@ -222,7 +226,12 @@ class ErrorScale:
                                     self.ranges.reshape(shape))
 
     def describe(self):
-        told = f"{self.error_map.describe()}; outliers {100 * self.outlier_share:g}%"
+        spread = np.degrees(SIGMA_PER_MEAN_ABS * self.error_map.mean_abs(self.error_map.poses)
+                            / self.mean_factor)
+        low, high = np.percentile(spread, [5, 95], axis=0)
+        told = (f"its error by pose: spread {', '.join(f'{a:.2f}-{b:.2f}' for a, b in zip(low, high))}"
+                f" deg per angle at a typical residual (5th-95th percentile); outliers "
+                f"{100 * self.outlier_share:g}%")
         if self.typical_residual:
             told += (f"; scale x (residual / {1000 * self.typical_residual:.2f} mm) ^ "
                      f"{self.power:g} beyond it")

@@ -301,7 +301,9 @@ def bench_alarms(out, arm, *, minutes=None, tuning=True, workers=None, scene=Non
             held[name] = run
             total += (run.frames or _frames(run, arm)) / run.fps
     runs = {**(TUNING_RUNS if tuning else {}), **held}
-    tasks = [(str(out), name, run, k, setups, scene) for k, (name, run) in enumerate(runs.items())]
+    # each run's faults are seeded by its place among all the runs, whichever are run
+    place = {name: k for k, name in enumerate({**TUNING_RUNS, **HELD_OUT_RUNS})}
+    tasks = [(str(out), name, run, place[name], setups, scene) for name, run in runs.items()]
     tracked = {}
     cache = out / "tracks"
     cache.mkdir(parents=True, exist_ok=True)
@@ -309,9 +311,10 @@ def bench_alarms(out, arm, *, minutes=None, tuning=True, workers=None, scene=Non
         if (cache / f"{name}.pickle").is_file():
             tracked[name] = pickle.loads((cache / f"{name}.pickle").read_bytes())
     todo = [task for task in tasks if task[1] not in tracked]
-    workers = workers or max(1, min(len(todo), os.cpu_count() or 1))
+    cores = workers or os.cpu_count() or 1
+    workers = max(1, min(len(todo), cores))
     log(f"{len(runs)} clean runs ({len(runs) - len(todo)} tracked before), tracked by "
-        f"{', '.join(SETUPS)}, {workers} at a time")
+        f"{', '.join(SETUPS)}" + (f", {workers} at a time" if todo else ""))
     with ProcessPoolExecutor(workers) as pool:
         for k, (name, done) in enumerate(pool.map(track_run, todo)):
             tracked[name] = done
@@ -340,7 +343,7 @@ def bench_alarms(out, arm, *, minutes=None, tuning=True, workers=None, scene=Non
                 if tuning:
                     jobs[(setup, variant, nats, "tuning")] = (
                         [tracked[n][setup] for n in CHOICE_RUNS], rule)
-    workers = os.cpu_count() or 1
+    workers = cores
     log(f"the monitor over the runs: {len(jobs)} rules and run sets, {workers} at a time")
     measured = {}
     with ProcessPoolExecutor(workers) as pool:

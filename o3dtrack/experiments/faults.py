@@ -103,9 +103,10 @@ def faulty_log(log, fault):
     return times, angles
 
 
-def plan_faults(stamps, log, seed):
-    """The faults of a run, at random moments (a frozen log and a stopped arm as the arm moves
-    off, :data:`MOVING_DEG_S`), each with a random joint and sign where it has them."""
+def plan_faults(stamps, log, seed, per_kind=FAULTS_PER_RUN):
+    """The faults of a run, ``per_kind`` of each kind, at random moments (a frozen log and a
+    stopped arm as the arm moves off, :data:`MOVING_DEG_S`), each with a random joint and sign
+    where it has them."""
     rng = np.random.default_rng(seed)
     times, angles = log
     low, high = stamps[0] + WARM_S, stamps[-1] - WINDOW_S
@@ -120,7 +121,7 @@ def plan_faults(stamps, log, seed):
     moving = grid[[fast[k:k + ahead].all() for k in range(len(grid))]]
     faults = []
     for kind, size in FAULT_KINDS:
-        for _ in range(FAULTS_PER_RUN):
+        for _ in range(per_kind):
             pool = moving if kind in ("frozen log", "stopped arm") and len(moving) else grid
             faults.append(Fault(kind, size, float(rng.choice(pool)), int(rng.integers(3)),
                                 float(rng.choice([-1.0, 1.0]))))
@@ -316,17 +317,24 @@ def bench_monitor(recordings, tracker, smoother, thresholds, *, faults=12, seed=
 
     # a frozen log and a drift: the tracked run as it is, against a log that says otherwise
     log_arrays = (truth.times, truth.angles)
-    planned = [f for f in plan_faults(stamps, log_arrays, seed)
+    planned = [f for f in plan_faults(stamps, log_arrays, seed, per_kind=faults)
                if f.kind in ("frozen log", "drift")]
-    for fault in [f for f in planned if f.kind == "frozen log"][:faults] + \
-            [f for f in planned if f.kind == "drift"][:faults]:
-        times, angles = faulty_log(log_arrays, fault)
-        checks = replay(Monitor(arm, RobotLog(times, angles, silent_s=truth.silent_s), thresholds),
-                        stamps, results)
-        alarm = first_alarm(checks, stamps, fault.start)
-        out["faults"].append(FaultResult(fault.label, fault.start, fault.start, alarm,
-                                         "" if fault.joint is None or fault.kind != "drift"
-                                         else f"joint {fault.joint}"))
+    for fault in planned:
+        reported = RobotLog(*faulty_log(log_arrays, fault), silent_s=truth.silent_s)
+        checks = replay(Monitor(arm, reported, thresholds), stamps, results)
+        # due once the log and the arm are FAULT_DEG or FAULT_MM apart
+        due = None
+        for t in stamps[stamps >= fault.start]:
+            said, was = reported.at(t)[0], truth.at(t)[0]
+            if said is None or was is None:
+                continue
+            deg, mm = fault_size(arm, said, was)
+            if deg >= FAULT_DEG or mm >= FAULT_MM:
+                due = float(t)
+                break
+        out["faults"].append(FaultResult(fault.label, fault.start, due,
+                                         first_alarm(checks, stamps, fault.start),
+                                         "" if fault.kind != "drift" else f"joint {fault.joint}"))
 
     # collisions: the images stop at `start`, the log moves on
     for _ in range(faults):

@@ -192,9 +192,8 @@ def _load_error_scale(path):
 
 def replace_error_scale(path, scale, learned_from):
     """Put ``scale`` into the model directory ``path`` as its held-out errors, in place of those
-    of its training run; the manifest's ``monitor_errors`` says where they were learned. The
-    file is written beside and moved over the old one, so a stop halfway leaves the model as it
-    was."""
+    of its training run; the manifest's ``monitor_errors`` says where they were learned. Each
+    file is written beside the old one and moved over it, so neither is ever left cut short."""
     path = Path(path)
     manifest = read_manifest(path)
     partial = path / f".{ERROR_SCALE}.partial.npz"

@@ -308,9 +308,9 @@ class SequentialTest:
     def for_model(cls, model, *, nats=None, fault_deg=None, blind_s=1.0):
         scale = getattr(model, "error_scale_", None)
         if scale is None:
-            raise MonitorError("the model holds no held-out errors for the sequential test "
-                               "(train it again with this version); use --thresholds error or "
-                               "tail, or give --max-deg and --max-mm")
+            raise MonitorError("the model holds no held-out errors for the sequential test; "
+                               "learn them from a normal run with `o3dtrack train monitor`, or "
+                               "use --thresholds error or tail, or give --max-deg and --max-mm")
         return cls(scale, float(ALARM_NATS if nats is None else nats),
                    float(FAULT_DEG if fault_deg is None else fault_deg), blind_s,
                    basis=f"the model's held-out errors: {scale.describe()}")
@@ -327,8 +327,9 @@ class _Evidence:
 
     For each joint and each frame the slip may have begun at, the slip is a step (the median
     of the differences since, at least the smallest slip looked for, ``fault_deg``) or a slip
-    that grows (the differences' straight line in time since, reaching ``fault_deg`` by now: a
-    frozen log, an arm stopped as it moves, a drift), and the evidence is the sum over those
+    that grows (the differences' straight line in time over three frames or more since,
+    starting near nothing and reaching ``fault_deg`` by now: a frozen log, an arm stopped as it
+    moves, a drift), and the evidence is the sum over those
     frames of each one's log-likelihood ratio of that slip against none, each capped at
     :data:`FRAME_SHARE` of the alarm's; the larger of the two counts."""
 
@@ -384,7 +385,10 @@ class _Evidence:
             start = (se - slope * st) / count
             line = start[:, :, None] + slope[:, :, None] * t[None]                  # (3, k, i)
             now = np.abs(start + slope * t[:, -1][None])
-            ramp = np.where(now >= self.least, evidence(line), 0.0)
+            # a slip that grows starts near nothing: a line through lost fits of either sign
+            # (a large value at its start) is none, nor is one through too few frames
+            grows = (count >= 3)[None] & (now >= self.least) & (np.abs(start) <= 0.5 * now)
+            ramp = np.where(grows, evidence(line), 0.0)
             best = np.maximum(best, ramp)
         per_joint = np.maximum(best.max(axis=1), 0.0)
         joint = int(per_joint.argmax())
@@ -394,13 +398,19 @@ class _Evidence:
 def alarm_rule(model, arm, *, measure="auto", factor=None, deg=None, mm=None, confirm_s=0.15,
                blind_s=1.0, nats=None, fault_deg=None):
     """The monitor's rule for a model: fixed thresholds where ``deg`` or ``mm`` are given or
-    ``measure`` is 'error' or 'tail' (:meth:`Thresholds.for_model`); else the sequential test
-    (:meth:`SequentialTest.for_model`), which 'auto' takes where the model learned its
-    held-out errors, and the thresholds of :func:`default_measure` where it did not."""
+    ``measure`` is 'error' or 'tail' (:meth:`Thresholds.for_model`); the sequential test
+    (:meth:`SequentialTest.for_model`) where ``measure`` is 'sequential' or ``nats`` or
+    ``fault_deg`` is given, or by 'auto' where the model holds its held-out errors; else the
+    thresholds of :func:`default_measure`. Options of both rules at once are refused."""
     if measure not in MEASURES:
         raise ValueError(f"Expected measure in {MEASURES}, got {measure!r}")
     given = deg is not None or mm is not None
-    if not given and (measure == "sequential" or (
+    sequential = nats is not None or fault_deg is not None or measure == "sequential"
+    if sequential and (given or measure in ("error", "tail")):
+        raise MonitorError("the sequential test (--nats, --fault-deg, --thresholds sequential) "
+                           "and fixed thresholds (--max-deg, --max-mm, --thresholds error or "
+                           "tail) are two rules: give the options of one")
+    if not given and (sequential or (
             measure == "auto" and getattr(model, "error_scale_", None) is not None)):
         return SequentialTest.for_model(model, nats=nats, fault_deg=fault_deg, blind_s=blind_s)
     return Thresholds.for_model(model, arm, measure="auto" if measure == "sequential" else measure,

@@ -566,10 +566,13 @@ def test_train_monitor_learns_the_errors_from_a_normal_run_in_place_of_the_train
     code, _, stderr = run_cli("monitor", test, "--calib", calib, "--model", copy, "-o",
                               tmp_path / "m.csv", "--robot", test / "robot_state.csv")
     assert code == 0 and "nats" in stderr, stderr
-    # a run the model sees no arm in is refused in one line, the model left as it was
-    empty = rig_runs / "hold" / "left"
-    code, _, stderr = run_cli("train", "monitor", "--model", copy, "--run", tmp_path / "nothing",
+    # a run without its robot log is refused in one line, the model left as it was
+    unlogged = tmp_path / "unlogged"
+    shutil.copytree(test, unlogged)
+    (unlogged / "robot_state.csv").unlink()
+    code, _, stderr = run_cli("train", "monitor", "--model", copy, "--run", unlogged,
                               "--calib", calib, check=False)
-    assert code != 0 and "Traceback" not in stderr and empty.exists()
-    assert ErrorScale.load(copy / "held_out_errors.npz").error_map.poses.shape == \
-        after.error_map.poses.shape
+    assert code == 1 and "robot_state.csv" in stderr and "Traceback" not in stderr, stderr
+    assert len(stderr.strip().splitlines()) <= 3
+    again = ErrorScale.load(copy / "held_out_errors.npz")
+    np.testing.assert_array_equal(again.error_map.errors, after.error_map.errors)

@@ -118,6 +118,32 @@ def test_one_lost_fit_is_no_alarm_and_two_frames_are_the_least(arm, scale):
     assert [a["timestamp_s"] for a in alarms] == [pytest.approx(stamps[101], abs=1e-6)]
 
 
+def test_lost_fits_of_either_sign_are_no_slip_that_grows(arm, scale):
+    """Two fits lost the opposite ways, with or without a good one between, fit a straight line
+    exactly, but a slip that grows starts near nothing: no alarm."""
+    robot, stamps, results, _, _, _ = _fits(arm, 60.0, seed=4)
+    for pattern in ([8.0, -8.0], [8.0, 0.0, -8.0], [-8.0, 0.0, 8.0]):
+        lost = list(results)
+        for k, offset in enumerate(pattern):
+            if offset:
+                lost[200 + k] = TrackResult.from_angles(
+                    lost[200 + k].angles + np.radians([0, offset, 0]), arm, lost[200 + k].residual)
+        alarms, checks = _watch(arm, robot, stamps, lost, SequentialTest(scale))
+        assert alarms == [], pattern
+        assert max(c.evidence for c in checks[200:210]) < ALARM_NATS
+
+
+def test_fits_without_a_residual_learn_a_scale_by_pose_alone(arm):
+    rng = np.random.default_rng(5)
+    poses = np.radians(rng.uniform([40, 30, 10], [140, 100, 60], (600, 3)))
+    errors = np.radians(rng.laplace(0, 0.4, poses.shape))
+    fitted = ErrorScale.fit(poses, errors, np.full(len(poses), np.nan),
+                            ranges=arm.limits[:, 1] - arm.limits[:, 0])
+    assert fitted is not None and fitted.typical_residual is None and fitted.power == 0.0
+    assert np.degrees(fitted.scale(poses[0], None)) == pytest.approx([0.4] * 3, rel=0.3)
+    assert ErrorScale.fit(poses[:5], errors[:5], ranges=arm.limits[:, 1] - arm.limits[:, 0]) is None
+
+
 def test_the_rule_is_the_sequential_test_where_the_model_learned_its_held_out_errors(arm, scale):
     class Graph:
         kind = "graph"
@@ -130,9 +156,11 @@ def test_the_rule_is_the_sequential_test_where_the_model_learned_its_held_out_er
     assert alarm_rule(Graph(), arm, nats=20.0).nats == 20.0
     assert isinstance(alarm_rule(Graph(), arm, deg=3.0, mm=20.0), Thresholds)
     assert isinstance(alarm_rule(Graph(), arm, measure="error"), Thresholds)
-    Graph.error_scale_ = None  # a model trained before: thresholds, or a one-line refusal
-    assert isinstance(alarm_rule(Graph(), arm), Thresholds)
     from o3dtrack.errors import MonitorError
 
-    with pytest.raises(MonitorError, match="no held-out errors"):
+    with pytest.raises(MonitorError, match="two rules"):
+        alarm_rule(Graph(), arm, nats=20.0, deg=3.0)
+    Graph.error_scale_ = None  # a model trained before: thresholds, or a one-line refusal
+    assert isinstance(alarm_rule(Graph(), arm), Thresholds)
+    with pytest.raises(MonitorError, match="train monitor"):
         alarm_rule(Graph(), arm, measure="sequential")
