@@ -235,7 +235,7 @@ def test_train_cnn_and_track_with_it(rig_runs, left_model, arm, tmp_path):
                           "-o", model, "--epochs", 2, "--batch-size", 8, "--max-minutes", 2)
     assert "best epoch" in out and "epoch 2/2" in err
     assert {p.name for p in model.iterdir()} == {"manifest.json", "weights.safetensors", "kalman.json",
-                                                 "errors.npz"}
+                                                 "errors.npz", "held_out_errors.npz"}
     manifest = json.loads((model / "manifest.json").read_text())
     assert manifest["kind"] == "cnn" and len(manifest["history"]) == 2
     # the frames trained on are those the tracker accepts

@@ -349,14 +349,14 @@ def test_a_fused_cnn_runs_the_cameras_network_on_each_camera_and_combines(rig_ru
     swapped = FusedTracker(model, cameras[::-1])
     assert [t.model for t in swapped.members] == model.members_[::-1]
 
-    # the divergence tail the monitor's thresholds may take: that of the combined estimates the
-    # tracker gives over the training run, online-filtered, as the monitor judges them against
-    # the robot's log
+    # the divergence tail fixed thresholds may take: that of the combined estimates the tracker
+    # gives over the training run, each frame's own (before the filter), as the monitor judges
+    # them against the robot's log
     from o3dtrack.experiments.faults import replay, run_steps, run_tracker
 
     tail = model.training_["train_divergence_tail"]
     recordings = [Recording(train / "left"), Recording(train / "right")]
-    results, _ = run_tracker(tracker, run_steps(recordings), model.smoother_,
+    results, _ = run_tracker(tracker, run_steps(recordings), None,
                              monitor.Monitor(arm, None, None))
     judge = monitor.Monitor(arm, monitor.RobotLog(*recordings[0].robot_state),
                             monitor.Thresholds(deg=np.inf, mm=np.inf))
@@ -365,10 +365,13 @@ def test_a_fused_cnn_runs_the_cameras_network_on_each_camera_and_combines(rig_ru
     assert abs(tail["frames"] - len(largest)) <= 2
     # (the clouds the tracker makes may differ from the training's by a point or two)
     assert tail["deg"] == pytest.approx(np.percentile(largest, tail["percentile"]), rel=0.1)
-    # and the monitor's thresholds default to it for a CNN
-    code, _, stderr = run_cli("monitor", test / "left", test / "right", "--calib", calib, "--calib",
-                              right_calib, "--model", model_dir, "-o", tmp_path / "watch.csv",
-                              "--robot", test / "left" / "robot_state.csv", "--max-frames", "2",
-                              check=False)
+    # the monitor takes it with --thresholds tail; by default, the sequential test of the
+    # validation frames' errors
+    args = ("monitor", test / "left", test / "right", "--calib", calib, "--calib", right_calib,
+            "--model", model_dir, "-o", tmp_path / "watch.csv", "--robot",
+            test / "left" / "robot_state.csv", "--max-frames", "2")
+    code, _, stderr = run_cli(*args, "--thresholds", "tail", check=False)
     assert code == 0, stderr
     assert f"alarm above {monitor.TAIL_FACTOR * tail['deg']:.2f} deg" in stderr
+    code, _, stderr = run_cli(*args, check=False)
+    assert code == 0 and f"alarm at {monitor.ALARM_NATS:g} nats" in stderr, stderr
