@@ -106,13 +106,17 @@ class ErrorMap:
         to compare with ``GraphModel.spread``."""
         return SIGMA_PER_MEAN_ABS * self.mean_abs(pose)
 
+    def spread_range(self, factor=1.0):
+        """The 5th to 95th percentile of the spread (``factor`` x it) over the training poses
+        per angle, degrees, as text."""
+        spread = np.degrees(SIGMA_PER_MEAN_ABS * factor * self.mean_abs(self.poses))
+        low, high = np.percentile(spread, [5, 95], axis=0)
+        return ", ".join(f"{a:.2f}-{b:.2f}" for a, b in zip(low, high))
+
     def describe(self):
         """One line: the range of the spread over the training poses per angle, and the width."""
-        spread = np.degrees(SIGMA_PER_MEAN_ABS * self.mean_abs(self.poses))
-        low, high = np.percentile(spread, [5, 95], axis=0)
-        ranges = ", ".join(f"{a:.2f}-{b:.2f}" for a, b in zip(low, high))
-        return (f"its error by pose: spread {ranges} deg per angle over the training poses "
-                f"(5th-95th percentile; kernel {np.degrees(self.bandwidth):.0f} deg)")
+        return (f"its error by pose: spread {self.spread_range()} deg per angle over the training "
+                f"poses (5th-95th percentile; kernel {np.degrees(self.bandwidth):.0f} deg)")
 
     def save(self, path):
         np.savez(Path(path), poses=self.poses.astype(np.float32),
@@ -226,11 +230,8 @@ class ErrorScale:
                                     self.ranges.reshape(shape))
 
     def describe(self):
-        spread = np.degrees(SIGMA_PER_MEAN_ABS * self.error_map.mean_abs(self.error_map.poses)
-                            / self.mean_factor)
-        low, high = np.percentile(spread, [5, 95], axis=0)
-        told = (f"its error by pose: spread {', '.join(f'{a:.2f}-{b:.2f}' for a, b in zip(low, high))}"
-                f" deg per angle at a typical residual (5th-95th percentile); outliers "
+        told = (f"its error by pose: spread {self.error_map.spread_range(1 / self.mean_factor)} "
+                f"deg per angle at a typical residual (5th-95th percentile); outliers "
                 f"{100 * self.outlier_share:g}%")
         if self.typical_residual:
             told += (f"; scale x (residual / {1000 * self.typical_residual:.2f} mm) ^ "

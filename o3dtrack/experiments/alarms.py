@@ -26,12 +26,12 @@ import os
 import pickle
 import shutil
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from o3dtrack.experiments.chain import CameraCalibration, SimRun, SimulatedRig
+from o3dtrack.experiments.chain import SimRun, SimulatedRig
 from o3dtrack.experiments.faults import (
     FAULT_KINDS,
     FAULTS_PER_RUN,
@@ -42,7 +42,8 @@ from o3dtrack.experiments.faults import (
     plan_faults,
     run_tracker,
 )
-from o3dtrack.io.matching import FusedItem, recording_steps
+from o3dtrack.experiments.faults import held as held_step
+from o3dtrack.io.matching import recording_steps
 from o3dtrack.io.result import TrackResult
 from o3dtrack.report.tables import Table
 from o3dtrack.tracking.monitor import ALARM_NATS, Monitor, RobotLog, SequentialTest, Thresholds
@@ -106,19 +107,10 @@ def _steps(recordings, indices, held=None):
     if held is None:
         yield from recording_steps(recordings, indices)
         return
-    first = recordings[0]
-    before = [i for i in indices if i < held]
-    yield from recording_steps(recordings, before)
+    yield from recording_steps(recordings, [i for i in indices if i < held])
     stopped = next(recording_steps(recordings, [held]))
-    for i in indices:
-        if i < held:
-            continue
-        like = first.timestamps[i]
-        if isinstance(stopped, FusedItem):
-            yield FusedItem(i, like, [None if f is None else replace(f, index=i, timestamp=like)
-                                      for f in stopped.frames])
-        else:
-            yield replace(stopped, index=i, timestamp=like)
+    stamps = recordings[0].timestamps
+    yield from (held_step(stopped, i, stamps[i]) for i in indices if i >= held)
 
 
 def _compact(results):
@@ -278,13 +270,8 @@ def bench_alarms(out, arm, *, minutes=None, tuning=True, workers=None, scene=Non
     log("the rig: hold, grid training run, calibration, models")
     rig.simulate({"hold": SimRun("hold"), "train": SimRun("grid")}, keep=True)
     models = {"one camera": out / "models" / "left", "two fused": out / "models" / "fused"}
-    calibrated = all((out / "calib" / f"{c}.json").is_file() for c in ("left", "right"))
-    if not (calibrated and all((p / "manifest.json").is_file() for p in models.values())):
-        if calibrated:
-            rig.calibrations = {c: CameraCalibration(Camera.load(out / "calib" / f"{c}.json", arm),
-                                                     *[np.nan] * 5) for c in ("left", "right")}
-        else:
-            rig.calibrate()
+    if not all((p / "manifest.json").is_file() for p in models.values()):
+        rig.calibrate(keep=True)
         left = rig.train_graph(["left"])
         right = rig.train_graph(["right"])
         fused = rig.train_graph(["left", "right"], members=[left, right])
@@ -377,16 +364,10 @@ def _measure_job(job):
 def run_errors(tracked):
     """A tracked clean run's trusted estimates against its log, as ``normal_run_errors`` gives
     them: true poses, errors (radians) and residuals (metres)."""
+    from o3dtrack.tracking.chain import estimate_errors
+
     log = RobotLog(*tracked.log)
-    poses, errors, residuals = [], [], []
-    for t, r in zip(tracked.stamps, tracked.results):
-        state, _ = log.at(t)
-        if r.status != "ok" or state is None:
-            continue
-        poses.append(np.radians(state))
-        errors.append(np.asarray(r.angles) - poses[-1])
-        residuals.append(np.nan if r.residual is None else r.residual)
-    return np.array(poses), np.array(errors), np.array(residuals)
+    return estimate_errors(tracked.results, [log.at(t)[0] for t in tracked.stamps])
 
 
 def _frames(run, arm):

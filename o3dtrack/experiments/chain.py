@@ -21,7 +21,7 @@ from o3dtrack.io.recording import Recording
 from o3dtrack.report.metrics import run_errors
 from o3dtrack.sim.simulate import simulate_run
 from o3dtrack.tracking.chain import track_recordings, train_cnn, train_graph, training_runs
-from o3dtrack.vision.calibration import calibrate_camera, pose_error, workspace_error
+from o3dtrack.vision.calibration import Calibration, calibrate_camera, pose_error, workspace_error
 from o3dtrack.vision.camera import Camera
 from o3dtrack.vision.refine import refine_calibration
 
@@ -143,17 +143,26 @@ class SimulatedRig:
             self.log(f"   {folder}: {report.frames} frames x {len(self.cameras)} cameras, "
                      f"{report.frames_per_second:.0f} frames/s per camera")
 
-    def calibrate(self, hold="hold", train="train", *, refine=True, refusals=False):
+    def calibrate(self, hold="hold", train="train", *, refine=True, refusals=False, keep=False):
         """Calibrate each camera on the ``hold`` run, its background subtractor fitted on the
         ``train`` run, and with ``refine`` refined over it (``calibrate --background --refine``).
 
         With ``refusals``, a camera whose calibration is refused (:data:`REFUSALS`) is left out,
-        its reason in ``self.refusals``; otherwise the refusal is raised. Returns
+        its reason in ``self.refusals``; otherwise the refusal is raised. With ``keep``, a
+        camera's calibration already in ``out/calib`` is read as it is. Returns
         ``self.calibrations``: camera name -> CameraCalibration.
         """
         for cam in self.cameras:
             truth = self.recording(hold, cam).cam2robot
             output = self.out / "calib" / f"{cam}.json"
+            if keep and output.is_file():
+                camera = Camera.load(output, self.arm)
+                rotation, origin, worst = pose_error(camera.cam2robot, truth)
+                self.calibrations[cam] = CameraCalibration(
+                    camera, Calibration.load(output).residual_mm, rotation, origin * 1000,
+                    worst * 1000, workspace_error(camera.cam2robot, truth, self.arm) * 1000)
+                self.log(f"   {output}: already there, kept")
+                continue
             try:
                 calib = calibrate_camera([self.recording(hold, cam)], self.arm, output,
                                          background=self.path(train, cam),

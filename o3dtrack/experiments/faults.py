@@ -33,7 +33,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from o3dtrack.io.matching import FusedItem, match_times
+from o3dtrack.io.matching import FusedItem, recording_steps
 from o3dtrack.tracking.loop import filtered
 from o3dtrack.tracking.monitor import Monitor, RobotLog
 
@@ -232,31 +232,36 @@ def occluded(frame, centre, radius_px, in_front_m=0.15):
 
 
 def run_steps(recordings):
-    """A run's time steps, in memory: the first recording's frames (with their masks), or with
-    several recordings (cameras of the same run) one FusedItem each, the others' frames nearest
-    in time (:func:`o3dtrack.io.matching.match_times`; None where a camera has none near)."""
-    first = recordings[0]
-    frames = [first.frame(i, mask=True) for i in range(len(first))]
-    if len(recordings) == 1:
-        return frames
-    others = []
-    for recording in recordings[1:]:
-        picks = match_times(first.timestamps, recording.timestamps)
-        others.append([None if j < 0 else recording.frame(int(j)) for j in picks])
-    return [FusedItem(f.index, f.timestamp, [f, *rest]) for f, *rest in zip(frames, *others)]
+    """A run's time steps, in memory, with the frames' masks
+    (:func:`o3dtrack.io.matching.recording_steps`)."""
+    return list(recording_steps(recordings, mask=True))
 
 
 def _frames_of(step):
     return step.frames if isinstance(step, FusedItem) else [step]
 
 
-def _held(step, like):
-    """``step``'s images at ``like``'s time (the arm stopped while the clock went on)."""
+def held(step, index, timestamp):
+    """``step``'s images as the step ``index`` at ``timestamp`` (the arm stopped while the
+    clock went on)."""
     if not isinstance(step, FusedItem):
-        return replace(step, index=like.index, timestamp=like.timestamp)
-    frames = [None if f is None else replace(f, index=like.index, timestamp=like.timestamp)
+        return replace(step, index=index, timestamp=timestamp)
+    frames = [None if f is None else replace(f, index=index, timestamp=timestamp)
               for f in step.frames]
-    return FusedItem(like.index, like.timestamp, frames)
+    return FusedItem(index, timestamp, frames)
+
+
+def due_time(arm, times, reported, true):
+    """The first of ``times`` at which a fault is due: the robot's ``reported`` and the arm's
+    ``true`` states there (degrees, one per time; None where none) :data:`FAULT_DEG` or
+    :data:`FAULT_MM` apart; None if never."""
+    for t, said, was in zip(times, reported, true):
+        if said is None or was is None:
+            continue
+        deg, mm = fault_size(arm, said, was)
+        if deg >= FAULT_DEG or mm >= FAULT_MM:
+            return float(t)
+    return None
 
 
 def _covered(step, centre, radius_px):
@@ -322,16 +327,9 @@ def bench_monitor(recordings, tracker, smoother, thresholds, *, faults=12, seed=
     for fault in planned:
         reported = RobotLog(*faulty_log(log_arrays, fault), silent_s=truth.silent_s)
         checks = replay(Monitor(arm, reported, thresholds), stamps, results)
-        # due once the log and the arm are FAULT_DEG or FAULT_MM apart
-        due = None
-        for t in stamps[stamps >= fault.start]:
-            said, was = reported.at(t)[0], truth.at(t)[0]
-            if said is None or was is None:
-                continue
-            deg, mm = fault_size(arm, said, was)
-            if deg >= FAULT_DEG or mm >= FAULT_MM:
-                due = float(t)
-                break
+        after = stamps[stamps >= fault.start]
+        due = due_time(arm, after, [reported.at(t)[0] for t in after],
+                       [truth.at(t)[0] for t in after])
         out["faults"].append(FaultResult(fault.label, fault.start, due,
                                          first_alarm(checks, stamps, fault.start),
                                          "" if fault.kind != "drift" else f"joint {fault.joint}"))
@@ -342,17 +340,14 @@ def bench_monitor(recordings, tracker, smoother, thresholds, *, faults=12, seed=
         i0 = int(np.searchsorted(stamps, start))
         first = int(np.searchsorted(stamps, start - WARM_S))
         last = min(len(frames), i0 + int(round(3.0 / period)))
-        segment = frames[first:i0] + [_held(frames[i0], frames[i]) for i in range(i0, last)]
+        segment = frames[first:i0] + [held(frames[i0], frames[i].index, frames[i].timestamp)
+                                      for i in range(i0, last)]
         seg_stamps = stamps[first:last]
         seg_results, _ = run_tracker(tracker, segment, smoother, Monitor(arm, truth, thresholds))
         checks = replay(Monitor(arm, truth, thresholds), seg_stamps, seg_results)
-        stopped = truth.at(stamps[i0])[0]
-        due = None
-        for t in seg_stamps[i0 - first:]:
-            deg, mm = fault_size(arm, truth.at(t)[0], stopped)
-            if deg >= FAULT_DEG or mm >= FAULT_MM:
-                due = float(t)
-                break
+        moved_on = seg_stamps[i0 - first:]
+        due = due_time(arm, moved_on, [truth.at(t)[0] for t in moved_on],
+                       [truth.at(stamps[i0])[0]] * len(moved_on))
         alarm = first_alarm(checks, seg_stamps, stamps[i0])
         out["faults"].append(FaultResult("collision", float(stamps[i0]), due, alarm))
 

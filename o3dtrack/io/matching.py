@@ -153,18 +153,18 @@ def source_for(sources):
     return sources[0] if len(sources) == 1 else MatchedSources(sources)
 
 
-def recording_steps(recordings, indices=None):
+def recording_steps(recordings, indices=None, *, mask=False):
     """The time steps of one run's recordings (its cameras), read one at a time: the first
     recording's frames, or with several a FusedItem each, the others' frames nearest in time
     (:func:`match_times`; None where a camera has none near). ``indices``: the first
-    recording's frames to give (default: all)."""
+    recording's frames to give (default: all); ``mask``: read the frames' true masks too."""
     first = recordings[0]
     picks = [match_times(first.timestamps, r.timestamps) for r in recordings[1:]]
     for i in range(len(first)) if indices is None else indices:
-        frame = first.frame(i, mask=False)
+        frame = first.frame(i, mask=mask)
         if not picks:
             yield frame
             continue
-        others = [None if p[i] < 0 else r.frame(int(p[i]), mask=False)
+        others = [None if p[i] < 0 else r.frame(int(p[i]), mask=mask)
                   for r, p in zip(recordings[1:], picks)]
         yield FusedItem(frame.index, frame.timestamp, [frame, *others])

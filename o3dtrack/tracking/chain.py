@@ -243,18 +243,27 @@ def normal_run_errors(tracker, recordings, arm, *, progress=None):
     truth, _ = recordings[0].state_at()
     screen = Monitor(arm, None, None)
     tracker.reset()
-    poses, errors, residuals = [], [], []
+    results = []
     for k, step in enumerate(recording_steps(recordings)):
         points, raw = tracker.track(step)
-        raw = screen.screen(raw, points)
+        results.append(screen.screen(raw, points))
         if progress is not None:
             progress(k + 1)
-        if raw.status != "ok" or not np.isfinite(truth[k]).all():
+    return estimate_errors(results, truth)
+
+
+def estimate_errors(results, truth_deg):
+    """The trusted estimates among ``results`` against the true states ``truth_deg`` (one per
+    result, degrees; NaN or None where none): the true poses, the errors (estimate minus truth)
+    and the fit residuals (NaN where none), radians and metres."""
+    poses, errors, residuals = [], [], []
+    for result, truth in zip(results, truth_deg):
+        if result.status != "ok" or truth is None or not np.isfinite(truth).all():
             continue
-        pose = np.radians(truth[k])
+        pose = np.radians(truth)
         poses.append(pose)
-        errors.append(np.asarray(raw.angles) - pose)
-        residuals.append(np.nan if raw.residual is None else raw.residual)
+        errors.append(np.asarray(result.angles) - pose)
+        residuals.append(np.nan if result.residual is None else result.residual)
     return np.array(poses).reshape(-1, 3), np.array(errors).reshape(-1, 3), np.array(residuals)
 
 

@@ -85,8 +85,7 @@ def fit_fused_graph(model, runs, poses, *, members=None, **fit_options):
         np.abs(combined[use] - truth[use]).mean(axis=0)).round(3).tolist()
     # the monitor judges the combined estimate, not the fused fit alone
     model.set_divergence_tail(combined, truth, rec.timestamps, model.train_residual_, fused)
-    held_out = _combined_run(model, [getattr(m, "held_out_predicted_", m.train_predicted_)
-                                     for m in [model, *members]], frames)
+    held_out = _combined_run(model, [m.held_out_predicted_ for m in [model, *members]], frames)
     model.error_scale_ = fit_error_scale(model.arm, held_out, truth, model.train_residual_)
     model.metrics_["matched_frames"] = matched
     return model

@@ -166,28 +166,22 @@ def _keep_tail(measured, tail):
         measured["train_divergence_tail"] = tail
 
 
-def _save_error_map(model, path):
-    if model.error_map_ is not None:
-        model.error_map_.save(path / ERROR_MAP)
-    elif (path / ERROR_MAP).exists():
-        (path / ERROR_MAP).unlink()
+def _save_errors(model, path):
+    """The model's error map and held-out errors, each file where the model has it."""
+    for part, name in ((model.error_map_, ERROR_MAP), (model.error_scale_, ERROR_SCALE)):
+        if part is not None:
+            part.save(path / name)
+        elif (path / name).exists():
+            (path / name).unlink()
 
 
-def _load_error_map(path):
-    # a format-0 model may have none: it weighs its fits by the spread alone
-    return ErrorMap.load(path / ERROR_MAP) if (path / ERROR_MAP).is_file() else None
-
-
-def _save_error_scale(model, path):
-    if getattr(model, "error_scale_", None) is not None:
-        model.error_scale_.save(path / ERROR_SCALE)
-    elif (path / ERROR_SCALE).exists():
-        (path / ERROR_SCALE).unlink()
-
-
-def _load_error_scale(path):
-    # a model saved without it has its monitor judge by thresholds
-    return ErrorScale.load(path / ERROR_SCALE) if (path / ERROR_SCALE).is_file() else None
+def _load_errors(model, path):
+    """Set the model's error map and held-out errors from their files. A format-0 model may
+    have no error map (it weighs its fits by the spread alone), a model saved before 0.4 no
+    held-out errors (its monitor judges by thresholds)."""
+    model.error_map_ = ErrorMap.load(path / ERROR_MAP) if (path / ERROR_MAP).is_file() else None
+    model.error_scale_ = (ErrorScale.load(path / ERROR_SCALE) if (path / ERROR_SCALE).is_file()
+                          else None)
 
 
 def replace_error_scale(path, scale, learned_from):
@@ -464,8 +458,7 @@ class GraphModel:
         self.correction_.save(path / CORRECTION)
         if self.smoother_ is not None:
             self.smoother_.save(path / SMOOTHER)
-        _save_error_map(self, path)
-        _save_error_scale(self, path)
+        _save_errors(self, path)
         config = dict(self.config)
         if self.shape_ is not None:
             self.shape_.save(path / SHAPE)
@@ -510,8 +503,7 @@ class GraphModel:
             raise ModelError(f"{path}: no {CORRECTION}{_other_kind(path, WEIGHTS, 'CNN')}")
         model.correction_ = load_correction(path / CORRECTION)
         model.smoother_ = _load_smoother(path)
-        model.error_map_ = _load_error_map(path)
-        model.error_scale_ = _load_error_scale(path)
+        _load_errors(model, path)
         model.metrics_ = manifest.get("training", {})
         model.members_ = [cls.load(path / member, arm) for member in config.get("members", [])]
         return model
@@ -597,7 +589,7 @@ class CnnModel:
         self.training_ = {"history": result.history, "best_epoch": result.best_epoch,
                           "best_val_mae_deg": result.best_val_mae_deg, "stopped": result.stopped,
                           "bend_deg": result.bend_deg, "peak_lr": result.peak_lr}
-        self.error_map_, self.source_error_maps_ = None, None
+        self.error_map_, self.source_error_maps_, self.error_scale_ = None, None, None
         if result.val_predicted is not None:
             truth = np.asarray(angles)[result.val_index]
             error = result.val_predicted - truth
@@ -684,8 +676,7 @@ class CnnModel:
                   str(path / WEIGHTS))
         if self.smoother_ is not None:
             self.smoother_.save(path / SMOOTHER)
-        _save_error_map(self, path)
-        _save_error_scale(self, path)
+        _save_errors(self, path)
         serves = {}
         if self.viewpoint_ is not None:
             serves = {"viewpoint_mm": (self.viewpoint_ * 1000).round(3).tolist(),
@@ -728,8 +719,7 @@ class CnnModel:
                 from None
         model.net_ = net.eval()
         model.smoother_ = _load_smoother(path)
-        model.error_map_ = _load_error_map(path)
-        model.error_scale_ = _load_error_scale(path)
+        _load_errors(model, path)
         model.training_ = {k: manifest.get(k) for k in TRAINING_FIELDS if k in manifest}
         try:
             if "viewpoint_mm" in manifest:

@@ -413,9 +413,8 @@ def alarm_rule(model, arm, *, measure="auto", factor=None, deg=None, mm=None, co
     if not given and (sequential or (
             measure == "auto" and getattr(model, "error_scale_", None) is not None)):
         return SequentialTest.for_model(model, nats=nats, fault_deg=fault_deg, blind_s=blind_s)
-    return Thresholds.for_model(model, arm, measure="auto" if measure == "sequential" else measure,
-                                factor=factor, deg=deg, mm=mm, confirm_s=confirm_s,
-                                blind_s=blind_s)
+    return Thresholds.for_model(model, arm, measure=measure, factor=factor, deg=deg, mm=mm,
+                                confirm_s=confirm_s, blind_s=blind_s)
 
 
 def default_measure(model):
