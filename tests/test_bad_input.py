@@ -199,8 +199,10 @@ def arm_negative_length(i):
     _arm(i, lambda t: t.replace("lower_arm = 142.07", "lower_arm = -142.07"))
 
 
-def output_folder_missing(i):
-    i.out = i.out.parent / "no" / "such" / "out.csv"
+def output_under_a_file(i):
+    # a missing folder above the output is made; a file where a folder should be is refused
+    (i.out.parent / "taken").write_text("")
+    i.out = i.out.parent / "taken" / "out.csv"
 
 
 def output_read_only(i):
@@ -246,7 +248,7 @@ REFUSED = [
     ("arm TOML missing a key", arm_missing_key, r"arm\.toml: missing or malformed entry 'forearm'"),
     ("arm TOML negative length", arm_negative_length,
      r"arm\.toml: dimensions_mm\.lower_arm = -142\.07 \(a link's length must be positive\)"),
-    ("output folder missing", output_folder_missing, r"out\.csv: its folder .*no/such does not exist"),
+    ("output under a file", output_under_a_file, r"out\.csv: .*taken is a file, not a folder"),
     ("output folder read-only", output_read_only, r"out\.csv: cannot create it \("),
 ]
 
@@ -988,23 +990,46 @@ def test_a_signal_during_train_leaves_no_half_model(rig_runs, left_model, tmp_pa
     model directory that looks whole (the manifest, which makes a folder a model, is written
     last). ``after``: seconds from the start, or what the progress shows when the fits begin
     (a fixed time would race a fast machine to the end)."""
+    import fcntl
+    import pty
+    import struct
+    import termios
+
     calib, _ = left_model
     out = tmp_path / "graph"
+    # stderr on a terminal (of 100 columns), where the progress bars are drawn
+    leader, follower = pty.openpty()
+    fcntl.ioctl(follower, termios.TIOCSWINSZ, struct.pack("HHHH", 24, 100, 0, 0))
     process = subprocess.Popen(
         [sys.executable, "-m", "o3dtrack", "train", "graph", "--train",
          str(rig_runs / "train" / "left"), "--calib", str(calib), "-o", str(out)],
-        stderr=subprocess.PIPE, text=True)
-    shown = ""
-    if isinstance(after, str):
-        deadline = time.monotonic() + 60
-        while after not in shown and process.poll() is None and time.monotonic() < deadline:
-            shown += process.stderr.read(1)
-    else:
-        time.sleep(after)
-    assert process.poll() is None, "train ended before it could be stopped"
-    process.send_signal(sig)
-    _, err = process.communicate(timeout=60)
-    err = shown + err
+        stderr=follower)
+    os.close(follower)
+
+    def read(until=None, seconds=60):
+        seen, deadline = b"", time.monotonic() + seconds
+        while (until is None or until.encode() not in seen) and time.monotonic() < deadline:
+            try:
+                chunk = os.read(leader, 1024)
+            except OSError:  # the process closed the terminal
+                break
+            if not chunk:
+                break
+            seen += chunk
+        return seen.decode(errors="replace")
+
+    try:
+        if isinstance(after, str):
+            shown = read(until=after)
+        else:
+            time.sleep(after)
+            shown = ""
+        assert process.poll() is None, "train ended before it could be stopped"
+        process.send_signal(sig)
+        process.wait(timeout=60)
+        err = shown + read()
+    finally:
+        os.close(leader)
     assert process.returncode == code, err
     assert "Traceback" not in err and err.strip().splitlines()[-1].endswith(said)
     assert not (out / "manifest.json").exists()

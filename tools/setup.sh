@@ -2,7 +2,7 @@
 # Set up o3dtrack on Debian/Ubuntu (Python >= 3.10): the system libraries Open3D needs, a virtual
 # environment in .venv and the package in it, with what `o3dtrack demo` needs (torch for the CNN,
 # matplotlib for plots, pyrealsense2 for .db3 files and cameras, yourdfpy for URDF arms,
-# pyserial for the uArm's serial port).
+# pyserial for the uArm's serial port, rosbags for ROS bags).
 # Usage: tools/setup.sh [--test]
 #   --test    also install the test tools, the import linter and the docs builder
 # Environment: PYTHON (default python3), O3DTRACK_OPEN3D=cpu|full (default: cpu on Linux x86-64).
@@ -49,5 +49,5 @@ camera_extra=""
 .venv/bin/python -c "import torch" 2>/dev/null \
     || .venv/bin/python -m pip install -q -c .ci/constraints.txt torch
 .venv/bin/python -m pip install -q -c .ci/constraints.txt \
-    -e ".[${open3d_extra},cnn,plots,urdf,robot${camera_extra}${extras}]"
+    -e ".[${open3d_extra},cnn,plots,urdf,robot,ros${camera_extra}${extras}]"
 .venv/bin/o3dtrack --version

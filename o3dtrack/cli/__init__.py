@@ -9,9 +9,11 @@ interrupt would leave half made, and delivers again one that Python dropped wher
 raise it.
 """
 
+import os
 import signal
 import sys
 
+from o3dtrack.cli.status import INTERNAL, internal_error
 from o3dtrack.runtime.signals import HeldImports, InterruptsKept, Terminated, interruption, stopped
 
 __all__ = ["cli", "main"]
@@ -60,9 +62,12 @@ def main():
         # Python runs for a class statement (__set_name__) or a compiled module comes out as that
         # code's error, with the interrupt as its cause
         stop = interruption(exc)
-        if stop is None:
+        if stop is not None:
+            message, status = stopped(stop)
+        elif os.environ.get("O3DTRACK_DEBUG"):
             raise
-        message, status = stopped(stop)
+        else:  # a bug outside any command: one line too
+            message, status = internal_error(exc), INTERNAL
         print(message, file=sys.stderr)
     finally:
         # the command has ended and said how; a signal now has nothing left to stop, and would

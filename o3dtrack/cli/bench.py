@@ -11,8 +11,11 @@ from o3dtrack.cli.options import (
     arm_option,
     calib_option,
     clouds_with_bar,
+    info,
     model_option,
     nats_option,
+    output_option,
+    prepare_output,
     thresholds_option,
 )
 
@@ -50,7 +53,8 @@ def command(ctx, test_path, calib, model, frames, arm):
     """Benchmarks that print tables, one thread.
 
     Without a subcommand: the paper's Table 4, mean ms per frame of each stage (frame read,
-    background, point cloud, k-means, graph fit, correction, CNN, Kalman) for each model, and FPS.
+    background, point cloud, k-means, graph fit, correction, CNN, Kalman) for each model, and FPS;
+    also the depth PNG's decode, the part of the frame read that depends on the PNG writer.
     """
     if ctx.invoked_subcommand is not None:
         return
@@ -230,7 +234,7 @@ def soak(test_path, calib, model, frames, every, arm):
     one_thread()
     trackers = _trackers(model, calib, arm)
     click.echo(soak_table(Recording(test_path), trackers, frames=frames, every=every,
-                          log=lambda line: click.echo(line, err=True)))
+                          log=info))
 
 
 @command.command("monitor")
@@ -272,10 +276,10 @@ def monitor(test_paths, calib, model, faults, thresholds, nats, factor, seed, ar
     for path in model:
         fitted, tracker = load_tracker(path, calib, arm, "native", "none")
         limits = alarm_rule(fitted, arm, measure=thresholds, factor=factor, nats=nats)
-        click.echo(f"{path.name}: {limits.describe()}", err=True)
+        info(f"{path.name}: {limits.describe()}")
         result = bench_monitor(recordings, tracker, fitted.smoother_, limits,
                                faults=faults, seed=seed,
-                               log=lambda line: click.echo(line, err=True))
+                               log=info)
         rows.extend(monitor_rows(path.name, result, limits))
     click.echo(f"Monitor on {' + '.join(str(p) for p in test_paths)} (faults of {FAULT_DEG:g} deg "
                f"or {FAULT_MM:g} mm and more are due to be alarmed within 0.5 s)\n")
@@ -333,7 +337,7 @@ def fusion(test_paths, calib, model, fused_path, arm):
     check_pairs(test_paths, model, "--test recording")
     runs = bench_fusion([Recording(p) for p in test_paths], calib,
                         [load_model(m, arm) for m in model], load_model(fused_path, arm), arm,
-                        log=lambda line: click.echo(line, err=True))
+                        log=info)
     names = list(runs[0]["pointing"])
     header = ["cameras", "err_alpha deg", "err_pos mm"] + [f"pointing at {n}" for n in names] + \
         ["ms/frame"]
@@ -357,7 +361,8 @@ def _pointing(errors):
 
 
 @command.command("generalise")
-@click.argument("out", type=click.Path(file_okay=False, path_type=Path))
+@output_option(folder=True, positional=True,
+               help="Folder for each pair's runs, calibrations and models, and the results.")
 @click.option("--pairs", type=click.IntRange(min=1), default=5, show_default=True,
               help="How many of the (arm variant, rig) pairs to run (5 held out, 8 for tuning).")
 @click.option("--grid-frames", type=click.IntRange(min=100), default=1500, show_default=True,
@@ -378,12 +383,12 @@ def _pointing(errors):
 @click.option("--reference", "which", flag_value="reference",
               help="Run our own default arm and rig instead, on the same shortened runs.")
 @arm_option
-def generalise(out, pairs, grid_frames, test_frames, cnn_pairs, cnn_minutes, calibration_only,
+def generalise(output, pairs, grid_frames, test_frames, cnn_pairs, cnn_minutes, calibration_only,
                skip, which, arm):
     """The whole chain on arms and rigs the trackers were not built on.
 
     For each pair (a detailed or random arm variant, a random or the default rig; seeds kept
-    out of all tuning): simulate the hold, grid and squares runs into OUT/<pair>, calibrate both
+    out of all tuning): simulate the hold, grid and squares runs into OUTPUT/<pair>, calibrate both
     cameras with --background and --refine, train a graph model per camera and one on both
     cameras' clouds fused (and, on the first --cnn-pairs pairs, a CNN on both cameras' clouds
     and one on their clouds fused), track the test run and score it. Prints one row per pair and the
@@ -415,16 +420,16 @@ def generalise(out, pairs, grid_frames, test_frames, cnn_pairs, cnn_minutes, cal
     for k, pair in enumerate(chosen):
         if k < skip:
             continue
-        click.echo(f"pair {k + 1}/{len(chosen)}: {pair_name(pair)}", err=True)
-        folder = out / "-".join(str(p) for p in pair)
+        info(f"pair {k + 1}/{len(chosen)}: {pair_name(pair)}")
+        folder = output / "-".join(str(p) for p in pair)
         try:
             results.append(run_pair(folder, pair, arm, plan, cnn=k < cnn_pairs,
-                                    log=lambda line: click.echo(line, err=True)))
+                                    log=info))
         except O3dTrackError as exc:  # one pair's failure is its row, not the end of the run
             click.echo(f"   failed: {exc}", err=True)
             results.append(PairResult(pair, failed=str(exc)))
             continue
-        click.echo(f"   {results[-1].seconds / 60:.1f} min", err=True)
+        info(f"   {results[-1].seconds / 60:.1f} min")
     pairs = len(results)
     runs = "calibration only" if calibration_only else (
         f"test {test_frames} frames, CNN on {max(min(cnn_pairs, len(chosen)) - skip, 0)} pairs "
@@ -435,12 +440,14 @@ def generalise(out, pairs, grid_frames, test_frames, cnn_pairs, cnn_minutes, cal
     click.echo(f"\n{summary.title}; calibration against the true camera pose, tracking "
                "Kalman-smoothed (offline), both cameras averaged\n")
     click.echo(summary.text())
-    write_results(out, "generalise", [summary, headline], which=which)
-    click.echo(f"\n{out / RESULTS}: the tables, for `o3dtrack bench report`", err=True)
+    write_results(output, "generalise", [summary, headline], which=which)
+    info(f"\n{output / RESULTS}: the tables, for `o3dtrack bench report`")
 
 
 @command.command("alarms")
-@click.argument("out", type=click.Path(file_okay=False, path_type=Path))
+@output_option(folder=True, positional=True,
+               help="Folder for the simulated rig, its models and runs (kept for a rerun), and "
+                    "the results.")
 @click.option("--minutes", type=click.FloatRange(min=0, min_open=True), default=None,
               help="Held-out clean motion to run, minutes [default: all of it, 61 min].")
 @click.option("--no-tuning", "tuning", flag_value=False, default=True,
@@ -450,17 +457,17 @@ def generalise(out, pairs, grid_frames, test_frames, cnn_pairs, cnn_minutes, cal
 @click.option("--pair", default=None, metavar="VARIANT:SEED:RIG:SEED",
               help="Another arm and rig, as `bench generalise` names its pairs (e.g. "
                    "detailed:0:random:201) [default: our default arm on the default rig].")
-def alarms(out, minutes, tuning, workers, pair):
+def alarms(output, minutes, tuning, workers, pair):
     """The safety monitor's false alarms per hour and detection delays, one camera and two
     fused, over an hour of clean simulated motion of our default arm and rig.
 
-    Simulates the rig into OUT (hold, grid training run, calibration, a graph model of the left
+    Simulates the rig into OUTPUT (hold, grid training run, calibration, a graph model of the left
     camera and one of both fused; kept where they are there already), then the clean runs
     (moves between random poses and the squares, at several speeds and seeds), tracks each once
     and runs the monitor over them at each sensitivity of its sequential test and with fixed
     thresholds: every alarm on a clean run is false, and faults put into the runs (steps of 2,
     3 and 6 degrees in a joint, the log frozen, the arm stopped, a drift of 1 degree per second)
-    give the delays. Writes OUT/results.json (for `bench report`) and OUT/plots/alarms.png,
+    give the delays. Writes OUTPUT/results.json (for `bench report`) and OUTPUT/plots/alarms.png,
     the false alarms against the delays. About 45 minutes on two cores.
     """
     from o3dtrack.arm.loader import load_arm
@@ -478,28 +485,26 @@ def alarms(out, minutes, tuning, workers, pair):
         scene = {"arm_variant": parts[0], "variant_seed": int(parts[1]), "rig": parts[2],
                  "rig_seed": int(parts[3])}
     with StepBars("bench alarms") as progress:
-        tables, figure, chosen = bench_alarms(out, load_arm(), minutes=minutes, tuning=tuning,
+        tables, figure, chosen = bench_alarms(output, load_arm(), minutes=minutes, tuning=tuning,
                                               workers=workers, scene=scene, progress=progress,
-                                              log=lambda line: click.echo(line, err=True))
+                                              log=info)
     for table in tables:
         click.echo(f"\n{table.title}\n")
         click.echo(table.text())
         click.echo(f"\n{table.note}")
-    (out / "plots").mkdir(parents=True, exist_ok=True)
     try:
-        click.echo(f"{plot_curve(figure, out / 'plots' / 'alarms.png')}", err=True)
+        info(f"{plot_curve(figure, prepare_output(output / 'plots' / 'alarms.png'))}")
     except O3dTrackError as exc:  # no matplotlib: the tables hold it all
         click.echo(f"no plot: {exc}", err=True)
-    write_results(out, "alarms", tables, chosen_nats=chosen, figure=figure, pair=pair)
-    click.echo(f"\n{out / RESULTS}: the tables, for `o3dtrack bench report`", err=True)
+    write_results(output, "alarms", tables, chosen_nats=chosen, figure=figure, pair=pair)
+    info(f"\n{output / RESULTS}: the tables, for `o3dtrack bench report`")
 
 
 @command.command("report")
 @click.argument("folders", metavar="DIR...", nargs=-1, required=True,
                 type=click.Path(file_okay=False, path_type=Path))
-@click.option("-o", "--output", type=click.Path(file_okay=False, path_type=Path),
-              default=Path("docs/results"), show_default=True,
-              help="Folder of the results pages to write.")
+@output_option(folder=True, default=Path("docs/results"),
+               help="Folder of the results pages to write.")
 @click.option("--readme", type=click.Path(dir_okay=False, exists=True, path_type=Path),
               help="Also put the headline table between this README's results markers.")
 def report(folders, output, readme):

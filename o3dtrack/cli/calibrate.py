@@ -4,11 +4,21 @@ from pathlib import Path
 
 import click
 
-from o3dtrack.cli.options import arm_option, bar, output_option, pose_option, updater
+from o3dtrack.cli.options import (
+    arm_option,
+    bar,
+    info,
+    output_option,
+    pose_option,
+    prepare_output,
+    topic_options,
+    updater,
+)
 
 
 @click.command("calibrate")
-@click.argument("recordings", nargs=-1, required=True, type=click.Path(path_type=Path))
+@click.argument("recordings", metavar="RECORDING...", nargs=-1, required=True,
+                type=click.Path(path_type=Path))
 @pose_option("B,L,R in degrees held throughout each RECORDING, in order [default: read from its "
              "robot_state.csv, every still stretch a pose].")
 @click.option("--background", type=click.Path(path_type=Path),
@@ -27,11 +37,17 @@ from o3dtrack.cli.options import arm_option, bar, output_option, pose_option, up
                    "frames also join the holds as poses of the first fit. Needs --background.")
 @click.option("--check", "checks", multiple=True, type=click.Path(dir_okay=False, path_type=Path),
               help="Instead of calibrating, compare two calibrated cameras (give --check twice, "
-                   "and as RECORDINGS each camera's recording of the same run): how far apart "
+                   "and as RECORDING... each camera's recording of the same run): how far apart "
                    "their arm clouds are where both see the arm.")
+@click.option("--robot-log", "robot_logs", multiple=True,
+              type=click.Path(dir_okay=False, exists=True, path_type=Path),
+              help="The robot log (robot_state.csv) of each RECORDING that is a bag, in order: "
+                   "a bag holds none, and the still stretches of the log are the poses.")
+@topic_options
 @arm_option
-def command(recordings, poses, background, output, frames, max_residual, refine_path, checks, arm):
-    """Solve a camera's cam2robot from recordings of the arm held still in known poses.
+def command(recordings, poses, background, output, frames, max_residual, refine_path, checks,
+            robot_logs, depth_topic, color_topic, arm):
+    """Solve a camera's cam2robot from each RECORDING of the arm held still in known poses.
 
     Hold the arm still in several poses (the arm file's reference poses, 45,60,30 90,60,30
     135,60,30, are the default of `simulate --trajectory hold`) and log its state; each still
@@ -41,25 +57,66 @@ def command(recordings, poses, background, output, frames, max_residual, refine_
     Writes the calibration JSON (its fields: docs/formats.md); with --background, also the
     fitted background subtractor beside it (<camera>.background.npz), where `track` and
     `cloud` find it.
-    """
-    from o3dtrack.io.recording import Recording
-    from o3dtrack.vision.calibration import calibrate_camera
 
-    if checks:
-        _check(checks, recordings, frames, arm)
-        return
+    A RECORDING (and --background, --refine) may also be a bag, as `track` takes it; a bag
+    holds no robot log, so give its log with --robot-log, or its pose with --pose.
+    """
+    import tempfile
+
     if poses and len(poses) != len(recordings):
         raise click.BadParameter(f"give one --pose per recording ({len(recordings)}), or none",
                                  param_hint="--pose")
-    recs = [Recording(r) for r in recordings]
-    output = output or Path("calib") / f"{recs[0].path.resolve().name}.json"
     if refine_path is not None and background is None:
         raise click.BadParameter("refining needs the arm's mask: give --background too",
                                  param_hint="--refine")
+    if robot_logs and len(robot_logs) != len(recordings):
+        raise click.BadParameter(f"give one --robot-log per recording ({len(recordings)}), or "
+                                 "none", param_hint="--robot-log")
+    logs = list(robot_logs) or [None] * len(recordings)
+    with tempfile.TemporaryDirectory(prefix="o3dtrack-calibrate-") as scratch:
+        def folder(path, log=None):
+            return _as_folder(path, scratch, depth_topic, color_topic, log)
+
+        if checks:
+            _check(checks, [folder(r, log) for r, log in zip(recordings, logs)], frames, arm)
+            return
+        name = _camera_name(recordings[0])
+        recordings = [folder(r, log) for r, log in zip(recordings, logs)]
+        if background is not None and Path(background).suffix != ".npz":
+            background = folder(background)
+        refine_path = None if refine_path is None else folder(refine_path)
+        _calibrate(recordings, poses, background, output, frames, max_residual, refine_path,
+                   arm, name)
+
+
+def _camera_name(path):
+    """The camera a recording is of, by its name: a frame folder's, or a bag's without its
+    suffix."""
+    path = Path(path).resolve()
+    return path.stem if path.is_file() else path.name
+
+
+def _as_folder(path, scratch, depth_topic, color_topic, robot_log=None):
+    """A frame folder of ``path``: itself, or a bag converted under ``scratch`` (with
+    ``robot_log``)."""
+    from o3dtrack.io.convert import as_recording
+
+    with bar(f"calibrate: read {Path(path).name}") as b:
+        return as_recording(path, scratch, depth_topic=depth_topic, color_topic=color_topic,
+                            robot_log=robot_log, progress=lambda frame: b.update()).path
+
+
+def _calibrate(recordings, poses, background, output, frames, max_residual, refine_path, arm,
+               name):
+    from o3dtrack.io.recording import Recording
+    from o3dtrack.vision.calibration import calibrate_camera
+
+    recs = [Recording(r) for r in recordings]
+    output = output or prepare_output(Path("calib") / f"{name}.json")
     calib = calibrate_camera(recs, arm, output, background=background,
                              poses_deg=list(poses) or None, frames=frames,
                              max_residual=None if max_residual is None else max_residual / 1000,
-                             training=refine_path, log=lambda line: click.echo(line, err=True))
+                             training=refine_path, log=info, camera=name)
     d = calib.details
     click.echo(f"{output}: residual {calib.residual_mm:.2f} mm, links {d['coverage_mm']:.2f} mm from "
                f"the points, {d['arm_points']} arm points ({d['method']}), poses "
@@ -73,8 +130,7 @@ def command(recordings, poses, background, output, frames, max_residual, refine_
             def progress(done, total):
                 b.total = total
                 updater(b)(done)
-            calib, result = refine_calibration(output, train, arm, progress=progress,
-                                               log=lambda line: click.echo(line, err=True))
+            calib, result = refine_calibration(output, train, arm, progress=progress, log=info)
         r = calib.details["refined"]
         click.echo(f"{output}: refined over {r['frames']} frames of {refine_path} in "
                    f"{r['rounds_run']} rounds: the frames agree on each link's surface within "

@@ -1,11 +1,10 @@
 """``o3dtrack demo``."""
 
-import sys
 from pathlib import Path
 
 import click
 
-from o3dtrack.cli.options import bar
+from o3dtrack.cli.options import bar, info, output_option
 
 
 class _Bars:
@@ -23,11 +22,6 @@ class _Bars:
             progress_bar.update(min(done, total) - progress_bar.n)
         return update
 
-    def write(self, line):
-        from tqdm import tqdm
-
-        tqdm.write(line, file=sys.stderr)
-
     def close(self):
         if self._bar is not None:
             self._bar.close()
@@ -35,8 +29,7 @@ class _Bars:
 
 
 @click.command("demo")
-@click.option("-o", "--output", default="demo_out", show_default=True,
-              type=click.Path(file_okay=False, path_type=Path), help="Folder for everything it makes.")
+@output_option(folder=True, default=Path("demo_out"), help="Folder for everything it makes.")
 @click.option("--quick", is_flag=True, help="Short runs and a short training: a first look in minutes.")
 @click.option("--seed", type=int, default=0, show_default=True,
               help="Seeds the simulated runs' noise and the CNN's training.")
@@ -59,7 +52,7 @@ def command(output, quick, seed):
     bars = _Bars()
     try:
         command = f"o3dtrack demo{' --quick' if quick else ''}{f' --seed {seed}' if seed else ''}"
-        report = Demo(output, quick=quick, seed=seed, log=bars.write, progress=bars.new,
+        report = Demo(output, quick=quick, seed=seed, log=info, progress=bars.new,
                       command=command).run()
     finally:
         bars.close()

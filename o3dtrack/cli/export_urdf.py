@@ -1,25 +1,25 @@
 """``o3dtrack export-urdf``."""
 
-from pathlib import Path
-
 import click
 
-from o3dtrack.cli.options import arm_option
+from o3dtrack.cli.options import arm_option, output_option
 
 
 @click.command("export-urdf")
-@click.argument("out", type=click.Path(dir_okay=False, path_type=Path))
+@output_option(positional=True, help="The URDF file to write (NAME.urdf); its meshes go into a "
+                                     "meshes/ folder beside it.")
 @click.option("--arm-variant", type=click.Choice(["default", "detailed", "random"]),
               default="default", show_default=True,
               help="Which of the simulator's arm surfaces to write (see `simulate --help`).")
 @click.option("--variant-seed", type=int, default=0, show_default=True,
               help="Seeds --arm-variant random.")
 @arm_option
-@click.option("--overwrite", is_flag=True, help="Replace OUT and its meshes if they exist.")
-def command(out, arm_variant, variant_seed, arm, overwrite):
-    """Write the simulator's arm as a URDF, with STL meshes in a meshes/ folder beside OUT.
+@click.option("--overwrite", is_flag=True,
+              help="Replace the URDF and its meshes if they exist.")
+def command(output, arm_variant, variant_seed, arm, overwrite):
+    """Write the simulator's arm as a URDF, with STL meshes in a meshes/ folder beside OUTPUT.
 
-    `--arm OUT` then reads it back, for every command: the kinematics and limits from its joints,
+    `--arm OUTPUT` then reads it back, for every command: the kinematics and limits from its joints,
     the surface from its meshes. It shows the form a URDF of your own arm takes (three actuated
     joints, a level end effector on mimic joints, a tool link).
     """
@@ -29,10 +29,11 @@ def command(out, arm_variant, variant_seed, arm, overwrite):
     from o3dtrack.sim.scene import ArmSurface
     from o3dtrack.sim.variants import arm_parts
 
-    if out.suffix.lower() != ".urdf":
-        raise ConfigError(f"{out}: the file name must end in .urdf")
-    if not overwrite and (out.exists() or (out.parent / "meshes").exists()):
-        raise ConfigError(f"{out} or its meshes/ folder exists; pass --overwrite to replace them")
+    if output.suffix.lower() != ".urdf":
+        raise ConfigError(f"{output}: the file name must end in .urdf")
+    if not overwrite and (output.exists() or (output.parent / "meshes").exists()):
+        raise ConfigError(f"{output} or its meshes/ folder exists; pass --overwrite to replace "
+                          "them")
     surface = ArmSurface(arm, arm_parts(arm, arm_variant, variant_seed))
-    write_urdf(out, arm, dict(zip(LINKS, surface.parts)), surface.base)
-    click.echo(f"wrote {out} and its meshes in {out.parent / 'meshes'}")
+    write_urdf(output, arm, dict(zip(LINKS, surface.parts)), surface.base)
+    click.echo(f"wrote {output} and its meshes in {output.parent / 'meshes'}")

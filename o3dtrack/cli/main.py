@@ -1,8 +1,8 @@
-"""The command group, and the one place where errors become a line on stderr and an exit status:
-an ``O3dTrackError`` (bad input) one line and status 1, a missing dependency one line naming what
-to install and status 1, Ctrl-C status 130, SIGTERM status 143, anything else (a bug) one line
-and status 2 (``O3DTRACK_DEBUG=1`` shows its traceback). What a command had written stays on
-disk."""
+"""The command group, and the one place where errors become a line on stderr and an exit status
+(:mod:`.status` names them): an ``O3dTrackError`` (bad input) one line and status 1, a missing
+dependency one line naming what to install and status 1, click's usage errors status 2, Ctrl-C
+status 130, SIGTERM status 143, anything else (a bug) one line and status 70
+(``O3DTRACK_DEBUG=1`` shows its traceback). What a command had written stays on disk."""
 
 from __future__ import annotations
 
@@ -10,6 +10,7 @@ import os
 
 import click
 
+from o3dtrack.cli import status
 from o3dtrack.errors import O3dTrackError
 from o3dtrack.runtime.signals import interruption, stopped
 from o3dtrack.runtime.version import VERSION
@@ -41,31 +42,34 @@ class O3dTrackGroup(click.Group):
         except (click.exceptions.Exit, click.ClickException, click.exceptions.Abort):
             raise
         except KeyboardInterrupt as exc:
-            message, status = stopped(exc)
+            message, code = stopped(exc)
         except Exception as exc:
             # a signal can also come back as another error: an extension module's import
             # fails with it, compiled code returns it as its SystemError
             stop = interruption(exc)
             if stop is not None:
-                message, status = stopped(stop)
+                message, code = stopped(stop)
             elif isinstance(exc, O3dTrackError):
-                message, status = f"o3dtrack: error: {exc}", 1
+                message, code = f"o3dtrack: error: {exc}", status.BAD_INPUT
             elif isinstance(exc, ImportError):
-                message, status = f"o3dtrack: error: {missing_dependency(exc)}", 1
+                message, code = f"o3dtrack: error: {missing_dependency(exc)}", status.BAD_INPUT
             elif os.environ.get("O3DTRACK_DEBUG"):
                 raise
             else:
-                message, status = (f"o3dtrack: internal error: {type(exc).__name__}: {exc} "
-                                   "(rerun with O3DTRACK_DEBUG=1 for the traceback, and please "
-                                   "report it)", 2)
+                message, code = status.internal_error(exc), status.INTERNAL
         click.echo(message, err=True)
-        ctx.exit(status)
+        ctx.exit(code)
 
 
 @click.group(cls=O3dTrackGroup, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(VERSION, prog_name="o3dtrack")
-def cli():
+@click.option("-q", "--quiet", is_flag=True,
+              help="Leave out the progress bars and the notes on stderr (the steps, their "
+                   "timings); the results, the lines about bad frames and the errors still show.")
+@click.pass_context
+def cli(ctx, quiet):
     """Track a 3-DOF robot arm's joint angles from RGB-D cameras (Open3D)."""
+    ctx.ensure_object(dict)["quiet"] = quiet
 
 
 def _register():
@@ -73,8 +77,10 @@ def _register():
         bench,
         calibrate,
         cloud,
+        convert,
         demo,
         evaluate,
+        export_calib,
         export_urdf,
         info,
         monitor,
@@ -87,9 +93,10 @@ def _register():
     )
 
     for module in (simulate, info, calibrate, cloud, train, track, snapshot, plot, evaluate,
-                   bench, demo, export_urdf, record, monitor):
+                   bench, demo, export_urdf, record, monitor, convert):
         cli.add_command(module.command)
     cli.add_command(record.virtual_arm)
+    cli.add_command(export_calib.command)
 
 
 _register()

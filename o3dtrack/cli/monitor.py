@@ -4,11 +4,12 @@ import json
 
 import click
 
-from o3dtrack.cli.options import fault_deg_option, nats_option, thresholds_option
-from o3dtrack.cli.track import load_tracker, run_tracking, source_options, summarise
+from o3dtrack.cli import status
+from o3dtrack.cli.options import fault_deg_option, info, nats_option, thresholds_option
+from o3dtrack.cli.track import load_tracker, run_tracking, source_options, source_rate, summarise
 
-#: The exit status of ``--exit-on-alarm`` (1 is bad input, 2 a bug, 130 Ctrl-C).
-ALARM_STATUS = 3
+#: The exit status of ``--exit-on-alarm`` (the others: :mod:`o3dtrack.cli.status`).
+ALARM_STATUS = status.ALARM
 
 
 @click.command("monitor")
@@ -50,8 +51,8 @@ ALARM_STATUS = 3
               help=f"Stop at the first 'diverged' alarm and exit with status {ALARM_STATUS} (the "
                    "rows so far are kept).")
 def command(sources, calib, model, output, json_lines, max_frames, size, fps, queue, cnn_backend,
-            rate, arm, robot, motion, faults, smooth, thresholds, nats, fault_deg, factor, max_deg,
-            max_mm, confirm, blind, exit_on_alarm):
+            rate, depth_topic, color_topic, arm, robot, motion, faults, smooth, thresholds, nats,
+            fault_deg, factor, max_deg, max_mm, confirm, blind, exit_on_alarm):
     """Watch the arm in SOURCE (several: fused, as with `track`) against the state the robot
     reports.
 
@@ -83,11 +84,12 @@ def command(sources, calib, model, output, json_lines, max_frames, size, fps, qu
     if faults and not virtual:
         raise click.BadParameter("faults are put into the virtual arm only (--robot virtual)",
                                  param_hint="--fault")
+    fps = source_rate(sources, fps)
     fitted, tracker = load_tracker(model, calib, arm, cnn_backend, smooth)
     thresholds = alarm_rule(fitted, arm, measure=thresholds, factor=factor, deg=max_deg,
                             mm=max_mm, confirm_s=confirm, blind_s=blind, nats=nats,
                             fault_deg=fault_deg)
-    click.echo(f"monitor: {thresholds.describe()}", err=True)
+    info(f"monitor: {thresholds.describe()}")
 
     def on_event(event):
         line = json.dumps(event)
@@ -103,11 +105,12 @@ def command(sources, calib, model, output, json_lines, max_frames, size, fps, qu
             from o3dtrack.rig.live import virtual_rig
 
             robot, sources = virtual_rig(stack, sources, arm, motion=motion, faults=faults,
-                                         log=lambda line: click.echo(line, err=True))
+                                         log=info)
         watch = Monitor(arm, open_robot(robot, rate_hz=rate, stack=stack), thresholds)
         run = run_tracking(stack, sources, fitted, tracker, output, smooth=smooth,
                            json_lines=json_lines, max_frames=max_frames, size=size, fps=fps,
-                           queue=queue, monitor=watch, on_event=on_event, stop=stop)
+                           queue=queue, monitor=watch, on_event=on_event, stop=stop,
+                           topics=(depth_topic, color_topic))
     summarise(run, output, err=json_lines, sources=sources)
     alarms = [e for e in run.events if e["event"] == "diverged"]
     click.echo(f"monitor: {len(alarms)} alarm(s), "

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+import os
 import sys
 from pathlib import Path
 
@@ -63,9 +65,119 @@ def model_option(*, multiple=False, required=True, help=None):
         help=help or "A model directory: graph (train graph) or CNN (train cnn).")
 
 
-def output_option(*, folder=False, required=True, help=None):
-    return click.option("-o", "--output", required=required, help=help,
-                        type=click.Path(dir_okay=folder, file_okay=not folder, path_type=Path))
+def prepare_output(path, *, folder=False):
+    """Make ``path`` ready to be written, or say in one line why it cannot be.
+
+    Every command's output goes through here before the command loads anything, so that a
+    wrong path fails at once and alike everywhere: the missing folders above the output are
+    created (a folder output itself is created when the command first writes into it, so that a
+    run refused before that leaves nothing behind), and an output that is a folder where a file
+    is wanted, or the reverse, or lies under a file or in a folder this user cannot write, is
+    refused.
+
+    Parameters
+    ----------
+    path : Path
+    folder : bool or None
+        The output is a folder (a recording, a model directory, plots), else a file; None:
+        either (the command tells by its name).
+
+    Returns
+    -------
+    Path
+        ``path``.
+
+    Raises
+    ------
+    OutputError
+    """
+    from o3dtrack.errors import OutputError
+
+    path = Path(path)
+    try:
+        if folder is None:  # a folder or a file, whichever the command makes of its name
+            pass
+        elif folder and path.exists() and not path.is_dir():
+            raise OutputError(f"{path} is a file; the output here is a folder")
+        if folder is False and path.is_dir():
+            raise OutputError(f"{path} is a folder; the output here is a file (give its name)")
+        above = path.parent
+        existing = next(p for p in (above, *above.parents) if p.exists())
+        if not existing.is_dir():
+            raise OutputError(f"{path}: {existing} is a file, not a folder")
+        if not os.access(existing, os.W_OK | os.X_OK):
+            raise OutputError(f"{path}: cannot write in {existing} (permission denied)")
+        if path.exists() and not os.access(path, os.W_OK):
+            raise OutputError(f"{path}: cannot write it (permission denied)")
+        above.mkdir(parents=True, exist_ok=True)
+    except OutputError:
+        raise
+    except OSError as exc:  # a folder above that cannot be read or made
+        raise OutputError(f"{path}: cannot be written ({exc.strerror or exc})") from None
+    return path
+
+
+class OutputOption(click.Option):
+    """The ``-o/--output`` that :func:`output_option` makes: one class, so that a test can tell
+    every command's output goes through :func:`prepare_output`."""
+
+
+class _Hidden(click.Argument):
+    """A positional argument that the usage line does not show (an old form still taken)."""
+
+    def get_usage_pieces(self, ctx):
+        return []
+
+
+def output_option(*, folder=False, required=True, help=None, default=None, positional=False):
+    """``-o/--output PATH``: where the command writes, made ready by :func:`prepare_output` when
+    the command starts, before it loads anything.
+
+    Parameters
+    ----------
+    folder : bool
+        The output is a folder, else a file.
+    required : bool
+    help : str
+    default : Path, optional
+    positional : bool
+        Also take the output as the command's positional argument, as these commands used to,
+        with a one-line note on stderr that the form goes in the next release: scripts written
+        for it keep running meanwhile.
+    """
+    if positional and required:  # click checks it only where the old form is not taken
+        help = f"{help}  [required]"
+    option = click.option("-o", "--output", cls=OutputOption, default=default, help=help,
+                          required=required and not positional,
+                          show_default=default is not None,
+                          metavar="PATH" if folder is None else "DIR" if folder else "FILE",
+                          type=click.Path(path_type=Path))
+
+    def decorate(function):
+        @functools.wraps(function)
+        def command(*args, **kwargs):
+            output = kwargs["output"]
+            if positional:
+                old = kwargs.pop("positional_output")
+                if old is not None and output is not None:
+                    raise click.UsageError("give the output once, as -o/--output")
+                if old is not None:
+                    click.echo(f"o3dtrack: note: the output as a positional argument is "
+                               f"deprecated and goes in the next release: use -o {old}", err=True)
+                    output = old
+                if output is None and required:
+                    raise click.UsageError("Missing option '-o' / '--output'.")
+            if output is not None:
+                output = prepare_output(output, folder=folder)
+            kwargs["output"] = output
+            return function(*args, **kwargs)
+
+        command = option(command)
+        if positional:
+            command = click.argument("positional_output", cls=_Hidden, required=False,
+                                     type=click.Path(path_type=Path))(command)
+        return command
+    return decorate
 
 
 class Triple(click.ParamType):
@@ -112,11 +224,44 @@ def check_pairs(paths, calibs, what="recording"):
                                  f"{len(calibs)} calibrations)", param_hint="--calib")
 
 
-def bar(desc, total=None, unit="frame", **kwargs):
-    """A progress bar on stderr."""
+def quiet():
+    """Whether the command runs under ``o3dtrack --quiet``."""
+    ctx = click.get_current_context(silent=True)
+    settings = None if ctx is None else ctx.find_root().obj
+    return isinstance(settings, dict) and bool(settings.get("quiet"))
+
+
+def info(line):
+    """A note on stderr (what a step did, how long it took), none under ``--quiet``. Written
+    through tqdm, so that a progress bar on the terminal is drawn again below it."""
+    if quiet():
+        return
     from tqdm import tqdm
 
-    return tqdm(total=total, desc=desc, unit=unit, file=sys.stderr, **kwargs)
+    tqdm.write(line, file=sys.stderr)
+
+
+def bar(desc, total=None, unit="frame", *, disable=False, **kwargs):
+    """A progress bar on stderr: drawn only on a terminal (a log file gets no carriage
+    returns), and never under ``--quiet`` or with ``disable``."""
+    from tqdm import tqdm
+
+    # tqdm's disable=None: off where its file is not a terminal
+    return tqdm(total=total, desc=desc, unit=unit, file=sys.stderr,
+                disable=True if disable or quiet() else None, **kwargs)
+
+
+def on_terminal():
+    """Whether stderr is a terminal and progress may be drawn there (not under ``--quiet``)."""
+    return not quiet() and sys.stderr.isatty()
+
+
+def camera_rate(fps):
+    """``--fps`` as a RealSense camera takes it: a whole number of frames per second."""
+    if not float(fps).is_integer():
+        raise click.BadParameter(f"a RealSense camera runs at a whole number of frames per "
+                                 f"second (6, 15, 30, 60, 90), got {fps:g}", param_hint="--fps")
+    return int(fps)
 
 
 class StepBars:
@@ -157,3 +302,24 @@ def clouds_with_bar(recording, camera, label):
 
     with bar(f"{label}: clouds of {recording.path.name}", len(recording)) as b:
         return clouds_from_recording(recording, camera, progress=updater(b))
+
+
+def topic_options(function):
+    """``--depth-topic`` and ``--color-topic``: a ROS bag's image topics."""
+    function = click.option(
+        "--color-topic", metavar="TOPIC",
+        help="A ROS bag's colour topic (sensor_msgs Image or CompressedImage) [default: "
+             "realsense-ros's color/image_raw, found by name].")(function)
+    return click.option(
+        "--depth-topic", metavar="TOPIC",
+        help="A ROS bag's depth topic (sensor_msgs Image 16UC1 or 32FC1, or compressedDepth) "
+             "[default: realsense-ros's aligned_depth_to_color/image_raw, else "
+             "depth/image_rect_raw, found by name].")(function)
+
+
+def no_colour_note(source):
+    """A note where a bag gave no colour topic: its frames are black, and the background
+    subtractor, which learns grey levels as well as depth, sees none."""
+    if getattr(source, "color_topic", "") is None:
+        info(f"{source.name}: no colour topic found: the frames get black colour (pick one with "
+             "--color-topic)")

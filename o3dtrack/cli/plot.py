@@ -15,7 +15,8 @@ from o3dtrack.cli.options import arm_option, output_option
 @click.option("--title", default="", help="Title prefix of the plots.")
 @arm_option
 def command(track_csv, truth, output, title, arm):
-    """Angles and tool positions against time, and the 3D tool trajectory (Fig. 9-16)."""
+    """Plot TRACK_CSV (what `track` wrote): angles and tool positions against time, and the 3D
+    tool trajectory (Fig. 9-16)."""
     from o3dtrack.report.plots import plot_track
 
     for path in plot_track(track_csv, output, arm, truth=truth, title=title):

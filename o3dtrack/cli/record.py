@@ -1,18 +1,25 @@
 """``o3dtrack record`` and ``o3dtrack virtual-arm``."""
 
-from pathlib import Path
-
 import click
 
-from o3dtrack.cli.options import arm_option, bar, pose_option
+from o3dtrack.cli import status
+from o3dtrack.cli.options import (
+    arm_option,
+    bar,
+    camera_rate,
+    info,
+    output_option,
+    pose_option,
+)
 
 
 @click.command("record")
-@click.argument("out", type=click.Path(file_okay=False, path_type=Path))
+@output_option(folder=True, positional=True,
+               help="Folder to record into: a recording folder per camera in it.")
 @click.option("--camera", "cameras", multiple=True, required=True,
               help="realsense[:SERIAL]; FILE.db3 (a recording played back through the RealSense "
                    "SDK as a live camera); or sim:left|sim:right (a camera of the simulator's rig "
-                   "drawing the virtual arm). Repeat for several; each records into OUT/<name>.")
+                   "drawing the virtual arm). Repeat for several; each records into OUTPUT/<name>.")
 @click.option("--name", "names", multiple=True,
               help="A folder name for each --camera, in order [default: the camera's serial "
                    "number, the .db3's name, or the simulated camera's].")
@@ -30,14 +37,15 @@ from o3dtrack.cli.options import arm_option, bar, pose_option
 @click.option("--duration", type=click.FloatRange(min=0, min_open=True),
               help="Stop after this many seconds (the motion's start; with free, how long to "
                    "record) [default: the whole motion; free: until Ctrl-C].")
-@click.option("--fps", type=click.IntRange(min=1, max=90), default=6, show_default=True,
-              help="Camera frame rate.")
+@click.option("--fps", type=click.FloatRange(min=1, max=90), default=6.0, show_default=True,
+              help="Camera frame rate (a RealSense camera's: a whole number its mode offers).")
 @click.option("--rate", type=click.FloatRange(min=5), default=25.0, show_default=True,
               help="Robot state polls per second (robot_state.csv).")
 @click.option("--speed", type=click.FloatRange(min=1, max=200), default=60.0, show_default=True,
               help="The tool's speed between targets, mm/s.")
 @arm_option
-def command(out, cameras, names, robot, kind, poses, hold_seconds, duration, fps, rate, speed, arm):
+def command(output, cameras, names, robot, kind, poses, hold_seconds, duration, fps, rate, speed,
+            arm):
     """Record a run: frames from each camera and the robot's state, on one clock.
 
     Drives the arm through the motion (each target checked against the arm's limits first),
@@ -49,6 +57,8 @@ def command(out, cameras, names, robot, kind, poses, hold_seconds, duration, fps
     if names and len(names) != len(cameras):
         raise click.BadParameter(f"give one --name per --camera ({len(cameras)} cameras, "
                                  f"{len(names)} names)", param_hint="--name")
+    if any(c.startswith("realsense") for c in cameras):
+        camera_rate(fps)
 
     bars = []  # made at the first target, so that a run refused up front prints no bar
 
@@ -64,7 +74,7 @@ def command(out, cameras, names, robot, kind, poses, hold_seconds, duration, fps
         b.set_postfix_str(f"{frames}{pose}")
 
     try:
-        report = record_run(out, cameras, robot, arm, kind, names=names or None,
+        report = record_run(output, cameras, robot, arm, kind, names=names or None,
                             poses_deg=list(poses) or None,
                             hold_s=hold_seconds, duration=duration, fps=fps, rate_hz=rate,
                             speed_mm_s=speed, progress=progress)
@@ -73,7 +83,7 @@ def command(out, cameras, names, robot, kind, poses, hold_seconds, duration, fps
             b.close()
     seconds = max(report.seconds, 1e-9)
     for name, s in report.cameras.items():
-        click.echo(f"{out / name}: {s.frames} frames in {report.seconds:.1f} s "
+        click.echo(f"{output / name}: {s.frames} frames in {report.seconds:.1f} s "
                    f"({s.frames / seconds:.1f} FPS), {s.dropped} dropped")
     if report.round_trip_ms is not None:
         click.echo(f"robot: {report.robot_samples} states logged ({report.robot_samples / seconds:.1f}"
@@ -86,7 +96,8 @@ def command(out, cameras, names, robot, kind, poses, hold_seconds, duration, fps
     if report.ended is not None:
         click.echo(f"o3dtrack: record stopped: {report.ended}; what was recorded is kept",
                    err=True)
-        raise SystemExit({"interrupted": 130, "terminated": 143}.get(report.ended, 1))
+        raise SystemExit({"interrupted": status.INTERRUPTED,
+                          "terminated": status.TERMINATED}.get(report.ended, status.BAD_INPUT))
 
 
 @click.command("virtual-arm")
@@ -104,7 +115,7 @@ def virtual_arm(backlash, noise, arm):
 
     virtual = VirtualArm(arm, backlash_deg=backlash, noise_deg=noise)
     with pty_port(virtual) as path:
-        click.echo(f"virtual uArm on {path} (Ctrl-C stops it)", err=True)
+        info(f"virtual uArm on {path} (Ctrl-C stops it)")
         click.echo(path)
         try:
             while True:

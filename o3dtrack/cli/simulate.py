@@ -1,14 +1,13 @@
 """``o3dtrack simulate``."""
 
-from pathlib import Path
-
 import click
 
-from o3dtrack.cli.options import arm_option, bar, pose_option, updater
+from o3dtrack.cli.options import arm_option, bar, output_option, pose_option, updater
 
 
 @click.command("simulate")
-@click.argument("out", type=click.Path(file_okay=False, path_type=Path))
+@output_option(folder=True, positional=True,
+               help="Folder to write the recordings into, one folder per camera.")
 @click.option("--trajectory", "kind", type=click.Choice(["grid", "squares", "wander", "hold"]),
               default="squares", show_default=True,
               help="grid: sweep the working area (training run); squares: the tool draws squares "
@@ -55,11 +54,12 @@ from o3dtrack.cli.options import arm_option, bar, pose_option, updater
               show_default=True, help="The depth image's size, as one of the D435's depth modes.")
 @arm_option
 @click.option("--overwrite", is_flag=True,
-              help="Replace recordings already in OUT (folders with an intrinsic.json only).")
-def command(out, kind, motion_seed, poses, frames, speed, fps, noise, cameras, clutter, seed,
+              help="Replace recordings already in the output folder (folders with an "
+                   "intrinsic.json only).")
+def command(output, kind, motion_seed, poses, frames, speed, fps, noise, cameras, clutter, seed,
             scene_seed,
             arm_variant, variant_seed, rig, rig_seed, size, arm, overwrite):
-    """Simulate the arm seen by two D435-like cameras; write OUT/left and OUT/right.
+    """Simulate the arm seen by two D435-like cameras; write OUTPUT/left and OUTPUT/right.
 
     Each is a recording folder (an Open3D frame folder) with robot_state.csv logged at 5 Hz,
     the true camera_pose.json and ground-truth masks/; docs/formats.md describes the files.
@@ -75,7 +75,7 @@ def command(out, kind, motion_seed, poses, frames, speed, fps, noise, cameras, c
         updater(bars[0])(done)
 
     try:
-        report = simulate_run(out, kind, arm, pose_deg=list(poses) or None, frames=frames,
+        report = simulate_run(output, kind, arm, pose_deg=list(poses) or None, frames=frames,
                               speed=speed, fps=fps, motion_seed=motion_seed, noise=noise,
                               cameras=names, clutter=clutter,
                               seed=seed, scene_seed=scene_seed, arm_variant=arm_variant,
@@ -87,6 +87,6 @@ def command(out, kind, motion_seed, poses, frames, speed, fps, noise, cameras, c
             b.close()
     render_ms = ", ".join(f"{name} {1000 * s / report.frames:.1f} ms"
                           for name, s in report.render_seconds.items())
-    click.echo(f"wrote {report.frames} frames x {len(report.cameras)} cameras to {out} in "
+    click.echo(f"wrote {report.frames} frames x {len(report.cameras)} cameras to {output} in "
                f"{report.seconds:.1f} s ({report.frames_per_second:.1f} frames/s per camera, "
                f"render {render_ms} per frame)")

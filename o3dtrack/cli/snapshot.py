@@ -19,9 +19,9 @@ from o3dtrack.cli.options import arm_option, calib_option, output_option, size_o
 @size_option("800x600", "Image size, WxH.")
 @arm_option
 def command(recording, calib, model, logged, index, output, size, arm):
-    """Render one frame headless: its arm cloud in the robot frame and the skeleton over it;
-    with a graph model that learned the arm's shape, that shape too (orange), posed at the
-    estimate."""
+    """Render one frame of RECORDING headless: its arm cloud in the robot frame and the skeleton
+    over it; with a graph model that learned the arm's shape, that shape too (orange), posed at
+    the estimate."""
     import numpy as np
 
     from o3dtrack.io.recording import Recording

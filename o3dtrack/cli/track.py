@@ -5,7 +5,19 @@ from pathlib import Path
 
 import click
 
-from o3dtrack.cli.options import arm_option, bar, calib_option, model_option, output_option
+from o3dtrack.cli.options import (
+    arm_option,
+    bar,
+    calib_option,
+    camera_rate,
+    info,
+    model_option,
+    no_colour_note,
+    on_terminal,
+    output_option,
+    prepare_output,
+    topic_options,
+)
 
 
 def source_options(function):
@@ -23,8 +35,9 @@ def source_options(function):
         click.option("--max-frames", type=click.IntRange(min=1), help="Stop after N frames."),
         click.option("--size", type=click.Choice(["640x480", "848x480"]), default="640x480",
                      show_default=True, help="Depth mode of a live camera."),
-        click.option("--fps", type=click.IntRange(min=6, max=90), default=30, show_default=True,
-                     help="Frame rate of a live camera."),
+        click.option("--fps", type=click.FloatRange(min=6, max=90), default=30.0,
+                     show_default=True,
+                     help="Frame rate of a live camera (a whole number its depth mode offers)."),
         click.option("--queue", type=click.IntRange(min=1),
                      help="Frames a live camera holds while the tracker is busy: a slow frame "
                           "delays the next ones by up to this many intervals instead of dropping "
@@ -34,10 +47,17 @@ def source_options(function):
                      help="Sparse layers for a CNN model: o3dtrack's own or spconv's."),
         click.option("--rate", type=click.FloatRange(min=5), default=25.0, show_default=True,
                      help="Polls per second of a robot on its serial port (--robot PORT)."),
+        topic_options,
         arm_option,
     ]):
         function = option(function)
     return function
+
+
+def source_rate(sources, fps):
+    """``--fps`` as the sources take it: a RealSense camera's a whole number (checked before
+    the model loads)."""
+    return camera_rate(fps) if any(str(s).startswith("realsense") for s in sources) else fps
 
 
 def load_tracker(model, calibs, arm, cnn_backend, smooth):
@@ -62,20 +82,25 @@ def load_tracker(model, calibs, arm, cnn_backend, smooth):
 
 def run_tracking(stack, sources, fitted, tracker, output, *, smooth, json_lines, max_frames, size,
                  fps, queue=None, monitor=None, snapshots=None, every=30, on_event=None, stop=None,
-                 resume=False):
+                 resume=False, topics=None):
     """Open the sources (several: matched in time, ``o3dtrack.io.matching.MatchedSources``) and
     track them into ``output`` (``o3dtrack.tracking.loop.track_source``), with a progress bar (a
-    rate line for a live camera) and bad frames told on stderr."""
+    rate line for a live camera) and bad frames told on stderr. ``topics``: a ROS bag's
+    (depth topic, colour topic), None for realsense-ros's own."""
     from o3dtrack.io.matching import source_for
     from o3dtrack.io.sources import Source, open_source
     from o3dtrack.report.snapshots import SnapshotWriter
     from o3dtrack.tracking.loop import track_source
 
     width, height = (int(v) for v in size.split("x"))
+    depth_topic, color_topic = topics or (None, None)
     # a source may come opened (the virtual rig's cameras)
     opened = [s if isinstance(s, Source) else
-              stack.enter_context(open_source(s, width=width, height=height, fps=fps, queue=queue))
+              stack.enter_context(open_source(s, width=width, height=height, fps=fps, queue=queue,
+                                              depth_topic=depth_topic, color_topic=color_topic))
               for s in sources]
+    for source in opened:
+        no_colour_note(source)
     src = source_for(opened)
     total = src.length if max_frames is None or src.length is None else min(src.length, max_frames)
     progress_bar = stack.enter_context(bar(Path(str(sources[0])).name or "track", total,
@@ -86,7 +111,7 @@ def run_tracking(stack, sources, fitted, tracker, output, *, smooth, json_lines,
 
     def progress(done, rate):
         progress_bar.update(1)
-        if src.live and done % 30 == 0:
+        if src.live and done % 30 == 0 and on_terminal():
             click.echo(f"\rtrack: {done} frames, {rate:.1f} FPS", err=True, nl=False)
 
     run = track_source(
@@ -97,7 +122,7 @@ def run_tracking(stack, sources, fitted, tracker, output, *, smooth, json_lines,
         progress=progress, stop=stop, keep=False, resume=resume)
     if len(opened) > 1:
         progress_bar.close()
-        click.echo(f"o3dtrack: {src.report.describe(tracker.names)}", err=True)
+        info(f"o3dtrack: {src.report.describe(tracker.names)}")
     return run
 
 
@@ -141,12 +166,13 @@ def summarise(run, output, *, err, sources=()):
                    "only): its frames are not tracked again, the new rows follow its last whole "
                    "one.")
 def command(sources, calib, model, output, json_lines, max_frames, size, fps, queue, cnn_backend,
-            rate, arm, smooth, snapshots, every, robot, resume):
+            rate, depth_topic, color_topic, arm, smooth, snapshots, every, robot, resume):
     """Track the arm in SOURCE and write its joint angles to a CSV, one row per frame.
 
-    SOURCE is a recording folder, a RealSense .bag (ROS1) or .db3 (ROS2) file, or
-    realsense[:SERIAL] for a live camera. A frame that cannot be read or holds no arm is a row with
-    a status; the stream goes on. Ctrl-C stops; every row written stays.
+    SOURCE is a recording folder; a RealSense .bag (ROS1) or .db3 (ROS2) file; a realsense-ros
+    bag (.bag, .db3, .mcap or a ROS2 bag folder; --depth-topic and --color-topic pick its
+    topics); or realsense[:SERIAL] for a live camera. A frame that cannot be read or holds no
+    arm is a row with a status; the stream goes on. Ctrl-C stops; every row written stays.
 
     Several SOURCEs, each with its --calib, are one observer: their frames are matched to the
     first's times (within half its frame interval), their arm clouds merged in the robot frame
@@ -167,6 +193,9 @@ def command(sources, calib, model, output, json_lines, max_frames, size, fps, qu
         raise click.BadParameter("the robot's columns of the frames before are gone with the "
                                  "robot's past state: resume without --robot",
                                  param_hint="--resume")
+    if snapshots is not None:
+        prepare_output(snapshots, folder=True)
+    fps = source_rate(sources, fps)
     fitted, tracker = load_tracker(model, calib, arm, cnn_backend, smooth)
     with ExitStack() as stack:
         columns = None if robot is None else RobotColumns(open_robot(robot, rate_hz=rate,
@@ -174,5 +203,5 @@ def command(sources, calib, model, output, json_lines, max_frames, size, fps, qu
         run = run_tracking(stack, sources, fitted, tracker, output, smooth=smooth,
                            json_lines=json_lines, max_frames=max_frames, size=size, fps=fps,
                            queue=queue, monitor=columns, snapshots=snapshots, every=every,
-                           resume=resume)
+                           resume=resume, topics=(depth_topic, color_topic))
     summarise(run, output, err=json_lines, sources=sources)

@@ -1,6 +1,5 @@
 """``o3dtrack train graph``, ``o3dtrack train cnn`` and ``o3dtrack train monitor``."""
 
-import sys
 from pathlib import Path
 
 import click
@@ -11,6 +10,7 @@ from o3dtrack.cli.options import (
     bar,
     calib_option,
     check_pairs,
+    info,
     output_option,
     updater,
 )
@@ -31,15 +31,13 @@ def _runs(train_paths, calib_paths, arm, label):
     check_pairs(train_paths, calib_paths, "--train recording")
     cameras = [Camera.load(c, arm) for c in calib_paths]  # a bad calibration fails before minutes
     with StepBars(label) as progress:
-        runs = training_runs(train_paths, cameras, arm, progress=progress,
-                             log=lambda line: click.echo(line, err=True))
+        runs = training_runs(train_paths, cameras, arm, progress=progress, log=info)
     return cameras, runs
 
 
 def _report_matches(train_paths, matched, frames):
     for path, count in zip(train_paths[1:], matched):
-        click.echo(f"{path}: {count} of {frames} frames of {train_paths[0]} matched in time",
-                   err=True)
+        info(f"{path}: {count} of {frames} frames of {train_paths[0]} matched in time")
 
 
 @command.command("graph")
@@ -196,7 +194,7 @@ def cnn(train_paths, calib, output, epochs, every, max_minutes, batch_size, lr, 
     with progress_bar:
         trained = train_cnn(runs, cameras, arm, config, every=every, fused=fused,
                             smoother=not fused, progress=progress,
-                            log=lambda line: progress_bar.write(line, file=sys.stderr))
+                            log=info)
     model = trained.model
     training = {"recordings": [str(p) for p in train_paths],
                 "calibrations": [str(p) for p in calib], "frames": trained.frames, "fused": fused}

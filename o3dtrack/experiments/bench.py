@@ -6,6 +6,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from o3dtrack.arm.model import azimuth_deg
@@ -13,6 +14,7 @@ from o3dtrack.estimators.cnn.voxels import rotate_about_z
 from o3dtrack.estimators.correction import CORRECTIONS
 from o3dtrack.estimators.graphfit import GraphFitter, fit_run
 from o3dtrack.estimators.paper import PaperGraphFitter, paper_run
+from o3dtrack.io.png import decode_depth_png
 from o3dtrack.io.recording import evenly_spaced
 from o3dtrack.io.sources import LIVE_QUEUE, BadFrame, FolderSource, LoopSource, PacedSource
 from o3dtrack.report.metrics import run_errors
@@ -281,7 +283,7 @@ def stage_table(recording, trackers, *, frames=200):
     n = min(frames, len(recording))
     stages = ["frame read", "background", "point cloud", "k-means", "graph fit", "correction",
               "CNN", "Kalman (online)"]
-    columns, beside = {}, {}
+    columns, beside, decode = {}, {}, {}
     for name, tracker in trackers.items():
         times = {s: [] for s in stages}
         smoother = tracker.model.smoother_
@@ -297,7 +299,9 @@ def stage_table(recording, trackers, *, frames=200):
             times[stage].append(1000 * (time.perf_counter() - t0))
             return out
 
+        depth_ms = []
         for i in range(n):
+            depth_ms.append(_depth_decode_ms(recording.depth_files[i]))
             frame = timed("frame read", recording.frame, i, mask=False, color=False)
             mask = timed("background", camera.mask.predict, frame)
             points = timed("point cloud", arm_cloud, frame, mask, camera.cam2robot)
@@ -319,10 +323,12 @@ def stage_table(recording, trackers, *, frames=200):
                 timed("Kalman (online)", online.update, result.angles, frame.timestamp,
                       result.residual)
         columns[name] = {s: (np.mean(v) if v else None) for s, v in times.items()}
+        decode[name] = np.mean(depth_ms)
         beside[name] = _with_reader(recording, tracker, smoother, n)
     names = list(trackers)
     rows = [[s, *(f"{columns[m][s]:.2f}" if columns[m][s] is not None else "-" for m in names)]
             for s in stages]
+    rows.insert(1, ["depth PNG decode (part of frame read)", *(f"{decode[m]:.2f}" for m in names)])
     totals = {m: sum(v for v in columns[m].values() if v is not None) for m in names}
     rows.append(["total", *(f"{totals[m]:.2f}" for m in names)])
     rows.append(["FPS", *(f"{1000 / totals[m]:.1f}" for m in names)])
@@ -330,9 +336,19 @@ def stage_table(recording, trackers, *, frames=200):
     rows.append(["with a reader thread: FPS", *(f"{1000 / beside[m]:.1f}" for m in names)])
     return Table("table4", "Table 4: ms per frame, one thread",
                  ["stage (ms per frame, one thread)", *names], rows,
-                 f"{n} frames of {recording.path}; with a reader thread: the same frames read "
-                 "ahead on a second thread (`track` on a recording), wall-clock time of the "
-                 "whole loop")
+                 f"{n} frames of {recording.path}; the depth PNG's decode is timed again apart "
+                 "from the frame read (the file already in memory) and counts once, in the "
+                 "frame read; with a reader thread: the same frames read ahead on a second "
+                 "thread (`track` on a recording), wall-clock time of the whole loop")
+
+
+def _depth_decode_ms(path):
+    """Milliseconds to decode one depth PNG as a recording does, the file's bytes read first."""
+    data = path.read_bytes()
+    t0 = time.perf_counter()
+    if decode_depth_png(data) is None:
+        cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    return 1000 * (time.perf_counter() - t0)
 
 
 def _with_reader(recording, tracker, smoother, n):

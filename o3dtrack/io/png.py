@@ -2,7 +2,10 @@
 
 A recording's depth PNG (16-bit grey) is most of a frame's read, and most of libpng's time
 (through OpenCV) is zlib's inflate. ISA-L's inflate (``isal``) is the faster of the two, and
-undoing PNG's row filters is one compiled loop.
+PNG's row filters are undone by a compiled loop for each filter, since writers choose them
+differently: OpenCV's default is Sub on every row, libpng's own choice (Open3D's writer) mixes
+all five. Up is vectorised; Paeth, the slowest to undo, is split into a vectorised part and a
+short serial chain.
 A PNG of another kind (interlaced, 8-bit, colour, an unknown critical chunk) is left to OpenCV,
 and so is one that does not decode here, so that its error is OpenCV's.
 """
@@ -13,7 +16,7 @@ import struct
 
 import numpy as np
 from isal import isal_zlib
-from numba import njit
+from numba import int16, int32, njit, uint8, uint16, uint32, uint64
 
 SIGNATURE = b"\x89PNG\r\n\x1a\n"
 # chunks whose meaning changes the pixels; any other critical chunk is left to OpenCV
@@ -62,64 +65,128 @@ def decode_depth_png(data):
         return None
     if len(raw) != expected:
         return None
-    out = np.empty((height, width), np.uint16)
-    if not _unfilter16(np.frombuffer(raw, np.uint8), out):
+    rows = np.empty((height, 2 * width), np.uint8)
+    if not _unfilter16(np.frombuffer(raw, np.uint8), rows):
         return None
-    return out
+    return rows.view(">u2").astype(np.uint16)
 
 
 @njit(cache=True, nogil=True)
-def _unfilter16(raw, out):
-    """Undo PNG's per-row filters (None, Sub, Up, Average, Paeth) of ``raw``, 16-bit big-endian
-    samples with each row led by its filter's byte, into ``out`` (height, width), native. False
-    on an unknown filter type. A filter works byte by byte, so each sample's high and low bytes
-    are carried apart; the left neighbours stay in locals (read back from the row just written,
-    each byte would wait on that store)."""
-    height, width = out.shape
+def _unfilter16(raw, rows):
+    """Undo PNG's per-row filters (None, Sub, Up, Average, Paeth) of ``raw``, each row led by its
+    filter's byte, into ``rows`` (height, bytes per row): the file's bytes, so 16-bit samples stay
+    big-endian. False on an unknown filter type.
+
+    A filter works byte by byte, its left neighbour two bytes back (two bytes a pixel): each row
+    is two independent chains, high bytes and low bytes. Indices are unsigned so that numba
+    leaves out its negative-index wrap, which would otherwise double each step of a chain."""
+    height, n = rows.shape
+    zero = np.zeros(n, np.uint8)
+    # the Paeth predictor's thresholds, one row at a time
+    low1, span, mid, bytes3 = (np.empty(n, np.int16), np.empty(n, np.int16), np.empty(n, np.int16),
+                              np.empty(n, np.uint32))
     for y in range(height):
-        src = y * (2 * width + 1) + 1
-        kind = raw[src - 1]
+        start = y * (n + 1)
+        kind = raw[start]
+        line = raw[start + 1:start + 1 + n]
+        above = rows[y - 1] if y else zero
+        out = rows[y]
         if kind == 0:
-            for x in range(width):
-                out[y, x] = (np.int64(raw[src + 2 * x]) << 8) | raw[src + 2 * x + 1]
+            for i in range(n):
+                out[i] = line[i]
         elif kind == 1:
-            hi = lo = 0
-            for x in range(width):
-                hi = (raw[src + 2 * x] + hi) & 255
-                lo = (raw[src + 2 * x + 1] + lo) & 255
-                out[y, x] = (hi << 8) | lo
+            _sub(line, out)
         elif kind == 2:
-            for x in range(width):
-                b = out[y - 1, x] if y else 0
-                hi = (raw[src + 2 * x] + (b >> 8)) & 255
-                lo = (raw[src + 2 * x + 1] + (b & 255)) & 255
-                out[y, x] = (hi << 8) | lo
+            _up(line, above, out)
         elif kind == 3:
-            hi = lo = 0
-            for x in range(width):
-                b = out[y - 1, x] if y else 0
-                hi = (raw[src + 2 * x] + ((hi + (b >> 8)) >> 1)) & 255
-                lo = (raw[src + 2 * x + 1] + ((lo + (b & 255)) >> 1)) & 255
-                out[y, x] = (hi << 8) | lo
+            _average(line, above, out)
         elif kind == 4:
-            hi = lo = c_hi = c_lo = 0
-            for x in range(width):
-                b = out[y - 1, x] if y else 0
-                b_hi, b_lo = b >> 8, b & 255
-                hi = (raw[src + 2 * x] + _paeth(hi, b_hi, c_hi)) & 255
-                lo = (raw[src + 2 * x + 1] + _paeth(lo, b_lo, c_lo)) & 255
-                out[y, x] = (hi << 8) | lo
-                c_hi, c_lo = b_hi, b_lo
+            _paeth_thresholds(line, above, low1, span, mid, bytes3)
+            _paeth(low1, span, mid, bytes3, out)
         else:
             return False
     return True
 
 
-@njit(cache=True, nogil=True, inline="always")
-def _paeth(a, b, c):
-    pa, pb, pc = abs(b - c), abs(a - c), abs(a + b - 2 * c)
-    if pa <= pb and pa <= pc:
-        return a
-    if pb <= pc:
-        return b
-    return c
+@njit(cache=True, nogil=True)
+def _sub(line, out):
+    n = uint64(len(line))
+    high = low = uint8(0)  # the left bytes stay in registers: a load of the byte just stored waits on it
+    i = uint64(0)
+    while i < n:
+        high = uint8(line[i] + high)
+        low = uint8(line[i + uint64(1)] + low)
+        out[i], out[i + uint64(1)] = high, low
+        i += uint64(2)
+
+
+@njit(cache=True, nogil=True)
+def _up(line, above, out):
+    for i in range(len(line)):  # no chain: vectorised
+        out[i] = line[i] + above[i]
+
+
+@njit(cache=True, nogil=True)
+def _average(line, above, out):
+    n = uint64(len(line))
+    high = low = uint16(0)
+    i = uint64(0)
+    while i < n:
+        j = i + uint64(1)
+        high = uint16(uint8(line[i] + ((high + above[i]) >> 1)))
+        low = uint16(uint8(line[j] + ((low + above[j]) >> 1)))
+        out[i], out[j] = high, low
+        i += uint64(2)
+
+
+@njit(cache=True, nogil=True)
+def _paeth_thresholds(line, above, low1, span, mid, bytes3):
+    """Paeth's choice for each byte of a row as thresholds on its left neighbour ``a``, from the
+    row above alone: this part has no chain and runs vectorised, and :func:`_paeth`'s serial
+    chain is left with two comparisons a byte.
+
+    With ``b`` above and ``c`` above-left, Paeth predicts ``a`` unless ``a`` lies strictly
+    between ``b`` and ``3c - 2b``; inside, it predicts whichever of ``b`` and ``c`` lies on
+    ``a``'s side of ``(3c - b) / 2``, and ``b`` at that point (the specification breaks ties
+    a, then b, then c). Per byte: ``low1``, the interval's lowest inner value; ``span``, its
+    count of inner values (``a - low1`` taken unsigned is below it exactly inside); ``mid``,
+    the first inner value whose prediction is the upper one of ``b`` and ``c``; ``bytes3``, the
+    filtered byte itself, then the byte it decodes to below ``mid`` and from ``mid`` on."""
+    for k in range(len(line)):  # int16 throughout (numba widens int16 arithmetic to int64)
+        i = uint64(k)
+        b = int16(above[i])
+        c = int16(above[i - uint64(2)]) if k >= 2 else int16(0)
+        f = int16(line[i])
+        rising = b >= c
+        far = int16(int16(3) * c - int16(2) * b)
+        low = far if rising else b
+        high = b if rising else far
+        three = int16(int16(3) * c - b)
+        predict_low = c if rising else b
+        predict_high = b if rising else c
+        low1[i] = low + int16(1)
+        span[i] = max(int16(high - low - int16(1)), int16(0))
+        mid[i] = int16((three + int16(1)) >> 1) if rising else int16((three >> 1) + int16(1))
+        bytes3[i] = uint32(f | ((f + predict_low) & 255) << 8 | ((f + predict_high) & 255) << 16)
+
+
+@njit(cache=True, nogil=True)
+def _paeth(low1, span, mid, bytes3, out):
+    """Paeth's serial part, on a row's thresholds from :func:`_paeth_thresholds`: the high and
+    the low bytes' chains side by side. What a step may decode to comes from one load, so that
+    the compiler keeps both selects conditional moves (a select with a load of its own becomes
+    a branch, which depth noise mispredicts)."""
+    n = uint64(len(out))
+    a_high = a_low = int32(0)
+    i = uint64(0)
+    while i < n:
+        s = int32(bytes3[i])
+        inside = ((s >> 8) & 255) if a_high < int32(mid[i]) else (s >> 16)
+        a_high = ((s + a_high) & 255) if uint32(a_high - int32(low1[i])) >= uint32(span[i]) else inside
+        out[i] = a_high
+        j = i + uint64(1)
+        s = int32(bytes3[j])
+        inside = ((s >> 8) & 255) if a_low < int32(mid[j]) else (s >> 16)
+        a_low = ((s + a_low) & 255) if uint32(a_low - int32(low1[j])) >= uint32(span[j]) else inside
+        out[j] = a_low
+        i += uint64(2)

@@ -174,27 +174,36 @@ class Recording:
         return f"Recording({str(self.path)!r}, frames={len(self)}, {self.width}x{self.height})"
 
     def summary(self):
-        """Lines that describe the recording: frames, camera, timestamps, robot log."""
-        K = self.K
-        lines = [f"{self.path}: {len(self)} frames, {self.width}x{self.height}, "
-                 f"fx={K[0, 0]:.1f} fy={K[1, 1]:.1f} cx={K[0, 2]:.1f} cy={K[1, 2]:.1f}, "
-                 f"depth_scale={self.depth_scale:g}"]
-        t = self.timestamps
-        if len(t) > 1:
-            lines.append(f"  frames {t[0]:.3f}..{t[-1]:.3f} s "
-                         f"({len(t) / max(t[-1] - t[0], 1e-9):.2f} FPS)")
-        elif len(t):
-            lines.append(f"  one frame at {t[0]:.3f} s")
+        """What the recording holds, as plain values (JSON-able): ``frames``, ``width`` and
+        ``height`` (pixels), ``fx fy cx cy`` (pixels), ``depth_scale``, ``device_name``,
+        ``serial_number``, the frame times (``start_s``, ``end_s``, ``duration_s``, seconds),
+        ``fps`` as the times give it and ``fps_nominal`` as intrinsic.json says (None where it
+        says none), ``robot_log`` (``rows``, ``start_s``, ``end_s``, ``rate_hz`` and the
+        ``frames_outside`` its span; None without a usable log, and then ``robot_log_error``
+        says why where there is one), and whether it has ``camera_pose`` and ``masks``."""
+        K, t = self.K, self.timestamps
+        span = float(t[-1] - t[0]) if len(t) else 0.0
+        out = {"frames": len(self), "width": self.width, "height": self.height,
+               "fx": float(K[0, 0]), "fy": float(K[1, 1]), "cx": float(K[0, 2]),
+               "cy": float(K[1, 2]), "depth_scale": self.depth_scale,
+               "device_name": str(self.intrinsic.get("device_name", "")),
+               "serial_number": str(self.intrinsic.get("serial_number", "")),
+               "start_s": float(t[0]) if len(t) else None,
+               "end_s": float(t[-1]) if len(t) else None, "duration_s": span,
+               "fps": (len(t) - 1) / span if span > 0 else None,
+               "fps_nominal": self.fps if self.fps > 0 else None,
+               "robot_log": None,
+               "robot_log_error": None if self.robot_log_error is None else str(self.robot_log_error),
+               "camera_pose": self.cam2robot is not None, "masks": self.mask_files is not None}
         if self.robot_state is not None:
             log_t = self.robot_state[0]
+            log_span = float(log_t[-1] - log_t[0])
             _, inside = self.state_at()
-            lines.append(f"  robot log: {len(log_t)} rows, {log_t[0]:.3f}..{log_t[-1]:.3f} s; "
-                         f"{int((~inside).sum())} frames outside its span")
-        elif self.robot_log_error is not None:
-            lines.append(f"  robot log: unusable ({self.robot_log_error})")
-        lines.append(f"  camera pose: {'yes' if self.cam2robot is not None else 'no'}; "
-                     f"masks: {'yes' if self.mask_files is not None else 'no'}")
-        return lines
+            out["robot_log"] = {"rows": len(log_t), "start_s": float(log_t[0]),
+                                "end_s": float(log_t[-1]),
+                                "rate_hz": (len(log_t) - 1) / log_span if log_span > 0 else None,
+                                "frames_outside": int((~inside).sum())}
+        return out
 
     # ------------------------------------------------------------------ frames
     def frame(self, index, *, mask=True, color=True):

@@ -9,7 +9,6 @@ is left in ``source.ended``. Colour comes aligned to depth.
 from __future__ import annotations
 
 import datetime
-from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -17,54 +16,11 @@ import numpy as np
 
 from o3dtrack.errors import RecordingError, SourceError
 from o3dtrack.io.recording import Frame, Recording
+from o3dtrack.io.rosbag import RosBagSource, bag_format, bag_reader
+from o3dtrack.io.stream import BadFrame, Source
 
-
-@dataclass
-class BadFrame:
-    """A frame of the stream that could not be read, or a camera's silence: its place, why, and
-    the row status it gets (``no_frame``: a live camera gave nothing for a while)."""
-
-    index: int
-    timestamp: float
-    reason: str
-    status: str = "bad_frame"
-
-
-class Source:
-    """Base of the frame sources.
-
-    Attributes
-    ----------
-    name : str
-    live : bool
-        True for a camera (online smoothing, no end).
-    length : int or None
-        Frames in the stream, where known.
-    ended : str or None
-        Why the stream stopped before its end (truncated or corrupt file), or None.
-    recording : Recording or None
-        The frame folder, for a folder source (its robot log, camera pose...).
-    """
-
-    live = False
-    length = None
-    recording = None
-
-    def __init__(self, name):
-        self.name = name
-        self.ended = None
-
-    def __iter__(self):
-        raise NotImplementedError
-
-    def close(self):
-        pass
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
+__all__ = ["BadFrame", "Source", "FolderSource", "PacedSource", "LoopSource", "BagSource",
+           "PlaybackSource", "RealSenseSource", "open_source", "write_db3", "read_ahead"]
 
 
 class FolderSource(Source):
@@ -76,11 +32,15 @@ class FolderSource(Source):
     read_ahead : int
         Frames decoded ahead on a reader thread (0: read on the caller's thread). The image
         decoders release the GIL, so on a second core reading overlaps the tracking.
+    color : bool
+        Decode the colour images too (tracking needs only the grey level the frame gets
+        without them).
     """
 
-    def __init__(self, path, *, read_ahead=8):
+    def __init__(self, path, *, read_ahead=8, color=False):
         super().__init__(str(path))
         self.recording = Recording(path)
+        self.color = color
         self.length = len(self.recording)
         self.read_ahead = read_ahead
         self.start = 0
@@ -97,7 +57,7 @@ class FolderSource(Source):
         rec = self.recording
         for i in range(self.start, len(rec)):
             try:
-                yield rec.frame(i, mask=False, color=False)
+                yield rec.frame(i, mask=False, color=self.color)
             except RecordingError as exc:
                 yield BadFrame(i, float(rec.timestamps[i]), str(exc))
 
@@ -654,29 +614,34 @@ def _colour_modes(rs, device):
     return sorted(modes)
 
 
-def open_source(spec, *, width=640, height=480, fps=30, queue=None):
-    """The source named by ``spec``: a folder, ``*.bag``, ``*.db3`` or ``realsense[:SERIAL]``
-    (``width``, ``height``, ``fps`` and ``queue`` are a live camera's; ``queue`` None:
-    :data:`LIVE_QUEUE`)."""
+def open_source(spec, *, width=640, height=480, fps=30, queue=None, depth_topic=None,
+                color_topic=None):
+    """The source named by ``spec``: a frame folder; a bag (``*.bag``, ``*.db3``, ``*.mcap``,
+    or a ROS2 bag folder), librealsense's or realsense-ros's, told apart by its topics; or
+    ``realsense[:SERIAL]`` (``width``, ``height``, ``fps`` and ``queue`` are a live camera's;
+    ``queue`` None: :data:`LIVE_QUEUE`). ``depth_topic`` and ``color_topic`` pick a ROS bag's
+    topics."""
     text = str(spec)
     if text == "realsense" or text.startswith("realsense:"):
         serial = text.partition(":")[2] or None
         return RealSenseSource(serial, width, height, fps,
                                queue=LIVE_QUEUE if queue is None else queue)
     path = Path(text)
+    if not path.exists():
+        raise SourceError(f"{path}: not found (expected a recording folder, a .bag, .db3 or "
+                          ".mcap, a ROS2 bag folder or realsense[:SERIAL])")
+    fmt = bag_format(path)
+    if fmt is not None:
+        if bag_reader(path) == "ros":
+            return RosBagSource(path, depth_topic=depth_topic, color_topic=color_topic)
+        if fmt == "ros1":
+            # the SDK reads more bags than Open3D's reader, and keeps depth at its own size
+            return PlaybackSource(path) if _has_pyrealsense() else BagSource(path)
+        return PlaybackSource(path)
     if path.is_dir():
         return FolderSource(path)
-    suffix = path.suffix.lower()
-    if suffix == ".bag":
-        # the SDK reads more bags than Open3D's reader, and keeps depth at its own size
-        return PlaybackSource(path) if _has_pyrealsense() else BagSource(path)
-    if suffix == ".db3":
-        return PlaybackSource(path)
-    if not path.exists():
-        raise SourceError(f"{path}: not found (expected a recording folder, a .bag, a .db3 or "
-                          "realsense[:SERIAL])")
-    raise SourceError(f"{path}: unknown source (expected a recording folder, a .bag, a .db3 or "
-                      "realsense[:SERIAL])")
+    raise SourceError(f"{path}: unknown source (expected a recording folder, a .bag, .db3 or "
+                      ".mcap, a ROS2 bag folder or realsense[:SERIAL])")
 
 
 def write_db3(path, frames, fps=30, *, streams=("depth", "color")):

@@ -4,6 +4,8 @@ skeleton drawn over it, rendered by Open3D's Visualizer into a hidden window (Me
 
 from __future__ import annotations
 
+import os
+import stat
 from pathlib import Path
 
 import numpy as np
@@ -13,6 +15,41 @@ DEFAULT_VIEW = {"lookat": [0.12, 0.0, 0.12], "front": [0.75, -0.45, 0.48], "up":
                 "zoom": 0.4}
 SKELETON_RGB = (0.86, 0.08, 0.08)
 SURFACE_RGB = (1.0, 0.6, 0.1)
+
+
+def private_runtime_dir():
+    """Give the renderer a valid ``XDG_RUNTIME_DIR`` where the environment has none.
+
+    Opening the hidden window, Mesa's EGL asks libwayland for a compositor, and libwayland
+    prints ``error: XDG_RUNTIME_DIR is invalid or not set`` on stderr where the variable is not
+    an absolute path, as under cron, ssh without a login session or a container. A folder of
+    this user's own (absolute, mode 0700, as the XDG base directory spec has it) keeps that line
+    off a run that went well; no compositor is found in it, and EGL renders headless as before.
+    A valid folder the environment already names is left as it is.
+
+    Returns
+    -------
+    str
+        The folder ``XDG_RUNTIME_DIR`` names now.
+    """
+    current = os.environ.get("XDG_RUNTIME_DIR", "")
+    if not hasattr(os, "getuid"):  # Windows: no EGL, no libwayland
+        return current
+    try:
+        info = os.stat(current) if os.path.isabs(current) else None
+    except OSError:
+        info = None
+    if info is not None and stat.S_ISDIR(info.st_mode) and info.st_uid == os.getuid() and \
+            not info.st_mode & 0o077:
+        return current
+    import atexit
+    import shutil
+    import tempfile
+
+    folder = tempfile.mkdtemp(prefix="o3dtrack-runtime-")  # mode 0700
+    atexit.register(shutil.rmtree, folder, ignore_errors=True)
+    os.environ["XDG_RUNTIME_DIR"] = folder
+    return folder
 
 
 class SnapshotRenderer:
@@ -26,6 +63,7 @@ class SnapshotRenderer:
     """
 
     def __init__(self, width=800, height=600, view=None):
+        private_runtime_dir()  # before EGL starts (see there)
         import open3d as o3d
 
         self._o3d = o3d

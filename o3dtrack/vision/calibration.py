@@ -616,7 +616,7 @@ def workspace_error(estimate, truth, arm, samples=2000):
 
 
 def calibrate_camera(recordings, arm, output, *, background=None, poses_deg=None, frames=30,
-                     max_residual=None, training=None, log=None):
+                     max_residual=None, training=None, log=None, camera=None):
     """Calibrate one camera and write its calibration file, with its background subtractor
     beside it (the paper's order: record, fit the background, calibrate).
 
@@ -640,6 +640,8 @@ def calibrate_camera(recordings, arm, output, *, background=None, poses_deg=None
         The camera's training run: some of its frames join the holds as poses
         (``calibrate_recordings``).
     log : callable(str) or None
+    camera : str, optional
+        The camera's name [default: the first recording folder's].
 
     Returns
     -------
@@ -656,7 +658,7 @@ def calibrate_camera(recordings, arm, output, *, background=None, poses_deg=None
                 log(f"fitting the background subtractor on {background} ...")
             model = KMeansBackground().fit(Recording(background))
     calib = calibrate_recordings(recordings, arm, poses_deg=poses_deg, background=model,
-                                 frames=frames, max_residual=max_residual,
+                                 frames=frames, max_residual=max_residual, camera=camera,
                                  training=None if training is None else Recording(training))
     calib.save(output, background=model)
     return calib

@@ -25,7 +25,7 @@ DIMENSIONS = ("lower_arm", "forearm", "shoulder_height", "shoulder_offset", "eff
 def exported(tmp_path_factory, arm):
     """The detailed uArm written as a URDF by ``o3dtrack export-urdf``."""
     path = tmp_path_factory.mktemp("urdf") / "detailed.urdf"
-    run_cli("export-urdf", path, "--arm-variant", "detailed")
+    run_cli("export-urdf", "-o", path, "--arm-variant", "detailed")
     return path
 
 
@@ -45,7 +45,7 @@ def test_an_exported_urdf_reads_back_as_the_arm_it_came_from(exported, arm, rng)
     assert loaded.base_radius == pytest.approx(arm.base_radius, abs=1e-6)
     assert loaded.base_height == pytest.approx(arm.base_height, abs=1e-6)
     assert np.all((loaded.link_radii > 0.01) & (loaded.link_radii < 0.05))
-    code, _, err = run_cli("export-urdf", exported, check=False)
+    code, _, err = run_cli("export-urdf", "-o", exported, check=False)
     assert code == 1 and "--overwrite" in err
     truth = ArmSurface(arm, detailed_parts(arm))
     read = ArmSurface(loaded)
@@ -164,7 +164,7 @@ def test_a_urdf_unlike_a_uarm_is_refused_in_one_line(exported, tmp_path, edit, m
     tree.write(path)
     with pytest.raises(ConfigError, match=message):
         load_arm(path)
-    code, _, err = run_cli("simulate", tmp_path / "out", "--arm", path, check=False)
+    code, _, err = run_cli("simulate", "-o", tmp_path / "out", "--arm", path, check=False)
     assert code == 1 and len(err.strip().splitlines()) == 1 and message in err
 
 

@@ -47,21 +47,21 @@ def test_the_entry_point_runs_as_a_module():
 def test_without_open3d_it_says_what_to_install(tmp_path):
     # simulate draws the scene with Open3D (info reads a recording without it)
     code = ("import sys; sys.modules['open3d'] = None; from o3dtrack.cli import main; "
-            f"sys.argv = ['o3dtrack', 'simulate', {str(tmp_path / 'run')!r}, '--frames', '1']; main()")
+            f"sys.argv = ['o3dtrack', 'simulate', '-o', {str(tmp_path / 'run')!r}, '--frames', '1']; main()")
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert result.returncode == 1 and "Traceback" not in result.stderr
     assert "Open3D is not installed: pip install 'o3dtrack[cpu]'" in result.stderr
 
 
 def test_simulate_writes_two_recordings_and_replaces_only_when_asked(tmp_path):
-    run_cli("simulate", tmp_path / "data", "--trajectory", "squares", "--frames", 3)
+    run_cli("simulate", "-o", tmp_path / "data", "--trajectory", "squares", "--frames", 3)
     for name in ("left", "right"):
         assert len(Recording(tmp_path / "data" / name)) == 3
-    code, _, err = run_cli("simulate", tmp_path / "data", "--frames", 2, check=False)
+    code, _, err = run_cli("simulate", "-o", tmp_path / "data", "--frames", 2, check=False)
     assert code == 1 and "not empty" in err  # nothing is replaced silently
-    run_cli("simulate", tmp_path / "data", "--frames", 2, "--overwrite")
+    run_cli("simulate", "-o", tmp_path / "data", "--frames", 2, "--overwrite")
     assert len(Recording(tmp_path / "data" / "left")) == 2
-    code, _, err = run_cli("simulate", tmp_path / "d", "--cameras", "top", check=False)
+    code, _, err = run_cli("simulate", "-o", tmp_path / "d", "--cameras", "top", check=False)
     assert code == 1 and err.strip() == "o3dtrack: error: unknown camera top: the rig has left, right"
 
 
@@ -69,9 +69,9 @@ def test_simulate_other_arms_and_rigs(tmp_path, arm):
     from o3dtrack.sim.scene import ArmSurface
     from o3dtrack.sim.variants import arm_parts, random_rig
 
-    run_cli("simulate", tmp_path / "a", "--frames", 2, "--arm-variant", "random", "--variant-seed",
+    run_cli("simulate", "-o", tmp_path / "a", "--frames", 2, "--arm-variant", "random", "--variant-seed",
             7, "--rig", "random", "--rig-seed", 7)
-    run_cli("simulate", tmp_path / "b", "--frames", 2, "--arm-variant", "random", "--variant-seed",
+    run_cli("simulate", "-o", tmp_path / "b", "--frames", 2, "--arm-variant", "random", "--variant-seed",
             7, "--rig", "random", "--rig-seed", 7)
     for name in ("left", "right"):
         a, b = Recording(tmp_path / "a" / name), Recording(tmp_path / "b" / name)
@@ -90,11 +90,11 @@ def test_simulate_other_arms_and_rigs(tmp_path, arm):
 
 
 def test_simulate_refuses_a_pose_out_of_the_limits_in_one_line(tmp_path):
-    code, _, err = run_cli("simulate", tmp_path / "x", "--trajectory", "hold", "--pose", "90,140,10",
+    code, _, err = run_cli("simulate", "-o", tmp_path / "x", "--trajectory", "hold", "--pose", "90,140,10",
                            check=False)
     assert code == 1
     assert err.strip() == "o3dtrack: error: alpha1 = 140.00 deg is outside its range [-4.00, 135.60] deg"
-    code, _, err = run_cli("simulate", tmp_path / "x", "--trajectory", "hold", "--pose", "90,40",
+    code, _, err = run_cli("simulate", "-o", tmp_path / "x", "--trajectory", "hold", "--pose", "90,40",
                            check=False)
     assert code == 2 and "expected 3 comma-separated numbers, got 2" in err
 
@@ -104,7 +104,7 @@ def test_info_describes_the_recording_and_a_missing_one_in_one_line(rig_runs, tm
     rec = Recording(rig_runs / "test" / "left")
     assert f"{len(rec)} frames, 640x480, fx=384.0" in out and "camera pose: yes; masks: yes" in out
     code, _, err = run_cli("info", tmp_path / "nothing", check=False)
-    assert code == 1 and err.strip().endswith("nothing: recording folder not found")
+    assert code == 1 and "nothing: not found (expected a frame folder" in err.strip()
 
 
 def test_calibrate_writes_the_calibration_and_its_background(rig_runs, left_model):
@@ -233,7 +233,7 @@ def test_train_cnn_and_track_with_it(rig_runs, left_model, arm, tmp_path):
     assert code == 2 and "Expected 4 positive stage widths" in err and not model.exists()
     _, out, err = run_cli("train", "cnn", "--train", rig_runs / "train" / "left", "--calib", calib,
                           "-o", model, "--epochs", 2, "--batch-size", 8, "--max-minutes", 2)
-    assert "best epoch" in out and "epoch 2/2" in err
+    assert "best epoch" in out and "epoch 2:" in err
     assert {p.name for p in model.iterdir()} == {"manifest.json", "weights.safetensors", "kalman.json",
                                                  "errors.npz", "held_out_errors.npz"}
     manifest = json.loads((model / "manifest.json").read_text())
@@ -318,7 +318,7 @@ def test_train_graph_with_the_arm_files_tubes(rig_runs, left_model, tmp_path):
 def test_bench_generalise_runs_the_chain_on_another_arm(tmp_path):
     """One tuning pair (the detailed arm, the default rig) on runs far too short for accuracy:
     the chain and its table, with calibration errors against the true camera poses."""
-    _, out, err = run_cli("bench", "generalise", tmp_path, "--tuning", "--pairs", 1,
+    _, out, err = run_cli("bench", "generalise", "-o", tmp_path, "--tuning", "--pairs", 1,
                           "--grid-frames", 150, "--test-frames", 50, "--cnn-pairs", 0)
     row = next(line for line in out.splitlines() if line.startswith("detailed / default"))
     assert "2/2" in row

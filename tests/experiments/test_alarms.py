@@ -125,7 +125,7 @@ def test_the_sensitivity_is_chosen_one_step_above_the_lowest_without_a_false_ala
 def test_bench_alarms_refuses_a_pair_it_cannot_read_in_one_line(tmp_path):
     from conftest import run_cli
 
-    code, _, stderr = run_cli("bench", "alarms", tmp_path / "out", "--pair", "detailed:0:round:2",
+    code, _, stderr = run_cli("bench", "alarms", "-o", tmp_path / "out", "--pair", "detailed:0:round:2",
                               check=False)
     assert code == 2 and "VARIANT:SEED:RIG:SEED" in stderr and "Traceback" not in stderr
     assert not (tmp_path / "out").exists()

@@ -27,18 +27,30 @@ def _filtered(rows, kinds):
         a = np.concatenate([[0, 0], x[:-2]])
         b = data[y - 1] if y else np.zeros_like(x)
         c = np.concatenate([[0, 0], b[:-2]])
-        predictor = [0, a, b, (a + b) // 2, _paeth(a, b, c)][kind] if kind < 5 else 0
+        predictor = _predictor(kind, a, b, c)
         out.append(bytes([kind]) + ((x - predictor) % 256).astype(np.uint8).tobytes())
     return b"".join(out)
+
+
+def _predictor(kind, a, b, c):
+    if kind == 1:
+        return a
+    if kind == 2:
+        return b
+    if kind == 3:
+        return (a + b) // 2
+    if kind == 4:
+        return _paeth(a, b, c)
+    return 0  # None, or a type no decoder knows
 
 
 def _chunk(kind, body):
     return struct.pack(">I", len(body)) + kind + body + struct.pack(">I", zlib.crc32(kind + body))
 
 
-def _png(depth, kinds, *, idat_parts=3, bits=16, extra=b""):
+def _png(depth, kinds, *, idat_parts=3, bits=16, extra=b"", level=6):
     height, width = depth.shape
-    stream = zlib.compress(_filtered(depth, kinds), 6)
+    stream = zlib.compress(_filtered(depth, kinds), level)
     cut = np.linspace(0, len(stream), idat_parts + 1).astype(int)
     return (b"\x89PNG\r\n\x1a\n" + _chunk(b"IHDR", struct.pack(">IIBBBBB", width, height, bits, 0, 0, 0, 0))
             + extra + b"".join(_chunk(b"IDAT", stream[i:j]) for i, j in zip(cut[:-1], cut[1:]))
@@ -111,3 +123,80 @@ def test_a_header_larger_than_its_stream_could_fill_is_not_allocated(depth):
     data[16:24] = struct.pack(">II", 1 << 20, 1 << 20)  # IHDR's width and height: a 2 TB image
     data[29:33] = struct.pack(">I", zlib.crc32(bytes(data[12:29])))
     assert decode_depth_png(bytes(data)) is None
+
+
+def _scene(rng, height, width):
+    """Depth like a sensor's: smooth surfaces, noise, holes and saturated pixels, so that every
+    filter carries in both bytes and an adaptive writer picks several filters."""
+    yy, xx = np.mgrid[0:height, 0:width]
+    d = 900 + 400 * np.sin(xx / 9.0) + 200 * np.cos(yy / 4.0) + rng.normal(0, 25, xx.shape)
+    d[rng.random(d.shape) < 0.08] = 0
+    d[rng.random(d.shape) < 0.01] = 65535
+    return np.clip(d, 0, 65535).astype(np.uint16)
+
+
+def _opencv(filters=None):
+    params = [] if filters is None else [cv2.IMWRITE_PNG_FILTER, filters]
+    return lambda depth: cv2.imencode(".png", depth, params)[1].tobytes()
+
+
+def _open3d(depth, tmp_path):
+    o3d = pytest.importorskip("open3d")
+    path = tmp_path / "open3d.png"
+    assert o3d.t.io.write_image(str(path), o3d.t.geometry.Image(depth))
+    return path.read_bytes()
+
+
+WRITERS = {
+    "opencv": _opencv(),
+    **{f"opencv {name}": _opencv(getattr(cv2, f"IMWRITE_PNG_FILTER_{name.upper()}"))
+       for name in ("none", "sub", "up", "avg", "paeth")},
+    "opencv adaptive": _opencv(cv2.IMWRITE_PNG_ALL_FILTERS),
+    "ours, five filters in turn": lambda depth: _png(depth, np.arange(len(depth)) % 5),
+}
+
+
+@pytest.mark.parametrize("width", [1, 2, 3, 53, 641])
+@pytest.mark.parametrize("writer", [*WRITERS, "open3d"])
+def test_pngs_of_every_writer_decode_to_the_pixels_opencv_reads(rng, tmp_path, writer, width):
+    depth = _scene(rng, 29, width)
+    data = _open3d(depth, tmp_path) if writer == "open3d" else WRITERS[writer](depth)
+    reference = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    np.testing.assert_array_equal(reference, depth)
+    decoded = decode_depth_png(data)
+    assert decoded is not None and decoded.dtype == np.uint16  # the fast path took it
+    np.testing.assert_array_equal(decoded, depth)
+
+
+def test_the_writers_of_the_test_above_use_every_filter(rng, tmp_path):
+    used = set()
+    for writer in WRITERS.values():
+        used |= set(_row_filters(writer(_scene(rng, 29, 53))))
+    used |= set(_row_filters(_open3d(_scene(rng, 29, 53), tmp_path)))
+    assert used == {0, 1, 2, 3, 4}
+
+
+def _row_filters(data):
+    """Each row's filter type of a non-interlaced 16-bit grey PNG."""
+    pos, idat = 8, []
+    while pos < len(data):
+        length, kind = struct.unpack_from(">I4s", data, pos)
+        if kind == b"IHDR":
+            width, height = struct.unpack_from(">II", data, pos + 8)
+        elif kind == b"IDAT":
+            idat.append(data[pos + 8:pos + 8 + length])
+        pos += 12 + length
+    raw = zlib.decompress(b"".join(idat))
+    return [raw[y * (2 * width + 1)] for y in range(height)]
+
+
+def test_paeth_rows_decode_exactly_for_every_left_above_and_above_left_byte():
+    """All 256**3 neighbourhoods (a, b, c) of a byte: the row above holds every (c, b) pair of
+    bytes side by side in both bytes of its pixels, the row below decodes to one constant ``a``
+    in its high bytes and another in its low bytes, Paeth-filtered."""
+    pairs = np.stack(np.meshgrid(np.arange(256), np.arange(256), indexing="ij"), -1).reshape(-1)
+    above = (pairs * 257).astype(np.uint16)  # (c, b), (c, b), ... in both bytes
+    for a in range(128):
+        below = np.full_like(above, (a << 8) | (255 - a))
+        image = np.stack([above, below])
+        np.testing.assert_array_equal(decode_depth_png(_png(image, [0, 4], level=1)), image)

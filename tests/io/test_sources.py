@@ -116,7 +116,7 @@ def test_bad_sources_give_one_line(tmp_path, left_model):
     calib, model = left_model
     junk = tmp_path / "junk.bag"
     junk.write_bytes(b"not a bag")
-    for source, message in ((junk, "junk.bag: not a readable RealSense recording"),
+    for source, message in ((junk, "junk.bag: not a readable RealSense recording or ROS bag"),
                             (tmp_path / "missing", "not found"),
                             ("realsense:12345", "RealSense camera")):
         code, _, err = run_cli("track", source, "--calib", calib, "--model", model, "-o",

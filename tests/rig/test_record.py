@@ -23,7 +23,7 @@ def recorded(tmp_path_factory):
     for split, args in (("hold", ["--trajectory", "hold", "--hold-seconds", "1.5"]),
                         ("train", ["--trajectory", "grid", "--duration", "45"]),
                         ("test", ["--trajectory", "squares", "--duration", "15"])):
-        _, out_text, _ = run_cli("record", out / split, "--camera", "sim:left", "--robot",
+        _, out_text, _ = run_cli("record", "-o", out / split, "--camera", "sim:left", "--robot",
                                  "virtual", *args)
         assert "0 dropped" in out_text
     return out, out_text
@@ -95,17 +95,17 @@ def test_a_port_that_answers_garbage_is_named(arm, tmp_path):
 
 
 def test_no_robot_and_a_target_out_of_reach_are_one_line(tmp_path):
-    code, _, err = run_cli("record", tmp_path / "a", "--camera", "sim:left", "--robot",
+    code, _, err = run_cli("record", "-o", tmp_path / "a", "--camera", "sim:left", "--robot",
                            "/dev/no-such-port", check=False)
     assert code == 1 and len(err.strip().splitlines()) == 1 and "serial port" in err
-    code, _, err = run_cli("record", tmp_path / "b", "--camera", "sim:left", "--robot", "virtual",
+    code, _, err = run_cli("record", "-o", tmp_path / "b", "--camera", "sim:left", "--robot", "virtual",
                            "--trajectory", "hold", "--pose", "90,150,30", check=False)
     assert code == 1 and "alpha1 = 150.00 deg is outside its range" in err
     assert not (tmp_path / "b").exists()  # refused before anything was written
-    code, _, err = run_cli("record", tmp_path / "c", "--camera", "sim:left", "--camera",
+    code, _, err = run_cli("record", "-o", tmp_path / "c", "--camera", "sim:left", "--camera",
                            "sim:left", "--robot", "virtual", check=False)
     assert code == 1 and "--name" in err and not (tmp_path / "c").exists()
-    code, _, err = run_cli("record", tmp_path / "d", "--camera", "sim:left", "--name", "a",
+    code, _, err = run_cli("record", "-o", tmp_path / "d", "--camera", "sim:left", "--name", "a",
                            "--name", "b", "--robot", "virtual", check=False)
     assert code == 2 and "one --name per --camera" in err
 
@@ -238,7 +238,7 @@ def test_ctrl_c_stops_the_arm_then_the_recording_and_keeps_it(tmp_path, sig, cod
     import time
 
     process = subprocess.Popen(
-        [sys.executable, "-c", "from o3dtrack.cli import main; main()", "record", str(tmp_path),
+        [sys.executable, "-c", "from o3dtrack.cli import main; main()", "record", "-o", str(tmp_path),
          "--camera", "sim:left", "--robot", "virtual", "--trajectory", "grid"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     folder = tmp_path / "left"
@@ -268,7 +268,7 @@ def test_a_signal_as_record_starts_is_one_line(tmp_path, sig, code, said):
     import time
 
     process = subprocess.Popen(
-        [sys.executable, "-m", "o3dtrack", "record", str(tmp_path / "rec"), "--camera",
+        [sys.executable, "-m", "o3dtrack", "record", "-o", str(tmp_path / "rec"), "--camera",
          "sim:left", "--robot", "virtual", "--trajectory", "grid"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     time.sleep(0.3)
@@ -281,7 +281,7 @@ def test_a_signal_as_record_starts_is_one_line(tmp_path, sig, code, said):
 
 @pytest.mark.slow
 def test_two_cameras_record_into_their_named_folders_on_one_clock(tmp_path):
-    run_cli("record", tmp_path, "--camera", "sim:left", "--camera", "sim:right", "--name", "a",
+    run_cli("record", "-o", tmp_path, "--camera", "sim:left", "--camera", "sim:right", "--name", "a",
             "--name", "b", "--robot", "virtual", "--trajectory", "hold", "--hold-seconds", "0.5")
     a, b = Recording(tmp_path / "a"), Recording(tmp_path / "b")
     assert abs(len(a) - len(b)) <= 2 and min(len(a), len(b)) >= 6
