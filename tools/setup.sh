@@ -49,5 +49,5 @@ camera_extra=""
 .venv/bin/python -c "import torch" 2>/dev/null \
     || .venv/bin/python -m pip install -q -c .ci/constraints.txt torch
 .venv/bin/python -m pip install -q -c .ci/constraints.txt \
-    -e ".[${open3d_extra},cnn,plots,urdf,robot,ros${camera_extra}${extras}]"
+    -e ".[${open3d_extra},cnn,plots,urdf,robot,ros,view${camera_extra}${extras}]"
 .venv/bin/o3dtrack --version

@@ -27,6 +27,8 @@ def missing_dependency(exc):
     if exc.name == "torch":
         return ("the CNN needs torch: pip install 'o3dtrack[cnn]' (install the torch wheel you "
                 "want first, e.g. the CPU one)")
+    if exc.name == "rerun":
+        return "the live view needs rerun-sdk: pip install 'o3dtrack[view]'"
     for library, package in _SYSTEM_LIBRARIES.items():
         if library in str(exc):
             return f"{exc} (on Debian/Ubuntu: sudo apt-get install {package})"

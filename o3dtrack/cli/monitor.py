@@ -6,7 +6,14 @@ import click
 
 from o3dtrack.cli import status
 from o3dtrack.cli.options import fault_deg_option, info, nats_option, thresholds_option
-from o3dtrack.cli.track import load_tracker, run_tracking, source_options, source_rate, summarise
+from o3dtrack.cli.track import (
+    load_tracker,
+    run_tracking,
+    source_options,
+    source_rate,
+    summarise,
+    view_target,
+)
 
 #: The exit status of ``--exit-on-alarm`` (the others: :mod:`o3dtrack.cli.status`).
 ALARM_STATUS = status.ALARM
@@ -51,7 +58,7 @@ ALARM_STATUS = status.ALARM
               help=f"Stop at the first 'diverged' alarm and exit with status {ALARM_STATUS} (the "
                    "rows so far are kept).")
 def command(sources, calib, model, output, json_lines, max_frames, size, fps, queue, cnn_backend,
-            rate, depth_topic, color_topic, arm, robot, motion, faults, smooth, thresholds, nats,
+            rate, depth_topic, color_topic, view, arm, robot, motion, faults, smooth, thresholds, nats,
             fault_deg, factor, max_deg, max_mm, confirm, blind, exit_on_alarm):
     """Watch the arm in SOURCE (several: fused, as with `track`) against the state the robot
     reports.
@@ -84,6 +91,7 @@ def command(sources, calib, model, output, json_lines, max_frames, size, fps, qu
     if faults and not virtual:
         raise click.BadParameter("faults are put into the virtual arm only (--robot virtual)",
                                  param_hint="--fault")
+    view = view_target(view)
     fps = source_rate(sources, fps)
     fitted, tracker = load_tracker(model, calib, arm, cnn_backend, smooth)
     thresholds = alarm_rule(fitted, arm, measure=thresholds, factor=factor, deg=max_deg,
@@ -110,7 +118,7 @@ def command(sources, calib, model, output, json_lines, max_frames, size, fps, qu
         run = run_tracking(stack, sources, fitted, tracker, output, smooth=smooth,
                            json_lines=json_lines, max_frames=max_frames, size=size, fps=fps,
                            queue=queue, monitor=watch, on_event=on_event, stop=stop,
-                           topics=(depth_topic, color_topic))
+                           topics=(depth_topic, color_topic), view=view)
     summarise(run, output, err=json_lines, sources=sources)
     alarms = [e for e in run.events if e["event"] == "diverged"]
     click.echo(f"monitor: {len(alarms)} alarm(s), "

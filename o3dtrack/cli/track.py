@@ -47,11 +47,35 @@ def source_options(function):
                      help="Sparse layers for a CNN model: o3dtrack's own or spconv's."),
         click.option("--rate", type=click.FloatRange(min=5), default=25.0, show_default=True,
                      help="Polls per second of a robot on its serial port (--robot PORT)."),
+        click.option("--view", metavar="spawn|FILE.rrd",
+                     help="A live 3D view in the Rerun viewer (the 'view' extra): 'spawn' starts "
+                          "the viewer and streams each frame's cloud, skeleton, angles, status "
+                          "and alarms to it; FILE.rrd writes them for `rerun FILE.rrd` to open "
+                          "later. It shows the estimates as they come, before any offline "
+                          "smoothing."),
         topic_options,
         arm_option,
     ]):
         function = option(function)
     return function
+
+
+def view_target(view):
+    """``--view`` checked before the model loads: :data:`~o3dtrack.report.live_view.SPAWN`, or
+    the ``.rrd`` file to write, ready to be written; None without the option."""
+    from o3dtrack.report.live_view import SPAWN
+
+    if view is None:
+        return view
+    import rerun  # noqa: F401  (without the 'view' extra, say so before the model loads)
+
+    if view == SPAWN:
+        return view
+    path = Path(view)
+    if path.suffix != ".rrd":
+        raise click.BadParameter(f"expected 'spawn' or a file ending in .rrd, got {view}",
+                                 param_hint="--view")
+    return prepare_output(path)
 
 
 def source_rate(sources, fps):
@@ -82,13 +106,15 @@ def load_tracker(model, calibs, arm, cnn_backend, smooth):
 
 def run_tracking(stack, sources, fitted, tracker, output, *, smooth, json_lines, max_frames, size,
                  fps, queue=None, monitor=None, snapshots=None, every=30, on_event=None, stop=None,
-                 resume=False, topics=None):
+                 resume=False, topics=None, view=None):
     """Open the sources (several: matched in time, ``o3dtrack.io.matching.MatchedSources``) and
     track them into ``output`` (``o3dtrack.tracking.loop.track_source``), with a progress bar (a
     rate line for a live camera) and bad frames told on stderr. ``topics``: a ROS bag's
-    (depth topic, colour topic), None for realsense-ros's own."""
+    (depth topic, colour topic), None for realsense-ros's own. ``view``: where a live 3D view
+    goes (``o3dtrack.report.live_view.RerunView``), None for none."""
     from o3dtrack.io.matching import source_for
     from o3dtrack.io.sources import Source, open_source
+    from o3dtrack.report.live_view import RerunView
     from o3dtrack.report.snapshots import SnapshotWriter
     from o3dtrack.tracking.loop import track_source
 
@@ -107,7 +133,20 @@ def run_tracking(stack, sources, fitted, tracker, output, *, smooth, json_lines,
                                            disable=src.live))
     writer = None
     if snapshots is not None:
-        writer = stack.enter_context(SnapshotWriter(snapshots, tracker.arm, every=every))
+        writer = stack.enter_context(SnapshotWriter(
+            snapshots, tracker.arm, every=every,
+            recording=opened[0].recording if len(opened) == 1 else None))
+    sinks = [s for s in (writer, None if view is None else
+                         stack.enter_context(RerunView(view, tracker.arm))) if s is not None]
+    hooks = [h for h in (on_event, *(getattr(s, "event", None) for s in sinks)) if h is not None]
+
+    def on_frame(*frame):
+        for sink in sinks:
+            sink(*frame)
+
+    def event(item):
+        for hook in hooks:
+            hook(item)
 
     def progress(done, rate):
         progress_bar.update(1)
@@ -117,7 +156,7 @@ def run_tracking(stack, sources, fitted, tracker, output, *, smooth, json_lines,
     run = track_source(
         src, tracker, output, smoother=fitted.smoother_, smooth=smooth, max_frames=max_frames,
         monitor=monitor, on_row=(lambda row: click.echo(json.dumps(row))) if json_lines else None,
-        on_event=on_event, on_frame=writer,
+        on_event=event if hooks else None, on_frame=on_frame if sinks else None,
         on_bad_frame=lambda bad: click.echo(f"o3dtrack: frame {bad.index}: {bad.reason}", err=True),
         progress=progress, stop=stop, keep=False, resume=resume)
     if len(opened) > 1:
@@ -166,7 +205,7 @@ def summarise(run, output, *, err, sources=()):
                    "only): its frames are not tracked again, the new rows follow its last whole "
                    "one.")
 def command(sources, calib, model, output, json_lines, max_frames, size, fps, queue, cnn_backend,
-            rate, depth_topic, color_topic, arm, smooth, snapshots, every, robot, resume):
+            rate, depth_topic, color_topic, view, arm, smooth, snapshots, every, robot, resume):
     """Track the arm in SOURCE and write its joint angles to a CSV, one row per frame.
 
     SOURCE is a recording folder; a RealSense .bag (ROS1) or .db3 (ROS2) file; a realsense-ros
@@ -195,6 +234,7 @@ def command(sources, calib, model, output, json_lines, max_frames, size, fps, qu
                                  param_hint="--resume")
     if snapshots is not None:
         prepare_output(snapshots, folder=True)
+    view = view_target(view)
     fps = source_rate(sources, fps)
     fitted, tracker = load_tracker(model, calib, arm, cnn_backend, smooth)
     with ExitStack() as stack:
@@ -203,5 +243,5 @@ def command(sources, calib, model, output, json_lines, max_frames, size, fps, qu
         run = run_tracking(stack, sources, fitted, tracker, output, smooth=smooth,
                            json_lines=json_lines, max_frames=max_frames, size=size, fps=fps,
                            queue=queue, monitor=columns, snapshots=snapshots, every=every,
-                           resume=resume, topics=(depth_topic, color_topic))
+                           resume=resume, topics=(depth_topic, color_topic), view=view)
     summarise(run, output, err=json_lines, sources=sources)

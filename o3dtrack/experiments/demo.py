@@ -32,6 +32,7 @@ from o3dtrack.report.plots import plot_track
 from o3dtrack.report.results import write_results
 from o3dtrack.report.snapshots import SnapshotWriter
 from o3dtrack.report.tables import Table, text_table
+from o3dtrack.sim.camera import D435_BASELINE, D435_FX, D435_SUBPIXEL
 from o3dtrack.tracking.trackers import make_tracker
 
 CAMERAS = ("left", "right")
@@ -56,10 +57,101 @@ CALIBRATION_ORIGIN_TARGET_MM = 3.0
 MASK_EVERY = 5
 #: B within this many degrees of a camera's azimuth: the arm points at it.
 POINTING_DEG = 5.0
-#: What the quick plan's runs can show.
-QUICK_NOTE = ("(quick runs play the motions 4-10x faster, with up to 10 deg between frames, and "
-              "train on 425 frames: a first look at the chain, not the accuracy; the full demo "
-              "measures the targets)")
+
+# The quick plan's expectations: looser bounds that a working chain meets on the quick runs and
+# a broken one (a wrong calibration, a model that did not learn, a wrong frame: off by the
+# run's spread, tens of degrees) fails. The arm mask sees the same test frames as in the full
+# plan, and the graph model, which trains to convergence on any run, interpolates between the
+# quick training frames well enough: both are held to the full targets. The CNN and the
+# calibration are not, for the reasons below.
+#: Degrees between consecutive training frames of the quick plan, at most (the grid at 10x).
+QUICK_TRAIN_STEP_DEG = 10.0
+#: The tool's lever about the shoulder, metres (lower arm + forearm + effector, 142 + 159 + 57
+#: mm): turns a joint error into a tool error.
+_TOOL_LEVER_M = 0.357
+#: The D435's RMS depth noise at 1 m, Z^2 s / (f B), metres: the cameras stand about 1 m away.
+_DEPTH_NOISE_1M_M = D435_SUBPIXEL / (D435_FX * D435_BASELINE)
+#: The poses the calibration's holds span, metres: about the lower arm and forearm's length.
+_CALIBRATION_SPAN_M = 0.30
+#: The CNN trains for the few epochs its minute and a half allows on the machine: it has learned
+#: the training poses to about their spacing, where one that did not learn answers the run's
+#: spread. The tool's bound is the joints' bound on the tool's lever.
+QUICK_TRACKING_EXPECTATIONS = {"cnn": {
+    "err_alpha_deg": QUICK_TRAIN_STEP_DEG,
+    "err_pos_mm": round(1000 * _TOOL_LEVER_M * np.radians(QUICK_TRAIN_STEP_DEG))}}
+#: The quick plan calibrates from the three holds alone, without refining over the training
+#: run: its pose is as good as twice the depth noise, in the origin, and that noise across the
+#: span of the poses, in the rotation. A calibration a few degrees off fails it.
+QUICK_CALIBRATION_ORIGIN_MM = round(2000 * _DEPTH_NOISE_1M_M, 1)
+QUICK_CALIBRATION_ROTATION_DEG = round(float(np.degrees(2 * _DEPTH_NOISE_1M_M
+                                                        / _CALIBRATION_SPAN_M)), 1)
+#: What the quick plan's runs can show, said before its checks.
+QUICK_NOTE = ("The quick runs play the motions 4-10x faster, with up to 10 deg between frames, "
+              "train on 425 frames and do not refine the calibration: they show that the chain "
+              "works, not its accuracy. The graph model and the arm mask are held to the full "
+              "demo's targets; the CNN and the calibration to the quick run's own expectations, "
+              "which a broken installation, a wrong calibration or a model that did not learn "
+              "fails. The full demo measures the targets.")
+
+
+@dataclass(frozen=True)
+class Check:
+    """One of the demo's checks: a target (the full demo's limit) or, for the quick plan, a quick
+    expectation (a looser bound that says the chain works)."""
+
+    name: str
+    limit: float
+    unit: str = ""
+    at_least: bool = False
+    target: bool = True
+
+    def row(self, value):
+        """[check, measured, limit, verdict]: the limit says which kind of check it is, and so
+        does the verdict ('met' / 'NOT met' for a target, 'as expected' / 'NOT as expected' for
+        a quick expectation)."""
+        ok = value >= self.limit if self.at_least else value <= self.limit
+        unit = f" {self.unit}" if self.unit else ""
+        kind = "target" if self.target else "quick expectation"
+        verdict = ("met" if ok else "NOT met") if self.target else \
+            ("as expected" if ok else "NOT as expected")
+        return [self.name, f"{value:.2f}{unit}",
+                f"{kind} {'>=' if self.at_least else '<='} {self.limit:g}{unit}", verdict]
+
+
+def verdicts(tracking, masks, calibrations, *, quick):
+    """The demo's checks on what it measured, as rows [check, measured, limit, verdict].
+
+    Parameters
+    ----------
+    tracking : dict
+        (model, camera) -> the test run's offline errors, with ``err_alpha_deg`` and
+        ``err_pos_mm``.
+    masks : dict
+        camera -> (mean IoU, ms per frame) of the arm mask.
+    calibrations : dict
+        camera -> (rotation error deg, origin error mm) against the true pose.
+    quick : bool
+        The quick plan: the CNN and the calibration are held to the quick expectations.
+    """
+    rows = []
+    for (model, cam), m in tracking.items():
+        expected = quick and model in QUICK_TRACKING_EXPECTATIONS
+        limits = (QUICK_TRACKING_EXPECTATIONS if expected else TRACKING_TARGETS)[model]
+        for key, unit in (("err_alpha_deg", "deg"), ("err_pos_mm", "mm")):
+            check = Check(f"{model} {cam} {key.rsplit('_', 1)[0]}", limits[key], unit,
+                          target=not expected)
+            rows.append(check.row(m[key]))
+    for cam, (iou, ms) in masks.items():
+        rows.append(Check(f"arm mask {cam} IoU", MASK_IOU_TARGET, at_least=True).row(iou))
+        rows.append(Check(f"arm mask {cam} ms per frame", MASK_MS_TARGET, "ms").row(ms))
+    rotation, origin = ((QUICK_CALIBRATION_ROTATION_DEG, QUICK_CALIBRATION_ORIGIN_MM) if quick
+                        else (CALIBRATION_ROTATION_TARGET_DEG, CALIBRATION_ORIGIN_TARGET_MM))
+    for cam, (rotation_deg, origin_mm) in calibrations.items():
+        rows.append(Check(f"calibration {cam} rotation", rotation, "deg", target=not quick)
+                    .row(rotation_deg))
+        rows.append(Check(f"calibration {cam} origin", origin, "mm", target=not quick)
+                    .row(origin_mm))
+    return rows
 
 
 @dataclass
@@ -205,7 +297,8 @@ class Demo:
                     snapshots = None
                     if (model_kind, cam, split) == ("graph", "left", "test"):
                         snapshots = SnapshotWriter(self.out / "snapshots", self.arm,
-                                                   every=max(length // 8, 1))
+                                                   every=max(length // 8, 1),
+                                                   recording=self.rig.recording(split, cam))
                     run = self.rig.track(model, [cam], split, f"{model_kind}-{cam}-{split}",
                                          on_frame=snapshots, progress=self._bar(
                                              f"track {model_kind} {split}/{cam}", length))
@@ -278,7 +371,8 @@ class Demo:
                   ["model", "camera", "raw", "online filter", "offline smoother"],
                   self.kalman_rows),
             self.table4,
-            Table("targets", "Targets", ["target", "measured", "limit", ""], self._targets(),
+            Table("targets", "Targets and quick expectations" if self.quick else "Targets",
+                  ["check", "measured", "limit", "verdict"], self._targets(),
                   QUICK_NOTE if self.quick else ""),
             Table("headline", "Headline", ["model", "on", "err_alpha (deg)", "err_pos (mm)"],
                   [[model, f"{plan} demo, test run, {cam} camera",
@@ -293,9 +387,10 @@ class Demo:
         parts = [f"o3dtrack demo ({'quick' if self.quick else 'full'}), simulated D435 data"]
         for table in tables:
             if table.name == "targets":
-                lines = [f"{name}: {value} (target {limit}): {met}"
-                         for name, value, limit, met in table.rows]
-                parts.append("\n".join(["Targets", *lines] + ([table.note] if table.note else [])))
+                lines = [f"{name}: {value} ({limit}): {verdict}"
+                         for name, value, limit, verdict in table.rows]
+                parts.append("\n".join([table.title] + ([table.note] if table.note else [])
+                                       + lines))
             elif table.name != "headline":
                 note = f"\n{table.note}" if table.note and table.name != "table3" else ""
                 parts.append(f"{table.title}\n{table.text()}{note}")
@@ -309,29 +404,12 @@ class Demo:
         return text
 
     def _targets(self):
-        """Rows (target, measured, limit, verdict) of the demo's targets."""
-        rows = []
-
-        def check(name, value, limit, unit, at_least=False):
-            met = value >= limit if at_least else value <= limit
-            unit = f" {unit}" if unit else ""
-            rows.append([name, f"{value:.2f}{unit}", f"{'>=' if at_least else '<='} {limit:g}{unit}",
-                         "met" if met else "NOT met"])
-
-        for model, target in TRACKING_TARGETS.items():
-            for cam in CAMERAS:
-                m = self.metrics[model, cam, "test"]["offline"]
-                check(f"{model} {cam} err_alpha", m["err_alpha_deg"], target["err_alpha_deg"],
-                      "deg")
-                check(f"{model} {cam} err_pos", m["err_pos_mm"], target["err_pos_mm"], "mm")
-        for row in self.background_rows:
-            check(f"arm mask {row[0]} IoU", float(row[2]), MASK_IOU_TARGET, "", at_least=True)
-            check(f"arm mask {row[0]} ms per frame", float(row[5]), MASK_MS_TARGET, "ms")
-        for row in self.calib_rows:
-            check(f"calibration {row[0]} rotation", float(row[2]), CALIBRATION_ROTATION_TARGET_DEG,
-                  "deg")
-            check(f"calibration {row[0]} origin", float(row[3]), CALIBRATION_ORIGIN_TARGET_MM, "mm")
-        return rows
+        """Rows (check, measured, limit, verdict) of the demo's checks: see :func:`verdicts`."""
+        return verdicts({(model, cam): self.metrics[model, cam, "test"]["offline"]
+                         for model in TRACKING_TARGETS for cam in CAMERAS},
+                        {row[0]: (float(row[2]), float(row[5])) for row in self.background_rows},
+                        {row[0]: (float(row[2]), float(row[3])) for row in self.calib_rows},
+                        quick=self.quick)
 
     def run(self):
         self.simulate()
