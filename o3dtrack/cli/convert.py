@@ -42,7 +42,7 @@ def command(source, output, robot_log, seconds, depth_topic, color_topic, color_
     """
     from o3dtrack.errors import SourceError
     from o3dtrack.io.convert import convert, output_kind
-    from o3dtrack.io.sources import FolderSource, open_source
+    from o3dtrack.io.sources import open_source
 
     kind = output_kind(output)
     if kind == "folder":
@@ -59,13 +59,11 @@ def command(source, output, robot_log, seconds, depth_topic, color_topic, color_
         raise click.BadParameter("a robot log goes into a frame folder, not a bag",
                                  param_hint="--robot-log")
     width, height = (int(v) for v in size.split("x"))
-    if Path(source).is_dir() and (Path(source) / "intrinsic.json").is_file():
-        opened = FolderSource(source, color=True)
-        if robot_log is not None and (Path(source) / "robot_state.csv").is_file():
-            info(f"{output}: the robot log is {robot_log}, not {source}'s own robot_state.csv")
-    else:
-        opened = open_source(source, width=width, height=height, fps=fps,
-                             depth_topic=depth_topic, color_topic=color_topic)
+    opened = open_source(source, width=width, height=height, fps=fps, depth_topic=depth_topic,
+                         color_topic=color_topic, color=True)
+    if robot_log is not None and opened.recording is not None and \
+            (opened.recording.path / "robot_state.csv").is_file():
+        info(f"{output}: the robot log is {robot_log}, not {source}'s own robot_state.csv")
     no_colour_note(opened)
     with opened, bar(f"convert {Path(source).name or source}", opened.length) as b:
         done = convert(opened, output, robot_log=robot_log, seconds=seconds,

@@ -152,7 +152,7 @@ def as_recording(spec, scratch, *, depth_topic=None, color_topic=None, robot_log
     ``robot_log`` attached, for the commands that read a recording's frames in any order
     (``calibrate``)."""
     from o3dtrack.io.recording import Recording
-    from o3dtrack.io.sources import FolderSource, open_source
+    from o3dtrack.io.sources import open_source
 
     path = Path(spec)
     folder = path.is_dir() and (path / "intrinsic.json").is_file()
@@ -162,9 +162,6 @@ def as_recording(spec, scratch, *, depth_topic=None, color_topic=None, robot_log
     if folder:
         return Recording(path)
     source = open_source(spec, depth_topic=depth_topic, color_topic=color_topic)
-    if isinstance(source, FolderSource):
-        source.close()
-        return source.recording
     out = Path(tempfile.mkdtemp(prefix=f"{path.stem or 'source'}-", dir=scratch))
     with source:
         convert(source, out, robot_log=robot_log, color_format=".png", progress=progress)

@@ -87,8 +87,7 @@ def looks_librealsense(path):
     path = Path(path)
     fmt = bag_format(path)
     if fmt == "ros2" and path.is_file():
-        topics = _sqlite_topics(path) or []
-        return "/file_version" in topics or any(_LIBREALSENSE.match(t) for t in topics)
+        return _librealsense_topics(_sqlite_topics(path) or [])
     if fmt == "ros1" and path.is_file():
         try:
             with open(path, "rb") as f:
@@ -110,12 +109,15 @@ def bag_kind(path):
         return "librealsense"
     try:
         with _Bag(path) as bag:
-            topics = list(bag.topics)
+            return "librealsense" if _librealsense_topics(bag.topics) else "ros"
     except SourceError:
         return None
-    if "/file_version" in topics or any(_LIBREALSENSE.match(t) for t in topics):
-        return "librealsense"
-    return "ros"
+
+
+def _librealsense_topics(topics):
+    """Whether topic names are librealsense's layout: its ``/file_version``, or streams under
+    ``/device_N/``."""
+    return "/file_version" in topics or any(_LIBREALSENSE.match(t) for t in topics)
 
 
 def bag_reader(path):
@@ -580,7 +582,7 @@ def describe(path, *, depth_topic=None, color_topic=None):
     path = Path(path)
     with _Bag(path) as bag:
         out = {"kind": "ros bag", "path": str(path), "container": _CONTAINERS[bag.format],
-               "recorded_by": "librealsense" if bag_kind(path) == "librealsense" else "ros",
+               "recorded_by": "librealsense" if _librealsense_topics(bag.topics) else "ros",
                "topics": [{"name": t, "type": typ, "count": n}
                           for t, (typ, n) in sorted(bag.topics.items())],
                "duration_s": max(0.0, (bag.end_ns - bag.start_ns) * 1e-9) if bag.topics else 0.0}

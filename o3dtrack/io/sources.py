@@ -615,12 +615,13 @@ def _colour_modes(rs, device):
 
 
 def open_source(spec, *, width=640, height=480, fps=30, queue=None, depth_topic=None,
-                color_topic=None):
+                color_topic=None, color=False):
     """The source named by ``spec``: a frame folder; a bag (``*.bag``, ``*.db3``, ``*.mcap``,
     or a ROS2 bag folder), librealsense's or realsense-ros's, told apart by its topics; or
     ``realsense[:SERIAL]`` (``width``, ``height``, ``fps`` and ``queue`` are a live camera's;
     ``queue`` None: :data:`LIVE_QUEUE`). ``depth_topic`` and ``color_topic`` pick a ROS bag's
-    topics."""
+    topics; ``color`` has a frame folder decode its colour images too (the other sources always
+    give colour)."""
     text = str(spec)
     if text == "realsense" or text.startswith("realsense:"):
         serial = text.partition(":")[2] or None
@@ -639,7 +640,7 @@ def open_source(spec, *, width=640, height=480, fps=30, queue=None, depth_topic=
             return PlaybackSource(path) if _has_pyrealsense() else BagSource(path)
         return PlaybackSource(path)
     if path.is_dir():
-        return FolderSource(path)
+        return FolderSource(path, color=color)
     raise SourceError(f"{path}: unknown source (expected a recording folder, a .bag, .db3 or "
                       ".mcap, a ROS2 bag folder or realsense[:SERIAL])")
 
